@@ -105,7 +105,8 @@ def weighted_objectives(f1: Tensor, mse: Tensor, failed: Tensor, weights: Tensor
     mse = mse.to(torch.float64)
     fail = failed.any(-1)
     safe_mse = torch.where(failed, torch.zeros_like(mse), mse)
-    ratio = torch.where(failed, torch.zeros_like(mse), safe_mse / torch.where(failed, torch.ones_like(f1), f1))
+    safe_f1 = torch.where(failed, torch.ones_like(f1), f1)
+    ratio = torch.where(failed, torch.zeros_like(mse), safe_mse / safe_f1)
     inf = torch.full(fail.shape, math.inf, dtype=torch.float64, device=f1.device)
     classification = -(w * f1).sum(-1) / total
     doa = (w * safe_mse).sum(-1) / total

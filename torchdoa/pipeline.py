@@ -3,7 +3,7 @@ import csv
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence, Tuple, Union
+from typing import Dict, List, Sequence, Tuple, Union
 
 import numpy as np
 import torch
@@ -34,15 +34,21 @@ class Track:
     def __len__(self) -> int:
         return int(self.times.numel())
 
-    def write_csv(self, path: Union[str, Path]) -> None:
-        """CSV with header ``time_s,itd_s,azimuth_deg,ratio,good``."""
-        with open(path, "w", newline="") as fh:
-            writer = csv.writer(fh)
-            writer.writerow(TRACK_HEADER)
-            deg = torch.rad2deg(self.azimuth.double())
-            for t, i, a, r, g in zip(self.times.tolist(), self.itd.tolist(), deg.tolist(),
-                                     self.ratio.tolist(), self.good.tolist()):
-                writer.writerow([f"{t:.6f}", f"{i:.9g}", f"{a:.6f}", f"{r:.9g}", int(g)])
+    def write_csv(self, path_or_file) -> None:
+        """CSV with header ``time_s,itd_s,azimuth_deg,ratio,good`` (a path or a text file)."""
+        if hasattr(path_or_file, "write"):
+            self._write(path_or_file)
+        else:
+            with open(path_or_file, "w", newline="") as fh:
+                self._write(fh)
+
+    def _write(self, fh) -> None:
+        writer = csv.writer(fh, lineterminator="\n")
+        writer.writerow(TRACK_HEADER)
+        deg = torch.rad2deg(self.azimuth.double())
+        for t, i, a, r, g in zip(self.times.tolist(), self.itd.tolist(), deg.tolist(),
+                                 self.ratio.tolist(), self.good.tolist(), strict=True):
+            writer.writerow([f"{t:.6f}", f"{i:.9g}", f"{a:.6f}", f"{r:.9g}", int(g)])
 
 
 @dataclass
@@ -242,4 +248,4 @@ def load_track_csv(path: Union[str, Path]) -> Dict[str, np.ndarray]:
 
 
 __all__ = ["Pipeline", "Track", "Evaluation", "RecordingResult", "calibrate_ear_distance",
-           "Calibration", "score_track", "objectives_of", "load_track_csv", "Optional"]
+           "Calibration", "score_track", "objectives_of", "load_track_csv"]

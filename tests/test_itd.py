@@ -1,0 +1,181 @@
+import numpy as np
+import pytest
+import scipy.signal as ss
+import torch
+from conftest import stereo_with_delay
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from torchdoa import itd
+from torchdoa.features import frame_features
+from torchdoa.framing import frame_signal
+
+METHODS = ["xcorr", "cc", "phat", "scot"]
+FS = 16000
+L = 5440  # 0.34 s
+
+
+def _frames(x, length=L, hop=L):
+    return frame_signal(x, length, hop)
+
+
+@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize("source", ["noise", "speech"])
+def test_fractional_delay_recovered(method, source, request):
+    rng = np.random.default_rng(1)
+    src = rng.standard_normal(FS) if source == "noise" else request.getfixturevalue("speech")
+    for delay in np.linspace(-10, 10, 17):
+        x = stereo_with_delay(src[:L * 2], delay, 20.0, rng)
+        # a lag range wider than the delays, so +-10 is not at the range's end
+        tau = itd.itd(_frames(x), FS, 12, method)
+        assert torch.all((tau * FS - delay).abs() < 0.2), (delay, tau * FS)
+
+
+def test_sign_left_first_is_positive():
+    rng = np.random.default_rng(0)
+    src = rng.standard_normal(L)
+    x = torch.from_numpy(np.stack([src[5:], src[:-5]]))  # right hears 5 samples later
+    for m in METHODS:
+        assert float(itd.itd(x[None], FS, 10, m)) == pytest.approx(5 / FS, abs=0.05 / FS)
+
+
+def test_xcorr_matches_scipy():
+    rng = np.random.default_rng(2)
+    fr = torch.from_numpy(rng.standard_normal((3, 2, 400)))
+    k = 9
+    got = itd.xcorr(fr, k).numpy()
+    for i in range(3):
+        full = ss.correlate(fr[i, 1].numpy(), fr[i, 0].numpy(), mode="full")
+        lags = ss.correlation_lags(400, 400, mode="full")
+        ref = full[(lags >= -k) & (lags <= k)]
+        np.testing.assert_allclose(got[i], ref, rtol=1e-10, atol=1e-10)
+
+
+def numpy_gcc(frame: np.ndarray, k: int, weighting: str, w: int = 4) -> np.ndarray:
+    """An independent per-frame GCC, written from METHOD.md with numpy."""
+    n = 2 * frame.shape[-1]
+    x = np.fft.rfft(frame[0], n)
+    y = np.fft.rfft(frame[1], n)
+    g = x * np.conj(y)
+    if weighting == "phat":
+        g = g / (np.abs(g) + 1e-12)
+    elif weighting == "scot":
+        def smooth(p):
+            kern = np.ones(2 * w + 1)
+            return np.convolve(p, kern, "same") / np.convolve(np.ones_like(p), kern, "same")
+        g = g / (np.sqrt(smooth(np.abs(x) ** 2) * smooth(np.abs(y) ** 2)) + 1e-12)
+    r = np.fft.irfft(g, n)
+    return np.array([r[(-j) % n] for j in range(-k, k + 1)])
+
+
+@pytest.mark.parametrize("weighting", ["cc", "phat", "scot"])
+def test_gcc_matches_numpy_loop(weighting):
+    rng = np.random.default_rng(3)
+    fr = torch.from_numpy(rng.standard_normal((4, 2, 777)))
+    got = itd.gcc(fr, 10, weighting).numpy()
+    for i in range(4):
+        np.testing.assert_allclose(got[i], numpy_gcc(fr[i].numpy(), 10, weighting),
+                                   rtol=1e-9, atol=1e-9)
+
+
+def test_cc_equals_xcorr():
+    fr = torch.randn(5, 2, 640, dtype=torch.float64)
+    torch.testing.assert_close(itd.gcc(fr, 10, "cc"), itd.xcorr(fr, 10), rtol=1e-9, atol=1e-9)
+
+
+def test_peak_lag_parabola():
+    lags = torch.arange(-5, 6, dtype=torch.float64)
+    corr = -(lags - 1.3) ** 2
+    assert float(itd.peak_lag(corr)) == pytest.approx(1.3, abs=1e-12)
+    edge = -(lags - 7.0) ** 2  # peak beyond the range: no refinement at |k| = K
+    assert float(itd.peak_lag(edge)) == 5.0
+    flat = torch.zeros(11, dtype=torch.float64)
+    assert float(itd.peak_lag(flat)) == 0.0
+
+
+def test_silent_frames_defined():
+    fr = torch.zeros(3, 2, 800)
+    for m in METHODS:
+        tau = itd.itd(fr, FS, 10, m)
+        assert torch.equal(tau, torch.zeros(3))
+    const = torch.ones(2, 2, 800)
+    for m in METHODS:
+        assert torch.isfinite(itd.itd(const, FS, 10, m)).all()
+
+
+def test_bad_input_errors():
+    fr = torch.randn(2, 2, 800)
+    fr[0, 1, 3] = float("nan")
+    for m in METHODS:
+        with pytest.raises(ValueError, match="NaN"):
+            itd.correlate(fr, 10, m)
+    with pytest.raises(ValueError, match="lag range"):
+        itd.correlate(torch.randn(2, 2, 8), 10, "phat")
+    with pytest.raises(ValueError, match="unknown timing"):
+        itd.correlate(torch.randn(2, 2, 80), 10, "music")
+
+
+def test_max_lag():
+    assert itd.max_lag(0.18, 16000) == 10
+    assert itd.max_itd(0.18) == pytest.approx(0.18 * (np.pi / 2 + 1) / 686)
+
+
+@settings(max_examples=25, deadline=None)
+@given(batch=st.lists(st.integers(1, 3), min_size=0, max_size=2),
+       length=st.integers(40, 300), k=st.integers(0, 12),
+       method=st.sampled_from(METHODS), delay=st.integers(-12, 12))
+def test_batched_equals_itemwise_and_integer_delay(batch, length, k, method, delay):
+    g = torch.Generator().manual_seed(length * 31 + k)
+    fr = torch.randn(*batch, 2, length + 2 * 12, generator=g, dtype=torch.float64)
+    # an exact integer delay: right = left shifted
+    fr[..., 1, :] = torch.roll(fr[..., 0, :], delay, -1)
+    fr = fr[..., 12:12 + length]
+    corr = itd.correlate(fr, k, method)
+    assert corr.shape == (*batch, 2 * k + 1)
+    flat = fr.reshape(-1, 2, length)
+    each = torch.stack([itd.correlate(f, k, method) for f in flat]) if flat.shape[0] else None
+    if each is not None:
+        torch.testing.assert_close(corr.reshape(-1, 2 * k + 1), each, rtol=1e-9, atol=1e-9)
+    if abs(delay) < k and length > 4 * abs(delay) + 20:
+        lag = itd.peak_lag(corr)
+        assert torch.all((lag - delay).abs() < 0.5)
+
+
+def test_frame_features_share_spectra_same_result():
+    x = torch.randn(2, 16000, dtype=torch.float64)
+    fr = frame_signal(x, 1600, 800)
+    for m in METHODS:
+        tau, _ = frame_features(fr, FS, 10, m, "srmr", block=3)
+        torch.testing.assert_close(tau, itd.itd(fr, FS, 10, m), rtol=1e-9, atol=1e-12)
+
+
+def test_torchscript_matches_eager():
+    fr = torch.randn(4, 2, 1000)
+    for fn in (itd.xcorr, itd.gcc_phat, itd.gcc_scot):
+        scripted = torch.jit.script(fn)
+        torch.testing.assert_close(scripted(fr, 10), fn(fr, 10))
+    s = torch.jit.script(itd.itd)
+    torch.testing.assert_close(s(fr, 16000.0, 10, "scot", 4), itd.itd(fr, 16000.0, 10, "scot"))
+    s = torch.jit.script(itd.soft_peak_lag)
+    c = itd.gcc_phat(fr, 10)
+    torch.testing.assert_close(s(c, 0.05), itd.soft_peak_lag(c, 0.05))
+
+
+@pytest.mark.parametrize("weighting", ["cc", "phat", "scot"])
+def test_gradcheck_gcc(weighting):
+    fr = torch.randn(2, 2, 24, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda f: itd.gcc(f, 3, weighting), (fr,))
+
+
+def test_gradcheck_xcorr_and_peaks():
+    fr = torch.randn(2, 2, 24, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda f: itd.xcorr(f, 3), (fr,))
+    corr = torch.tensor([[0.1, 0.5, 1.0, 0.7, 0.2]], dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(itd.peak_lag, (corr,))
+    assert torch.autograd.gradcheck(lambda c: itd.soft_peak_lag(c, 0.3), (corr,))
+
+
+def test_soft_peak_tends_to_peak():
+    lags = torch.arange(-10, 11, dtype=torch.float64)
+    corr = torch.exp(-((lags - 4) ** 2))
+    assert float(itd.soft_peak_lag(corr, 0.01)) == pytest.approx(4.0, abs=1e-6)

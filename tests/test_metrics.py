@@ -1,0 +1,144 @@
+import math
+
+import numpy as np
+import pytest
+import scipy.signal as ss
+import torch
+from conftest import CONFIGS
+
+from torchdoa.config import Params
+from torchdoa.dataset import Labels, Recording, read_labels
+from torchdoa.metrics import frame_counts, label_frames, scores, weighted_objectives
+from torchdoa.pipeline import Pipeline, objectives_of, score_track
+
+
+def test_label_frames_hand_made(tmp_path):
+    path = tmp_path / "l.csv"
+    path.write_text("start_s,end_s,azimuth_start_deg,azimuth_end_deg\n"
+                    "1.0,2.0,10,30\n3.0,4.0,-40,-40\n")
+    lab = read_labels(path)
+    times = torch.tensor([0.5, 1.0, 1.5, 2.0, 2.5, 3.25, 3.999, 4.0])
+    speech, az = label_frames(times, lab.start_s, lab.end_s, lab.azimuth_start_deg,
+                              lab.azimuth_end_deg)
+    assert speech.tolist() == [False, True, True, False, False, True, True, False]
+    np.testing.assert_allclose(np.rad2deg(az.numpy())[speech.numpy()],
+                               [10, 20, -40, -40], atol=1e-9)
+
+
+def test_scores_hand_made():
+    good = torch.tensor([1, 1, 0, 1, 0, 0], dtype=torch.bool)
+    speech = torch.tensor([1, 0, 1, 1, 1, 0], dtype=torch.bool)
+    err = torch.tensor([0.1, 9.0, 9.0, -0.3, 9.0, 9.0], dtype=torch.float64)
+    c = frame_counts(good, speech, err)
+    s = scores(c["n_good"], c["n_speech"], c["tp"], c["sse"])
+    # tp = 2, good = 3, speech = 4
+    assert float(s["precision"]) == pytest.approx(2 / 3)
+    assert float(s["recall"]) == pytest.approx(2 / 4)
+    assert float(s["f1"]) == pytest.approx(2 * (2 / 3) * 0.5 / (2 / 3 + 0.5))
+    assert float(s["mse"]) == pytest.approx((0.01 + 0.09) / 2)
+    none = scores(torch.tensor(0), torch.tensor(4), torch.tensor(0), torch.tensor(0.0))
+    assert float(none["f1"]) == 0 and math.isinf(float(none["mse"])) and bool(none["failed"])
+
+
+def test_objectives_hand_made():
+    f1 = torch.tensor([0.5, 0.8, 0.6], dtype=torch.float64)
+    mse = torch.tensor([0.1, 0.2, 0.05], dtype=torch.float64)
+    w = torch.tensor([1.0, 2.0, 3.0], dtype=torch.float64)
+    ok = torch.zeros(3, dtype=torch.bool)
+    o = weighted_objectives(f1, mse, ok, w, 0.34, 0.5)
+    assert float(o["classification"]) == pytest.approx(-(0.5 + 1.6 + 1.8) / 6)
+    assert float(o["doa"]) == pytest.approx((0.1 + 0.4 + 0.15) / 6)
+    joint = (0.1 / 0.5 + 2 * 0.2 / 0.8 + 3 * 0.05 / 0.6) / 6
+    assert float(o["joint"]) == pytest.approx(joint)
+    assert float(o["joint_reg"]) == pytest.approx(joint + 0.17)
+    fail = torch.tensor([False, True, False])
+    o = weighted_objectives(f1, mse, fail, w, 0.34)
+    assert all(math.isinf(float(v)) and float(v) > 0 for v in o.values())
+
+
+def numpy_track(audio: np.ndarray, fs: int, p: Params):
+    """Independent per-frame pipeline in numpy/scipy, written from METHOD.md."""
+    L = round(p.frame_s * fs)
+    H = max(1, round(p.step * L))
+    tau_max = p.ear_distance_m * (np.pi / 2 + 1) / (2 * p.c)
+    K = int(np.floor(tau_max * fs))
+    from scipy.optimize import brentq
+    bands = [(4 * 32 ** (k / 7) * (np.sqrt(1 + 1 / 16) - 0.25),
+              4 * 32 ** (k / 7) * (np.sqrt(1 + 1 / 16) + 0.25)) for k in range(8)]
+    out = []
+    for start in range(0, audio.shape[1] - L + 1, H):
+        fr = audio[:, start:start + L].astype(np.float64)
+        x, y = np.fft.rfft(fr[0], 2 * L), np.fft.rfft(fr[1], 2 * L)
+        g = x * np.conj(y)
+        r = np.fft.irfft(g / (np.abs(g) + 1e-12), 2 * L)
+        c = np.array([r[(-j) % (2 * L)] for j in range(-K, K + 1)])
+        i = int(np.argmax(c))
+        lag = i - K
+        if 0 < i < 2 * K:
+            d = c[i - 1] - 2 * c[i] + c[i + 1]
+            if d < 0:
+                lag += 0.5 * (c[i - 1] - c[i + 1]) / d
+        tau = lag / fs
+        u = np.clip(2 * p.c * tau / p.ear_distance_m, -(np.pi / 2 + 1), np.pi / 2 + 1)
+        theta = brentq(lambda t, u=u: t + np.sin(t) - u, -np.pi / 2, np.pi / 2)
+        env = np.abs(ss.hilbert(fr.mean(0)))
+        e = env - env.mean()
+        ac = np.correlate(e, e, "full")[L - 1:]
+        k = np.arange(1, L)
+        energies = []
+        for lo, hi in bands:
+            w = np.concatenate([[hi - lo], fs / (np.pi * k) * (np.sin(2 * np.pi * hi * k / fs)
+                                                               - np.sin(2 * np.pi * lo * k / fs))])
+            energies.append(ac @ w)
+        ratio = sum(energies[:4]) / sum(energies[4:])
+        out.append(((start + L / 2) / fs, tau, theta, ratio, p.low < ratio < p.high))
+    return np.array(out)
+
+
+def test_pipeline_against_numpy_per_frame(kemar):
+    rec = kemar.recordings[2]
+    n = 12 * rec.sample_rate
+    sub = Recording(rec.id, rec.audio[:, :n].double(), rec.sample_rate,
+                    Labels.from_rows([r for r in rec.labels.rows() if r[1] < 12]), rec.split,
+                    rec.weight)
+    p = Params(ear_distance_m=0.184)
+    track = Pipeline(p, rec.sample_rate, torch.float64).estimate(sub.audio)
+    ref = numpy_track(sub.audio.numpy(), rec.sample_rate, p)
+    np.testing.assert_allclose(track.times.numpy(), ref[:, 0])
+    np.testing.assert_allclose(track.itd.numpy(), ref[:, 1], rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(track.azimuth.numpy(), ref[:, 2], atol=1e-9)
+    np.testing.assert_allclose(track.ratio.numpy(), ref[:, 3], rtol=1e-8)
+    assert track.good.tolist() == ref[:, 4].astype(bool).tolist()
+    # metrics of the same frames, computed independently
+    res = score_track(track, sub)
+    lab = np.array(sub.labels.rows())
+    speech = np.zeros(len(ref), bool)
+    truth = np.zeros(len(ref))
+    for i, t in enumerate(ref[:, 0]):
+        for s, e, a0, a1 in lab:
+            if s <= t < e:
+                speech[i] = True
+                truth[i] = np.deg2rad(a0 + (t - s) / (e - s) * (a1 - a0))
+    good = ref[:, 4].astype(bool)
+    hit = good & speech
+    assert res.n_speech == speech.sum() and res.n_good == good.sum()
+    mse = np.mean((ref[hit, 2] - truth[hit]) ** 2)
+    assert res.mse == pytest.approx(mse, rel=1e-6)
+    assert res.f1 == pytest.approx(2 * hit.sum() / (good.sum() + speech.sum()))
+
+
+def test_kemar_end_to_end_with_calibrated_d(kemar):
+    from torchdoa.config import load_params
+    from torchdoa.pipeline import calibrate_ear_distance
+
+    train = kemar.split("train")
+    cal = calibrate_ear_distance(train, load_params(CONFIGS / "paper_best.toml"), n_boot=50)
+    assert 0.15 < cal.ear_distance_m < 0.22 and 0 < cal.std_m < 0.01
+    p = load_params(CONFIGS / "paper_best.toml").replace(ear_distance_m=cal.ear_distance_m)
+    ev = Pipeline(p, kemar.sample_rate).evaluate(train)
+    assert len(ev.recordings) == 8
+    assert all(not r.failed for r in ev.recordings)
+    again = objectives_of(ev.recordings, p.frame_s)
+    assert again == ev.objectives
+    assert -1 < ev.objectives["classification"] < -0.5  # F1 well above chance
+    assert 0 < ev.objectives["doa"] < 0.5

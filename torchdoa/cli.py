@@ -1,0 +1,181 @@
+"""The ``torchdoa`` command line."""
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Optional
+
+from .config import Params, load_params, save_params
+from .dataset import Dataset, DatasetError, example_path, load_dataset, read_audio, read_labels
+
+PARAM_FLAGS = {
+    # flag: (field, type, help)
+    "--voice": ("voice", str, "frame selection: srmr, po or po_literal"),
+    "--timing": ("timing", str, "ITD method: xcorr, cc, phat or scot"),
+    "--frame": ("frame_s", float, "frame size in seconds"),
+    "--step": ("step", float, "hop as a fraction of the frame"),
+    "--low": ("low", float, "low threshold of the ratio"),
+    "--high": ("high", float, "high threshold of the ratio"),
+    "--ear-distance": ("ear_distance_m", float, "ear distance D in metres"),
+    "--head": ("head", str, "head model: woodworth or free_field"),
+    "--speed-of-sound": ("c", float, "speed of sound in m/s"),
+    "--scot-width": ("scot_width", int, "SCOT smoothing half-width in bins"),
+}
+
+
+def param_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(add_help=False)
+    g = p.add_argument_group("pipeline parameters (override --config)")
+    g.add_argument("--config", type=Path, help="parameter TOML, e.g. configs/paper_best.toml")
+    for flag, (dest, typ, help_) in PARAM_FLAGS.items():
+        g.add_argument(flag, dest=dest, type=typ, help=help_)
+    return p
+
+
+def resolve_params(args, dataset: Optional[Dataset] = None) -> Params:
+    """``--config`` file, then the parameter flags; D falls back to the dataset's nominal."""
+    import tomllib
+
+    data = {}
+    if args.config is not None:
+        load_params(args.config)  # validates the file
+        raw = tomllib.loads(Path(args.config).read_text())
+        data = dict(raw.get("params", raw))
+    for dest, _, _ in PARAM_FLAGS.values():
+        v = getattr(args, dest, None)
+        if v is not None:
+            data[dest] = v
+    if "ear_distance_m" not in data and dataset is not None and dataset.ear_distance_m:
+        data["ear_distance_m"] = dataset.ear_distance_m
+    return Params.from_dict(data)
+
+
+def _load(path: Optional[Path], resample: Optional[int] = None) -> Dataset:
+    if path is None:
+        path = example_path()
+        print(f"no dataset given: using the example dataset at {path}", file=sys.stderr)
+    return load_dataset(path, resample_to=resample)
+
+
+def cmd_estimate(args) -> int:
+    from .dataset import Recording
+    from .pipeline import Pipeline, score_track
+
+    audio, rate = read_audio(args.recording, resample_to=args.resample)
+    params = resolve_params(args)
+    track = Pipeline(params, rate).estimate(audio)
+    labels = read_labels(args.labels) if args.labels else None
+    out = args.out
+    if out is None:
+        track.write_csv(sys.stdout)
+    else:
+        track.write_csv(out)
+        print(f"wrote {len(track)} frames to {out}", file=sys.stderr)
+    if labels is not None:
+        res = score_track(track, Recording(Path(args.recording).stem, audio, rate, labels))
+        print(f"f1 {res.f1:.3f}  precision {res.precision:.3f}  recall {res.recall:.3f}  "
+              f"mse {res.mse:.4f} rad^2  mae {res.mae_deg:.2f} deg", file=sys.stderr)
+    if args.plot:
+        from .plots import plot_track
+
+        plot_track(track, args.plot, labels, title=Path(args.recording).name)
+        print(f"wrote {args.plot}", file=sys.stderr)
+    return 0
+
+
+def cmd_evaluate(args) -> int:
+    from .pipeline import Pipeline, calibrate_ear_distance
+
+    ds = _load(args.dataset, args.resample)
+    params = resolve_params(args, ds)
+    if args.calibrate:
+        cal = calibrate_ear_distance(ds.split("train"), params)
+        params = params.replace(ear_distance_m=cal.ear_distance_m)
+        print(f"calibrated ear distance on split train: {cal.ear_distance_m:.4f} m "
+              f"(+- {cal.std_m:.4f})", file=sys.stderr)
+    recs = ds.split(args.split)
+    ev = Pipeline(params, ds.sample_rate).evaluate(recs, args.lam)
+    if args.json:
+        print(json.dumps(ev.to_json()))
+    else:
+        print(f"dataset {ds.name}, split {args.split}, parameters: {params.to_dict()}")
+        print(ev.table())
+    if args.plot_dir:
+        from .plots import plot_track
+
+        for rec, track in zip(recs, ev.tracks, strict=True):
+            path = plot_track(track, Path(args.plot_dir) / f"{rec.id}.png", rec.labels,
+                              title=f"{ds.name} {rec.id}")
+            print(f"wrote {path}", file=sys.stderr)
+    return 0
+
+
+def cmd_calibrate(args) -> int:
+    from .pipeline import calibrate_ear_distance
+
+    ds = _load(args.dataset, args.resample)
+    params = resolve_params(args, ds)
+    cal = calibrate_ear_distance(ds.split(args.split), params)
+    print(f"ear distance D = {cal.ear_distance_m:.4f} m +- {cal.std_m:.4f} m "
+          f"(95% interval {cal.ci95_m[0]:.4f} .. {cal.ci95_m[1]:.4f}; {cal.n_frames} speech "
+          f"frames in {cal.n_rows} labelled turns, timing {params.timing})")
+    if args.write_config:
+        save_params(params.replace(ear_distance_m=round(cal.ear_distance_m, 5)), args.write_config,
+                    f"ear distance calibrated on {ds.name} split {args.split}: "
+                    f"{cal.ear_distance_m:.5f} +- {cal.std_m:.5f} m")
+        print(f"wrote {args.write_config}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    common = param_parser()
+    parser = argparse.ArgumentParser(prog="torchdoa", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("estimate", parents=[common], help="per-frame DOA track of a recording")
+    p.add_argument("recording", type=Path)
+    p.add_argument("--labels", type=Path, help="label CSV: score the track, draw the truth")
+    p.add_argument("--out", type=Path, help="track CSV (default: standard output)")
+    p.add_argument("--plot", type=Path, help="PNG like the paper's Fig. 14")
+    p.add_argument("--resample", type=int, help="resample the recording to this rate")
+    p.set_defaults(func=cmd_estimate)
+
+    p = sub.add_parser("evaluate", parents=[common], help="metrics and objectives of a dataset")
+    p.add_argument("dataset", type=Path, nargs="?", help="dataset folder (default: the example)")
+    p.add_argument("--split", default="train", choices=["train", "test", "all"])
+    p.add_argument("--lambda", dest="lam", type=float, default=0.5)
+    p.add_argument("--calibrate", action="store_true",
+                   help="calibrate the ear distance on split train first")
+    p.add_argument("--json", action="store_true", help="one JSON object on standard output")
+    p.add_argument("--plot-dir", type=Path, help="write a track plot per recording")
+    p.add_argument("--resample", type=int)
+    p.set_defaults(func=cmd_evaluate)
+
+    p = sub.add_parser("calibrate", parents=[common], help="fit the ear distance to labels")
+    p.add_argument("dataset", type=Path, nargs="?")
+    p.add_argument("--split", default="train", choices=["train", "test", "all"])
+    p.add_argument("--write-config", type=Path, help="store the parameters with D")
+    p.add_argument("--resample", type=int)
+    p.set_defaults(func=cmd_calibrate)
+
+    try:
+        from .search import add_optimize_parser
+    except ImportError:
+        pass
+    else:
+        add_optimize_parser(sub, common)
+    return parser
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except (DatasetError, ValueError) as exc:
+        print(f"torchdoa {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
