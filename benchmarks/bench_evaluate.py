@@ -1,0 +1,80 @@
+"""One parameter set (the paper's best) over kemar-dev's recordings, already in memory:
+the batched pipeline (torchdoa.pipeline.Pipeline.evaluate) against a per-frame loop.
+
+This is the cost of one TPE trial.
+
+    python benchmarks/bench_evaluate.py [--dataset ../shared/data/kemar-dev]
+"""
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from loop_reference import band_kernels, frame_loop
+
+from torchdoa.config import Params
+from torchdoa.dataset import load_dataset
+from torchdoa.framing import frame_geometry, frame_times
+from torchdoa.itd import max_lag
+from torchdoa.pipeline import Pipeline
+
+DEFAULT = Path(__file__).resolve().parents[2] / "shared" / "data" / "kemar-dev"
+
+
+def loop_evaluate(recs, p: Params, fs: int):
+    """Per-frame loop over every recording, then the same metrics in numpy."""
+    L, H = frame_geometry(p.frame_s, p.step, fs)
+    K = max_lag(p.ear_distance_m, fs)
+    kern = band_kernels(L, fs)
+    num = den = 0.0
+    for rec in recs:
+        out = frame_loop(rec.audio.double().numpy(), fs, L, H, K, p.ear_distance_m,
+                         low=p.low, high=p.high, kernels=kern)
+        t = frame_times(len(out), L, H, fs).numpy()
+        lab = np.array(rec.labels.rows())
+        speech = np.zeros(len(t), bool)
+        truth = np.zeros(len(t))
+        for s, e, a0, a1 in lab:
+            m = (t >= s) & (t < e)
+            speech |= m
+            truth[m] = np.deg2rad(a0 + (t[m] - s) / (e - s) * (a1 - a0))
+        good = out[:, 3].astype(bool)
+        hit = good & speech
+        f1 = 2 * hit.sum() / (good.sum() + speech.sum())
+        mse = np.mean((out[hit, 1] - truth[hit]) ** 2) if hit.any() else np.inf
+        num += rec.weight * mse / f1
+        den += rec.weight
+    return num / den
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--dataset", default=str(DEFAULT))
+    ap.add_argument("--repeat", type=int, default=5)
+    args = ap.parse_args()
+    ds = load_dataset(args.dataset)
+    recs = ds.split("train")
+    seconds = sum(r.duration_s for r in recs)
+    p = Params(ear_distance_m=ds.ear_distance_m or 0.18)
+    t = time.perf_counter()
+    joint_loop = loop_evaluate(recs, p, ds.sample_rate)
+    t_loop = time.perf_counter() - t
+    print(f"{len(recs)} recordings, {seconds:.0f} s, paper_best (srmr, phat, 0.34 s, step 0.9), "
+          f"D = {p.ear_distance_m}\n")
+    print("| threads | batched evaluate (s) | per-frame loop (s) | speed-up | joint, batched | joint, loop |")
+    print("|---|---|---|---|---|---|")
+    for threads in (1, 2):
+        torch.set_num_threads(threads)
+        Pipeline(p, ds.sample_rate).evaluate(recs)
+        best = np.inf
+        for _ in range(args.repeat):
+            t = time.perf_counter()
+            ev = Pipeline(p, ds.sample_rate).evaluate(recs)
+            best = min(best, time.perf_counter() - t)
+        print(f"| {threads} | {best:.3f} | {t_loop:.2f} | {t_loop / best:.1f}x | "
+              f"{ev.objectives['joint']:.6f} | {joint_loop:.6f} |")
+
+
+if __name__ == "__main__":
+    main()
