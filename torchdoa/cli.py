@@ -127,6 +127,76 @@ def cmd_calibrate(args) -> int:
     return 0
 
 
+OBJECTIVE_NAMES = ("classification", "doa", "joint", "joint_reg")
+
+
+def cmd_optimize(args) -> int:
+    import time
+
+    from .config import SearchSpace, load_space
+    from .pipeline import Pipeline
+
+    ds = _load(args.dataset, args.resample)
+    base = resolve_params(args, ds)
+    recs = ds.split(args.split)
+    space = load_space(args.space) if args.space else SearchSpace()
+    t0 = time.perf_counter()
+    summary = []
+    if args.method == "grid":
+        from .search import grid_search
+
+        res = grid_search(recs, space, base.ear_distance_m, base.c, args.lam, base.head,
+                          progress=not args.no_progress)
+        n_eval = res.n_evaluated
+        best = res.argbest(args.objective).replace(ear_distance_m=base.ear_distance_m,
+                                                   c=base.c, head=base.head)
+        for name in OBJECTIVE_NAMES:
+            p = res.argbest(name).replace(ear_distance_m=base.ear_distance_m, c=base.c,
+                                          head=base.head)
+            summary.append((name, p, Pipeline(p, ds.sample_rate).evaluate(recs, args.lam)))
+        if args.plots:
+            from .plots import plot_grid
+
+            for path in plot_grid(res, args.plots, args.objective):
+                print(f"wrote {path}", file=sys.stderr)
+    else:
+        from .search import tpe_search
+
+        res = tpe_search(recs, args.objective, space, base, args.lam, args.trials, args.seed,
+                         args.storage, args.study, args.batch, progress=not args.no_progress)
+        n_eval = res.n_evaluated
+        best = res.best_params
+        summary.append((args.objective, best, Pipeline(best, ds.sample_rate).evaluate(recs, args.lam)))
+        if args.plots:
+            from .plots import plot_trials
+
+            for path in plot_trials(res.trials, args.plots, args.objective):
+                print(f"wrote {path}", file=sys.stderr)
+    wall = time.perf_counter() - t0
+    ev = next(e for n, _, e in summary if n == args.objective)
+    keys = ("voice", "timing", "frame_s", "step", "low", "high")
+    out = {"method": args.method, "objective_name": args.objective,
+           "best": {"params": {k: getattr(best, k) for k in keys},
+                    "objective": ev.objectives[args.objective],
+                    "f1": -ev.objectives["classification"], "mse": ev.objectives["doa"]},
+           "n_evaluated": n_eval, "wall_s": wall}
+    if args.json:
+        from .pipeline import _json_number
+
+        out["best"]["objective"] = _json_number(out["best"]["objective"])
+        out["best"]["mse"] = _json_number(out["best"]["mse"])
+        print(json.dumps(out))
+    else:
+        print(f"{args.method} search, {n_eval} evaluated in {wall:.1f} s\n")
+        print("| objective | voice | timing | frame (ms) | step | low | high | MSE | F1 | value |")
+        print("|---|---|---|---|---|---|---|---|---|---|")
+        for name, p, e in summary:
+            print(f"| {name} | {p.voice} | {p.timing} | {p.frame_s * 1000:.0f} | {p.step:.2f} | "
+                  f"{p.low:.2f} | {p.high:.2f} | {e.objectives['doa']:.3f} | "
+                  f"{-e.objectives['classification']:.3f} | {e.objectives[name]:.4f} |")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     common = param_parser()
     parser = argparse.ArgumentParser(prog="torchdoa", description=__doc__)
@@ -158,12 +228,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resample", type=int)
     p.set_defaults(func=cmd_calibrate)
 
-    try:
-        from .search import add_optimize_parser
-    except ImportError:
-        pass
-    else:
-        add_optimize_parser(sub, common)
+    p = sub.add_parser("optimize", parents=[common], help="grid or TPE search over Table 2")
+    p.add_argument("dataset", type=Path, nargs="?")
+    p.add_argument("--method", choices=["grid", "tpe"], default="tpe")
+    p.add_argument("--objective", choices=list(OBJECTIVE_NAMES), default="joint_reg")
+    p.add_argument("--split", default="train", choices=["train", "test", "all"])
+    p.add_argument("--lambda", dest="lam", type=float, default=0.5)
+    p.add_argument("--space", type=Path, help="search space TOML (default configs/table2.toml's)")
+    p.add_argument("--trials", type=int, default=1000)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--storage", help="optuna storage URL or journal file (default STUDY.journal)")
+    p.add_argument("--study", default="torchdoa", help="study name")
+    p.add_argument("--batch", type=int, default=4, help="TPE trials asked together")
+    p.add_argument("--json", action="store_true")
+    p.add_argument("--plots", type=Path, help="folder for PNG figures like the paper's Fig. 7-13")
+    p.add_argument("--resample", type=int)
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=cmd_optimize)
     return parser
 
 

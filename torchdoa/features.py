@@ -6,7 +6,7 @@ channel spectra are computed once and serve both the GCC and, through their even
 bins (the ``L``-point spectrum), the SRMR; the inverse FFT of the GCC is evaluated
 only at the ``2K + 1`` lags it needs.
 """
-from typing import Optional, Tuple
+from typing import List, Optional, Tuple
 
 import torch
 from torch import Tensor
@@ -16,7 +16,6 @@ from .itd import SCOT_WIDTH, frame_spectra, gcc_from_spectra, lag_basis, peak_la
 from .voice import (
     band_ratio,
     frame_power,
-    mono_mix,
     onset_ratio,
     power_onset_literal_ratio,
     srmr_band_energies_from_spectrum,
@@ -37,45 +36,102 @@ def feature_kernels(frame_length: int, sample_rate: float, max_lag: int,
             srmr_spectral_kernels(frame_length, sample_rate, dtype))
 
 
-def block_features(frames: Tensor, sample_rate: float, max_lag: int, timing: str,
-                   voice: str, basis: Tensor, srmr_kernels: Tensor,
+def block_features(frames: Tensor, sample_rate: float, max_lag: int, timings: List[str],
+                   voices: List[str], basis: Tensor, srmr_kernels: Tensor,
                    scot_width: int = SCOT_WIDTH) -> Tuple[Tensor, Tensor]:
-    """ITD and per-frame voice score of a block of frames.
+    """ITDs of several timing methods and scores of several voice methods of a block.
 
-    The score is the SRMR ratio for ``srmr`` and the frame power for ``po`` (the
-    onset ratio needs the previous frame: see :func:`frame_features`); for
-    ``po_literal`` it is 0 here.
+    The channel spectra are computed once for all GCC weightings and the SRMR. The
+    score is the SRMR ratio for ``srmr`` and the frame power for ``po`` (the onset
+    ratio needs the previous frame: see :func:`frame_features`); 0 for ``po_literal``.
 
     Args:
         frames: ``(..., frames, 2, L)``.
 
     Returns:
-        ``(..., frames)`` ITD in seconds and ``(..., frames)`` score.
+        ``(timings, ..., frames)`` ITD in seconds and ``(voices, ..., frames)`` scores.
     """
     length = frames.size(-1)
     spectra: Optional[Tensor] = None
-    if timing == "xcorr":
-        corr = xcorr(frames, max_lag)
-    else:
+    if "srmr" in voices or any([t != "xcorr" for t in timings]):
         spectra = frame_spectra(frames)
-        corr = gcc_from_spectra(spectra, basis, timing, scot_width)
-    tau = peak_lag(corr) / sample_rate
-    if voice == "srmr":
-        if spectra is None:
-            mono_spec = torch.fft.rfft(mono_mix(frames))
+    taus: List[Tensor] = []
+    for timing in timings:
+        if timing == "xcorr":
+            corr = xcorr(frames, max_lag)
+        elif spectra is not None:
+            corr = gcc_from_spectra(spectra, basis, timing, scot_width)
         else:
+            raise ValueError("unreachable")
+        taus.append(peak_lag(corr) / sample_rate)
+    scores: List[Tensor] = []
+    for voice in voices:
+        if voice == "srmr" and spectra is not None:
             # Even bins of the 2L-point spectra are the L-point spectrum.
             even = spectra[..., ::2][..., : length // 2 + 1]
             mono = 0.5 * (even[..., 0, :, :] + even[..., 1, :, :])
             mono_spec = torch.complex(mono[..., 0, :], mono[..., 1, :])
-        score = band_ratio(srmr_band_energies_from_spectrum(mono_spec, length, srmr_kernels))
-    elif voice == "po":
-        score = frame_power(frames)
-    elif voice == "po_literal":
-        score = torch.zeros_like(tau)
-    else:
-        raise ValueError(f"unknown voice method '{voice}': expected srmr, po or po_literal")
-    return tau, score
+            scores.append(band_ratio(srmr_band_energies_from_spectrum(mono_spec, length,
+                                                                      srmr_kernels)))
+        elif voice == "po":
+            scores.append(frame_power(frames))
+        elif voice == "po_literal":
+            scores.append(torch.zeros_like(frames[..., 0, 0]))
+        else:
+            raise ValueError(f"unknown voice method '{voice}': expected srmr, po or po_literal")
+    return torch.stack(taus), torch.stack(scores)
+
+
+def finish_scores(scores: Tensor, voices: List[str], frames: Tensor) -> Tensor:
+    """Turn block scores into ratios: onset ratios over the whole sequence of frames.
+
+    ``scores``: ``(voices, ..., frames)``; ``frames``: ``(..., frames, 2, L)``.
+    """
+    out: List[Tensor] = []
+    for i, voice in enumerate(voices):
+        if voice == "po":
+            out.append(onset_ratio(scores[i]))
+        elif voice == "po_literal":
+            out.append(power_onset_literal_ratio(frames))
+        else:
+            out.append(scores[i])
+    return torch.stack(out)
+
+
+def multi_features(frames: Tensor, sample_rate: float, max_lag: int, timings: List[str],
+                   voices: List[str], basis: Tensor, srmr_kernels: Tensor,
+                   scot_width: int = SCOT_WIDTH, block: int = BLOCK,
+                   onsets: bool = True) -> Tuple[Tensor, Tensor]:
+    """:func:`frame_features` for several methods at once (the grid search's lattice).
+
+    With ``onsets=False`` the ``po`` rows hold the frame powers, for a caller that
+    takes the onset ratio over a subsequence of the frames.
+
+    Returns:
+        ``(timings, ..., frames)`` ITD in seconds and ``(voices, ..., frames)`` ratios.
+    """
+    if frames.dim() < 3 or frames.size(-2) != 2:
+        raise ValueError(f"expected frames shaped (..., frames, 2, L), got {list(frames.shape)}")
+    length = frames.size(-1)
+    if length <= max_lag:
+        raise ValueError(f"frame of {length} samples is not longer than the lag range "
+                         f"K = {max_lag}: use longer frames")
+    check_finite(frames, "frames")
+    basis = basis.to(device=frames.device, dtype=frames.dtype)
+    srmr_kernels = srmr_kernels.to(device=frames.device, dtype=frames.dtype)
+    n = frames.size(-3)
+    taus: List[Tensor] = []
+    scores: List[Tensor] = []
+    for start in range(0, max(n, 1), block):
+        blk = frames[..., start:start + block, :, :].contiguous()
+        tau, score = block_features(blk, sample_rate, max_lag, timings, voices, basis,
+                                    srmr_kernels, scot_width)
+        taus.append(tau)
+        scores.append(score)
+    score = torch.cat(scores, -1)
+    if onsets:
+        score = finish_scores(score, voices, frames)
+    return torch.cat(taus, -1), score
 
 
 def frame_features(frames: Tensor, sample_rate: float, max_lag: int, timing: str = "phat",
@@ -96,30 +152,9 @@ def frame_features(frames: Tensor, sample_rate: float, max_lag: int, timing: str
     Returns:
         ``(..., frames)`` ITD in seconds and ``(..., frames)`` ratio.
     """
-    if frames.dim() < 3 or frames.size(-2) != 2:
-        raise ValueError(f"expected frames shaped (..., frames, 2, L), got {list(frames.shape)}")
     length = frames.size(-1)
-    if length <= max_lag:
-        raise ValueError(f"frame of {length} samples is not longer than the lag range "
-                         f"K = {max_lag}: use longer frames")
-    check_finite(frames, "frames")
     if basis is None or srmr_kernels is None:
         basis, srmr_kernels = feature_kernels(length, sample_rate, max_lag, frames.dtype)
-    basis = basis.to(device=frames.device, dtype=frames.dtype)
-    srmr_kernels = srmr_kernels.to(device=frames.device, dtype=frames.dtype)
-    n = frames.size(-3)
-    taus = []
-    scores = []
-    for start in range(0, max(n, 1), block):
-        blk = frames[..., start:start + block, :, :].contiguous()
-        tau, score = block_features(blk, sample_rate, max_lag, timing, voice, basis,
-                                    srmr_kernels, scot_width)
-        taus.append(tau)
-        scores.append(score)
-    tau = torch.cat(taus, -1)
-    score = torch.cat(scores, -1)
-    if voice == "po":
-        score = onset_ratio(score)
-    elif voice == "po_literal":
-        score = power_onset_literal_ratio(frames)
-    return tau, score
+    tau, ratio = multi_features(frames, sample_rate, max_lag, [timing], [voice], basis,
+                                srmr_kernels, scot_width, block)
+    return tau[0], ratio[0]

@@ -47,3 +47,67 @@ def plot_track(track, path: Union[str, Path], labels: Optional[Labels] = None,
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def plot_grid(res, folder: Union[str, Path], objective: str = "joint_reg") -> list:
+    """Figures like the paper's Fig. 7, 8, 11-13 from a grid search."""
+    plt = _pyplot()
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    paths = []
+    import numpy as np
+
+    frames = np.array(res.frames)
+    steps = np.array(res.steps)
+    for name in ("doa", "classification", "joint", "joint_reg"):
+        best = res.best[name].amin(dim=(0, 1)).numpy()  # (F, S), best over methods and pairs
+        best = np.where(np.isfinite(best), best, np.nan)
+        fig, ax = plt.subplots(figsize=(6, 4.5))
+        cs = ax.contourf(steps, frames, best, levels=20, cmap="viridis")
+        fig.colorbar(cs, ax=ax, label=name)
+        ax.set_xlabel("step size (fraction of frame)")
+        ax.set_ylabel("frame size (s)")
+        ax.set_title(f"grid: best {name} over methods and thresholds")
+        fig.tight_layout()
+        paths.append(folder / f"grid_{name}_frame_step.png")
+        fig.savefig(paths[-1], dpi=100)
+        plt.close(fig)
+    mean = res.mean_finite[objective].numpy()
+    fig, ax = plt.subplots(figsize=(6, 4))
+    ax.plot(frames, np.nanmean(mean.reshape(-1, len(frames), len(steps)).transpose(1, 0, 2)
+                               .reshape(len(frames), -1), axis=1), "o-")
+    ax.set_xlabel("frame size (s)")
+    ax.set_ylabel(f"mean {objective} (finite trials)")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    paths.append(folder / f"grid_frame_mean_{objective}.png")
+    fig.savefig(paths[-1], dpi=100)
+    plt.close(fig)
+    return paths
+
+
+def plot_trials(trials, folder: Union[str, Path], objective: str) -> list:
+    """TPE trials over frame and step size (the paper's Fig. 9-12) and frame vs objective."""
+    plt = _pyplot()
+    import numpy as np
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    pts = [(t.params["frame_s"], t.params["step"], t.value) for t in trials
+           if t.value is not None and np.isfinite(t.value)]
+    paths = []
+    if len(pts) < 3:
+        return paths
+    f, s, v = (np.array(x) for x in zip(*pts, strict=True))
+    fig, ax = plt.subplots(figsize=(6, 4.5))
+    sc = ax.tricontourf(s, f, v, levels=20, cmap="viridis")
+    ax.plot(s, f, "k.", ms=2)
+    fig.colorbar(sc, ax=ax, label=objective)
+    ax.set_xlabel("step size (fraction of frame)")
+    ax.set_ylabel("frame size (s)")
+    ax.set_title(f"TPE: {objective} over {len(pts)} finite trials")
+    fig.tight_layout()
+    paths.append(folder / f"tpe_{objective}_frame_step.png")
+    fig.savefig(paths[-1], dpi=100)
+    plt.close(fig)
+    return paths

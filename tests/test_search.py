@@ -1,0 +1,105 @@
+import math
+import signal
+import subprocess
+import sys
+import time
+
+import optuna
+import pytest
+import torch
+
+from torchdoa.config import Params, SearchSpace
+from torchdoa.dataset import example_path, load_dataset
+from torchdoa.pipeline import Pipeline
+from torchdoa.search import grid_search, open_storage, threshold_pairs, tpe_search
+
+
+@pytest.fixture(scope="module")
+def example():
+    return load_dataset(example_path())
+
+
+def test_grid_equals_single_evaluation_every_combination(example):
+    recs = example.split("train")
+    space = SearchSpace(voice=("srmr", "po"), timing=("xcorr", "phat", "scot"),
+                        frame_s=(0.2, 0.3, 0.1), step=(0.5, 1.0, 0.5),
+                        low=(1.0, 2.0, 0.5), high=(2.0, 5.0, 1.5))
+    D = example.ear_distance_m
+    res = grid_search(recs, space, D, dtype=torch.float64, progress=False, keep_all="joint_reg")
+    pairs = threshold_pairs(space).tolist()
+    assert res.n_evaluated == space.n_combinations() == res.all_values.numel()
+    n_finite = 0
+    for vi, v in enumerate(res.voices):
+        for ti, t in enumerate(res.timings):
+            for fi, f in enumerate(res.frames):
+                for si, s in enumerate(res.steps):
+                    for pi, (lo, hi) in enumerate(pairs):
+                        p = Params(voice=v, timing=t, frame_s=f, step=s, low=lo, high=hi,
+                                   ear_distance_m=D)
+                        ref = Pipeline(p, example.sample_rate, torch.float64).evaluate(recs)
+                        ref = ref.objectives["joint_reg"]
+                        got = float(res.all_values[vi, ti, fi, si, pi])
+                        if math.isinf(ref):
+                            assert math.isinf(got)
+                        else:
+                            n_finite += 1
+                            assert got == pytest.approx(ref, rel=1e-9)
+    assert n_finite > 50
+
+
+def test_threshold_pairs_count():
+    assert len(threshold_pairs(SearchSpace())) == 7545
+    assert SearchSpace().n_combinations() == 16_342_470
+
+
+def test_tpe_reproducible(example, tmp_path):
+    recs = example.split("train")[:1]
+    a = tpe_search(recs, "joint", n_trials=6, seed=3, storage=str(tmp_path / "a.journal"),
+                   progress=False)
+    b = tpe_search(recs, "joint", n_trials=6, seed=3, storage=str(tmp_path / "b.journal"),
+                   progress=False)
+    assert [t.params for t in a.trials] == [t.params for t in b.trials]
+    assert [t.value for t in a.trials] == [t.value for t in b.trials]
+
+
+def _finished(path, name="s"):
+    study = optuna.load_study(study_name=name, storage=open_storage(str(path), name))
+    return [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]
+
+
+def _optimize(path, trials, seed=0):
+    return subprocess.Popen([sys.executable, "-m", "torchdoa.cli", "optimize", "--method", "tpe",
+                             "--trials", str(trials), "--storage", str(path), "--study", "s",
+                             "--objective", "joint", "--seed", str(seed), "--batch", "1",
+                             "--no-progress", "--json"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def test_kill_and_resume(tmp_path):
+    path = tmp_path / "study.journal"
+    proc = _optimize(path, 500)
+    deadline = time.time() + 120
+    while time.time() < deadline:
+        time.sleep(0.5)
+        if path.exists() and len(_finished(path)) >= 3:
+            break
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    before = {t.number: t.value for t in _finished(path)}
+    assert len(before) >= 3
+    again = _optimize(path, 2)
+    out, err = again.communicate(timeout=300)
+    assert again.returncode == 0, err
+    after = {t.number: t.value for t in _finished(path)}
+    assert all(after[k] == v for k, v in before.items())  # nothing finished was lost
+    assert len(after) == len(before) + 2
+
+
+def test_two_workers_share_a_study(tmp_path):
+    path = tmp_path / "shared.journal"
+    optuna.create_study(study_name="s", storage=open_storage(str(path), "s"))
+    procs = [_optimize(path, 4, seed=s) for s in (1, 2)]
+    for p in procs:
+        _, err = p.communicate(timeout=300)
+        assert p.returncode == 0, err
+    assert len(_finished(path)) == 8

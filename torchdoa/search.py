@@ -1,0 +1,275 @@
+"""Parameter search over the paper's Table 2: the exhaustive grid and TPE (optuna).
+
+Grid: the features that do not depend on a parameter are computed once. For a frame
+size, every step size's frame starts lie on one lattice (hop ``g = gcd`` of the
+hops), so the ITDs of every timing method and the ratios of every voice method are
+computed once on the lattice frames and each step takes every ``m``-th of them
+(previous-frame power onsets included). For all (low, high) pairs at once, each
+recording's ratios are sorted once and the good, good-speech and squared-error
+counts of ``low < r < high`` are differences of cumulative sums at two
+``searchsorted`` positions; the scores are the same :mod:`torchdoa.metrics`
+functions the single evaluation uses.
+"""
+import math
+import time
+from dataclasses import dataclass
+from functools import reduce
+from pathlib import Path
+from statistics import NormalDist
+from typing import Dict, List, Optional, Sequence
+
+import torch
+from tqdm.auto import tqdm
+
+from .config import Params, SearchSpace
+from .dataset import Recording
+from .features import feature_kernels, multi_features
+from .framing import frame_geometry, frame_signal, frame_times
+from .head import azimuth_from_itd
+from .itd import max_lag
+from .metrics import OBJECTIVES, label_frames, scores, weighted_objectives
+from .pipeline import Pipeline
+from .voice import onset_ratio
+
+
+@dataclass
+class GridResult:
+    """Per (voice, timing, frame, step): the best value and (low, high) of each objective."""
+
+    space: SearchSpace
+    voices: List[str]
+    timings: List[str]
+    frames: List[float]
+    steps: List[float]
+    pairs: torch.Tensor  # (P, 2) low, high
+    best: Dict[str, torch.Tensor]  # objective -> (V, T, F, S) min over pairs
+    best_pair: Dict[str, torch.Tensor]  # objective -> (V, T, F, S) argmin pair index
+    mean_finite: Dict[str, torch.Tensor]  # objective -> (V, T, F, S) mean over finite pairs
+    n_evaluated: int = 0
+    wall_s: float = 0.0
+    all_values: Optional[torch.Tensor] = None  # (V, T, F, S, P) of ``keep_all``
+
+    def argbest(self, objective: str) -> Params:
+        arr = self.best[objective]
+        flat = int(torch.argmin(arr.flatten()))
+        v, t, f, s = (int(i) for i in torch.unravel_index(torch.tensor(flat), arr.shape))
+        low, high = self.pairs[int(self.best_pair[objective][v, t, f, s])].tolist()
+        return Params(voice=self.voices[v], timing=self.timings[t], frame_s=self.frames[f],
+                      step=self.steps[s], low=round(low, 10), high=round(high, 10))
+
+
+def threshold_pairs(space: SearchSpace, dtype=torch.float64) -> torch.Tensor:
+    """All (low, high) of the grid with ``low < high``: ``(P, 2)``."""
+    lows = torch.tensor(space.grid("low"), dtype=torch.float64)
+    highs = torch.tensor(space.grid("high"), dtype=torch.float64)
+    lo, hi = torch.meshgrid(lows, highs, indexing="ij")
+    keep = lo < hi
+    return torch.stack([lo[keep], hi[keep]], 1).to(dtype)
+
+
+def pair_counts(ratio: torch.Tensor, speech: torch.Tensor, sq_err: torch.Tensor,
+                low: torch.Tensor, high: torch.Tensor) -> Dict[str, torch.Tensor]:
+    """Counts of ``low < ratio < high`` for every pair, from sorted cumulative sums.
+
+    Args:
+        ratio: ``(frames,)``; speech: bool ``(frames,)``; sq_err: ``(T, frames)``
+            squared azimuth error (any value outside speech); low, high: ``(P,)`` in the
+            ratio's dtype.
+
+    Returns:
+        ``n_good`` ``(P,)``, ``tp`` ``(P,)``, ``sse`` ``(T, P)``, ``n_speech`` scalar.
+    """
+    order = torch.argsort(ratio)
+    sr = ratio[order]
+    a = torch.searchsorted(sr, low, right=True)  # frames with r <= low
+    b = torch.searchsorted(sr, high, right=False)  # frames with r < high
+    b = torch.maximum(a, b)
+    sp = speech[order]
+    cs = torch.cat([torch.zeros(1, dtype=torch.float64), torch.cumsum(sp.double(), 0)])
+    err = torch.where(sp, sq_err[:, order].double(), torch.zeros((), dtype=torch.float64))
+    ce = torch.cat([torch.zeros(err.shape[0], 1, dtype=torch.float64), torch.cumsum(err, 1)], 1)
+    return {"n_good": (b - a).double(), "tp": cs[b] - cs[a], "sse": ce[:, b] - ce[:, a],
+            "n_speech": sp.sum().double()}
+
+
+def grid_search(recordings: Sequence[Recording], space: SearchSpace = SearchSpace(),
+                ear_distance_m: float = 0.18, c: float = 343.0, lam: float = 0.5,
+                head: str = "woodworth", dtype: torch.dtype = torch.float32,
+                progress: bool = True, keep_all: Optional[str] = None) -> GridResult:
+    """Every combination of the grid, none sampled or skipped.
+
+    ``keep_all`` names an objective whose value for every combination is kept in
+    ``all_values`` (``(V, T, F, S, P)``; for small grids and tests).
+    """
+    if not recordings:
+        raise ValueError("no recordings to search on (is the split empty?)")
+    t0 = time.perf_counter()
+    fs = recordings[0].sample_rate
+    voices, timings = list(space.voice), list(space.timing)
+    frames_s, steps = space.grid("frame_s"), space.grid("step")
+    pairs = threshold_pairs(space)
+    low, high = pairs[:, 0].to(dtype).contiguous(), pairs[:, 1].to(dtype).contiguous()
+    weights = torch.tensor([r.weight for r in recordings], dtype=torch.float64)
+    K = max_lag(ear_distance_m, fs, c)
+    shape = (len(voices), len(timings), len(frames_s), len(steps))
+    best = {o: torch.full(shape, math.inf, dtype=torch.float64) for o in OBJECTIVES}
+    best_pair = {o: torch.zeros(shape, dtype=torch.long) for o in OBJECTIVES}
+    mean_finite = {o: torch.full(shape, math.nan, dtype=torch.float64) for o in OBJECTIVES}
+    audio = [r.audio.to(dtype) for r in recordings]
+    all_values = (torch.full(shape + (len(pairs),), math.inf, dtype=torch.float64)
+                  if keep_all else None)
+    bar = tqdm(total=len(frames_s) * len(recordings), desc="grid: features", unit="rec",
+               disable=not progress)
+    n_eval = 0
+    for fi, frame_s in enumerate(frames_s):
+        geo = [frame_geometry(frame_s, s, fs) for s in steps]
+        L = geo[0][0]
+        if L <= K:
+            bar.update(len(recordings))
+            continue
+        hops = [h for _, h in geo]
+        lattice = reduce(math.gcd, hops)
+        basis, kern = feature_kernels(L, fs, K, dtype)
+        feats = []
+        for x in audio:
+            fr = frame_signal(x, L, lattice)
+            feats.append(multi_features(fr, fs, K, timings, voices, basis, kern, onsets=False))
+            bar.update(1)
+        for si, hop in enumerate(hops):
+            m = hop // lattice
+            # per recording: counts (V, T, P)
+            n_good = torch.zeros(len(voices), len(recordings), len(pairs), dtype=torch.float64)
+            tp = torch.zeros_like(n_good)
+            sse = torch.zeros(len(voices), len(timings), len(recordings), len(pairs),
+                              dtype=torch.float64)
+            n_speech = torch.zeros(len(recordings), dtype=torch.float64)
+            for ri, (rec, (tau_all, ratio_all)) in enumerate(zip(recordings, feats, strict=True)):
+                tau = tau_all[:, ::m]
+                n = tau.shape[-1]
+                times = frame_times(n, L, hop, fs)
+                lab = rec.labels
+                speech, truth = label_frames(times, lab.start_s, lab.end_s,
+                                             lab.azimuth_start_deg, lab.azimuth_end_deg)
+                az = azimuth_from_itd(tau, ear_distance_m, c, head).double()
+                sq = (az - truth).square()
+                for vi, voice in enumerate(voices):
+                    if voice == "po":
+                        # the previous frame of the step's own framing
+                        ratio = onset_ratio(ratio_all[vi, ::m])
+                    else:
+                        ratio = ratio_all[vi, ::m]
+                    cnt = pair_counts(ratio, speech, sq, low, high)
+                    n_good[vi, ri] = cnt["n_good"]
+                    tp[vi, ri] = cnt["tp"]
+                    sse[vi, :, ri] = cnt["sse"]
+                    n_speech[ri] = cnt["n_speech"]
+            for vi in range(len(voices)):
+                for ti in range(len(timings)):
+                    s = scores(n_good[vi].T, n_speech, tp[vi].T, sse[vi, ti].T)  # (P, R)
+                    obj = weighted_objectives(s["f1"], s["mse"], s["failed"], weights, frame_s, lam)
+                    if all_values is not None:
+                        all_values[vi, ti, fi, si] = obj[keep_all]
+                    for o in OBJECTIVES:
+                        v = obj[o]
+                        j = int(torch.argmin(v))
+                        best[o][vi, ti, fi, si] = v[j]
+                        best_pair[o][vi, ti, fi, si] = j
+                        fin = torch.isfinite(v)
+                        if bool(fin.any()):
+                            mean_finite[o][vi, ti, fi, si] = v[fin].mean()
+                    n_eval += len(pairs)
+    bar.close()
+    return GridResult(space, voices, timings, frames_s, steps, pairs, best, best_pair,
+                      mean_finite, n_eval, time.perf_counter() - t0, all_values)
+
+
+
+
+def truncated_normal_from_unit(q: float, mean: float, std: float) -> float:
+    """The ``q``-quantile of ``normal(mean, std)``: TPE samples ``q`` on (0, 1)."""
+    return NormalDist(mean, std).inv_cdf(q)
+
+
+def open_storage(storage: Optional[str], study: str):
+    """An optuna storage: a journal file by default (resumable, shared by processes on
+    one file system), or any optuna storage URL (``sqlite:///``, ``postgresql://``...)."""
+    import optuna
+    from optuna.storages import JournalStorage
+    from optuna.storages.journal import JournalFileBackend
+
+    if storage is None:
+        storage = f"{study}.journal"
+    if "://" not in storage:
+        return JournalStorage(JournalFileBackend(str(Path(storage))))
+    return optuna.storages.get_storage(storage)
+
+
+@dataclass
+class TPEResult:
+    best_params: Params
+    best_value: float
+    n_evaluated: int
+    wall_s: float
+    trials: list
+
+
+def suggest_params(trial, space: SearchSpace, base: Params) -> Params:
+    """Table 2's TPE priors. optuna has no normal prior, so low and high are drawn as
+    normal quantiles: TPE models ``q`` uniform on (0, 1) and ``low = mean + std
+    Phi^-1(q)`` is distributed exactly normal(3, 3) under the prior (as hyperopt's
+    ``hp.normal``); ``0 < low < high`` is a constraint (violations score ``+inf``)."""
+    voice = trial.suggest_categorical("voice", list(space.voice))
+    timing = trial.suggest_categorical("timing", list(space.timing))
+    frame_s = trial.suggest_float("frame_s", space.frame_s[0], space.frame_s[1])
+    step = trial.suggest_float("step", space.step[0], space.step[1])
+    eps = 1e-9
+    q_low = trial.suggest_float("low_q", eps, 1 - eps)
+    q_high = trial.suggest_float("high_q", eps, 1 - eps)
+    low = truncated_normal_from_unit(q_low, *space.low_prior)
+    high = truncated_normal_from_unit(q_high, *space.high_prior)
+    trial.set_user_attr("low", low)
+    trial.set_user_attr("high", high)
+    return base, dict(voice=voice, timing=timing, frame_s=frame_s, step=step, low=low, high=high)
+
+
+def tpe_search(recordings: Sequence[Recording], objective: str = "joint_reg",
+               space: SearchSpace = SearchSpace(), base: Params = Params(), lam: float = 0.5,
+               n_trials: int = 1000, seed: int = 0, storage: Optional[str] = None,
+               study_name: str = "torchdoa", batch: int = 4, progress: bool = True) -> TPEResult:
+    """TPE over Table 2 with optuna's ask/tell, ``batch`` trials asked together.
+
+    The study lives in ``storage`` so it resumes after a crash and can be shared by
+    several workers; ``n_trials`` counts the trials this call evaluates."""
+    import optuna
+
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    t0 = time.perf_counter()
+    sampler = optuna.samplers.TPESampler(seed=seed)
+    study = optuna.create_study(study_name=study_name, storage=open_storage(storage, study_name),
+                                sampler=sampler, direction="minimize", load_if_exists=True)
+    fs = recordings[0].sample_rate
+    done = 0
+    bar = tqdm(total=n_trials, desc=f"tpe: {objective}", unit="trial", disable=not progress)
+    while done < n_trials:
+        trials = [study.ask() for _ in range(min(batch, n_trials - done))]
+        for trial in trials:
+            _, kw = suggest_params(trial, space, base)
+            if not 0 < kw["low"] < kw["high"]:
+                study.tell(trial, math.inf)
+                continue
+            params = base.replace(**kw)
+            try:
+                value = Pipeline(params, fs).evaluate(recordings, lam).objectives[objective]
+            except ValueError:
+                value = math.inf
+            study.tell(trial, value)
+        done += len(trials)
+        bar.update(len(trials))
+    bar.close()
+    finished = [t for t in study.trials if t.value is not None]
+    best = min(finished, key=lambda t: t.value)
+    p = best.params
+    best_params = base.replace(voice=p["voice"], timing=p["timing"], frame_s=p["frame_s"],
+                               step=p["step"], low=best.user_attrs["low"],
+                               high=best.user_attrs["high"])
+    return TPEResult(best_params, best.value, done, time.perf_counter() - t0, finished)
