@@ -185,7 +185,7 @@ def grid_search(recordings: Sequence[Recording], space: SearchSpace = SearchSpac
 
 
 
-def truncated_normal_from_unit(q: float, mean: float, std: float) -> float:
+def normal_quantile(q: float, mean: float, std: float) -> float:
     """The ``q``-quantile of ``normal(mean, std)``: TPE samples ``q`` on (0, 1)."""
     return NormalDist(mean, std).inv_cdf(q)
 
@@ -213,7 +213,7 @@ class TPEResult:
     trials: list
 
 
-def suggest_params(trial, space: SearchSpace, base: Params) -> Params:
+def suggest_params(trial, space: SearchSpace) -> dict:
     """Table 2's TPE priors. optuna has no normal prior, so low and high are drawn as
     normal quantiles: TPE models ``q`` uniform on (0, 1) and ``low = mean + std
     Phi^-1(q)`` is distributed exactly normal(3, 3) under the prior (as hyperopt's
@@ -225,11 +225,11 @@ def suggest_params(trial, space: SearchSpace, base: Params) -> Params:
     eps = 1e-9
     q_low = trial.suggest_float("low_q", eps, 1 - eps)
     q_high = trial.suggest_float("high_q", eps, 1 - eps)
-    low = truncated_normal_from_unit(q_low, *space.low_prior)
-    high = truncated_normal_from_unit(q_high, *space.high_prior)
+    low = normal_quantile(q_low, *space.low_prior)
+    high = normal_quantile(q_high, *space.high_prior)
     trial.set_user_attr("low", low)
     trial.set_user_attr("high", high)
-    return base, dict(voice=voice, timing=timing, frame_s=frame_s, step=step, low=low, high=high)
+    return dict(voice=voice, timing=timing, frame_s=frame_s, step=step, low=low, high=high)
 
 
 def tpe_search(recordings: Sequence[Recording], objective: str = "joint_reg",
@@ -253,7 +253,7 @@ def tpe_search(recordings: Sequence[Recording], objective: str = "joint_reg",
     while done < n_trials:
         trials = [study.ask() for _ in range(min(batch, n_trials - done))]
         for trial in trials:
-            _, kw = suggest_params(trial, space, base)
+            kw = suggest_params(trial, space)
             if not 0 < kw["low"] < kw["high"]:
                 study.tell(trial, math.inf)
                 continue
