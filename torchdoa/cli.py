@@ -197,6 +197,16 @@ def cmd_optimize(args) -> int:
     return 0
 
 
+def cmd_export(args) -> int:
+    from .streaming import save_stream
+
+    params = resolve_params(args)
+    path = save_stream(params, args.output, args.sample_rate, args.format)
+    print(f"wrote {args.format} streaming module to {path} ({params.to_dict()}, "
+          f"{args.sample_rate} Hz)", file=sys.stderr)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     common = param_parser()
     parser = argparse.ArgumentParser(prog="torchdoa", description=__doc__)
@@ -245,6 +255,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resample", type=int)
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_optimize)
+
+    p = sub.add_parser("export", parents=[common], help="write the streaming module to one file")
+    p.add_argument("-o", "--output", type=Path, required=True, help="e.g. doa.ts or doa.pt2")
+    p.add_argument("--format", choices=["torchscript", "pt2"], default="torchscript")
+    p.add_argument("--sample-rate", type=int, default=16000)
+    p.set_defaults(func=cmd_export)
     return parser
 
 

@@ -12,7 +12,7 @@ import torch
 from torch import Tensor
 
 from .framing import check_finite
-from .itd import SCOT_WIDTH, frame_spectra, gcc_from_spectra, lag_basis, peak_lag, xcorr
+from .itd import SCOT_WIDTH, frame_spectra, gcc_from_spectra, lag_basis, lagged_products, peak_lag
 from .voice import (
     band_ratio,
     frame_power,
@@ -52,21 +52,19 @@ def block_features(frames: Tensor, sample_rate: float, max_lag: int, timings: Li
         ``(timings, ..., frames)`` ITD in seconds and ``(voices, ..., frames)`` scores.
     """
     length = frames.size(-1)
-    spectra: Optional[Tensor] = None
-    if "srmr" in voices or any([t != "xcorr" for t in timings]):
-        spectra = frame_spectra(frames)
+    # Only xcorr with po needs no spectrum; an empty tensor keeps TorchScript's types simple.
+    needs_spectra = "srmr" in voices or any([t != "xcorr" for t in timings])
+    spectra = frame_spectra(frames) if needs_spectra else frames.new_empty(0)
     taus: List[Tensor] = []
     for timing in timings:
         if timing == "xcorr":
-            corr = xcorr(frames, max_lag)
-        elif spectra is not None:
-            corr = gcc_from_spectra(spectra, basis, timing, scot_width)
+            corr = lagged_products(frames, max_lag)
         else:
-            raise ValueError("unreachable")
+            corr = gcc_from_spectra(spectra, basis, timing, scot_width)
         taus.append(peak_lag(corr) / sample_rate)
     scores: List[Tensor] = []
     for voice in voices:
-        if voice == "srmr" and spectra is not None:
+        if voice == "srmr":
             # Even bins of the 2L-point spectra are the L-point spectrum.
             even = spectra[..., ::2][..., : length // 2 + 1]
             mono = 0.5 * (even[..., 0, :, :] + even[..., 1, :, :])

@@ -63,6 +63,15 @@ def xcorr(frames: Tensor, max_lag: int) -> Tensor:
     Autograd and TorchScript.
     """
     _check_frames(frames, max_lag)
+    return lagged_products(frames, max_lag)
+
+
+def lagged_products(frames: Tensor, max_lag: int) -> Tensor:
+    """:func:`xcorr` without the input checks, for callers that checked the frames.
+
+    ``(..., 2, L) -> (..., 2K + 1)``; it has no data-dependent branch, so it also
+    traces under ``torch.export``.
+    """
     left = frames[..., 0, :]
     right = frames[..., 1, :]
     n = frames.size(-1)

@@ -84,12 +84,13 @@ def analytic_from_spectrum(spectrum: Tensor, n: int) -> Tensor:
     Positive frequencies doubled, DC (and Nyquist for even ``n``) kept, negative
     ones zero, as ``scipy.signal.hilbert``; returned as (real, imag) pairs.
     """
-    h = torch.full((spectrum.size(-1),), 2.0, device=spectrum.device)
-    h[0] = 1.0
-    if n % 2 == 0:
-        h[-1] = 1.0
+    bins = spectrum.size(-1)
+    k = torch.arange(bins, device=spectrum.device)
+    kept = (k == 0) | ((k == bins - 1) & (n % 2 == 0))
+    # Built without in-place writes so that torch.export can serialise it.
+    h = 2.0 - kept.to(spectrum.real.dtype)
     # ifft zero-pads the missing negative frequencies.
-    return torch.view_as_real(torch.fft.ifft(spectrum * h.to(spectrum.real.dtype), n=n))
+    return torch.view_as_real(torch.fft.ifft(spectrum * h, n=n))
 
 
 def analytic_signal(x: Tensor) -> Tensor:
