@@ -1,6 +1,7 @@
 """The ``torchdoa`` command line."""
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 from typing import Optional
@@ -207,6 +208,58 @@ def cmd_export(args) -> int:
     return 0
 
 
+def cmd_listen(args) -> int:
+    from .live import listen
+    from .streaming import StreamingDOA
+
+    if args.realtime and args.file is None:
+        raise ValueError("--realtime replays a file: give --file REC")
+    device = int(args.device) if args.device is not None and args.device.isdigit() else args.device
+    module = StreamingDOA(resolve_params(args), args.sample_rate)
+    stats = listen(module, device=device, file=args.file, realtime=args.realtime,
+                   jsonl=args.jsonl, duration_s=args.duration)
+    print(f"stopped after {stats.samples / args.sample_rate:.2f} s of audio: {stats.frames} "
+          f"frames, {stats.good} good, {stats.dropped} blocks dropped", file=sys.stderr)
+    return 0
+
+
+def cmd_latency(args) -> int:
+    import torch
+
+    from .latency import LATENCY_HEADER, latency_table
+
+    ds = _load(args.dataset, args.resample)
+    base = resolve_params(args, ds)
+    try:
+        frames = [float(f) for f in args.frames.split(",") if f.strip()]
+    except ValueError:
+        raise ValueError(f"--frames takes comma-separated seconds, got {args.frames!r}") from None
+    if not frames:
+        raise ValueError("--frames is empty")
+    torch.set_num_threads(args.threads)
+    rows = latency_table(ds.split(args.split), base, frames, args.chunk, args.tolerance,
+                         progress=lambda msg: print(msg, file=sys.stderr))
+    if args.json:
+        print(json.dumps({"chunk_s": args.chunk, "tolerance_deg": args.tolerance,
+                          "rows": [_jsonable(vars(r)) for r in rows]}))
+    else:
+        print(f"dataset {ds.name}, split {args.split}, {args.chunk * 1e3:g} ms chunks, "
+              f"DOA within {args.tolerance:g} deg, TorchScript, {args.threads} thread(s)")
+        print(LATENCY_HEADER)
+        print("\n".join(r.markdown() for r in rows))
+    if args.plot:
+        from .plots import plot_latency
+
+        print(f"wrote {plot_latency(rows, args.plot)}", file=sys.stderr)
+    return 0
+
+
+def _jsonable(d):
+    from .pipeline import _json_number
+
+    return {k: _json_number(v) for k, v in d.items()}
+
+
 def build_parser() -> argparse.ArgumentParser:
     common = param_parser()
     parser = argparse.ArgumentParser(prog="torchdoa", description=__doc__)
@@ -261,6 +314,28 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--format", choices=["torchscript", "pt2"], default="torchscript")
     p.add_argument("--sample-rate", type=int, default=16000)
     p.set_defaults(func=cmd_export)
+
+    p = sub.add_parser("listen", parents=[common], help="live DOA from a 2-channel input")
+    p.add_argument("--device", help="input device name or index (default: the system's)")
+    p.add_argument("--file", type=Path, help="replay a recording through the same loop")
+    p.add_argument("--realtime", action="store_true", help="replay --file at real-time pace")
+    p.add_argument("--jsonl", action="store_true", help="one JSON object per good frame")
+    p.add_argument("--duration", type=float, help="stop after this many seconds of audio")
+    p.add_argument("--sample-rate", type=int, default=16000)
+    p.set_defaults(func=cmd_listen)
+
+    p = sub.add_parser("latency", parents=[common],
+                       help="onset-to-DOA latency by streaming (the paper's Fig. 18)")
+    p.add_argument("dataset", type=Path, nargs="?")
+    p.add_argument("--frames", default="0.35,0.45,0.6", help="frame sizes in s, comma-separated")
+    p.add_argument("--split", default="train", choices=["train", "test", "all"])
+    p.add_argument("--chunk", type=float, default=0.01, help="chunk length in s")
+    p.add_argument("--tolerance", type=float, default=20.0, help="DOA tolerance in degrees")
+    p.add_argument("--threads", type=int, default=1, help="torch threads (the robot's budget)")
+    p.add_argument("--json", action="store_true")
+    p.add_argument("--plot", type=Path, help="PNG like the paper's Fig. 18")
+    p.add_argument("--resample", type=int)
+    p.set_defaults(func=cmd_latency)
     return parser
 
 
@@ -272,6 +347,10 @@ def main(argv=None) -> int:
     except (DatasetError, ValueError) as exc:
         print(f"torchdoa {args.command}: error: {exc}", file=sys.stderr)
         return 2
+    except BrokenPipeError:
+        # The reader went away (`| head`): end quietly, as Unix tools do.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
 
 
 if __name__ == "__main__":

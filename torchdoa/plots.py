@@ -111,3 +111,25 @@ def plot_trials(trials, folder: Union[str, Path], objective: str) -> list:
     fig.savefig(paths[-1], dpi=100)
     plt.close(fig)
     return paths
+
+
+def plot_latency(rows, path: Union[str, Path], paper=((0.35, 0.363),)) -> Path:
+    """Onset-to-DOA latency over frame size (mean +- std), like the paper's Fig. 18."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(5, 3.6))
+    f = [r.frame_s for r in rows]
+    ax.errorbar(f, [r.mean_s for r in rows], yerr=[r.std_s for r in rows], fmt="o-",
+                capsize=4, label="torchdoa (streamed, 10 ms chunks)")
+    ax.plot([p[0] for p in paper], [p[1] for p in paper], "s", color="tab:red",
+            label="paper, REEM-C (0.35 s frames)")
+    ax.plot(f, f, ":", color="0.5", label="one frame length")
+    ax.set_xlabel("frame size (s)")
+    ax.set_ylabel("onset to DOA (s)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path

@@ -1,0 +1,78 @@
+"""The ROS 2 node with a real publisher and subscriber on localhost."""
+import math
+import os
+import random
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+rclpy = pytest.importorskip("rclpy", reason="rclpy absent: pip install 'torchdoa[ros]'")
+
+from geometry_msgs.msg import Vector3Stamped  # noqa: E402
+from rclpy.qos import QoSProfile, ReliabilityPolicy  # noqa: E402
+from std_msgs.msg import Float32MultiArray  # noqa: E402
+
+from torchdoa.config import Params  # noqa: E402
+from torchdoa.dataset import example_path, load_dataset  # noqa: E402
+from torchdoa.pipeline import Pipeline  # noqa: E402
+from torchdoa.ros import audio_message  # noqa: E402
+
+CONFIG = os.path.join(os.path.dirname(__file__), "..", "configs", "paper_best.toml")
+
+
+@pytest.fixture
+def ros_env(tmp_path, monkeypatch):
+    env = {"ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST",
+           "ROS_DOMAIN_ID": str(random.randint(60, 99)), "ROS_LOG_DIR": str(tmp_path / "log")}
+    for k, v in env.items():
+        monkeypatch.setenv(k, v)
+    return {**os.environ, **env}
+
+
+def test_node_publishes_the_offline_good_frames(ros_env):
+    rec = load_dataset(example_path()).recordings[0]
+    track = Pipeline(Params()).estimate(rec.audio)
+    expected = track.azimuth.numpy()[track.good.numpy()]
+    node_proc = subprocess.Popen(
+        [sys.executable, "-m", "torchdoa.ros", "--ros-args", "-p", f"config:={CONFIG}",
+         "-p", "audio_topic:=/test/audio", "-p", "doa_topic:=/test/doa", "-p", "frame_id:=head"],
+        env=ros_env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    node = rclpy.create_node("torchdoa_test", context=context)
+    executor = rclpy.executors.SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    try:
+        qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+        pub = node.create_publisher(Float32MultiArray, "/test/audio", qos)
+        got = []
+        node.create_subscription(Vector3Stamped, "/test/doa", got.append, qos)
+        deadline = time.monotonic() + 60
+        while (pub.get_subscription_count() == 0 or node.count_publishers("/test/doa") == 0):
+            assert node_proc.poll() is None, node_proc.stdout.read()
+            assert time.monotonic() < deadline, "the node never came up"
+            executor.spin_once(timeout_sec=0.1)
+        audio = rec.audio.numpy()
+        block = 1600  # 0.1 s
+        for i in range(0, audio.shape[1], block):
+            pub.publish(audio_message(audio[:, i:i + block]))
+            executor.spin_once(timeout_sec=0.005)
+        deadline = time.monotonic() + 60
+        while len(got) < len(expected) and time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.1)
+    finally:
+        node_proc.terminate()
+        node_proc.wait(timeout=30)
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.shutdown(context=context)
+    assert len(got) == len(expected) > 10
+    az = np.array([math.atan2(m.vector.y, m.vector.x) for m in got])
+    np.testing.assert_allclose(az, expected, atol=1e-4)
+    assert all(m.header.frame_id == "head" for m in got)
+    assert all(abs(math.hypot(m.vector.x, m.vector.y) - 1) < 1e-9 for m in got)
+    stamps = [m.header.stamp.sec + m.header.stamp.nanosec * 1e-9 for m in got]
+    assert np.all(np.diff(stamps) > 0)
