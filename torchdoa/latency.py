@@ -86,24 +86,29 @@ class LatencyRow:
     n_detected: int
     mean_s: float
     std_s: float
+    median_s: float
     compute_median_ms: float
     compute_p99_ms: float
 
     def markdown(self) -> str:
         return (f"| {self.frame_s:.2f} | {self.n_onsets} | {self.n_detected} | "
-                f"{self.mean_s:.3f} | {self.std_s:.3f} | {self.compute_median_ms:.3f} | "
+                f"{self.mean_s:.3f} | {self.std_s:.3f} | {self.median_s:.3f} | "
+                f"{self.compute_median_ms:.3f} | "
                 f"{self.compute_p99_ms:.3f} |")
 
 
 LATENCY_HEADER = ("| frame (s) | onsets | detected | latency mean (s) | latency std (s) | "
-                  "compute median (ms/chunk) | compute p99 (ms/chunk) |\n|---|---|---|---|---|---|---|")
+                  "latency median (s) | compute median (ms/chunk) | compute p99 (ms/chunk) |\n"
+                  "|---|---|---|---|---|---|---|---|")
 
 
 def summarize(frame_s: float, latencies: np.ndarray, compute_s: np.ndarray) -> LatencyRow:
     found = latencies[~np.isnan(latencies)]
+    nan = float("nan")
     return LatencyRow(frame_s, int(latencies.size), int(found.size),
-                      float(found.mean()) if found.size else float("nan"),
-                      float(found.std()) if found.size else float("nan"),
+                      float(found.mean()) if found.size else nan,
+                      float(found.std()) if found.size else nan,
+                      float(np.median(found)) if found.size else nan,
                       float(np.median(compute_s) * 1e3), float(np.percentile(compute_s, 99) * 1e3))
 
 
