@@ -53,6 +53,7 @@ def main():
     ap.add_argument("--dataset", default=str(DEFAULT))
     ap.add_argument("--repeat", type=int, default=5)
     args = ap.parse_args()
+    torch.set_flush_denormal(True)  # as the command line does
     ds = load_dataset(args.dataset)
     recs = ds.split("train")
     seconds = sum(r.duration_s for r in recs)

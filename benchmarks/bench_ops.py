@@ -37,6 +37,7 @@ def main():
     ap.add_argument("--minutes", type=float, default=10.0)
     ap.add_argument("--repeat", type=int, default=5)
     args = ap.parse_args()
+    torch.set_flush_denormal(True)  # as the command line does
     ds = load_dataset(args.dataset)
     fs = ds.sample_rate
     audio = torch.cat([r.audio for r in ds.recordings], 1)

@@ -27,6 +27,7 @@ def main():
     ap.add_argument("--skip-grid", action="store_true")
     args = ap.parse_args()
     torch.set_num_threads(2)
+    torch.set_flush_denormal(True)  # as the command line does
     ds = load_dataset(args.dataset)
     recs = ds.split("train")
     D = ds.ear_distance_m or 0.18

@@ -44,6 +44,7 @@ def main():
     ap.add_argument("--pt2-seconds", type=float, default=60.0)
     args = ap.parse_args()
     torch.set_num_threads(1)
+    torch.set_flush_denormal(True)  # as the command line does
     ds = load_dataset(args.dataset)
     recs = ds.split("train")
     fs = ds.sample_rate

@@ -342,6 +342,11 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    import torch
+
+    # Denormal floats (near-silent frames) slow the FFT work several-fold; flushing
+    # them to zero changes nothing measurable, and every command does the same.
+    torch.set_flush_denormal(True)
     try:
         return args.func(args)
     except (DatasetError, ValueError) as exc:

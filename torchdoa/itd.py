@@ -97,11 +97,16 @@ def smooth_spectrum(power: Tensor, width: int = SCOT_WIDTH) -> Tensor:
     """
     if width == 0:
         return power
-    shape = power.shape
-    flat = power.reshape(-1, 1, shape[-1])
-    out = F.avg_pool1d(flat, kernel_size=2 * width + 1, stride=1, padding=width,
-                       count_include_pad=False)
-    return out.reshape(shape)
+    bins = power.size(-1)
+    # Shifted slices summed in place: faster than avg_pool1d on long spectra, and no
+    # cumulative sum (whose differences would cancel across the spectrum's range).
+    padded = F.pad(power, (width, width))
+    total = padded[..., 0:bins].clone()
+    for i in range(1, 2 * width + 1):
+        total += padded[..., i:i + bins]
+    k = torch.arange(bins, device=power.device)
+    count = (k.clamp(max=width) + (bins - 1 - k).clamp(max=width) + 1).to(power.dtype)
+    return total / count
 
 
 def lag_basis(n_fft: int, max_lag: int, dtype: torch.dtype = torch.float32) -> Tensor:

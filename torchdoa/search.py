@@ -12,6 +12,7 @@ functions the single evaluation uses.
 """
 import math
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from functools import reduce
 from pathlib import Path
@@ -92,14 +93,58 @@ def pair_counts(ratio: torch.Tensor, speech: torch.Tensor, sq_err: torch.Tensor,
             "n_speech": sp.sum().double()}
 
 
+def recording_counts(rec: Recording, audio: torch.Tensor, length: int, lattice: int,
+                     hops: Sequence[int], max_lag_: int, timings: List[str], voices: List[str],
+                     basis: torch.Tensor, kernels: torch.Tensor, low: torch.Tensor,
+                     high: torch.Tensor, ear_distance_m: float, c: float,
+                     head: str) -> Dict[str, torch.Tensor]:
+    """One recording's counts for every step of one frame size and every (low, high).
+
+    Returns:
+        ``n_good`` and ``tp`` ``(V, S, P)``, ``sse`` ``(V, T, S, P)``, ``n_speech`` ``(S,)``.
+    """
+    fs = rec.sample_rate
+    frames = frame_signal(audio, length, lattice)
+    tau_all, ratio_all = multi_features(frames, fs, max_lag_, timings, voices, basis, kernels,
+                                        onsets=False)
+    V, T, S, P = len(voices), len(timings), len(hops), low.numel()
+    out = {"n_good": torch.zeros(V, S, P, dtype=torch.float64),
+           "tp": torch.zeros(V, S, P, dtype=torch.float64),
+           "sse": torch.zeros(V, T, S, P, dtype=torch.float64),
+           "n_speech": torch.zeros(S, dtype=torch.float64)}
+    lab = rec.labels
+    for si, hop in enumerate(hops):
+        m = hop // lattice
+        tau = tau_all[:, ::m]
+        times = frame_times(tau.shape[-1], length, hop, fs)
+        speech, truth = label_frames(times, lab.start_s, lab.end_s, lab.azimuth_start_deg,
+                                     lab.azimuth_end_deg)
+        sq = (azimuth_from_itd(tau, ear_distance_m, c, head).double() - truth).square()
+        for vi, voice in enumerate(voices):
+            # po: the previous frame of the step's own framing
+            ratio = onset_ratio(ratio_all[vi, ::m]) if voice == "po" else ratio_all[vi, ::m]
+            cnt = pair_counts(ratio, speech, sq, low, high)
+            out["n_good"][vi, si] = cnt["n_good"]
+            out["tp"][vi, si] = cnt["tp"]
+            out["sse"][vi, :, si] = cnt["sse"]
+            out["n_speech"][si] = cnt["n_speech"]
+    return out
+
+
 def grid_search(recordings: Sequence[Recording], space: SearchSpace = SearchSpace(),
                 ear_distance_m: float = 0.18, c: float = 343.0, lam: float = 0.5,
                 head: str = "woodworth", dtype: torch.dtype = torch.float32,
-                progress: bool = True, keep_all: Optional[str] = None) -> GridResult:
+                progress: bool = True, keep_all: Optional[str] = None,
+                workers: Optional[int] = None) -> GridResult:
     """Every combination of the grid, none sampled or skipped.
 
-    ``keep_all`` names an objective whose value for every combination is kept in
-    ``all_values`` (``(V, T, F, S, P)``; for small grids and tests).
+    Recordings are processed by ``workers`` threads (default: torch's thread count),
+    each with one intra-op thread: the per-block ops are too small to share well
+    between threads, whole recordings are not. ``keep_all`` names an objective whose
+    value for every combination is kept in ``all_values`` (``(V, T, F, S, P)``; for
+    small grids and tests). Long runs should flush denormals first
+    (``torch.set_flush_denormal(True)``, as the command line does): near-silent frames
+    otherwise slow the FFT work several-fold.
     """
     if not recordings:
         raise ValueError("no recordings to search on (is the split empty?)")
@@ -121,68 +166,57 @@ def grid_search(recordings: Sequence[Recording], space: SearchSpace = SearchSpac
     bar = tqdm(total=len(frames_s) * len(recordings), desc="grid: features", unit="rec",
                disable=not progress)
     n_eval = 0
-    for fi, frame_s in enumerate(frames_s):
-        geo = [frame_geometry(frame_s, s, fs) for s in steps]
-        L = geo[0][0]
-        if L <= K:
-            bar.update(len(recordings))
-            continue
-        hops = [h for _, h in geo]
-        lattice = reduce(math.gcd, hops)
-        basis, kern = feature_kernels(L, fs, K, dtype)
-        feats = []
-        for x in audio:
-            fr = frame_signal(x, L, lattice)
-            feats.append(multi_features(fr, fs, K, timings, voices, basis, kern, onsets=False))
-            bar.update(1)
-        for si, hop in enumerate(hops):
-            m = hop // lattice
-            # per recording: counts (V, T, P)
-            n_good = torch.zeros(len(voices), len(recordings), len(pairs), dtype=torch.float64)
-            tp = torch.zeros_like(n_good)
-            sse = torch.zeros(len(voices), len(timings), len(recordings), len(pairs),
-                              dtype=torch.float64)
-            n_speech = torch.zeros(len(recordings), dtype=torch.float64)
-            for ri, (rec, (tau_all, ratio_all)) in enumerate(zip(recordings, feats, strict=True)):
-                tau = tau_all[:, ::m]
-                n = tau.shape[-1]
-                times = frame_times(n, L, hop, fs)
-                lab = rec.labels
-                speech, truth = label_frames(times, lab.start_s, lab.end_s,
-                                             lab.azimuth_start_deg, lab.azimuth_end_deg)
-                az = azimuth_from_itd(tau, ear_distance_m, c, head).double()
-                sq = (az - truth).square()
-                for vi, voice in enumerate(voices):
-                    if voice == "po":
-                        # the previous frame of the step's own framing
-                        ratio = onset_ratio(ratio_all[vi, ::m])
-                    else:
-                        ratio = ratio_all[vi, ::m]
-                    cnt = pair_counts(ratio, speech, sq, low, high)
-                    n_good[vi, ri] = cnt["n_good"]
-                    tp[vi, ri] = cnt["tp"]
-                    sse[vi, :, ri] = cnt["sse"]
-                    n_speech[ri] = cnt["n_speech"]
-            for vi in range(len(voices)):
-                for ti in range(len(timings)):
-                    s = scores(n_good[vi].T, n_speech, tp[vi].T, sse[vi, ti].T)  # (P, R)
-                    obj = weighted_objectives(s["f1"], s["mse"], s["failed"], weights, frame_s, lam)
-                    if all_values is not None:
-                        all_values[vi, ti, fi, si] = obj[keep_all]
-                    for o in OBJECTIVES:
-                        v = obj[o]
-                        j = int(torch.argmin(v))
-                        best[o][vi, ti, fi, si] = v[j]
-                        best_pair[o][vi, ti, fi, si] = j
-                        fin = torch.isfinite(v)
-                        if bool(fin.any()):
-                            mean_finite[o][vi, ti, fi, si] = v[fin].mean()
-                    n_eval += len(pairs)
-    bar.close()
+    threads = torch.get_num_threads()
+    workers = workers or threads
+    torch.set_num_threads(1)
+    try:
+        with ThreadPoolExecutor(workers) as pool:
+            for fi, frame_s in enumerate(frames_s):
+                geo = [frame_geometry(frame_s, s, fs) for s in steps]
+                L = geo[0][0]
+                if L <= K:
+                    bar.update(len(recordings))
+                    continue
+                hops = [h for _, h in geo]
+                lattice = reduce(math.gcd, hops)
+                basis, kern = feature_kernels(L, fs, K, dtype)
+
+                def counts(i, L=L, hops=hops, lattice=lattice, basis=basis, kern=kern):
+                    out = recording_counts(recordings[i], audio[i], L, lattice, hops, K, timings,
+                                           voices, basis, kern, low, high, ear_distance_m, c,
+                                           head)
+                    bar.update(1)
+                    return out
+
+                per_rec = list(pool.map(counts, range(len(recordings))))
+                # (V, R, S, P), (V, T, R, S, P), (R, S)
+                n_good = torch.stack([r["n_good"] for r in per_rec], 1)
+                tp = torch.stack([r["tp"] for r in per_rec], 1)
+                sse = torch.stack([r["sse"] for r in per_rec], 2)
+                n_speech = torch.stack([r["n_speech"] for r in per_rec], 0)
+                for si in range(len(steps)):
+                    for vi in range(len(voices)):
+                        for ti in range(len(timings)):
+                            s = scores(n_good[vi, :, si].T, n_speech[:, si], tp[vi, :, si].T,
+                                       sse[vi, ti, :, si].T)  # (P, R)
+                            obj = weighted_objectives(s["f1"], s["mse"], s["failed"], weights,
+                                                      frame_s, lam)
+                            if all_values is not None:
+                                all_values[vi, ti, fi, si] = obj[keep_all]
+                            for o in OBJECTIVES:
+                                v = obj[o]
+                                j = int(torch.argmin(v))
+                                best[o][vi, ti, fi, si] = v[j]
+                                best_pair[o][vi, ti, fi, si] = j
+                                fin = torch.isfinite(v)
+                                if bool(fin.any()):
+                                    mean_finite[o][vi, ti, fi, si] = v[fin].mean()
+                            n_eval += len(pairs)
+    finally:
+        torch.set_num_threads(threads)
+        bar.close()
     return GridResult(space, voices, timings, frames_s, steps, pairs, best, best_pair,
                       mean_finite, n_eval, time.perf_counter() - t0, all_values)
-
-
 
 
 def normal_quantile(q: float, mean: float, std: float) -> float:
@@ -236,7 +270,8 @@ def tpe_search(recordings: Sequence[Recording], objective: str = "joint_reg",
                space: SearchSpace = SearchSpace(), base: Params = Params(), lam: float = 0.5,
                n_trials: int = 1000, seed: int = 0, storage: Optional[str] = None,
                study_name: str = "torchdoa", batch: int = 4, progress: bool = True) -> TPEResult:
-    """TPE over Table 2 with optuna's ask/tell, ``batch`` trials asked together.
+    """TPE over Table 2 with optuna's ask/tell, ``batch`` trials asked together and
+    evaluated side by side by torch's threads.
 
     The study lives in ``storage`` so it resumes after a crash and can be shared by
     several workers; ``n_trials`` counts the trials this call evaluates."""
@@ -248,24 +283,32 @@ def tpe_search(recordings: Sequence[Recording], objective: str = "joint_reg",
     study = optuna.create_study(study_name=study_name, storage=open_storage(storage, study_name),
                                 sampler=sampler, direction="minimize", load_if_exists=True)
     fs = recordings[0].sample_rate
+
+    def evaluate(kw: dict) -> float:
+        if not 0 < kw["low"] < kw["high"]:
+            return math.inf
+        try:
+            return Pipeline(base.replace(**kw), fs).evaluate(recordings, lam).objectives[objective]
+        except ValueError:
+            return math.inf
+
     done = 0
     bar = tqdm(total=n_trials, desc=f"tpe: {objective}", unit="trial", disable=not progress)
-    while done < n_trials:
-        trials = [study.ask() for _ in range(min(batch, n_trials - done))]
-        for trial in trials:
-            kw = suggest_params(trial, space)
-            if not 0 < kw["low"] < kw["high"]:
-                study.tell(trial, math.inf)
-                continue
-            params = base.replace(**kw)
-            try:
-                value = Pipeline(params, fs).evaluate(recordings, lam).objectives[objective]
-            except ValueError:
-                value = math.inf
-            study.tell(trial, value)
-        done += len(trials)
-        bar.update(len(trials))
-    bar.close()
+    threads = torch.get_num_threads()
+    # The asked trials run side by side, one intra-op thread each (as the grid does).
+    torch.set_num_threads(1)
+    try:
+        with ThreadPoolExecutor(threads) as pool:
+            while done < n_trials:
+                trials = [study.ask() for _ in range(min(batch, n_trials - done))]
+                suggested = [suggest_params(trial, space) for trial in trials]
+                for trial, value in zip(trials, pool.map(evaluate, suggested), strict=True):
+                    study.tell(trial, value)
+                done += len(trials)
+                bar.update(len(trials))
+    finally:
+        torch.set_num_threads(threads)
+        bar.close()
     finished = [t for t in study.trials if t.value is not None]
     best = min(finished, key=lambda t: t.value)
     p = best.params
