@@ -98,14 +98,14 @@ def replay_file(audio: torch.Tensor, sample_rate: int, blocks: BlockQueue,
         for i in range(0, data.shape[1], n):
             if stop.is_set():
                 break
+            block = data[:, i:i + n].copy()
             if realtime:
                 delay = t0 + (i + n) / sample_rate - time.monotonic()
                 if delay > 0:
                     time.sleep(delay)
-            if realtime:
-                blocks.put(data[:, i:i + n].copy())
+                blocks.put(block)
             else:
-                blocks.queue.put(data[:, i:i + n].copy())  # no real time: wait, drop nothing
+                blocks.queue.put(block)  # no real time: wait, drop nothing
         blocks.queue.put(None)
 
     thread = threading.Thread(target=run, name="torchdoa-replay", daemon=True)
