@@ -16,6 +16,29 @@ def _pyplot():
     return plt
 
 
+def _save(fig, path: Union[str, Path], dpi: int = 100) -> Path:
+    """Lay out, write (creating the folder) and close a figure."""
+    import matplotlib.pyplot as plt
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.tight_layout()
+    fig.savefig(path, dpi=dpi)
+    plt.close(fig)
+    return path
+
+
+def _frame_step_figure(plt, contour, label: str, title: str):
+    """A contour over step (x) and frame size (y), as the paper's Fig. 7 and 9 to 12;
+    ``contour(ax)`` draws it and returns the mappable."""
+    fig, ax = plt.subplots(figsize=(6, 4.5))
+    fig.colorbar(contour(ax), ax=ax, label=label)
+    ax.set_xlabel("step size (fraction of frame)")
+    ax.set_ylabel("frame size (s)")
+    ax.set_title(title)
+    return fig
+
+
 def plot_track(track, path: Union[str, Path], labels: Optional[Labels] = None,
                title: str = "") -> Path:
     """Estimated azimuth over time: good frames as dots, the other frames faint,
@@ -41,12 +64,7 @@ def plot_track(track, path: Union[str, Path], labels: Optional[Labels] = None,
     ax.legend(loc="upper right", fontsize=7, ncol=4)
     if title:
         ax.set_title(title)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, path, 110)
 
 
 def plot_grid(res, folder: Union[str, Path], objective: str = "joint_reg") -> list:
@@ -62,16 +80,10 @@ def plot_grid(res, folder: Union[str, Path], objective: str = "joint_reg") -> li
     for name in ("doa", "classification", "joint", "joint_reg"):
         best = res.best[name].amin(dim=(0, 1)).numpy()  # (F, S), best over methods and pairs
         best = np.where(np.isfinite(best), best, np.nan)
-        fig, ax = plt.subplots(figsize=(6, 4.5))
-        cs = ax.contourf(steps, frames, best, levels=20, cmap="viridis")
-        fig.colorbar(cs, ax=ax, label=name)
-        ax.set_xlabel("step size (fraction of frame)")
-        ax.set_ylabel("frame size (s)")
-        ax.set_title(f"grid: best {name} over methods and thresholds")
-        fig.tight_layout()
-        paths.append(folder / f"grid_{name}_frame_step.png")
-        fig.savefig(paths[-1], dpi=100)
-        plt.close(fig)
+        fig = _frame_step_figure(
+            plt, lambda ax, best=best: ax.contourf(steps, frames, best, levels=20, cmap="viridis"),
+            name, f"grid: best {name} over methods and thresholds")
+        paths.append(_save(fig, folder / f"grid_{name}_frame_step.png"))
     mean = res.mean_finite[objective].numpy()
     fig, ax = plt.subplots(figsize=(6, 4))
     ax.plot(frames, np.nanmean(mean.reshape(-1, len(frames), len(steps)).transpose(1, 0, 2)
@@ -79,10 +91,7 @@ def plot_grid(res, folder: Union[str, Path], objective: str = "joint_reg") -> li
     ax.set_xlabel("frame size (s)")
     ax.set_ylabel(f"mean {objective} (finite trials)")
     ax.grid(alpha=0.3)
-    fig.tight_layout()
-    paths.append(folder / f"grid_frame_mean_{objective}.png")
-    fig.savefig(paths[-1], dpi=100)
-    plt.close(fig)
+    paths.append(_save(fig, folder / f"grid_frame_mean_{objective}.png"))
     return paths
 
 
@@ -99,17 +108,14 @@ def plot_trials(trials, folder: Union[str, Path], objective: str) -> list:
     if len(pts) < 3:
         return paths
     f, s, v = (np.array(x) for x in zip(*pts, strict=True))
-    fig, ax = plt.subplots(figsize=(6, 4.5))
-    sc = ax.tricontourf(s, f, v, levels=20, cmap="viridis")
-    ax.plot(s, f, "k.", ms=2)
-    fig.colorbar(sc, ax=ax, label=objective)
-    ax.set_xlabel("step size (fraction of frame)")
-    ax.set_ylabel("frame size (s)")
-    ax.set_title(f"TPE: {objective} over {len(pts)} finite trials")
-    fig.tight_layout()
-    paths.append(folder / f"tpe_{objective}_frame_step.png")
-    fig.savefig(paths[-1], dpi=100)
-    plt.close(fig)
+
+    def contour(ax):
+        ax.plot(s, f, "k.", ms=2)
+        return ax.tricontourf(s, f, v, levels=20, cmap="viridis")
+
+    fig = _frame_step_figure(plt, contour, objective,
+                             f"TPE: {objective} over {len(pts)} finite trials")
+    paths.append(_save(fig, folder / f"tpe_{objective}_frame_step.png"))
     return paths
 
 
@@ -127,9 +133,4 @@ def plot_latency(rows, path: Union[str, Path], paper=((0.35, 0.363),)) -> Path:
     ax.set_ylabel("onset to DOA (s)")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _save(fig, path, 120)
