@@ -15,7 +15,7 @@ import torch
 from torchdoa.config import Params, load_params
 from torchdoa.dataset import load_dataset
 from torchdoa.latency import LATENCY_HEADER, latency_table, stream_recording
-from torchdoa.streaming import StreamingDOA, export_program, initial_state, script
+from torchdoa.streaming import StreamingDOA, export_program, script
 
 DEFAULT = Path(__file__).resolve().parents[2] / "shared" / "data" / "kemar-dev"
 CONFIG = Path(__file__).resolve().parents[1] / "configs" / "paper_best.toml"
@@ -24,7 +24,7 @@ PAPER_LATENCY_S = 0.363
 
 def pt2_chunk_times(params: Params, audio: torch.Tensor, fs: int, chunk: int) -> np.ndarray:
     step = export_program(StreamingDOA(params, fs)).module()
-    state = initial_state(StreamingDOA(params, fs).frame_length)
+    state = StreamingDOA(params, fs).initial_state()
     times = []
     for i in range(0, audio.size(1), chunk):
         x = audio[:, i:i + chunk].contiguous()

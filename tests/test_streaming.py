@@ -13,11 +13,20 @@ from torchdoa.config import Params
 from torchdoa.dataset import example_path, load_dataset
 from torchdoa.streaming import StreamingDOA, script
 
-CONFIGS = {"default": {}, "po": {"voice": "po"}, "scot": {"timing": "scot"}}
+CONFIGS = {"default": {}, "po": {"voice": "po"}, "scot": {"timing": "scot"},
+           # the causal selectors: a history window longer than the frame
+           "causal": {"voice": "srmr_causal", "history": "0.6"},
+           "learned": {"voice": "learned", "low": "0.5", "high": "2"}}
+FIELDS = {"history": "history_s"}
 
 
 def flags_of(name):
     return [arg for k, v in CONFIGS[name].items() for arg in (f"--{k}", v)]
+
+
+def params_of(name):
+    kw = {FIELDS.get(k, k): v for k, v in CONFIGS[name].items()}
+    return Params(**{k: type(getattr(Params(), k))(v) for k, v in kw.items()})
 
 
 @pytest.fixture(scope="module")
@@ -75,7 +84,7 @@ def test_stream_rows_equal_estimate(name, recording, wav_path, tmp_path):
     ref = estimate_rows(wav_path, flags_of(name), tmp_path)
     assert len(ref) > 50 and 0 < ref[:, 4].sum() < len(ref)
     audio = recording.audio
-    module = StreamingDOA(Params(**CONFIGS[name]), recording.sample_rate)
+    module = StreamingDOA(params_of(name), recording.sample_rate)
     rng = np.random.default_rng(0)
     for kind in (160, 1000, "whole", "random"):
         rows = stream(module, audio, sizes_for(kind, audio.size(1), rng))
@@ -86,7 +95,7 @@ def test_stream_rows_equal_estimate(name, recording, wav_path, tmp_path):
         rows = stream(module, prefix, sizes_for(size, prefix.size(1), rng))
         assert len(rows) >= 3
         assert_rows_equal(rows, ref[: len(rows)])
-    scripted = script(StreamingDOA(Params(**CONFIGS[name]), recording.sample_rate))
+    scripted = script(StreamingDOA(params_of(name), recording.sample_rate))
     assert_rows_equal(stream(scripted, audio, sizes_for("random", audio.size(1), rng)), ref)
 
 
@@ -154,7 +163,9 @@ CONSUMER = textwrap.dedent("""
 
 
 @pytest.mark.parametrize("fmt,name", [("torchscript", "default"), ("torchscript", "po"),
-                                      ("torchscript", "scot"), ("pt2", "default")])
+                                      ("torchscript", "scot"), ("torchscript", "causal"),
+                                      ("torchscript", "learned"), ("pt2", "default"),
+                                      ("pt2", "learned")])
 def test_exported_module_in_plain_torch(fmt, name, recording, wav_path, tmp_path):
     ref = estimate_rows(wav_path, flags_of(name), tmp_path)
     path = tmp_path / f"doa.{fmt}"

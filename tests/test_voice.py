@@ -91,7 +91,7 @@ def test_power_onset_consecutive_frames():
 def test_nan_rejected():
     fr = torch.randn(2, 2, 100)
     fr[1, 0, 5] = float("inf")
-    for m in voice.VOICE_METHODS:
+    for m in voice.FRAME_VOICES:
         with pytest.raises(ValueError, match="NaN or infinite"):
             voice.voice_ratio(fr, FS, m)
 

@@ -11,8 +11,9 @@ from .dataset import Dataset, DatasetError, example_path, load_dataset, read_aud
 
 PARAM_FLAGS = {
     # flag: (field, type, help)
-    "--voice": ("voice", str, "frame selection: srmr, po or po_literal"),
-    "--timing": ("timing", str, "ITD method: xcorr, cc, phat or scot"),
+    "--voice": ("voice", str, "frame selection: srmr, po, po_literal, srmr_causal, learned "
+                "or silero"),
+    "--timing": ("timing", str, "ITD method: xcorr, cc, phat, scot or phat_beta"),
     "--frame": ("frame_s", float, "frame size in seconds"),
     "--step": ("step", float, "hop as a fraction of the frame"),
     "--low": ("low", float, "low threshold of the ratio"),
@@ -21,6 +22,8 @@ PARAM_FLAGS = {
     "--head": ("head", str, "head model: woodworth or free_field"),
     "--speed-of-sound": ("c", float, "speed of sound in m/s"),
     "--scot-width": ("scot_width", int, "SCOT smoothing half-width in bins"),
+    "--history": ("history_s", float, "window of srmr_causal and learned in seconds"),
+    "--selector-model": ("selector_model", str, "learned selector file (default: packaged)"),
 }
 
 
@@ -147,7 +150,8 @@ def cmd_optimize(args) -> int:
         from .search import grid_search
 
         res = grid_search(recs, space, base.ear_distance_m, base.c, args.lam, base.head,
-                          progress=not args.no_progress)
+                          progress=not args.no_progress, history_s=base.history_s,
+                          selector_model=base.selector_model)
         n_eval = res.n_evaluated
         best = res.argbest(args.objective).replace(ear_distance_m=base.ear_distance_m,
                                                    c=base.c, head=base.head)
@@ -160,6 +164,17 @@ def cmd_optimize(args) -> int:
 
             for path in plot_grid(res, args.plots, args.objective):
                 print(f"wrote {path}", file=sys.stderr)
+    elif args.method == "gradient":
+        from .learn import gradient_tune
+
+        res = gradient_tune(recs, base, args.objective, args.steps, args.lr, args.bands,
+                            args.lam, args.eval_every, not args.fixed_ear_distance,
+                            progress=not args.no_progress)
+        n_eval = res.n_evaluated
+        best = res.best_params
+        summary.append((args.objective, best, Pipeline(best, ds.sample_rate).evaluate(recs, args.lam)))
+        print(f"gradient: hard {args.objective} {res.start_value:.4f} at the start, "
+              f"{res.best_value:.4f} after {res.n_steps} steps", file=sys.stderr)
     else:
         from .search import tpe_search
 
@@ -181,6 +196,13 @@ def cmd_optimize(args) -> int:
                     "objective": ev.objectives[args.objective],
                     "f1": -ev.objectives["classification"], "mse": ev.objectives["doa"]},
            "n_evaluated": n_eval, "wall_s": wall}
+    if args.method == "gradient":
+        out["best"]["params"].update(ear_distance_m=best.ear_distance_m,
+                                     phat_beta=list(best.phat_beta))
+    if args.write_config:
+        save_params(best, args.write_config, f"torchdoa optimize --method {args.method} "
+                                             f"--objective {args.objective}")
+        print(f"wrote {args.write_config}", file=sys.stderr)
     if args.json:
         from .pipeline import _json_number
 
@@ -260,6 +282,71 @@ def _jsonable(d):
     return {k: _json_number(v) for k, v in d.items()}
 
 
+def cmd_train_selector(args) -> int:
+    from .learn import selector_dataset, train_selector
+    from .selector import save_selector
+
+    ds = _load(args.dataset, args.resample)
+    base = resolve_params(args, ds)
+    recs = ds.split(args.split)
+    frames = [float(f) for f in args.frames.split(",")]
+    steps = [float(s) for s in args.steps.split(",")]
+    parts = [selector_dataset(recs, base.replace(step=st), frames, args.tolerance,
+                              progress=not args.no_progress) for st in steps]
+    import torch
+
+    x = torch.cat([d.features for d in parts])
+    y = torch.cat([d.targets for d in parts])
+    sel = train_selector(x, y, epochs=args.epochs, seed=args.seed)
+    meta = {"dataset": ds.name, "split": args.split, "frames_s": frames, "steps": steps,
+            "tolerance_deg": args.tolerance, "epochs": args.epochs, "seed": args.seed,
+            "history_s": base.history_s, "timing": base.timing, "n_frames": int(y.numel()),
+            "positive_fraction": float(y.mean())}
+    save_selector(sel, args.output, meta)
+    n_params = sum(p.numel() for p in sel.net.parameters())
+    print(f"wrote {args.output}: {n_params} parameters, trained on {y.numel()} frames "
+          f"({float(y.mean()):.1%} good)", file=sys.stderr)
+    return 0
+
+
+def cmd_compare(args) -> int:
+    from .compare import COMPARE_HEADER, compare_selectors, rows_to_json
+
+    ds = _load(args.dataset, args.resample)
+    base = resolve_params(args, ds)
+    recs = ds.split(args.split)
+    frames = [float(f) for f in args.frames.split(",")]
+    selectors = [s.strip() for s in args.selectors.split(",")]
+    reference = load_params(args.reference) if args.reference else None
+    if reference is not None and "ear_distance_m" not in _toml_keys(args.reference):
+        reference = reference.replace(ear_distance_m=base.ear_distance_m)
+    say = None if args.no_progress else (lambda m: print(m, file=sys.stderr))
+    rows = compare_selectors(recs, base, selectors, frames, args.objective, args.lam,
+                             args.tolerance, selector_epochs=args.epochs,
+                             selector_tolerance_deg=args.selector_tolerance,
+                             fit_probability_thresholds=args.fit_probability_thresholds,
+                             reference=reference if reference is not None else True,
+                             progress=say)
+    if args.json:
+        print(json.dumps({"rows": rows_to_json(rows)}))
+    else:
+        print(COMPARE_HEADER)
+        for r in rows:
+            print(r.markdown())
+    if args.plot:
+        from .plots import plot_compare
+
+        print(f"wrote {plot_compare(rows, args.plot)}", file=sys.stderr)
+    return 0
+
+
+def _toml_keys(path: Path) -> set:
+    import tomllib
+
+    raw = tomllib.loads(Path(path).read_text())
+    return set(raw.get("params", raw))
+
+
 def build_parser() -> argparse.ArgumentParser:
     common = param_parser()
     parser = argparse.ArgumentParser(prog="torchdoa", description=__doc__)
@@ -291,9 +378,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resample", type=int)
     p.set_defaults(func=cmd_calibrate)
 
-    p = sub.add_parser("optimize", parents=[common], help="grid or TPE search over Table 2")
+    p = sub.add_parser("optimize", parents=[common],
+                       help="grid or TPE search over Table 2, or gradient tuning")
     p.add_argument("dataset", type=Path, nargs="?")
-    p.add_argument("--method", choices=["grid", "tpe"], default="tpe")
+    p.add_argument("--method", choices=["grid", "tpe", "gradient"], default="tpe")
     p.add_argument("--objective", choices=list(OBJECTIVE_NAMES), default="joint_reg")
     p.add_argument("--split", default="train", choices=["train", "test", "all"])
     p.add_argument("--lambda", dest="lam", type=float, default=0.5)
@@ -303,11 +391,58 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--storage", help="optuna storage URL or journal file (default STUDY.journal)")
     p.add_argument("--study", default="torchdoa", help="study name")
     p.add_argument("--batch", type=int, default=4, help="TPE trials asked together")
+    p.add_argument("--steps", type=int, default=300, help="gradient: optimizer steps")
+    p.add_argument("--lr", type=float, default=0.05, help="gradient: Adam learning rate")
+    p.add_argument("--bands", type=int, default=16, help="gradient: GCC weighting bands")
+    p.add_argument("--eval-every", type=int, default=25,
+                   help="gradient: steps between hard evaluations")
+    p.add_argument("--fixed-ear-distance", action="store_true",
+                   help="gradient: hold D fixed as the other methods do")
+    p.add_argument("--write-config", type=Path, help="store the best parameters as TOML")
     p.add_argument("--json", action="store_true")
     p.add_argument("--plots", type=Path, help="folder for PNG figures like the paper's Fig. 7-13")
     p.add_argument("--resample", type=int)
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_optimize)
+
+    p = sub.add_parser("train-selector", parents=[common],
+                       help="train the learned frame selector on labelled recordings")
+    p.add_argument("dataset", type=Path, nargs="?")
+    p.add_argument("-o", "--output", type=Path, required=True, help="model file, e.g. selector.pt")
+    p.add_argument("--split", default="train", choices=["train", "test", "all"])
+    p.add_argument("--frames", default="0.1,0.15,0.2,0.34", help="frame sizes in s")
+    p.add_argument("--steps", default="0.5,0.9", help="step sizes to train on")
+    p.add_argument("--tolerance", type=float, default=5.0,
+                   help="a frame's DOA is good within this many degrees")
+    p.add_argument("--epochs", type=int, default=400)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--resample", type=int)
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=cmd_train_selector)
+
+    p = sub.add_parser("compare", parents=[common],
+                       help="frame selectors side by side, leave-one-recording-out")
+    p.add_argument("dataset", type=Path, nargs="?")
+    p.add_argument("--split", default="train", choices=["train", "test", "all"])
+    p.add_argument("--selectors", default="srmr,po,srmr_causal,silero,learned")
+    p.add_argument("--frames", default="0.1,0.15,0.2,0.34", help="frame sizes in s")
+    p.add_argument("--objective", choices=list(OBJECTIVE_NAMES), default="joint",
+                   help="what the thresholds are fitted for on each fold")
+    p.add_argument("--lambda", dest="lam", type=float, default=0.5)
+    p.add_argument("--reference", type=Path,
+                   help="config of the reference row (default: the paper's Table 5)")
+    p.add_argument("--tolerance", type=float, default=20.0,
+                   help="latency: a DOA within this many degrees counts")
+    p.add_argument("--selector-tolerance", type=float, default=5.0,
+                   help="learned selector: a frame's DOA is good within this many degrees")
+    p.add_argument("--epochs", type=int, default=200, help="learned selector training epochs")
+    p.add_argument("--fit-probability-thresholds", action="store_true",
+                   help="fit silero's and the learned selector's thresholds too (nested)")
+    p.add_argument("--json", action="store_true")
+    p.add_argument("--plot", type=Path, help="PNG of F1, MSE and latency per frame size")
+    p.add_argument("--resample", type=int)
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=cmd_compare)
 
     p = sub.add_parser("export", parents=[common], help="write the streaming module to one file")
     p.add_argument("-o", "--output", type=Path, required=True, help="e.g. doa.ts or doa.pt2")

@@ -26,8 +26,15 @@ class Params:
     c: float = 343.0
     head: str = "woodworth"
     scot_width: int = 4
+    # srmr_causal and learned: the length of the window ending with each frame.
+    history_s: float = 0.5
+    # learned: path of a saved selector; empty means the one shipped in the package.
+    selector_model: str = ""
+    # phat_beta: the GCC exponent of each of B equal-width frequency bands.
+    phat_beta: tuple = ()
 
     def __post_init__(self):
+        object.__setattr__(self, "phat_beta", tuple(float(b) for b in self.phat_beta))
         if self.voice not in VOICE_METHODS:
             raise ValueError(f"voice must be one of {VOICE_METHODS}, got {self.voice!r}")
         if self.timing not in TIMING_METHODS:
@@ -44,9 +51,17 @@ class Params:
             raise ValueError(f"low ({self.low}) must be below high ({self.high})")
         if self.scot_width < 0:
             raise ValueError(f"scot_width must be >= 0, got {self.scot_width}")
+        if not (math.isfinite(self.history_s) and self.history_s > 0):
+            raise ValueError(f"history_s must be a positive number, got {self.history_s!r}")
+        if self.timing == "phat_beta" and not self.phat_beta:
+            raise ValueError("timing phat_beta needs its band exponents phat_beta (a list)")
+        if not all(math.isfinite(b) for b in self.phat_beta):
+            raise ValueError(f"phat_beta must be finite, got {self.phat_beta}")
 
     def to_dict(self) -> Dict:
-        return asdict(self)
+        d = asdict(self)
+        d["phat_beta"] = list(self.phat_beta)
+        return d
 
     @classmethod
     def from_dict(cls, data: Dict) -> "Params":

@@ -4,7 +4,8 @@ One function computes them for the offline pipeline, the parameter search and th
 streaming module. Frames are processed in blocks that stay in cache, the two
 channel spectra are computed once and serve both the GCC and, through their even
 bins (the ``L``-point spectrum), the SRMR; the inverse FFT of the GCC is evaluated
-only at the ``2K + 1`` lags it needs.
+only at the ``2K + 1`` lags it needs. The causal selectors (``srmr_causal`` and the
+learned selector) also see the mono history window that ends with each frame.
 """
 from typing import List, Optional, Tuple
 
@@ -13,11 +14,13 @@ from torch import Tensor
 
 from .framing import check_finite
 from .itd import SCOT_WIDTH, frame_spectra, gcc_from_spectra, lag_basis, lagged_products, peak_lag
+from .selector import raw_selector_features, selector_features, selector_probability
 from .voice import (
     band_ratio,
     frame_power,
     onset_ratio,
     power_onset_literal_ratio,
+    srmr_band_energies,
     srmr_band_energies_from_spectrum,
     srmr_spectral_kernels,
 )
@@ -38,30 +41,45 @@ def feature_kernels(frame_length: int, sample_rate: float, max_lag: int,
 
 def block_features(frames: Tensor, sample_rate: float, max_lag: int, timings: List[str],
                    voices: List[str], basis: Tensor, srmr_kernels: Tensor,
-                   scot_width: int = SCOT_WIDTH) -> Tuple[Tensor, Tensor]:
+                   scot_width: int = SCOT_WIDTH, history: Optional[Tensor] = None,
+                   history_kernels: Optional[Tensor] = None,
+                   beta: Optional[Tensor] = None) -> Tuple[Tensor, Tensor, Tensor]:
     """ITDs of several timing methods and scores of several voice methods of a block.
 
     The channel spectra are computed once for all GCC weightings and the SRMR. The
-    score is the SRMR ratio for ``srmr`` and the frame power for ``po`` (the onset
-    ratio needs the previous frame: see :func:`frame_features`); 0 for ``po_literal``.
+    score is the SRMR ratio for ``srmr`` (of the history window for ``srmr_causal``)
+    and the frame power for ``po`` and ``learned`` (the onset ratio needs the previous
+    frame: see :func:`finish_scores`); 0 for ``po_literal``.
 
     Args:
         frames: ``(..., frames, 2, L)``.
+        history: ``(..., frames, W)`` mono windows ending with each frame
+            (:func:`torchdoa.framing.history_frames`), for ``srmr_causal`` and
+            ``learned``; ``history_kernels`` their :func:`srmr_spectral_kernels`.
+        beta: ``(B,)`` band exponents for ``phat_beta``.
 
     Returns:
-        ``(timings, ..., frames)`` ITD in seconds and ``(voices, ..., frames)`` scores.
+        ``(timings, ..., frames)`` ITD in seconds, ``(voices, ..., frames)`` scores and
+        ``(..., frames, 13)`` raw features of the learned selector (empty without it).
     """
     length = frames.size(-1)
     # Only xcorr with po needs no spectrum; an empty tensor keeps TorchScript's types simple.
-    needs_spectra = "srmr" in voices or any([t != "xcorr" for t in timings])
+    needs_spectra = ("srmr" in voices or "learned" in voices
+                     or any([t != "xcorr" for t in timings]))
     spectra = frame_spectra(frames) if needs_spectra else frames.new_empty(0)
     taus: List[Tensor] = []
     for timing in timings:
         if timing == "xcorr":
             corr = lagged_products(frames, max_lag)
         else:
-            corr = gcc_from_spectra(spectra, basis, timing, scot_width)
+            corr = gcc_from_spectra(spectra, basis, timing, scot_width, beta=beta)
         taus.append(peak_lag(corr) / sample_rate)
+    history_energies = frames.new_empty(0)
+    if "srmr_causal" in voices or "learned" in voices:  # HISTORY_VOICES
+        if history is None or history_kernels is None:
+            raise ValueError("srmr_causal and learned need the history windows")
+        history_energies = srmr_band_energies(history, sample_rate, history_kernels)
+    raw = frames.new_empty(0)
     scores: List[Tensor] = []
     for voice in voices:
         if voice == "srmr":
@@ -71,19 +89,32 @@ def block_features(frames: Tensor, sample_rate: float, max_lag: int, timings: Li
             mono_spec = torch.complex(mono[..., 0, :], mono[..., 1, :])
             scores.append(band_ratio(srmr_band_energies_from_spectrum(mono_spec, length,
                                                                       srmr_kernels)))
+        elif voice == "srmr_causal":
+            scores.append(band_ratio(history_energies))
         elif voice == "po":
             scores.append(frame_power(frames))
+        elif voice == "learned":
+            power = frame_power(frames)
+            raw = raw_selector_features(spectra, basis, history_energies, power,
+                                        length / sample_rate)
+            scores.append(power)
         elif voice == "po_literal":
             scores.append(torch.zeros_like(frames[..., 0, 0]))
         else:
-            raise ValueError(f"unknown voice method '{voice}': expected srmr, po or po_literal")
-    return torch.stack(taus), torch.stack(scores)
+            raise ValueError(f"unknown voice method '{voice}' for frame features: expected "
+                             f"srmr, srmr_causal, po, po_literal or learned")
+    return torch.stack(taus), torch.stack(scores), raw
 
 
-def finish_scores(scores: Tensor, voices: List[str], frames: Tensor) -> Tensor:
-    """Turn block scores into ratios: onset ratios over the whole sequence of frames.
+def finish_scores(scores: Tensor, voices: List[str], frames: Tensor,
+                  raw: Optional[Tensor] = None,
+                  selector: Optional[List[Tensor]] = None) -> Tensor:
+    """Turn block scores into ratios: onset ratios over the whole sequence of frames,
+    and the learned selector's probability (which takes the onset among its features).
 
-    ``scores``: ``(voices, ..., frames)``; ``frames``: ``(..., frames, 2, L)``.
+    ``scores``: ``(voices, ..., frames)``; ``frames``: ``(..., frames, 2, L)``;
+    ``raw``: ``(..., frames, 13)``; ``selector``: the weights of
+    :func:`torchdoa.selector.selector_probability`.
     """
     out: List[Tensor] = []
     for i, voice in enumerate(voices):
@@ -91,22 +122,35 @@ def finish_scores(scores: Tensor, voices: List[str], frames: Tensor) -> Tensor:
             out.append(onset_ratio(scores[i]))
         elif voice == "po_literal":
             out.append(power_onset_literal_ratio(frames))
+        elif voice == "learned":
+            if raw is None or selector is None:
+                raise ValueError("the learned selector needs its features and weights")
+            out.append(learned_ratio(raw, onset_ratio(scores[i]), selector))
         else:
             out.append(scores[i])
     return torch.stack(out)
 
 
+def learned_ratio(raw: Tensor, onset: Tensor, selector: List[Tensor]) -> Tensor:
+    """The learned selector's probability, ``(..., frames, 13), (..., frames) -> (..., frames)``."""
+    return selector_probability(selector_features(raw, onset), selector)
+
+
 def multi_features(frames: Tensor, sample_rate: float, max_lag: int, timings: List[str],
                    voices: List[str], basis: Tensor, srmr_kernels: Tensor,
                    scot_width: int = SCOT_WIDTH, block: int = BLOCK,
-                   onsets: bool = True) -> Tuple[Tensor, Tensor]:
+                   onsets: bool = True, history: Optional[Tensor] = None,
+                   history_kernels: Optional[Tensor] = None, beta: Optional[Tensor] = None,
+                   selector: Optional[List[Tensor]] = None) -> Tuple[Tensor, Tensor, Tensor]:
     """:func:`frame_features` for several methods at once (the grid search's lattice).
 
-    With ``onsets=False`` the ``po`` rows hold the frame powers, for a caller that
-    takes the onset ratio over a subsequence of the frames.
+    With ``onsets=False`` the ``po`` and ``learned`` rows hold the frame powers, for a
+    caller that takes the onset ratio over a subsequence of the frames (and applies
+    :func:`learned_ratio` to the raw features).
 
     Returns:
-        ``(timings, ..., frames)`` ITD in seconds and ``(voices, ..., frames)`` ratios.
+        ``(timings, ..., frames)`` ITD in seconds, ``(voices, ..., frames)`` ratios and
+        ``(..., frames, 13)`` raw features of the learned selector (empty without it).
     """
     if frames.dim() < 3 or frames.size(-2) != 2:
         raise ValueError(f"expected frames shaped (..., frames, 2, L), got {list(frames.shape)}")
@@ -117,33 +161,45 @@ def multi_features(frames: Tensor, sample_rate: float, max_lag: int, timings: Li
     check_finite(frames, "frames")
     basis = basis.to(device=frames.device, dtype=frames.dtype)
     srmr_kernels = srmr_kernels.to(device=frames.device, dtype=frames.dtype)
+    if history_kernels is not None:
+        history_kernels = history_kernels.to(device=frames.device, dtype=frames.dtype)
+    if history is not None:
+        history = history.to(frames.dtype)
     n = frames.size(-3)
     taus: List[Tensor] = []
     scores: List[Tensor] = []
+    raws: List[Tensor] = []
     for start in range(0, max(n, 1), block):
         blk = frames[..., start:start + block, :, :].contiguous()
-        tau, score = block_features(blk, sample_rate, max_lag, timings, voices, basis,
-                                    srmr_kernels, scot_width)
+        hist = None if history is None else history[..., start:start + block, :].contiguous()
+        tau, score, raw = block_features(blk, sample_rate, max_lag, timings, voices, basis,
+                                         srmr_kernels, scot_width, hist, history_kernels, beta)
         taus.append(tau)
         scores.append(score)
+        raws.append(raw)
     score = torch.cat(scores, -1)
+    raw = torch.cat(raws, -2) if "learned" in voices else frames.new_empty(0)
     if onsets:
-        score = finish_scores(score, voices, frames)
-    return torch.cat(taus, -1), score
+        score = finish_scores(score, voices, frames, raw, selector)
+    return torch.cat(taus, -1), score, raw
 
 
 def frame_features(frames: Tensor, sample_rate: float, max_lag: int, timing: str = "phat",
                    voice: str = "srmr", basis: Optional[Tensor] = None,
                    srmr_kernels: Optional[Tensor] = None, scot_width: int = SCOT_WIDTH,
-                   block: int = BLOCK) -> Tuple[Tensor, Tensor]:
+                   block: int = BLOCK, history: Optional[Tensor] = None,
+                   history_kernels: Optional[Tensor] = None, beta: Optional[Tensor] = None,
+                   selector: Optional[List[Tensor]] = None) -> Tuple[Tensor, Tensor]:
     """ITD and selection ratio of every frame of one framing.
 
     Args:
         frames: ``(..., frames, 2, L)`` consecutive frames (the power onsets compare
             neighbours along ``frames``).
         max_lag: ``K``.
-        timing: ``xcorr``, ``cc``, ``phat`` or ``scot``.
-        voice: ``srmr``, ``po`` or ``po_literal``.
+        timing: ``xcorr``, ``cc``, ``phat``, ``scot`` or ``phat_beta`` (with ``beta``).
+        voice: ``srmr``, ``srmr_causal``, ``po``, ``po_literal`` or ``learned``
+            (``srmr_causal`` and ``learned`` with ``history (..., frames, W)`` and
+            ``history_kernels``, ``learned`` with its ``selector`` weights).
         basis, srmr_kernels: from :func:`feature_kernels`, computed if None.
         block: frames per block.
 
@@ -153,6 +209,7 @@ def frame_features(frames: Tensor, sample_rate: float, max_lag: int, timing: str
     length = frames.size(-1)
     if basis is None or srmr_kernels is None:
         basis, srmr_kernels = feature_kernels(length, sample_rate, max_lag, frames.dtype)
-    tau, ratio = multi_features(frames, sample_rate, max_lag, [timing], [voice], basis,
-                                srmr_kernels, scot_width, block)
+    tau, ratio, _ = multi_features(frames, sample_rate, max_lag, [timing], [voice], basis,
+                                   srmr_kernels, scot_width, block, True, history,
+                                   history_kernels, beta, selector)
     return tau[0], ratio[0]

@@ -83,3 +83,29 @@ def frame_times(n_frames: int, frame_length: int, hop: int, sample_rate: float,
     """
     starts = torch.arange(n_frames, dtype=torch.float64) * hop
     return ((starts + frame_length / 2.0) / sample_rate).to(dtype)
+
+
+def history_frames(mono: Tensor, frame_length: int, hop: int, history_length: int) -> Tensor:
+    """Windows of ``W = history_length`` samples that end where each frame ends.
+
+    The causal selectors analyse the ``W >= L`` samples up to a frame's last sample, so
+    the decision still comes at the frame's end. The signal is zero-padded on the left
+    by ``W - L`` (a stream starts from silence), so there is one window per frame.
+
+    Args:
+        mono: ``(..., time)``.
+
+    Returns:
+        ``(..., frames, W)``.
+
+    >>> history_frames(torch.arange(1., 11.), 4, 3, 6)[0].tolist()
+    [0.0, 0.0, 1.0, 2.0, 3.0, 4.0]
+    """
+    if history_length < frame_length:
+        raise ValueError(f"history of {history_length} samples is shorter than the frame "
+                         f"({frame_length})")
+    padded = torch.nn.functional.pad(mono, (history_length - frame_length, 0))
+    if mono.size(-1) < frame_length:
+        return mono.new_zeros(list(mono.shape[:-1]) + [0, history_length])
+    n = (mono.size(-1) - frame_length) // hop + 1
+    return padded.unfold(-1, history_length, hop)[..., :n, :]

@@ -7,9 +7,12 @@ so ``tau > 0`` for a talker on the left (``../shared/METHOD.md``).
 
 Methods: ``xcorr`` (time domain), and the generalised cross-correlations (Eq. 3)
 ``cc`` (Eq. 4, equal to ``xcorr``), ``phat`` (Eq. 5) and ``scot`` (Eq. 6), computed
-from FFTs zero-padded to ``2L`` so the correlation is linear, not circular.
+from FFTs zero-padded to ``2L`` so the correlation is linear, not circular; and the
+learnable ``phat_beta`` (``psi = |G_xy|^-beta`` with one exponent per frequency band:
+``beta = 0`` is ``cc``, ``beta = 1`` is ``phat``), which gradient tuning fits.
 """
 import math
+from typing import Optional
 
 import torch
 import torch.nn.functional as F
@@ -17,7 +20,7 @@ from torch import Tensor
 
 from .framing import check_finite
 
-TIMING_METHODS = ("xcorr", "cc", "phat", "scot")
+TIMING_METHODS = ("xcorr", "cc", "phat", "scot", "phat_beta")
 EPS = 1e-12
 SCOT_WIDTH = 4
 
@@ -139,13 +142,26 @@ def frame_spectra(frames: Tensor) -> Tensor:
     return torch.view_as_real(spec).transpose(-1, -2).contiguous()
 
 
+def band_exponents(beta: Tensor, bins: int) -> Tensor:
+    """Per-bin exponents of ``phat_beta`` from ``B`` equal-width bands over ``[0, fs/2]``.
+
+    ``(B,) -> (bins,)``: bin ``k`` takes ``beta[floor(k B / bins)]``. Differentiable in
+    ``beta``.
+    """
+    index = torch.div(torch.arange(bins, device=beta.device) * beta.numel(), bins,
+                      rounding_mode="floor")
+    return beta[index]
+
+
 def gcc_from_spectra(spectra: Tensor, basis: Tensor, weighting: str = "phat",
-                     scot_width: int = SCOT_WIDTH, eps: float = EPS) -> Tensor:
+                     scot_width: int = SCOT_WIDTH, eps: float = EPS,
+                     beta: Optional[Tensor] = None) -> Tensor:
     """GCC at lags ``-K..K`` from :func:`frame_spectra` and :func:`lag_basis`.
 
     Args:
         spectra: ``(..., 2, 2, bins)``.
         basis: ``(2, bins, 2K + 1)``.
+        beta: ``(B,)`` band exponents of ``phat_beta``.
 
     Returns:
         ``(..., 2K + 1)``.
@@ -169,13 +185,24 @@ def gcc_from_spectra(spectra: Tensor, basis: Tensor, weighting: str = "phat",
         inv = 1.0 / ((pa * pb).sqrt() + eps)
         gr = gr * inv
         gi = gi * inv
+    elif weighting == "phat_beta":
+        if beta is None:
+            raise ValueError("phat_beta needs its band exponents beta")
+        pa = torch.addcmul(ar * ar, ai, ai)
+        pb = torch.addcmul(br * br, bi, bi)
+        # |G|^-beta = exp(-beta log |G|), |G| = sqrt(pa pb)
+        inv = torch.exp(-band_exponents(beta.to(gr.dtype), gr.size(-1))
+                        * torch.log((pa * pb).sqrt() + eps))
+        gr = gr * inv
+        gi = gi * inv
     else:
-        raise ValueError(f"unknown GCC weighting '{weighting}': expected cc, phat or scot")
+        raise ValueError(f"unknown GCC weighting '{weighting}': expected cc, phat, scot or "
+                         f"phat_beta")
     return gr @ basis[0] + gi @ basis[1]
 
 
 def gcc(frames: Tensor, max_lag: int, weighting: str = "phat",
-        scot_width: int = SCOT_WIDTH, eps: float = EPS) -> Tensor:
+        scot_width: int = SCOT_WIDTH, eps: float = EPS, beta: Optional[Tensor] = None) -> Tensor:
     """Generalised cross-correlation (Eq. 2-6) at lags ``-K..K``.
 
     ``G_xy = X_left conj(X_right)`` from FFTs of length ``2L``; the correlation is
@@ -186,7 +213,7 @@ def gcc(frames: Tensor, max_lag: int, weighting: str = "phat",
     Args:
         frames: ``(..., 2, L)``.
         max_lag: ``K``.
-        weighting: ``cc``, ``phat`` or ``scot``.
+        weighting: ``cc``, ``phat``, ``scot`` or ``phat_beta`` (with ``beta (B,)``).
 
     Returns:
         ``(..., 2K + 1)``, index ``i`` is lag ``i - K``.
@@ -195,7 +222,7 @@ def gcc(frames: Tensor, max_lag: int, weighting: str = "phat",
     """
     _check_frames(frames, max_lag)
     basis = lag_basis(2 * frames.size(-1), max_lag, frames.dtype).to(frames.device)
-    return gcc_from_spectra(frame_spectra(frames), basis, weighting, scot_width, eps)
+    return gcc_from_spectra(frame_spectra(frames), basis, weighting, scot_width, eps, beta)
 
 
 def gcc_phat(frames: Tensor, max_lag: int) -> Tensor:

@@ -119,3 +119,25 @@ def weighted_objectives(f1: Tensor, mse: Tensor, failed: Tensor, weights: Tensor
         "joint_reg": torch.where(fail, inf, joint + lam * frame.abs()),
     }
     return out
+
+
+def soft_scores(weight: Tensor, speech: Tensor, sq_error: Tensor,
+                eps: float = 1e-9) -> Dict[str, Tensor]:
+    """F1 and MSE of soft selection weights, differentiable in ``weight`` and the error.
+
+    With ``g`` the weights in ``[0, 1]`` and ``s`` the speech frames: ``tp = sum(g s)``,
+    ``F1 = 2 tp / (sum(g) + sum(s))``, ``MSE = sum(g s e^2) / tp``: the hard scores
+    when ``g`` is 0 or 1.
+
+    Args:
+        weight, sq_error: ``(..., frames)``; speech: bool ``(frames,)``.
+
+    Returns:
+        ``f1`` and ``mse``, ``(...)``.
+    """
+    s = speech.to(weight.dtype)
+    tp = (weight * s).sum(-1)
+    f1 = 2.0 * tp / (weight.sum(-1) + s.sum(-1) + eps)
+    sq = torch.where(speech, sq_error, torch.zeros_like(sq_error))
+    mse = (weight * s * sq).sum(-1) / (tp + eps)
+    return {"f1": f1, "mse": mse}

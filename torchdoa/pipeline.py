@@ -3,7 +3,7 @@ import csv
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Dict, List, Sequence, Tuple, Union
+from typing import Dict, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 import torch
@@ -12,11 +12,13 @@ from torch import Tensor
 from .config import Params
 from .dataset import Recording
 from .features import feature_kernels, frame_features
-from .framing import frame_geometry, frame_signal, frame_times
+from .framing import frame_geometry, frame_signal, frame_times, history_frames
 from .head import azimuth_from_itd, fit_ear_distance
 from .itd import max_lag
 from .metrics import frame_counts, label_frames, scores, weighted_objectives
-from .voice import select_frames
+from .selector import FrameSelector, load_selector
+from .vad import silero_ratio
+from .voice import HISTORY_VOICES, mono_mix, select_frames, srmr_spectral_kernels
 
 TRACK_HEADER = ["time_s", "itd_s", "azimuth_deg", "ratio", "good"]
 
@@ -112,7 +114,7 @@ class Pipeline:
     """
 
     def __init__(self, params: Params = Params(), sample_rate: int = 16000,
-                 dtype: torch.dtype = torch.float32):
+                 dtype: torch.dtype = torch.float32, selector: Optional[FrameSelector] = None):
         self.params = params
         self.sample_rate = sample_rate
         self.dtype = dtype
@@ -123,13 +125,36 @@ class Pipeline:
                              f"range K = {self.max_lag}")
         self.basis, self.srmr_kernels = feature_kernels(self.frame_length, sample_rate,
                                                         self.max_lag, dtype)
+        self.history_length = history_length(params, sample_rate)
+        self.history_kernels = (srmr_spectral_kernels(self.history_length, sample_rate, dtype)
+                                if params.voice in HISTORY_VOICES else None)
+        self.selector: Optional[List[Tensor]] = None
+        if params.voice == "learned":
+            sel = selector if selector is not None else load_selector(params.selector_model)
+            self.selector = [w.detach().to(dtype) for w in sel.weight_list()]
+        self.beta = (torch.tensor(params.phat_beta, dtype=dtype)
+                     if params.timing == "phat_beta" else None)
 
     def features(self, audio: Tensor) -> Tuple[Tensor, Tensor]:
         """``(..., 2, time) -> (..., frames)`` ITD in seconds and ratio."""
-        frames = frame_signal(audio.to(self.dtype), self.frame_length, self.hop)
+        audio = audio.to(self.dtype)
+        frames = frame_signal(audio, self.frame_length, self.hop)
         p = self.params
-        return frame_features(frames, self.sample_rate, self.max_lag, p.timing, p.voice,
-                              self.basis, self.srmr_kernels, p.scot_width)
+        history = None
+        if p.voice in HISTORY_VOICES:
+            history = history_frames(mono_mix(audio), self.frame_length, self.hop,
+                                     self.history_length)
+        voice = "po" if p.voice == "silero" else p.voice
+        tau, ratio = frame_features(frames, self.sample_rate, self.max_lag, p.timing, voice,
+                                    self.basis, self.srmr_kernels, p.scot_width,
+                                    history=history, history_kernels=self.history_kernels,
+                                    beta=self.beta, selector=self.selector)
+        if p.voice == "silero":
+            if audio.dim() != 2:
+                raise ValueError("the silero selector takes one (2, time) recording at a time")
+            ratio = silero_ratio(audio, self.sample_rate, self.frame_length,
+                                 self.hop).to(ratio.dtype)
+        return tau, ratio
 
     def estimate(self, audio: Tensor) -> Track:
         """The per-frame track of a ``(2, time)`` recording."""
@@ -156,6 +181,12 @@ class Pipeline:
             results.append(score_track(track, rec))
         objectives = objectives_of(results, self.params.frame_s, lam)
         return Evaluation(results, objectives, self.params, tracks)
+
+
+def history_length(params: Params, sample_rate: int) -> int:
+    """Samples of the causal selectors' window: ``history_s``, at least one frame."""
+    frame_length, _ = frame_geometry(params.frame_s, params.step, sample_rate)
+    return max(frame_length, int(round(params.history_s * sample_rate)))
 
 
 def score_track(track: Track, rec: Recording) -> RecordingResult:
@@ -247,5 +278,5 @@ def load_track_csv(path: Union[str, Path]) -> Dict[str, np.ndarray]:
     return {k: np.atleast_1d(data[k]) for k in TRACK_HEADER}
 
 
-__all__ = ["Pipeline", "Track", "Evaluation", "RecordingResult", "calibrate_ear_distance",
+__all__ = ["Pipeline", "Track", "history_length", "Evaluation", "RecordingResult", "calibrate_ear_distance",
            "Calibration", "score_track", "objectives_of", "load_track_csv"]

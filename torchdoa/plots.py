@@ -134,3 +134,28 @@ def plot_latency(rows, path: Union[str, Path], paper=((0.35, 0.363),)) -> Path:
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     return _save(fig, path, 120)
+
+
+def plot_compare(rows, path: Union[str, Path]) -> Path:
+    """F1, MSE and mean onset-to-DOA latency over frame size, one line per selector
+    (:func:`torchdoa.compare.compare_selectors`), the reference row as a dashed line."""
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, 3, figsize=(13, 4))
+    panels = (("f1", "F1 (held out)"), ("mse", "MSE (rad$^2$, held out)"),
+              ("latency_mean_s", "onset-to-DOA latency (s)"))
+    selectors = [s for s in dict.fromkeys(r.selector for r in rows) if s != "paper"]
+    for ax, (key, label) in zip(axes, panels, strict=True):
+        for sel in selectors:
+            mine = sorted((r for r in rows if r.selector == sel), key=lambda r: r.frame_s)
+            ax.plot([r.frame_s for r in mine], [getattr(r, key) for r in mine], "o-", label=sel)
+        for r in rows:
+            if r.selector == "paper":
+                ax.axhline(getattr(r, key), color="k", ls="--", lw=1,
+                           label=f"paper config ({r.frame_s:.2f} s)")
+        if key == "latency_mean_s":
+            ax.axhline(0.25, color="r", ls=":", lw=1, label="0.25 s")
+        ax.set_xlabel("frame size (s)")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    return _save(fig, path)

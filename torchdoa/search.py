@@ -24,13 +24,15 @@ from tqdm.auto import tqdm
 
 from .config import Params, SearchSpace
 from .dataset import Recording
-from .features import feature_kernels, multi_features
-from .framing import frame_geometry, frame_signal, frame_times
+from .features import feature_kernels, learned_ratio, multi_features
+from .framing import frame_geometry, frame_signal, frame_times, history_frames
 from .head import azimuth_from_itd
 from .itd import max_lag
 from .metrics import OBJECTIVES, label_frames, scores, weighted_objectives
 from .pipeline import Pipeline
-from .voice import onset_ratio
+from .selector import load_selector
+from .vad import silero_ratio
+from .voice import HISTORY_VOICES, mono_mix, onset_ratio, srmr_spectral_kernels
 
 
 @dataclass
@@ -97,16 +99,29 @@ def recording_counts(rec: Recording, audio: torch.Tensor, length: int, lattice: 
                      hops: Sequence[int], max_lag_: int, timings: List[str], voices: List[str],
                      basis: torch.Tensor, kernels: torch.Tensor, low: torch.Tensor,
                      high: torch.Tensor, ear_distance_m: float, c: float,
-                     head: str) -> Dict[str, torch.Tensor]:
+                     head: str, history_length: int = 0,
+                     selector: Optional[List[torch.Tensor]] = None) -> Dict[str, torch.Tensor]:
     """One recording's counts for every step of one frame size and every (low, high).
+
+    ``history_length``: samples of the causal selectors' window (``W >= L``);
+    ``selector``: the learned selector's weights.
 
     Returns:
         ``n_good`` and ``tp`` ``(V, S, P)``, ``sse`` ``(V, T, S, P)``, ``n_speech`` ``(S,)``.
     """
     fs = rec.sample_rate
     frames = frame_signal(audio, length, lattice)
-    tau_all, ratio_all = multi_features(frames, fs, max_lag_, timings, voices, basis, kernels,
-                                        onsets=False)
+    hist, hist_kernels = None, None
+    if any(v in HISTORY_VOICES for v in voices):
+        w = max(length, history_length)
+        # The windows of every step's frames end where the lattice frames end.
+        hist = history_frames(mono_mix(audio), length, lattice, w)
+        hist_kernels = srmr_spectral_kernels(w, fs, audio.dtype)
+    # silero's ratio comes from the whole recording, not from the frames.
+    frame_voices = ["po" if v == "silero" else v for v in voices]
+    tau_all, ratio_all, raw_all = multi_features(frames, fs, max_lag_, timings, frame_voices,
+                                                 basis, kernels, onsets=False, history=hist,
+                                                 history_kernels=hist_kernels)
     V, T, S, P = len(voices), len(timings), len(hops), low.numel()
     out = {"n_good": torch.zeros(V, S, P, dtype=torch.float64),
            "tp": torch.zeros(V, S, P, dtype=torch.float64),
@@ -122,7 +137,14 @@ def recording_counts(rec: Recording, audio: torch.Tensor, length: int, lattice: 
         sq = (azimuth_from_itd(tau, ear_distance_m, c, head).double() - truth).square()
         for vi, voice in enumerate(voices):
             # po: the previous frame of the step's own framing
-            ratio = onset_ratio(ratio_all[vi, ::m]) if voice == "po" else ratio_all[vi, ::m]
+            if voice == "po":
+                ratio = onset_ratio(ratio_all[vi, ::m])
+            elif voice == "learned":
+                ratio = learned_ratio(raw_all[::m], onset_ratio(ratio_all[vi, ::m]), selector)
+            elif voice == "silero":
+                ratio = silero_ratio(rec.audio, fs, length, hop).to(ratio_all.dtype)
+            else:
+                ratio = ratio_all[vi, ::m]
             cnt = pair_counts(ratio, speech, sq, low, high)
             out["n_good"][vi, si] = cnt["n_good"]
             out["tp"][vi, si] = cnt["tp"]
@@ -135,8 +157,12 @@ def grid_search(recordings: Sequence[Recording], space: SearchSpace = SearchSpac
                 ear_distance_m: float = 0.18, c: float = 343.0, lam: float = 0.5,
                 head: str = "woodworth", dtype: torch.dtype = torch.float32,
                 progress: bool = True, keep_all: Optional[str] = None,
-                workers: Optional[int] = None) -> GridResult:
+                workers: Optional[int] = None, history_s: float = 0.5,
+                selector_model: str = "") -> GridResult:
     """Every combination of the grid, none sampled or skipped.
+
+    ``history_s`` and ``selector_model`` are those of :class:`torchdoa.config.Params`,
+    for the voices ``srmr_causal`` and ``learned``.
 
     Recordings are processed by ``workers`` threads (default: torch's thread count),
     each with one intra-op thread: the per-block ops are too small to share well
@@ -161,6 +187,10 @@ def grid_search(recordings: Sequence[Recording], space: SearchSpace = SearchSpac
     best_pair = {o: torch.zeros(shape, dtype=torch.long) for o in OBJECTIVES}
     mean_finite = {o: torch.full(shape, math.nan, dtype=torch.float64) for o in OBJECTIVES}
     audio = [r.audio.to(dtype) for r in recordings]
+    selector = None
+    if "learned" in voices:
+        selector = [w.detach().to(dtype) for w in load_selector(selector_model).weight_list()]
+    history_length = int(round(history_s * fs))
     all_values = (torch.full(shape + (len(pairs),), math.inf, dtype=torch.float64)
                   if keep_all else None)
     bar = tqdm(total=len(frames_s) * len(recordings), desc="grid: features", unit="rec",
@@ -184,7 +214,7 @@ def grid_search(recordings: Sequence[Recording], space: SearchSpace = SearchSpac
                 def counts(i, L=L, hops=hops, lattice=lattice, basis=basis, kern=kern):
                     out = recording_counts(recordings[i], audio[i], L, lattice, hops, K, timings,
                                            voices, basis, kern, low, high, ear_distance_m, c,
-                                           head)
+                                           head, history_length, selector)
                     bar.update(1)
                     return out
 

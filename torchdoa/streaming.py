@@ -1,9 +1,10 @@
 """The pipeline on a live stream: chunks of audio in, the rows of completed frames out.
 
-:class:`StreamingDOA` keeps its state in buffers: the last ``L`` samples (the only
-ones a frame still to come can need), the previous frame (for the power onsets) and
-three counters. Each chunk completes the frames whose last sample it holds; their
-features come from :func:`torchdoa.features.block_features`, the same function the
+:class:`StreamingDOA` keeps its state in buffers: the last ``B`` samples (the only
+ones a frame still to come can need: ``B = L``, or the history window ``W`` of the
+causal selectors), the previous frame (for the power onsets) and three counters.
+Each chunk completes the frames whose last sample it holds; their features come from
+:func:`torchdoa.features.block_features`, the same function the
 offline pipeline uses, so the rows equal the offline track's.
 
 :meth:`StreamingDOA.step` is the same computation as a pure function of the state,
@@ -14,25 +15,39 @@ mask), which is what ``torch.export`` needs; :class:`ExportedStep` wraps it for
 import json
 import warnings
 from pathlib import Path
-from typing import Dict, List, Tuple, Union
+from typing import Dict, List, Optional, Tuple, Union
 
 import torch
 from torch import Tensor, nn
 
 from .config import Params
-from .features import block_features, feature_kernels
+from .features import block_features, feature_kernels, learned_ratio
 from .framing import check_finite, frame_geometry
 from .head import azimuth_from_itd
 from .itd import max_lag
-from .voice import frame_power, onset_ratio, power_onset_literal_ratio, select_frames
+from .pipeline import history_length
+from .selector import FrameSelector, load_selector
+from .voice import (
+    HISTORY_VOICES,
+    frame_power,
+    onset_ratio,
+    power_onset_literal_ratio,
+    select_frames,
+    srmr_spectral_kernels,
+)
 
 ROW_COLUMNS = ("time_s", "itd_s", "azimuth_rad", "ratio", "good")
+SELECTOR_BUFFERS = ("sel_mean", "sel_std", "sel_w1", "sel_b1", "sel_w2", "sel_b2", "sel_w3",
+                    "sel_b3")
 
 
-def initial_state(frame_length: int) -> Tuple[Tensor, Tensor, Tensor]:
-    """State of a new stream: ``tail (2, L)``, ``previous (2, L)`` float32 zeros and
-    ``counters (3,)`` int64 zeros (samples seen, next frame start, frames done)."""
-    return (torch.zeros(2, frame_length), torch.zeros(2, frame_length),
+def initial_state(frame_length: int, buffer_length: Optional[int] = None
+                  ) -> Tuple[Tensor, Tensor, Tensor]:
+    """State of a new stream: ``tail (2, B)`` (``B = buffer_length``, default ``L``),
+    ``previous (2, L)`` float32 zeros and ``counters (3,)`` int64 zeros (samples seen,
+    next frame start, frames done)."""
+    buffer = frame_length if buffer_length is None else buffer_length
+    return (torch.zeros(2, buffer), torch.zeros(2, frame_length),
             torch.zeros(3, dtype=torch.int64))
 
 
@@ -43,10 +58,17 @@ class StreamingDOA(nn.Module):
     good`` for the ``k >= 0`` frames the chunk completes (``time_s`` is the frame
     centre from the first sample since :meth:`reset`). Memory is bounded: the state
     is ``O(L)`` whatever the stream's length.
+
+    ``selector``: the learned selector's weights for ``voice = "learned"`` (the
+    package's, or ``params.selector_model``'s, when None).
     """
 
-    def __init__(self, params: Params = Params(), sample_rate: int = 16000):
+    def __init__(self, params: Params = Params(), sample_rate: int = 16000,
+                 selector: Optional[FrameSelector] = None):
         super().__init__()
+        if params.voice == "silero":
+            raise ValueError("the silero selector runs offline only (its model keeps its own "
+                             "state): stream with srmr_causal or learned")
         self.sample_rate = int(sample_rate)
         self.frame_length, self.hop = frame_geometry(params.frame_s, params.step, sample_rate)
         self.max_lag = max_lag(params.ear_distance_m, sample_rate, params.c)
@@ -65,7 +87,27 @@ class StreamingDOA(nn.Module):
         basis, kernels = feature_kernels(self.frame_length, sample_rate, self.max_lag)
         self.register_buffer("basis", basis, persistent=False)
         self.register_buffer("srmr_kernels", kernels, persistent=False)
-        tail, previous, counters = initial_state(self.frame_length)
+        self.uses_history = params.voice in HISTORY_VOICES
+        self.history_length = (history_length(params, sample_rate) if self.uses_history
+                               else self.frame_length)
+        self.buffer_length = self.history_length
+        self.register_buffer("history_kernels", srmr_spectral_kernels(
+            self.history_length, sample_rate) if self.uses_history else torch.zeros(0),
+            persistent=False)
+        self.uses_beta = params.timing == "phat_beta"
+        self.register_buffer("beta", torch.tensor(params.phat_beta, dtype=torch.float32),
+                             persistent=False)
+        weights = [torch.zeros(0)] * len(SELECTOR_BUFFERS)
+        if params.voice == "learned":
+            sel = selector if selector is not None else load_selector(params.selector_model)
+            weights = [w.detach().float().clone() for w in sel.weight_list()]
+            if len(weights) != len(SELECTOR_BUFFERS):
+                raise ValueError(f"the streaming module takes a selector of "
+                                 f"{len(SELECTOR_BUFFERS) // 2 - 1} layers")
+        # Named buffers (not a list) so that TorchScript and torch.export both keep them.
+        for name, w in zip(SELECTOR_BUFFERS, weights, strict=True):
+            self.register_buffer(name, w, persistent=False)
+        tail, previous, counters = initial_state(self.frame_length, self.buffer_length)
         self.register_buffer("tail", tail)
         self.register_buffer("previous", previous)
         self.register_buffer("counters", counters)
@@ -77,11 +119,24 @@ class StreamingDOA(nn.Module):
         self.previous.zero_()
         self.counters.zero_()
 
+    def initial_state(self) -> Tuple[Tensor, Tensor, Tensor]:
+        """The state of a new stream for :meth:`step`."""
+        return initial_state(self.frame_length, self.buffer_length)
+
+    def _history(self, buf: Tensor, offsets: Tensor) -> Tensor:
+        """Mono windows of ``W`` samples ending with the frames at ``offsets`` of ``buf``."""
+        if not self.uses_history:
+            return buf.new_zeros(0)
+        w = self.history_length
+        index = (offsets + self.frame_length - w).unsqueeze(-1) + torch.arange(w, dtype=torch.int64)
+        return 0.5 * (buf[0][index] + buf[1][index])
+
     def _candidates(self, chunk: Tensor, tail: Tensor,
-                    counters: Tensor) -> Tuple[Tensor, Tensor, Tensor, Tensor]:
+                    counters: Tensor) -> Tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
         """The next ``kmax = (n - 1) // H + 2`` frames, of which those that end in the
-        chunk are valid: ``(kmax, 2, L)`` frames, ``(kmax,)`` starts, ``(kmax,)``
-        validity, and the extended buffer ``(2, L + n)``.
+        chunk are valid: ``(kmax, 2, L)`` frames, their ``(kmax, W)`` history windows
+        (empty without a causal selector), ``(kmax,)`` starts, ``(kmax,)`` validity, and
+        the extended buffer ``(2, B + n)``.
 
         At most ``kmax - 1`` frames end in a chunk; the spare candidate keeps the frame
         count above 1, which ``torch.export`` cannot otherwise trace for every ``n``.
@@ -94,29 +149,39 @@ class StreamingDOA(nn.Module):
         kmax = (n - 1) // self.hop + 2
         starts = counters[1] + torch.arange(kmax, dtype=torch.int64) * self.hop
         valid = starts + length <= seen + n
-        offsets = (starts - (seen - length)).clamp(0, n)
+        skew = self.buffer_length - length
+        offsets = (starts - (seen - self.buffer_length)).clamp(skew, skew + n)
         index = offsets.unsqueeze(-1) + torch.arange(length, dtype=torch.int64)
         frames = buf[:, index].transpose(0, 1)
-        return frames, starts, valid, buf
+        return frames, self._history(buf, offsets), starts, valid, buf
 
-    def _rows(self, frames: Tensor, starts: Tensor, previous: Tensor,
+    def _rows(self, frames: Tensor, history: Tensor, starts: Tensor, previous: Tensor,
               counters: Tensor) -> Tensor:
         """Rows of consecutive frames that follow ``previous``; ``(k, 2, L) -> (k, 5)``."""
         frames = frames.contiguous()
-        tau, score = block_features(frames, float(self.sample_rate), self.max_lag, self.timings,
-                                    self.voices, self.basis, self.srmr_kernels, self.scot_width)
+        beta: Optional[Tensor] = None
+        if self.uses_beta:
+            beta = self.beta
+        tau, score, raw = block_features(frames, float(self.sample_rate), self.max_lag,
+                                         self.timings, self.voices, self.basis,
+                                         self.srmr_kernels, self.scot_width, history.contiguous(),
+                                         self.history_kernels, beta)
         tau = tau[0]
         first = counters[2] == 0
-        if self.voice == "po":
-            ratio = onset_ratio(torch.cat([frame_power(previous).unsqueeze(0), score[0]]))[1:]
+        onset = score[0]
+        if self.voice == "po" or self.voice == "learned":
+            onset = onset_ratio(torch.cat([frame_power(previous).unsqueeze(0), score[0]]))[1:]
         elif self.voice == "po_literal":
-            ratio = power_onset_literal_ratio(torch.cat([previous.unsqueeze(0), frames]))[1:]
-        else:
-            ratio = score[0]
-        if self.voice != "srmr":
+            onset = power_onset_literal_ratio(torch.cat([previous.unsqueeze(0), frames]))[1:]
+        if self.voice == "po" or self.voice == "po_literal" or self.voice == "learned":
             # The stream's first frame has no previous frame: r_0 = 1 as offline.
-            is_first = (torch.arange(ratio.size(0)) == 0) & first
-            ratio = torch.where(is_first, torch.ones_like(ratio), ratio)
+            is_first = (torch.arange(onset.size(0)) == 0) & first
+            onset = torch.where(is_first, torch.ones_like(onset), onset)
+        ratio = onset
+        if self.voice == "learned":
+            ratio = learned_ratio(raw, onset, [self.sel_mean, self.sel_std, self.sel_w1,
+                                               self.sel_b1, self.sel_w2, self.sel_b2,
+                                               self.sel_w3, self.sel_b3])
         azimuth = azimuth_from_itd(tau, self.ear_distance_m, self.c, self.head)
         good = select_frames(ratio, self.low, self.high)
         times = (starts.to(torch.float64) + self.frame_length / 2.0) / float(self.sample_rate)
@@ -140,11 +205,13 @@ class StreamingDOA(nn.Module):
         end = seen + n
         k = (end - length - start) // self.hop + 1 if end >= start + length else 0
         if k > 0:
-            offset = start - (seen - length)
+            offset = start - (seen - self.buffer_length)
             span = buf[:, offset: offset + (k - 1) * self.hop + length]
             frames = span.unfold(-1, length, self.hop).transpose(0, 1)
             starts = start + torch.arange(k, dtype=torch.int64) * self.hop
-            rows = self._rows(frames, starts, self.previous, self.counters)
+            offsets = offset + torch.arange(k, dtype=torch.int64) * self.hop
+            rows = self._rows(frames, self._history(buf, offsets), starts, self.previous,
+                              self.counters)
             self.previous.copy_(frames[k - 1])
         else:
             rows = torch.zeros(0, 5)
@@ -167,18 +234,19 @@ class StreamingDOA(nn.Module):
             ``rows (kmax, 5)``, ``valid (kmax,)`` bool (the rows to keep, a prefix), and
             the new ``tail``, ``previous``, ``counters``. ``kmax = (n - 1) // H + 2``.
         """
-        frames, starts, valid, buf = self._candidates(chunk, tail, counters)
+        frames, history, starts, valid, buf = self._candidates(chunk, tail, counters)
 
-        def compute(frames: Tensor, starts: Tensor, previous: Tensor,
+        def compute(frames: Tensor, history: Tensor, starts: Tensor, previous: Tensor,
                     counters: Tensor) -> Tensor:
-            return self._rows(frames, starts, previous, counters)
+            return self._rows(frames, history, starts, previous, counters)
 
-        def skip(frames: Tensor, starts: Tensor, previous: Tensor,
+        def skip(frames: Tensor, history: Tensor, starts: Tensor, previous: Tensor,
                  counters: Tensor) -> Tensor:
             return frames.new_zeros(frames.size(0), 5)
 
         # Most chunks of a live stream complete no frame: skip their features.
-        rows = torch.cond(valid.any(), compute, skip, (frames, starts, previous, counters))
+        rows = torch.cond(valid.any(), compute, skip,
+                          (frames, history, starts, previous, counters))
         k = valid.sum()
         last = (k - 1).clamp(min=0)
         new_previous = torch.where(k > 0, frames[last], previous)
@@ -210,9 +278,8 @@ def script(stream: StreamingDOA) -> torch.jit.ScriptModule:
 def export_program(stream: StreamingDOA) -> "torch.export.ExportedProgram":
     """The stream's :meth:`~StreamingDOA.step` through ``torch.export``, the chunk
     length dynamic (``1 <= n``)."""
-    length = stream.frame_length
     n = torch.export.Dim("n", min=1, max=1 << 24)
-    example = (torch.zeros(2, 3 * stream.hop + 7),) + initial_state(length)
+    example = (torch.zeros(2, 3 * stream.hop + 7),) + stream.initial_state()
     # Size-oblivious reasoning keeps one candidate frame (n <= H) inside the range.
     with torch.fx.experimental._config.patch(backed_size_oblivious=True):
         return torch.export.export(ExportedStep(stream), example,
@@ -229,7 +296,7 @@ def stream_metadata(stream: StreamingDOA, params: Params) -> Dict:
         "hop": stream.hop,
         "params": params.to_dict(),
         "columns": list(ROW_COLUMNS),
-        "state": {"tail": [2, length], "previous": [2, length], "counters": [3]},
+        "state": {"tail": [2, stream.buffer_length], "previous": [2, length], "counters": [3]},
     }
 
 

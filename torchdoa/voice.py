@@ -11,7 +11,11 @@ from torch import Tensor
 
 from .framing import check_finite
 
-VOICE_METHODS = ("srmr", "po", "po_literal")
+VOICE_METHODS = ("srmr", "po", "po_literal", "srmr_causal", "learned", "silero")
+# The ratios that the frames alone define (the others need a history window, a model).
+FRAME_VOICES = ("srmr", "po", "po_literal")
+# The selectors that analyse the mono history window ending with each frame.
+HISTORY_VOICES = ("srmr_causal", "learned")
 EPS = 1e-12
 N_BANDS = 8
 
@@ -252,7 +256,9 @@ def voice_ratio(frames: Tensor, sample_rate: float, method: str = "srmr",
         return power_onset_ratio(frames)
     if method == "po_literal":
         return power_onset_literal_ratio(frames)
-    raise ValueError(f"unknown voice method '{method}': expected srmr, po or po_literal")
+    raise ValueError(f"voice method '{method}' is not a function of the frames alone: expected "
+                     f"srmr, po or po_literal (srmr_causal, learned and silero run in the "
+                     f"Pipeline)")
 
 
 def _expand_thresholds(ratio: Tensor, threshold: Union[float, Tensor]) -> Tensor:
