@@ -16,7 +16,8 @@ from torchdoa.streaming import StreamingDOA, script
 CONFIGS = {"default": {}, "po": {"voice": "po"}, "scot": {"timing": "scot"},
            # the causal selectors: a history window longer than the frame
            "causal": {"voice": "srmr_causal", "history": "0.6"},
-           "learned": {"voice": "learned", "low": "0.5", "high": "2"}}
+           "learned": {"voice": "learned", "low": "0.5", "high": "2"},
+           "silero": {"voice": "silero", "low": "0.5", "high": "2"}}
 FIELDS = {"history": "history_s"}
 
 
@@ -116,6 +117,13 @@ def test_reset_and_bounded_state():
     assert float(again[0, 3]) == 1.0                   # and its onset ratio r_0
 
 
+def test_silero_is_not_exported_with_torch_export():
+    from torchdoa.streaming import export_program
+
+    with pytest.raises(ValueError, match="torchscript"):
+        export_program(StreamingDOA(Params(voice="silero", low=0.5, high=2.0)))
+
+
 def test_chunk_errors():
     module = StreamingDOA()
     with pytest.raises(ValueError, match=r"\(2, n\)"):
@@ -164,7 +172,8 @@ CONSUMER = textwrap.dedent("""
 
 @pytest.mark.parametrize("fmt,name", [("torchscript", "default"), ("torchscript", "po"),
                                       ("torchscript", "scot"), ("torchscript", "causal"),
-                                      ("torchscript", "learned"), ("pt2", "default"),
+                                      ("torchscript", "learned"), ("torchscript", "silero"),
+                                      ("pt2", "default"),
                                       ("pt2", "learned")])
 def test_exported_module_in_plain_torch(fmt, name, recording, wav_path, tmp_path):
     ref = estimate_rows(wav_path, flags_of(name), tmp_path)

@@ -7,6 +7,11 @@ Each chunk completes the frames whose last sample it holds; their features come 
 :func:`torchdoa.features.block_features`, the same function the
 offline pipeline uses, so the rows equal the offline track's.
 
+With the silero selector the module also holds silero-vad's own TorchScript model,
+fed the mono mix in whole 512-sample chunks as they arrive (as offline), and the
+recent chunk probabilities; that model keeps its state inside, so this selector is
+exported with TorchScript only.
+
 :meth:`StreamingDOA.step` is the same computation as a pure function of the state,
 with shapes that depend on the chunk length only (candidate rows and a validity
 mask), which is what ``torch.export`` needs; :class:`ExportedStep` wraps it for
@@ -27,6 +32,7 @@ from .head import azimuth_from_itd
 from .itd import max_lag
 from .pipeline import history_length
 from .selector import FrameSelector, load_selector
+from .vad import chunk_length, new_vad, speech_probability_at
 from .voice import (
     HISTORY_VOICES,
     frame_power,
@@ -51,6 +57,18 @@ def initial_state(frame_length: int, buffer_length: Optional[int] = None
             torch.zeros(3, dtype=torch.int64))
 
 
+class _NoVAD(nn.Module):
+    """Stands in for the silero model when the module uses another selector (TorchScript
+    compiles every branch, so the attribute must exist); it is never called."""
+
+    def forward(self, x: Tensor, sr: int) -> Tensor:
+        raise RuntimeError("no silero model in this module")
+
+    @torch.jit.export
+    def reset_states(self) -> None:
+        pass
+
+
 class StreamingDOA(nn.Module):
     """Stateful DOA for a live stream of float32 ``(2, n)`` chunks, ``n >= 1``.
 
@@ -66,9 +84,6 @@ class StreamingDOA(nn.Module):
     def __init__(self, params: Params = Params(), sample_rate: int = 16000,
                  selector: Optional[FrameSelector] = None):
         super().__init__()
-        if params.voice == "silero":
-            raise ValueError("the silero selector runs offline only (its model keeps its own "
-                             "state): stream with srmr_causal or learned")
         self.sample_rate = int(sample_rate)
         self.frame_length, self.hop = frame_geometry(params.frame_s, params.step, sample_rate)
         self.max_lag = max_lag(params.ear_distance_m, sample_rate, params.c)
@@ -76,7 +91,8 @@ class StreamingDOA(nn.Module):
             raise ValueError(f"frame of {self.frame_length} samples is not longer than the lag "
                              f"range K = {self.max_lag}")
         self.timings: List[str] = [params.timing]
-        self.voices: List[str] = [params.voice]
+        # silero's ratio comes from its own model; the frame features need only the ITD.
+        self.voices: List[str] = ["po" if params.voice == "silero" else params.voice]
         self.voice = params.voice
         self.head = params.head
         self.ear_distance_m = float(params.ear_distance_m)
@@ -107,6 +123,19 @@ class StreamingDOA(nn.Module):
         # Named buffers (not a list) so that TorchScript and torch.export both keep them.
         for name, w in zip(SELECTOR_BUFFERS, weights, strict=True):
             self.register_buffer(name, w, persistent=False)
+        # silero-vad: its model (a TorchScript module with its own recurrent state), the
+        # samples not yet in a whole chunk, the recent chunk probabilities and two counts
+        # (pending samples, chunks done).
+        self.vad_chunk = 512 if sample_rate == 16000 else 256
+        self.n_recent = self.frame_length // self.vad_chunk + 3
+        if params.voice == "silero":
+            chunk_length(sample_rate)  # a clear error for a rate the model cannot take
+            self.vad = new_vad()
+        else:
+            self.vad = _NoVAD()
+        self.register_buffer("vad_pending", torch.zeros(self.vad_chunk))
+        self.register_buffer("vad_recent", torch.zeros(self.n_recent))
+        self.register_buffer("vad_counts", torch.zeros(2, dtype=torch.int64))
         tail, previous, counters = initial_state(self.frame_length, self.buffer_length)
         self.register_buffer("tail", tail)
         self.register_buffer("previous", previous)
@@ -118,6 +147,32 @@ class StreamingDOA(nn.Module):
         self.tail.zero_()
         self.previous.zero_()
         self.counters.zero_()
+        self.vad_pending.zero_()
+        self.vad_recent.zero_()
+        self.vad_counts.zero_()
+        self.vad.reset_states()
+
+    def _vad_update(self, chunk: Tensor) -> Tuple[Tensor, int]:
+        """Run silero-vad on the whole chunks this audio completes; returns the recent
+        probabilities (``(R + new,)``) and the chunk index of the first of them."""
+        mono = 0.5 * (chunk[0] + chunk[1])
+        n_pending = int(self.vad_counts[0])
+        buf = torch.cat([self.vad_pending[:n_pending], mono])
+        size = self.vad_chunk
+        n_new = buf.size(0) // size
+        probs: List[Tensor] = [self.vad_recent]
+        with torch.no_grad():
+            for i in range(n_new):
+                probs.append(self.vad(buf[i * size:(i + 1) * size], self.sample_rate).reshape(1))
+        recent = torch.cat(probs)
+        done = int(self.vad_counts[1])
+        first = done - self.n_recent
+        rest = buf[n_new * size:]
+        self.vad_pending[: rest.size(0)] = rest
+        self.vad_counts[0] = rest.size(0)
+        self.vad_counts[1] = done + n_new
+        self.vad_recent.copy_(recent[recent.size(0) - self.n_recent:])
+        return recent, first
 
     def initial_state(self) -> Tuple[Tensor, Tensor, Tensor]:
         """The state of a new stream for :meth:`step`."""
@@ -156,8 +211,12 @@ class StreamingDOA(nn.Module):
         return frames, self._history(buf, offsets), starts, valid, buf
 
     def _rows(self, frames: Tensor, history: Tensor, starts: Tensor, previous: Tensor,
-              counters: Tensor) -> Tensor:
-        """Rows of consecutive frames that follow ``previous``; ``(k, 2, L) -> (k, 5)``."""
+              counters: Tensor, vad_probs: Optional[Tensor] = None,
+              vad_first: int = 0) -> Tensor:
+        """Rows of consecutive frames that follow ``previous``; ``(k, 2, L) -> (k, 5)``.
+
+        ``vad_probs``: silero's recent chunk probabilities, the first of them chunk
+        ``vad_first``."""
         frames = frames.contiguous()
         beta: Optional[Tensor] = None
         if self.uses_beta:
@@ -178,6 +237,11 @@ class StreamingDOA(nn.Module):
             is_first = (torch.arange(onset.size(0)) == 0) & first
             onset = torch.where(is_first, torch.ones_like(onset), onset)
         ratio = onset
+        if self.voice == "silero":
+            if vad_probs is None:
+                raise ValueError("the silero selector needs its chunk probabilities")
+            ratio = speech_probability_at(vad_probs, vad_first, self.vad_chunk,
+                                          self.frame_length, starts).to(tau.dtype)
         if self.voice == "learned":
             ratio = learned_ratio(raw, onset, [self.sel_mean, self.sel_std, self.sel_w1,
                                                self.sel_b1, self.sel_w2, self.sel_b2,
@@ -197,6 +261,10 @@ class StreamingDOA(nn.Module):
     def forward(self, chunk: Tensor) -> Tensor:
         """``(2, n) -> (k, 5)`` rows of the frames this chunk completes."""
         self._check(chunk)
+        vad_probs: Optional[Tensor] = None
+        vad_first = 0
+        if self.voice == "silero":
+            vad_probs, vad_first = self._vad_update(chunk)
         n = chunk.size(-1)
         length = self.frame_length
         seen = int(self.counters[0])
@@ -211,7 +279,7 @@ class StreamingDOA(nn.Module):
             starts = start + torch.arange(k, dtype=torch.int64) * self.hop
             offsets = offset + torch.arange(k, dtype=torch.int64) * self.hop
             rows = self._rows(frames, self._history(buf, offsets), starts, self.previous,
-                              self.counters)
+                              self.counters, vad_probs, vad_first)
             self.previous.copy_(frames[k - 1])
         else:
             rows = torch.zeros(0, 5)
@@ -278,6 +346,9 @@ def script(stream: StreamingDOA) -> torch.jit.ScriptModule:
 def export_program(stream: StreamingDOA) -> "torch.export.ExportedProgram":
     """The stream's :meth:`~StreamingDOA.step` through ``torch.export``, the chunk
     length dynamic (``1 <= n``)."""
+    if stream.voice == "silero":
+        raise ValueError("the silero selector keeps its model's state inside the model: "
+                         "export it with --format torchscript")
     n = torch.export.Dim("n", min=1, max=1 << 24)
     example = (torch.zeros(2, 3 * stream.hop + 7),) + stream.initial_state()
     # Size-oblivious reasoning keeps one candidate frame (n <= H) inside the range.

@@ -34,24 +34,30 @@ def chunk_length(sample_rate: int) -> int:
 
 
 def load_vad():
-    """The packaged silero-vad TorchScript model (``pip install silero-vad``)."""
+    """The packaged silero-vad TorchScript model (``pip install silero-vad``), shared by
+    the offline computations (under a lock)."""
     global _MODEL
     if _MODEL is None:
-        threads = torch.get_num_threads()
-        try:
-            from silero_vad import load_silero_vad
-        except ImportError as exc:
-            raise ValueError("the silero selector needs the silero-vad package: "
-                             "pip install 'torchdoa[vad]'") from exc
-        finally:
-            # Importing silero_vad sets torch's global thread count to 1.
-            torch.set_num_threads(threads)
-        with warnings.catch_warnings():
-            # silero-vad's own use of deprecated importlib and torch.jit.load calls
-            warnings.simplefilter("ignore", DeprecationWarning)
-            warnings.simplefilter("ignore", FutureWarning)
-            _MODEL = load_silero_vad()
+        _MODEL = new_vad()
     return _MODEL
+
+
+def new_vad():
+    """A fresh silero-vad model, with a state of its own (for a streaming module)."""
+    threads = torch.get_num_threads()
+    try:
+        from silero_vad import load_silero_vad
+    except ImportError as exc:
+        raise ValueError("the silero selector needs the silero-vad package: "
+                         "pip install 'torchdoa[vad]'") from exc
+    finally:
+        # Importing silero_vad sets torch's global thread count to 1.
+        torch.set_num_threads(threads)
+    with warnings.catch_warnings():
+        # silero-vad's own use of deprecated importlib and torch.jit.load calls
+        warnings.simplefilter("ignore", DeprecationWarning)
+        warnings.simplefilter("ignore", FutureWarning)
+        return load_silero_vad()
 
 
 def vad_probabilities(mono: Tensor, sample_rate: int) -> Tensor:
@@ -84,13 +90,23 @@ def frame_speech_probability(chunk_probs: Tensor, chunk: int, frame_length: int,
     Returns:
         ``(frames,)`` float64.
     """
-    m = chunk_probs.numel()
-    if m == 0:
-        return torch.zeros(n_frames, dtype=torch.float64)
-    p = chunk_probs.double()
     starts = torch.arange(n_frames, dtype=torch.int64) * hop
-    stop = torch.div(starts + frame_length, chunk, rounding_mode="floor").clamp(0, m)
-    first = torch.minimum(torch.div(starts + chunk - 1, chunk, rounding_mode="floor"), stop)
+    return speech_probability_at(chunk_probs, 0, chunk, frame_length, starts)
+
+
+def speech_probability_at(chunk_probs: Tensor, first_chunk: int, chunk: int, frame_length: int,
+                          starts: Tensor) -> Tensor:
+    """:func:`frame_speech_probability` of frames starting at ``starts`` (``(frames,)``
+    samples), from the probabilities of chunks ``first_chunk, first_chunk + 1, ...``
+    (the streaming module keeps only the recent ones). ``(frames,)`` float64."""
+    m = chunk_probs.numel()
+    p = chunk_probs.to(torch.float64)
+    if m == 0:
+        return torch.zeros(starts.shape, dtype=torch.float64)
+    stop = (torch.div(starts + frame_length, chunk, rounding_mode="floor")
+            - first_chunk).clamp(0, m)
+    first = torch.minimum(torch.div(starts + chunk - 1, chunk, rounding_mode="floor")
+                          - first_chunk, stop).clamp(min=0)
     count = stop - first
     csum = torch.cat([p.new_zeros(1), torch.cumsum(p, 0)])
     inside = (csum[stop] - csum[first]) / count.clamp(min=1)
