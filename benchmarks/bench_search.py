@@ -25,6 +25,8 @@ def main():
     ap.add_argument("--sample", type=int, default=200)
     ap.add_argument("--tpe-trials", type=int, nargs="*", default=[1000, 5000])
     ap.add_argument("--skip-grid", action="store_true")
+    ap.add_argument("--continuous", type=int, default=0,
+                    help="also this many TPE trials with continuous frame and step")
     args = ap.parse_args()
     torch.set_num_threads(2)
     torch.set_flush_denormal(True)  # as the command line does
@@ -54,12 +56,16 @@ def main():
         print(f"grid per combination {res.wall_s / res.n_evaluated * 1e6:.2f} us, single {per * 1e3:.0f} ms:"
               f" {per / (res.wall_s / res.n_evaluated):.0f}x; single extrapolated to the grid: "
               f"{per * res.n_evaluated / 86400:.0f} days")
-    for n in args.tpe_trials:
+    runs = [(n, True) for n in args.tpe_trials] + ([(args.continuous, False)]
+                                                   if args.continuous else [])
+    for n, on_grid in runs:
         with tempfile.TemporaryDirectory() as tmp:
             r = tpe_search(recs, "joint_reg", space, Params(ear_distance_m=D), n_trials=n,
-                           storage=str(Path(tmp) / "s.journal"), study_name=f"bench{n}")
-        rows.append((f"TPE, {n} trials", r.n_evaluated, r.wall_s, r.n_evaluated / r.wall_s,
-                     r.best_params, r.best_value))
+                           storage=str(Path(tmp) / "s.journal"), study_name=f"bench{n}",
+                           on_grid=on_grid)
+        kind = f"on the grid, {r.n_framings} framings computed" if on_grid else "continuous"
+        rows.append((f"TPE ({kind}), {n} trials", r.n_evaluated, r.wall_s,
+                     r.n_evaluated / r.wall_s, r.best_params, r.best_value))
     print("\n| run | evaluated | wall (s) | per second | best joint_reg | best params |")
     print("|---|---|---|---|---|---|")
     for name, n, wall, rate, p, v in rows:

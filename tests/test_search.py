@@ -52,6 +52,33 @@ def test_threshold_pairs_count():
     assert SearchSpace().n_combinations() == 16_342_470
 
 
+def test_tpe_on_grid_values_are_the_pipeline_values(example, tmp_path):
+    recs = example.split("train")
+    space = SearchSpace(voice=("srmr", "po"), timing=("xcorr", "phat", "scot"),
+                        frame_s=(0.2, 0.4, 0.1), step=(0.5, 1.0, 0.25))
+    base = Params(ear_distance_m=example.ear_distance_m)
+    res = tpe_search(recs, "joint", space, base, n_trials=16, seed=1,
+                     storage=str(tmp_path / "g.journal"), progress=False)
+    assert res.n_evaluated == 16
+    n_finite = 0
+    for t in res.trials:
+        p = base.replace(voice=t.params["voice"], timing=t.params["timing"],
+                         frame_s=round(t.params["frame_s"], 10), step=round(t.params["step"], 10),
+                         low=t.user_attrs["low"], high=t.user_attrs["high"]) \
+            if 0 < t.user_attrs["low"] < t.user_attrs["high"] else None
+        assert round(t.params["frame_s"], 10) in (0.2, 0.3, 0.4)
+        if p is None:
+            assert math.isinf(t.value)
+            continue
+        ref = Pipeline(p, example.sample_rate).evaluate(recs).objectives["joint"]
+        if math.isinf(ref):
+            assert math.isinf(t.value)
+        else:
+            n_finite += 1
+            assert t.value == pytest.approx(ref, rel=1e-6)
+    assert n_finite >= 5
+
+
 def test_tpe_reproducible(example, tmp_path):
     recs = example.split("train")[:1]
     a = tpe_search(recs, "joint", n_trials=6, seed=3, storage=str(tmp_path / "a.journal"),

@@ -179,7 +179,8 @@ def cmd_optimize(args) -> int:
         from .search import tpe_search
 
         res = tpe_search(recs, args.objective, space, base, args.lam, args.trials, args.seed,
-                         args.storage, args.study, args.batch, progress=not args.no_progress)
+                         args.storage, args.study, args.batch, progress=not args.no_progress,
+                         on_grid=not args.continuous)
         n_eval = res.n_evaluated
         best = res.best_params
         summary.append((args.objective, best, Pipeline(best, ds.sample_rate).evaluate(recs, args.lam)))
@@ -391,6 +392,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--storage", help="optuna storage URL or journal file (default STUDY.journal)")
     p.add_argument("--study", default="torchdoa", help="study name")
     p.add_argument("--batch", type=int, default=4, help="TPE trials asked together")
+    p.add_argument("--continuous", action="store_true",
+                   help="TPE: frame and step continuous (default: on the grid's 0.05 values, "
+                        "which lets trials share features)")
     p.add_argument("--steps", type=int, default=300, help="gradient: optimizer steps")
     p.add_argument("--lr", type=float, default=0.05, help="gradient: Adam learning rate")
     p.add_argument("--bands", type=int, default=16, help="gradient: GCC weighting bands")

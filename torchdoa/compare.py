@@ -26,7 +26,7 @@ from .dataset import Recording
 from .framing import frame_geometry
 from .latency import CHUNK_S, StreamRun, onset_latencies
 from .learn import recording_selector_frames, selector_dataset, train_selector
-from .metrics import scores, weighted_objectives
+from .metrics import label_frames, scores, weighted_objectives
 from .pipeline import Pipeline
 from .search import pair_counts
 
@@ -142,26 +142,12 @@ def compare_selectors(recordings: Sequence[Recording], params: Params = Params()
     if reference is not False:
         ref = reference if isinstance(reference, Params) else Params(
             ear_distance_m=params.ear_distance_m, c=params.c, head=params.head)
-        ev = Pipeline(ref, fs).evaluate(recordings, lam)
-        lat = []
-        for rec, track in zip(recordings, ev.tracks, strict=True):
-            length, _ = frame_geometry(ref.frame_s, ref.step, fs)
-            t = track.times.numpy()
-            run_rows = torch.stack([track.times, track.itd.double(), track.azimuth.double(),
-                                    track.ratio.double(), track.good.double()], 1).numpy()
-            run = StreamRun(run_rows, _availability(t, length, fs, chunk_s), np.zeros(0))
-            lat.append(onset_latencies(run, rec.labels, ref.frame_s, tolerance_deg))
-        lat = np.concatenate(lat)
-        found = lat[~np.isnan(lat)]
-        tp = sum(r.n_good * r.precision for r in ev.recordings)
-        sae = sum(math.radians(r.mae_deg) * r.n_good * r.precision for r in ev.recordings
-                  if r.n_good * r.precision > 0)
-        f1_ref = float(sum(r.weight * r.f1 for r in ev.recordings) / weights.sum())
-        rows.append(CompareRow("paper", ref.frame_s, f1_ref, ev.objectives["doa"],
-                               math.degrees(sae / tp) if tp else math.inf,
-                               float(found.mean()) if found.size else math.nan,
-                               float(np.median(found)) if found.size else math.nan,
-                               int(lat.size), int(found.size)))
+        pipe = Pipeline(ref, fs)
+        tracks = [pipe.estimate(rec.audio) for rec in recordings]
+        frames_of = [_frames_of(t, rec) for t, rec in zip(tracks, recordings, strict=True)]
+        rows.append(score_decisions("paper", ref.frame_s, pipe.frame_length, recordings,
+                                    frames_of, [t.good for t in tracks], weights, lam,
+                                    tolerance_deg, chunk_s))
     for frame_s in frames:
         p = params.replace(frame_s=frame_s)
         length, _ = frame_geometry(frame_s, p.step, fs)
@@ -177,9 +163,8 @@ def compare_selectors(recordings: Sequence[Recording], params: Params = Params()
                 pipe = Pipeline(p.replace(voice=sel), fs)
                 shared = [pipe.features(rec.audio)[1].double() for rec in recordings]
                 fold_ratios = [shared] * n_rec
-            f1, mse, fail, sae, tp = [], [], [], 0.0, 0.0
-            latencies = []
-            for i, rec in enumerate(recordings):
+            goods = []
+            for i in range(n_rec):
                 train = [j for j in range(n_rec) if j != i]
                 ratios = fold_ratios[i]
                 if sel in PROBABILITY_SELECTORS and not fit_probability_thresholds:
@@ -189,36 +174,54 @@ def compare_selectors(recordings: Sequence[Recording], params: Params = Params()
                                                [speech[j] for j in train],
                                                [sq_err[j] for j in train], weights[train],
                                                frame_s, objective, lam)
-                r = ratios[i]
-                good = (r > low) & (r < high)
-                hit = good & speech[i]
-                c_tp = float(hit.sum())
-                sc = scores(good.sum(), speech[i].sum(), hit.sum(),
-                            torch.where(hit, sq_err[i], torch.zeros_like(sq_err[i])).sum())
-                f1.append(sc["f1"])
-                mse.append(sc["mse"])
-                fail.append(sc["failed"])
-                sae += float(torch.where(hit, base[i]["error"].abs(),
-                                         torch.zeros_like(base[i]["error"])).sum())
-                tp += c_tp
-                t = base[i]["times"].numpy()
-                run_rows = np.stack([t, np.zeros_like(t), base[i]["azimuth"].double().numpy(),
-                                     r.numpy(), good.double().numpy()], 1)
-                run = StreamRun(run_rows, _availability(t, length, fs, chunk_s), np.zeros(0))
-                latencies.append(onset_latencies(run, rec.labels, frame_s, tolerance_deg))
-            obj = weighted_objectives(torch.stack(f1), torch.stack(mse), torch.stack(fail),
-                                      weights, frame_s, lam)
-            f1_mean = float((weights * torch.stack(f1)).sum() / weights.sum())
-            lat = np.concatenate(latencies)
-            found = lat[~np.isnan(lat)]
-            rows.append(CompareRow(sel, frame_s, f1_mean, float(obj["doa"]),
-                                   math.degrees(sae / tp) if tp else math.inf,
-                                   float(found.mean()) if found.size else math.nan,
-                                   float(np.median(found)) if found.size else math.nan,
-                                   int(lat.size), int(found.size)))
+                goods.append((ratios[i] > low) & (ratios[i] < high))
+            rows.append(score_decisions(sel, frame_s, length, recordings, base, goods, weights,
+                                        lam, tolerance_deg, chunk_s))
             if progress is not None:
                 progress(f"{sel} at {frame_s:.2f} s: F1 {rows[-1].f1:.3f}, MSE {rows[-1].mse:.4f}")
     return rows
+
+
+def _frames_of(track, rec: Recording) -> Dict[str, torch.Tensor]:
+    lab = rec.labels
+    speech, truth = label_frames(track.times, lab.start_s, lab.end_s, lab.azimuth_start_deg,
+                                 lab.azimuth_end_deg)
+    return {"speech": speech, "error": track.azimuth.double() - truth, "times": track.times,
+            "azimuth": track.azimuth}
+
+
+def score_decisions(name: str, frame_s: float, frame_length: int,
+                    recordings: Sequence[Recording], frames_of: Sequence[Dict[str, torch.Tensor]],
+                    goods: Sequence[torch.Tensor], weights: torch.Tensor, lam: float,
+                    tolerance_deg: float, chunk_s: float) -> CompareRow:
+    """A :class:`CompareRow` from each recording's good flags and its frames (speech
+    flags, azimuth error, times and azimuths, each ``(frames,)``)."""
+    fs = recordings[0].sample_rate
+    f1, mse, fail, latencies = [], [], [], []
+    sae, tp = 0.0, 0.0
+    for rec, fr, good in zip(recordings, frames_of, goods, strict=True):
+        hit = good & fr["speech"]
+        err = torch.where(hit, fr["error"], torch.zeros_like(fr["error"]))
+        sc = scores(good.sum(), fr["speech"].sum(), hit.sum(), err.square().sum())
+        f1.append(sc["f1"])
+        mse.append(sc["mse"])
+        fail.append(sc["failed"])
+        sae += float(err.abs().sum())
+        tp += float(hit.sum())
+        t = fr["times"].double().numpy()
+        rows = np.stack([t, np.zeros_like(t), fr["azimuth"].double().numpy(), np.zeros_like(t),
+                         good.double().numpy()], 1)
+        run = StreamRun(rows, _availability(t, frame_length, fs, chunk_s), np.zeros(0))
+        latencies.append(onset_latencies(run, rec.labels, frame_s, tolerance_deg))
+    obj = weighted_objectives(torch.stack(f1), torch.stack(mse), torch.stack(fail), weights,
+                              frame_s, lam)
+    lat = np.concatenate(latencies)
+    found = lat[~np.isnan(lat)]
+    return CompareRow(name, frame_s, float((weights * torch.stack(f1)).sum() / weights.sum()),
+                      float(obj["doa"]), math.degrees(sae / tp) if tp else math.inf,
+                      float(found.mean()) if found.size else math.nan,
+                      float(np.median(found)) if found.size else math.nan,
+                      int(lat.size), int(found.size))
 
 
 def rows_to_json(rows: Sequence[CompareRow]) -> List[Dict]:

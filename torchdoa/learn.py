@@ -182,7 +182,7 @@ def gradient_tune(recordings: Sequence[Recording], params: Params = Params(),
             evaluations += 1
             if value < best_value:
                 best_params, best_value = p, value
-            bar.set_postfix(soft=f"{float(obj):.4f}", hard=f"{value:.4f}", best=f"{best_value:.4f}")
+            bar.set_postfix(soft=f"{float(obj.detach()):.4f}", hard=f"{value:.4f}", best=f"{best_value:.4f}")
         history.append((evaluations, best_value))
         bar.update(1)
     bar.close()

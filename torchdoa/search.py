@@ -70,6 +70,41 @@ def threshold_pairs(space: SearchSpace, dtype=torch.float64) -> torch.Tensor:
     return torch.stack([lo[keep], hi[keep]], 1).to(dtype)
 
 
+def sorted_tables(ratio: torch.Tensor, speech: torch.Tensor,
+                  sq_err: torch.Tensor) -> Dict[str, torch.Tensor]:
+    """One framing's ratios sorted once, with cumulative speech and error sums: the
+    tables :func:`counts_from_tables` reads any (low, high) from.
+
+    Args:
+        ratio: ``(frames,)``; speech: bool ``(frames,)``; sq_err: ``(T, frames)`` squared
+            azimuth error (any value outside speech).
+
+    Returns:
+        ``ratio`` sorted ``(frames,)``, ``speech`` and ``sse`` cumulative sums
+        ``(frames + 1,)`` and ``(T, frames + 1)`` (float64), ``n_speech`` scalar.
+    """
+    order = torch.argsort(ratio)
+    sp = speech[order]
+    cs = torch.cat([torch.zeros(1, dtype=torch.float64), torch.cumsum(sp.double(), 0)])
+    err = torch.where(sp, sq_err[:, order].double(), torch.zeros((), dtype=torch.float64))
+    ce = torch.cat([torch.zeros(err.shape[0], 1, dtype=torch.float64), torch.cumsum(err, 1)], 1)
+    return {"ratio": ratio[order].contiguous(), "speech": cs, "sse": ce,
+            "n_speech": sp.sum().double()}
+
+
+def counts_from_tables(tables: Dict[str, torch.Tensor], low: torch.Tensor,
+                       high: torch.Tensor) -> Dict[str, torch.Tensor]:
+    """Counts of ``low < ratio < high`` for every pair ``(P,)``: ``n_good`` and ``tp``
+    ``(P,)``, ``sse`` ``(T, P)``, ``n_speech`` scalar."""
+    sr = tables["ratio"]
+    a = torch.searchsorted(sr, low.to(sr.dtype).contiguous(), right=True)  # r <= low
+    b = torch.searchsorted(sr, high.to(sr.dtype).contiguous(), right=False)  # r < high
+    b = torch.maximum(a, b)
+    cs, ce = tables["speech"], tables["sse"]
+    return {"n_good": (b - a).double(), "tp": cs[b] - cs[a], "sse": ce[:, b] - ce[:, a],
+            "n_speech": tables["n_speech"]}
+
+
 def pair_counts(ratio: torch.Tensor, speech: torch.Tensor, sq_err: torch.Tensor,
                 low: torch.Tensor, high: torch.Tensor) -> Dict[str, torch.Tensor]:
     """Counts of ``low < ratio < high`` for every pair, from sorted cumulative sums.
@@ -82,32 +117,20 @@ def pair_counts(ratio: torch.Tensor, speech: torch.Tensor, sq_err: torch.Tensor,
     Returns:
         ``n_good`` ``(P,)``, ``tp`` ``(P,)``, ``sse`` ``(T, P)``, ``n_speech`` scalar.
     """
-    order = torch.argsort(ratio)
-    sr = ratio[order]
-    a = torch.searchsorted(sr, low, right=True)  # frames with r <= low
-    b = torch.searchsorted(sr, high, right=False)  # frames with r < high
-    b = torch.maximum(a, b)
-    sp = speech[order]
-    cs = torch.cat([torch.zeros(1, dtype=torch.float64), torch.cumsum(sp.double(), 0)])
-    err = torch.where(sp, sq_err[:, order].double(), torch.zeros((), dtype=torch.float64))
-    ce = torch.cat([torch.zeros(err.shape[0], 1, dtype=torch.float64), torch.cumsum(err, 1)], 1)
-    return {"n_good": (b - a).double(), "tp": cs[b] - cs[a], "sse": ce[:, b] - ce[:, a],
-            "n_speech": sp.sum().double()}
+    return counts_from_tables(sorted_tables(ratio, speech, sq_err), low, high)
 
 
-def recording_counts(rec: Recording, audio: torch.Tensor, length: int, lattice: int,
+def recording_tables(rec: Recording, audio: torch.Tensor, length: int, lattice: int,
                      hops: Sequence[int], max_lag_: int, timings: List[str], voices: List[str],
-                     basis: torch.Tensor, kernels: torch.Tensor, low: torch.Tensor,
-                     high: torch.Tensor, ear_distance_m: float, c: float,
-                     head: str, history_length: int = 0,
-                     selector: Optional[List[torch.Tensor]] = None) -> Dict[str, torch.Tensor]:
-    """One recording's counts for every step of one frame size and every (low, high).
+                     basis: torch.Tensor, kernels: torch.Tensor, ear_distance_m: float,
+                     c: float, head: str, history_length: int = 0,
+                     selector: Optional[List[torch.Tensor]] = None
+                     ) -> List[List[Dict[str, torch.Tensor]]]:
+    """One recording's :func:`sorted_tables` for every step of one frame size and
+    every voice (``[step][voice]``), the features computed once on the lattice.
 
     ``history_length``: samples of the causal selectors' window (``W >= L``);
     ``selector``: the learned selector's weights.
-
-    Returns:
-        ``n_good`` and ``tp`` ``(V, S, P)``, ``sse`` ``(V, T, S, P)``, ``n_speech`` ``(S,)``.
     """
     fs = rec.sample_rate
     frames = frame_signal(audio, length, lattice)
@@ -122,19 +145,16 @@ def recording_counts(rec: Recording, audio: torch.Tensor, length: int, lattice: 
     tau_all, ratio_all, raw_all = multi_features(frames, fs, max_lag_, timings, frame_voices,
                                                  basis, kernels, onsets=False, history=hist,
                                                  history_kernels=hist_kernels)
-    V, T, S, P = len(voices), len(timings), len(hops), low.numel()
-    out = {"n_good": torch.zeros(V, S, P, dtype=torch.float64),
-           "tp": torch.zeros(V, S, P, dtype=torch.float64),
-           "sse": torch.zeros(V, T, S, P, dtype=torch.float64),
-           "n_speech": torch.zeros(S, dtype=torch.float64)}
+    out = []
     lab = rec.labels
-    for si, hop in enumerate(hops):
+    for hop in hops:
         m = hop // lattice
         tau = tau_all[:, ::m]
         times = frame_times(tau.shape[-1], length, hop, fs)
         speech, truth = label_frames(times, lab.start_s, lab.end_s, lab.azimuth_start_deg,
                                      lab.azimuth_end_deg)
         sq = (azimuth_from_itd(tau, ear_distance_m, c, head).double() - truth).square()
+        per_voice = []
         for vi, voice in enumerate(voices):
             # po: the previous frame of the step's own framing
             if voice == "po":
@@ -145,7 +165,32 @@ def recording_counts(rec: Recording, audio: torch.Tensor, length: int, lattice: 
                 ratio = silero_ratio(rec.audio, fs, length, hop).to(ratio_all.dtype)
             else:
                 ratio = ratio_all[vi, ::m]
-            cnt = pair_counts(ratio, speech, sq, low, high)
+            per_voice.append(sorted_tables(ratio, speech, sq))
+        out.append(per_voice)
+    return out
+
+
+def recording_counts(rec: Recording, audio: torch.Tensor, length: int, lattice: int,
+                     hops: Sequence[int], max_lag_: int, timings: List[str], voices: List[str],
+                     basis: torch.Tensor, kernels: torch.Tensor, low: torch.Tensor,
+                     high: torch.Tensor, ear_distance_m: float, c: float,
+                     head: str, history_length: int = 0,
+                     selector: Optional[List[torch.Tensor]] = None) -> Dict[str, torch.Tensor]:
+    """One recording's counts for every step of one frame size and every (low, high).
+
+    Returns:
+        ``n_good`` and ``tp`` ``(V, S, P)``, ``sse`` ``(V, T, S, P)``, ``n_speech`` ``(S,)``.
+    """
+    tables = recording_tables(rec, audio, length, lattice, hops, max_lag_, timings, voices,
+                              basis, kernels, ear_distance_m, c, head, history_length, selector)
+    V, T, S, P = len(voices), len(timings), len(hops), low.numel()
+    out = {"n_good": torch.zeros(V, S, P, dtype=torch.float64),
+           "tp": torch.zeros(V, S, P, dtype=torch.float64),
+           "sse": torch.zeros(V, T, S, P, dtype=torch.float64),
+           "n_speech": torch.zeros(S, dtype=torch.float64)}
+    for si in range(S):
+        for vi in range(V):
+            cnt = counts_from_tables(tables[si][vi], low, high)
             out["n_good"][vi, si] = cnt["n_good"]
             out["tp"][vi, si] = cnt["tp"]
             out["sse"][vi, :, si] = cnt["sse"]
@@ -275,17 +320,26 @@ class TPEResult:
     n_evaluated: int
     wall_s: float
     trials: list
+    n_framings: int = 0  # (frame, step) pairs whose features were computed (on the grid)
 
 
-def suggest_params(trial, space: SearchSpace) -> dict:
-    """Table 2's TPE priors. optuna has no normal prior, so low and high are drawn as
-    normal quantiles: TPE models ``q`` uniform on (0, 1) and ``low = mean + std
-    Phi^-1(q)`` is distributed exactly normal(3, 3) under the prior (as hyperopt's
-    ``hp.normal``); ``0 < low < high`` is a constraint (violations score ``+inf``)."""
+def suggest_params(trial, space: SearchSpace, on_grid: bool = True) -> dict:
+    """Table 2's TPE priors. frame_s and step are uniform over their range: on the
+    grid's values (``on_grid``, every 0.05, so trials share their framings' features)
+    or continuous. optuna has no normal prior, so low and high are drawn as normal
+    quantiles: TPE models ``q`` uniform on (0, 1) and ``low = mean + std Phi^-1(q)`` is
+    distributed exactly normal(3, 3) under the prior (as hyperopt's ``hp.normal``);
+    ``0 < low < high`` is a constraint (violations score ``+inf``)."""
     voice = trial.suggest_categorical("voice", list(space.voice))
     timing = trial.suggest_categorical("timing", list(space.timing))
-    frame_s = trial.suggest_float("frame_s", space.frame_s[0], space.frame_s[1])
-    step = trial.suggest_float("step", space.step[0], space.step[1])
+    if on_grid:
+        frame_s = round(trial.suggest_float("frame_s", space.frame_s[0], space.frame_s[1],
+                                            step=space.frame_s[2]), 10)
+        step = round(trial.suggest_float("step", space.step[0], space.step[1],
+                                         step=space.step[2]), 10)
+    else:
+        frame_s = trial.suggest_float("frame_s", space.frame_s[0], space.frame_s[1])
+        step = trial.suggest_float("step", space.step[0], space.step[1])
     eps = 1e-9
     q_low = trial.suggest_float("low_q", eps, 1 - eps)
     q_high = trial.suggest_float("high_q", eps, 1 - eps)
@@ -299,9 +353,16 @@ def suggest_params(trial, space: SearchSpace) -> dict:
 def tpe_search(recordings: Sequence[Recording], objective: str = "joint_reg",
                space: SearchSpace = SearchSpace(), base: Params = Params(), lam: float = 0.5,
                n_trials: int = 1000, seed: int = 0, storage: Optional[str] = None,
-               study_name: str = "torchdoa", batch: int = 4, progress: bool = True) -> TPEResult:
-    """TPE over Table 2 with optuna's ask/tell, ``batch`` trials asked together and
-    evaluated side by side by torch's threads.
+               study_name: str = "torchdoa", batch: int = 4, progress: bool = True,
+               on_grid: bool = True) -> TPEResult:
+    """TPE over Table 2 with optuna's ask/tell, ``batch`` trials asked together.
+
+    ``on_grid``: frame and step on the grid's values; each framing's features (every
+    voice and timing of the space) are computed once, by threads over the recordings,
+    and sorted into :func:`sorted_tables`, so a trial that lands on a framing seen
+    before costs two ``searchsorted`` per recording (the value is the one
+    :class:`~torchdoa.pipeline.Pipeline` gives). Continuous frame and step evaluate
+    each trial with the pipeline, the batch's trials side by side.
 
     The study lives in ``storage`` so it resumes after a crash and can be shared by
     several workers; ``n_trials`` counts the trials this call evaluates."""
@@ -313,6 +374,13 @@ def tpe_search(recordings: Sequence[Recording], objective: str = "joint_reg",
     study = optuna.create_study(study_name=study_name, storage=open_storage(storage, study_name),
                                 sampler=sampler, direction="minimize", load_if_exists=True)
     fs = recordings[0].sample_rate
+    voices, timings = list(space.voice), list(space.timing)
+    K = max_lag(base.ear_distance_m, fs, base.c)
+    weights = torch.tensor([r.weight for r in recordings], dtype=torch.float64)
+    selector = None
+    if on_grid and "learned" in voices:
+        selector = [w.detach() for w in load_selector(base.selector_model).weight_list()]
+    tables: Dict[tuple, list] = {}
 
     def evaluate(kw: dict) -> float:
         if not 0 < kw["low"] < kw["high"]:
@@ -322,27 +390,69 @@ def tpe_search(recordings: Sequence[Recording], objective: str = "joint_reg",
         except ValueError:
             return math.inf
 
+    def fill(key: tuple, pool) -> None:
+        length, hop = frame_geometry(key[0], key[1], fs)
+        if length <= K:
+            tables[key] = []
+            return
+        basis, kern = feature_kernels(length, fs, K)
+
+        def one(i):
+            return recording_tables(recordings[i], recordings[i].audio.float(), length, hop,
+                                    [hop], K, timings, voices, basis, kern, base.ear_distance_m,
+                                    base.c, base.head, int(round(base.history_s * fs)),
+                                    selector)[0]
+
+        tables[key] = list(pool.map(one, range(len(recordings))))
+
+    def value_on_grid(kw: dict) -> float:
+        per_rec = tables[(kw["frame_s"], kw["step"])]
+        if not per_rec or not 0 < kw["low"] < kw["high"]:
+            return math.inf
+        vi, ti = voices.index(kw["voice"]), timings.index(kw["timing"])
+        low = torch.tensor([kw["low"]])
+        high = torch.tensor([kw["high"]])
+        f1, mse, failed = [], [], []
+        for tabs in per_rec:
+            cnt = counts_from_tables(tabs[vi], low, high)
+            sc = scores(cnt["n_good"], cnt["n_speech"], cnt["tp"], cnt["sse"][ti])
+            f1.append(sc["f1"])
+            mse.append(sc["mse"])
+            failed.append(sc["failed"])
+        obj = weighted_objectives(torch.cat(f1), torch.cat(mse), torch.cat(failed), weights,
+                                  kw["frame_s"], lam)
+        return float(obj[objective])
+
     done = 0
     bar = tqdm(total=n_trials, desc=f"tpe: {objective}", unit="trial", disable=not progress)
     threads = torch.get_num_threads()
-    # The asked trials run side by side, one intra-op thread each (as the grid does).
+    # Recordings (grid) or trials (continuous) run side by side, one intra-op thread each.
     torch.set_num_threads(1)
     try:
         with ThreadPoolExecutor(threads) as pool:
             while done < n_trials:
                 trials = [study.ask() for _ in range(min(batch, n_trials - done))]
-                suggested = [suggest_params(trial, space) for trial in trials]
-                for trial, value in zip(trials, pool.map(evaluate, suggested), strict=True):
+                suggested = [suggest_params(trial, space, on_grid) for trial in trials]
+                if on_grid:
+                    for kw in suggested:
+                        if (kw["frame_s"], kw["step"]) not in tables:
+                            fill((kw["frame_s"], kw["step"]), pool)
+                    values = [value_on_grid(kw) for kw in suggested]
+                else:
+                    values = list(pool.map(evaluate, suggested))
+                for trial, value in zip(trials, values, strict=True):
                     study.tell(trial, value)
                 done += len(trials)
                 bar.update(len(trials))
+                bar.set_postfix(framings=len(tables))
     finally:
         torch.set_num_threads(threads)
         bar.close()
     finished = [t for t in study.trials if t.value is not None]
     best = min(finished, key=lambda t: t.value)
     p = best.params
-    best_params = base.replace(voice=p["voice"], timing=p["timing"], frame_s=p["frame_s"],
-                               step=p["step"], low=best.user_attrs["low"],
-                               high=best.user_attrs["high"])
-    return TPEResult(best_params, best.value, done, time.perf_counter() - t0, finished)
+    best_params = base.replace(voice=p["voice"], timing=p["timing"],
+                               frame_s=round(p["frame_s"], 10), step=round(p["step"], 10),
+                               low=best.user_attrs["low"], high=best.user_attrs["high"])
+    return TPEResult(best_params, best.value, done, time.perf_counter() - t0, finished,
+                     len(tables))
