@@ -115,3 +115,19 @@ def test_compare_cli(capsys, tmp_path):
     for r in rows:
         assert 0 <= r["f1"] <= 1 and r["n_onsets"] > 0
     assert main(["compare", "--selectors", "bogus"]) == 2
+
+
+def test_train_selector_cli(tmp_path):
+    from torchdoa.selector import load_selector, selector_meta
+
+    out = tmp_path / "sel.pt"
+    assert main(["train-selector", "-o", str(out), "--frames", "0.2", "--steps", "0.9",
+                 "--epochs", "20", "--no-progress"]) == 0
+    meta = selector_meta(out)
+    assert meta["frames_s"] == [0.2] and meta["tolerance_deg"] == 5.0 and meta["n_frames"] > 100
+    sel = load_selector(out)
+    track = Pipeline(Params(voice="learned", frame_s=0.2, low=0.5, high=2.0,
+                            selector_model=str(out)), 16000).estimate(
+        load_dataset(example_path()).recordings[0].audio)
+    assert bool(((track.ratio >= 0) & (track.ratio <= 1)).all())
+    assert sum(p.numel() for p in sel.parameters()) > 1000
