@@ -39,6 +39,8 @@ def main():
     ap.add_argument("--steps", type=int, default=300)
     ap.add_argument("--trials", type=int, default=150)
     ap.add_argument("--plot", type=Path)
+    ap.add_argument("--tpe-on-grid", action="store_true",
+                    help="TPE with frame and step on the grid's values (default: continuous)")
     args = ap.parse_args()
     torch.set_flush_denormal(True)
     ds = load_dataset(args.dataset)
@@ -54,7 +56,8 @@ def main():
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
         tpe = tpe_search(recs, args.objective, base=start, n_trials=args.trials, seed=0,
-                         storage=str(Path(tmp) / "tpe.journal"), progress=False)
+                         storage=str(Path(tmp) / "tpe.journal"), progress=False,
+                         on_grid=args.tpe_on_grid)
     values = [t.value for t in sorted(tpe.trials, key=lambda t: t.number)]
     hist, best = [], float("inf")
     for i, v in enumerate(values, 1):
