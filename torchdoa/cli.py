@@ -415,10 +415,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-o", "--output", type=Path, required=True, help="model file, e.g. selector.pt")
     p.add_argument("--split", default="train", choices=["train", "test", "all"])
     p.add_argument("--frames", default="0.1,0.15,0.2,0.34", help="frame sizes in s")
-    p.add_argument("--steps", default="0.5,0.9", help="step sizes to train on")
+    p.add_argument("--steps", default="0.5", help="step sizes to train on")
     p.add_argument("--tolerance", type=float, default=5.0,
                    help="a frame's DOA is good within this many degrees")
-    p.add_argument("--epochs", type=int, default=400)
+    p.add_argument("--epochs", type=int, default=200)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--resample", type=int)
     p.add_argument("--no-progress", action="store_true")
