@@ -246,6 +246,17 @@ def cmd_listen(args) -> int:
     return 0
 
 
+def _number_list(text: str, flag: str) -> list:
+    """The numbers of a comma-separated flag such as ``--frames 0.35,0.45``."""
+    try:
+        values = [float(f) for f in text.split(",") if f.strip()]
+    except ValueError:
+        raise ValueError(f"{flag} takes comma-separated numbers, got {text!r}") from None
+    if not values:
+        raise ValueError(f"{flag} is empty")
+    return values
+
+
 def cmd_latency(args) -> int:
     import torch
 
@@ -253,12 +264,7 @@ def cmd_latency(args) -> int:
 
     ds = _load(args.dataset, args.resample)
     base = resolve_params(args, ds)
-    try:
-        frames = [float(f) for f in args.frames.split(",") if f.strip()]
-    except ValueError:
-        raise ValueError(f"--frames takes comma-separated seconds, got {args.frames!r}") from None
-    if not frames:
-        raise ValueError("--frames is empty")
+    frames = _number_list(args.frames, "--frames")
     torch.set_num_threads(args.threads)
     rows = latency_table(ds.split(args.split), base, frames, args.chunk, args.tolerance,
                          progress=lambda msg: print(msg, file=sys.stderr))
@@ -290,8 +296,8 @@ def cmd_train_selector(args) -> int:
     ds = _load(args.dataset, args.resample)
     base = resolve_params(args, ds)
     recs = ds.split(args.split)
-    frames = [float(f) for f in args.frames.split(",")]
-    steps = [float(s) for s in args.steps.split(",")]
+    frames = _number_list(args.frames, "--frames")
+    steps = _number_list(args.steps, "--steps")
     parts = [selector_dataset(recs, base.replace(step=st), frames, args.tolerance,
                               progress=not args.no_progress) for st in steps]
     import torch
@@ -316,7 +322,7 @@ def cmd_compare(args) -> int:
     ds = _load(args.dataset, args.resample)
     base = resolve_params(args, ds)
     recs = ds.split(args.split)
-    frames = [float(f) for f in args.frames.split(",")]
+    frames = _number_list(args.frames, "--frames")
     selectors = [s.strip() for s in args.selectors.split(",")]
     reference = load_params(args.reference) if args.reference else None
     if reference is not None and "ear_distance_m" not in _toml_keys(args.reference):
