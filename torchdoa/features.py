@@ -49,7 +49,8 @@ def block_features(frames: Tensor, sample_rate: float, max_lag: int, timings: Li
     The channel spectra are computed once for all GCC weightings and the SRMR. The
     score is the SRMR ratio for ``srmr`` (of the history window for ``srmr_causal``)
     and the frame power for ``po`` and ``learned`` (the onset ratio needs the previous
-    frame: see :func:`finish_scores`); 0 for ``po_literal``.
+    frame: see :func:`finish_scores`); 0 for ``po_literal`` and ``silero`` (whose ratio
+    the caller takes from :mod:`torchdoa.vad`).
 
     Args:
         frames: ``(..., frames, 2, L)``.
@@ -98,11 +99,12 @@ def block_features(frames: Tensor, sample_rate: float, max_lag: int, timings: Li
             raw = raw_selector_features(spectra, basis, history_energies, power,
                                         length / sample_rate)
             scores.append(power)
-        elif voice == "po_literal":
+        elif voice == "po_literal" or voice == "silero":
+            # po_literal needs the previous frame, silero the whole stream: the caller's.
             scores.append(torch.zeros_like(frames[..., 0, 0]))
         else:
             raise ValueError(f"unknown voice method '{voice}' for frame features: expected "
-                             f"srmr, srmr_causal, po, po_literal or learned")
+                             f"srmr, srmr_causal, po, po_literal, learned or silero")
     return torch.stack(taus), torch.stack(scores), raw
 
 

@@ -144,8 +144,7 @@ class Pipeline:
         if p.voice in HISTORY_VOICES:
             history = history_frames(mono_mix(audio), self.frame_length, self.hop,
                                      self.history_length)
-        voice = "po" if p.voice == "silero" else p.voice
-        tau, ratio = frame_features(frames, self.sample_rate, self.max_lag, p.timing, voice,
+        tau, ratio = frame_features(frames, self.sample_rate, self.max_lag, p.timing, p.voice,
                                     self.basis, self.srmr_kernels, p.scot_width,
                                     history=history, history_kernels=self.history_kernels,
                                     beta=self.beta, selector=self.selector)

@@ -140,9 +140,7 @@ def recording_tables(rec: Recording, audio: torch.Tensor, length: int, lattice: 
         # The windows of every step's frames end where the lattice frames end.
         hist = history_frames(mono_mix(audio), length, lattice, w)
         hist_kernels = srmr_spectral_kernels(w, fs, audio.dtype)
-    # silero's ratio comes from the whole recording, not from the frames.
-    frame_voices = ["po" if v == "silero" else v for v in voices]
-    tau_all, ratio_all, raw_all = multi_features(frames, fs, max_lag_, timings, frame_voices,
+    tau_all, ratio_all, raw_all = multi_features(frames, fs, max_lag_, timings, voices,
                                                  basis, kernels, onsets=False, history=hist,
                                                  history_kernels=hist_kernels)
     out = []

@@ -91,8 +91,7 @@ class StreamingDOA(nn.Module):
             raise ValueError(f"frame of {self.frame_length} samples is not longer than the lag "
                              f"range K = {self.max_lag}")
         self.timings: List[str] = [params.timing]
-        # silero's ratio comes from its own model; the frame features need only the ITD.
-        self.voices: List[str] = ["po" if params.voice == "silero" else params.voice]
+        self.voices: List[str] = [params.voice]
         self.voice = params.voice
         self.head = params.head
         self.ear_distance_m = float(params.ear_distance_m)
