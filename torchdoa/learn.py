@@ -26,13 +26,13 @@ from tqdm.auto import tqdm
 from .config import Params
 from .dataset import Recording
 from .features import multi_features
-from .framing import frame_geometry, frame_signal, frame_times, history_frames
+from .framing import frame_signal, frame_times, history_frames
 from .head import azimuth_from_itd
 from .itd import frame_spectra, gcc_from_spectra, lag_basis, max_lag, soft_peak_lag
 from .metrics import label_frames, soft_scores, weighted_objectives
-from .pipeline import Pipeline, history_length
+from .pipeline import Pipeline
 from .selector import FrameSelector, selector_features
-from .voice import mono_mix, onset_ratio, soft_select_frames, srmr_spectral_kernels
+from .voice import mono_mix, onset_ratio, soft_select_frames
 
 
 @dataclass
@@ -209,18 +209,16 @@ def recording_selector_frames(rec: Recording, params: Params) -> Dict[str, Tenso
     of each frame of ``params``' framing (its voice is ignored): ``features (frames,
     14)``, ``error`` (rad), ``speech``, ``times``, ``azimuth`` ``(frames,)``."""
     fs = rec.sample_rate
-    length, hop = frame_geometry(params.frame_s, params.step, fs)
-    k = max_lag(params.ear_distance_m, fs, params.c)
-    w = history_length(params, fs)
+    # The pipeline of a history voice holds the framing, lag range and kernels.
+    pipe = Pipeline(params.replace(voice="srmr_causal"), fs)
+    length, hop = pipe.frame_length, pipe.hop
     audio = rec.audio.to(torch.float32)
     frames = frame_signal(audio, length, hop)
-    hist = history_frames(mono_mix(audio), length, hop, w)
-    basis = lag_basis(2 * length, k)
-    kern = srmr_spectral_kernels(length, fs)
-    beta = torch.tensor(params.phat_beta) if params.timing == "phat_beta" else None
-    tau, power, raw = multi_features(frames, fs, k, [params.timing], ["learned"], basis, kern,
-                                     params.scot_width, onsets=False, history=hist,
-                                     history_kernels=srmr_spectral_kernels(w, fs), beta=beta)
+    hist = history_frames(mono_mix(audio), length, hop, pipe.history_length)
+    tau, power, raw = multi_features(frames, fs, pipe.max_lag, [params.timing], ["learned"],
+                                     pipe.basis, pipe.srmr_kernels, params.scot_width,
+                                     onsets=False, history=hist,
+                                     history_kernels=pipe.history_kernels, beta=pipe.beta)
     feats = selector_features(raw, onset_ratio(power[0]))
     times = frame_times(frames.size(0), length, hop, fs)
     lab = rec.labels
