@@ -18,6 +18,7 @@ from .selector import raw_selector_features, selector_features, selector_probabi
 from .voice import (
     band_ratio,
     frame_power,
+    mono_mix,
     onset_ratio,
     power_onset_literal_ratio,
     srmr_band_energies,
@@ -25,7 +26,15 @@ from .voice import (
     srmr_spectral_kernels,
 )
 
-BLOCK = 128
+# Samples per channel in one block of frames: about 1e5 keeps a block's spectra and
+# their element-wise temporaries in a core's L2 cache (measured: 0.1 s to 1.0 s frames
+# were fastest between 0.5e5 and 2e5; 128 frames of 0.34 s ran 1.3x slower).
+BLOCK_SAMPLES = 1 << 17
+
+
+def block_frames(frame_length: int) -> int:
+    """Frames per block for frames of ``frame_length`` samples, between 4 and 256."""
+    return max(4, min(256, BLOCK_SAMPLES // max(frame_length, 1)))
 
 
 def feature_kernels(frame_length: int, sample_rate: float, max_lag: int,
@@ -86,9 +95,10 @@ def block_features(frames: Tensor, sample_rate: float, max_lag: int, timings: Li
         if voice == "srmr":
             # Even bins of the 2L-point spectra are the L-point spectrum.
             even = spectra[..., ::2][..., : length // 2 + 1]
-            mono = 0.5 * (even[..., 0, :, :] + even[..., 1, :, :])
-            mono_spec = torch.complex(mono[..., 0, :], mono[..., 1, :])
-            scores.append(band_ratio(srmr_band_energies_from_spectrum(mono_spec, length,
+            mono_even = 0.5 * (even[..., 0, :, :] + even[..., 1, :, :])
+            mono_spec = torch.complex(mono_even[..., 0, :], mono_even[..., 1, :])
+            mono = mono_mix(frames)
+            scores.append(band_ratio(srmr_band_energies_from_spectrum(mono, mono_spec,
                                                                       srmr_kernels)))
         elif voice == "srmr_causal":
             scores.append(band_ratio(history_energies))
@@ -105,7 +115,15 @@ def block_features(frames: Tensor, sample_rate: float, max_lag: int, timings: Li
         else:
             raise ValueError(f"unknown voice method '{voice}' for frame features: expected "
                              f"srmr, srmr_causal, po, po_literal, learned or silero")
-    return torch.stack(taus), torch.stack(scores), raw
+    return _stack_rows(taus, frames), _stack_rows(scores, frames), raw
+
+
+def _stack_rows(rows: List[Tensor], frames: Tensor) -> Tensor:
+    """``rows`` of ``(..., frames)`` stacked, ``(0, ..., frames)`` when there are none
+    (a caller may ask for timings and no voice, or the reverse)."""
+    if len(rows) > 0:
+        return torch.stack(rows)
+    return frames.new_zeros([0] + list(frames.shape[:-2]))
 
 
 def finish_scores(scores: Tensor, voices: List[str], frames: Tensor,
@@ -130,7 +148,7 @@ def finish_scores(scores: Tensor, voices: List[str], frames: Tensor,
             out.append(learned_ratio(raw, onset_ratio(scores[i]), selector))
         else:
             out.append(scores[i])
-    return torch.stack(out)
+    return _stack_rows(out, frames)
 
 
 def learned_ratio(raw: Tensor, onset: Tensor, selector: List[Tensor]) -> Tensor:
@@ -140,7 +158,7 @@ def learned_ratio(raw: Tensor, onset: Tensor, selector: List[Tensor]) -> Tensor:
 
 def multi_features(frames: Tensor, sample_rate: float, max_lag: int, timings: List[str],
                    voices: List[str], basis: Tensor, srmr_kernels: Tensor,
-                   scot_width: int = SCOT_WIDTH, block: int = BLOCK,
+                   scot_width: int = SCOT_WIDTH, block: int = 0,
                    onsets: bool = True, history: Optional[Tensor] = None,
                    history_kernels: Optional[Tensor] = None, beta: Optional[Tensor] = None,
                    selector: Optional[List[Tensor]] = None) -> Tuple[Tensor, Tensor, Tensor]:
@@ -168,6 +186,8 @@ def multi_features(frames: Tensor, sample_rate: float, max_lag: int, timings: Li
     if history is not None:
         history = history.to(frames.dtype)
     n = frames.size(-3)
+    if block <= 0:
+        block = block_frames(length)
     taus: List[Tensor] = []
     scores: List[Tensor] = []
     raws: List[Tensor] = []
@@ -189,7 +209,7 @@ def multi_features(frames: Tensor, sample_rate: float, max_lag: int, timings: Li
 def frame_features(frames: Tensor, sample_rate: float, max_lag: int, timing: str = "phat",
                    voice: str = "srmr", basis: Optional[Tensor] = None,
                    srmr_kernels: Optional[Tensor] = None, scot_width: int = SCOT_WIDTH,
-                   block: int = BLOCK, history: Optional[Tensor] = None,
+                   block: int = 0, history: Optional[Tensor] = None,
                    history_kernels: Optional[Tensor] = None, beta: Optional[Tensor] = None,
                    selector: Optional[List[Tensor]] = None) -> Tuple[Tensor, Tensor]:
     """ITD and selection ratio of every frame of one framing.
@@ -203,7 +223,7 @@ def frame_features(frames: Tensor, sample_rate: float, max_lag: int, timing: str
             (``srmr_causal`` and ``learned`` with ``history (..., frames, W)`` and
             ``history_kernels``, ``learned`` with its ``selector`` weights).
         basis, srmr_kernels: from :func:`feature_kernels`, computed if None.
-        block: frames per block.
+        block: frames per block, 0 for :func:`block_frames`.
 
     Returns:
         ``(..., frames)`` ITD in seconds and ``(..., frames)`` ratio.

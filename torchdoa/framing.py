@@ -44,6 +44,11 @@ def num_frames(num_samples: int, frame_length: int, hop: int) -> int:
 
 def check_finite(x: Tensor, name: str = "audio") -> None:
     """Raise ``ValueError`` when ``x`` holds a NaN or an infinity."""
+    # A sum is finite only when every term is (NaN and infinities propagate): one
+    # reduction instead of an element-wise mask, the exact test only when it is not
+    # (or the sum overflowed).
+    if bool(torch.isfinite(x.sum())):
+        return
     if not bool(torch.isfinite(x).all()):
         n_bad = int((~torch.isfinite(x)).sum())
         raise ValueError(f"{name} holds {n_bad} NaN or infinite values")

@@ -104,8 +104,7 @@ def analytic_signal(x: Tensor) -> Tensor:
 
 def hilbert_envelope(x: Tensor) -> Tensor:
     """``|analytic(x)|`` over the last dimension, ``(..., n) -> (..., n)``."""
-    a = analytic_from_spectrum(torch.fft.rfft(x), x.size(-1))
-    return (a[..., 0].square() + a[..., 1].square()).sqrt()
+    return hilbert_envelope_from_spectrum(x, torch.fft.rfft(x))
 
 
 def modulation_bands(n_bands: int = N_BANDS, f_min: float = 4.0, f_max: float = 128.0,
@@ -148,21 +147,40 @@ def srmr_band_kernels(frame_length: int, sample_rate: float,
     return torch.cat([first, rows], 0).to(dtype)
 
 
-def envelope_fft_length(frame_length: int) -> int:
-    """Smallest ``n >= 2L - 1`` with no prime factor above 5 (a fast FFT size).
+def _is_smooth(n: int, primes: List[int]) -> bool:
+    for p in primes:
+        while n % p == 0:
+            n = n // p
+    return n == 1
 
-    Any such ``n`` gives the linear autocorrelation at lags ``0..L-1`` exactly.
+
+def envelope_fft_length(frame_length: int) -> int:
+    """A fast FFT size ``n >= 2L - 1`` for the envelope's autocorrelation.
+
+    Any such ``n`` gives the linear autocorrelation at lags ``0..L-1`` exactly; the
+    choice only sets the speed. Among the 11-smooth sizes up to 1/16 above ``2L - 1``
+    the one with the most factors of two wins (MKL and pocketfft run those fastest:
+    11264 = 2^10 11 in 0.29 ms against 0.74 ms for the 5-smooth 10935 = 3^7 5, at
+    ``L = 5440``), else the smallest 5-smooth size.
     """
-    n = 2 * frame_length - 1
-    smooth = False
-    while not smooth:
-        m = n
-        for p in [2, 3, 5]:
-            while m % p == 0:
-                m = m // p
-        smooth = m == 1
-        if not smooth:
-            n += 1
+    lo = 2 * frame_length - 1
+    best = 0
+    best_twos = -1
+    for n in range(lo, lo + lo // 16 + 1):
+        if _is_smooth(n, [2, 3, 5, 7, 11]):
+            twos = 0
+            m = n
+            while m % 2 == 0:
+                m = m // 2
+                twos += 1
+            if twos > best_twos:
+                best = n
+                best_twos = twos
+    if best > 0:
+        return best
+    n = lo
+    while not _is_smooth(n, [2, 3, 5]):
+        n += 1
     return n
 
 
@@ -184,14 +202,25 @@ def srmr_spectral_kernels(frame_length: int, sample_rate: float,
     return v.to(dtype)
 
 
-def srmr_band_energies_from_spectrum(mono_spectrum: Tensor, frame_length: int,
-                                     spectral_kernels: Tensor) -> Tensor:
-    """Band energies from the frame's ``L``-point rfft (``(..., L // 2 + 1)`` complex).
+def hilbert_envelope_from_spectrum(x: Tensor, spectrum: Tensor) -> Tensor:
+    """``|analytic(x)|`` from ``x`` and its ``rfft``: ``(..., n), (..., n // 2 + 1) -> (..., n)``.
 
-    ``(..., L // 2 + 1) -> (..., bands)``.
+    The analytic signal of :func:`analytic_from_spectrum` has real part ``x`` and
+    imaginary part ``irfft(-j X)`` (DC and Nyquist drop out, as its ``h`` says), so
+    one real inverse FFT of ``n`` replaces the complex one.
     """
-    analytic = analytic_from_spectrum(mono_spectrum, frame_length)
-    env = (analytic[..., 0].square() + analytic[..., 1].square()).sqrt()
+    quadrature = torch.fft.irfft(torch.complex(spectrum.imag, -spectrum.real), n=x.size(-1))
+    return (x.square() + quadrature.square()).sqrt()
+
+
+def srmr_band_energies_from_spectrum(mono: Tensor, mono_spectrum: Tensor,
+                                     spectral_kernels: Tensor) -> Tensor:
+    """Band energies from the mono frames and their ``L``-point rfft.
+
+    ``(..., L), (..., L // 2 + 1) complex -> (..., bands)``.
+    """
+    frame_length = mono.size(-1)
+    env = hilbert_envelope_from_spectrum(mono, mono_spectrum)
     env = env - env.mean(-1, keepdim=True)
     spec = torch.view_as_real(torch.fft.rfft(env, n=envelope_fft_length(frame_length)))
     return (spec[..., 0].square() + spec[..., 1].square()) @ spectral_kernels
@@ -211,7 +240,7 @@ def srmr_band_energies(mono: Tensor, sample_rate: float,
     n = mono.size(-1)
     if spectral_kernels is None:
         spectral_kernels = srmr_spectral_kernels(n, sample_rate, mono.dtype).to(mono.device)
-    return srmr_band_energies_from_spectrum(torch.fft.rfft(mono), n, spectral_kernels)
+    return srmr_band_energies_from_spectrum(mono, torch.fft.rfft(mono), spectral_kernels)
 
 
 def band_ratio(energies: Tensor) -> Tensor:
