@@ -120,6 +120,58 @@ def pair_counts(ratio: torch.Tensor, speech: torch.Tensor, sq_err: torch.Tensor,
     return counts_from_tables(sorted_tables(ratio, speech, sq_err), low, high)
 
 
+def lattice_features(rec: Recording, audio: torch.Tensor, length: int, lattice: int,
+                     max_lag_: int, timings: List[str], voices: List[str],
+                     basis: torch.Tensor, kernels: torch.Tensor, history_length: int = 0):
+    """One recording's features on the lattice frames of one frame size:
+    :func:`~torchdoa.features.multi_features` with ``onsets=False`` (the onsets and the
+    learned selector belong to each step's own framing: :func:`step_ratio`).
+
+    Returns:
+        ``(T, lattice frames)`` ITD, ``(V, lattice frames)`` scores and the learned
+        selector's raw features.
+    """
+    fs = rec.sample_rate
+    frames = frame_signal(audio, length, lattice)
+    hist, hist_kernels = None, None
+    if any(v in HISTORY_VOICES for v in voices):
+        w = max(length, history_length)
+        # The windows of every step's frames end where the lattice frames end.
+        hist = history_frames(mono_mix(audio), length, lattice, w)
+        hist_kernels = srmr_spectral_kernels(w, fs, audio.dtype)
+    return multi_features(frames, fs, max_lag_, timings, voices, basis, kernels,
+                          onsets=False, history=hist, history_kernels=hist_kernels)
+
+
+def step_ratio(rec: Recording, voice: str, score: torch.Tensor, raw: torch.Tensor, m: int,
+               length: int, hop: int, selector: Optional[List[torch.Tensor]] = None
+               ) -> torch.Tensor:
+    """The ratio of one voice for the step taking every ``m``-th lattice frame (hop
+    ``hop``), from its lattice ``score`` row: ``(lattice frames,) -> (frames,)``."""
+    # po: the previous frame of the step's own framing
+    if voice == "po":
+        return onset_ratio(score[::m])
+    if voice == "learned":
+        return learned_ratio(raw[::m], onset_ratio(score[::m]), selector)
+    if voice == "silero":
+        return silero_ratio(rec.audio, rec.sample_rate, length, hop).to(score.dtype)
+    return score[::m]
+
+
+def step_errors(rec: Recording, tau: torch.Tensor, length: int, hop: int,
+                ear_distance_m: float, c: float, head: str):
+    """Speech flags and squared azimuth errors of one step's frames.
+
+    ``tau``: ``(T, frames)``. Returns bool ``(frames,)`` and float64 ``(T, frames)``.
+    """
+    lab = rec.labels
+    times = frame_times(tau.shape[-1], length, hop, rec.sample_rate)
+    speech, truth = label_frames(times, lab.start_s, lab.end_s, lab.azimuth_start_deg,
+                                 lab.azimuth_end_deg)
+    sq = (azimuth_from_itd(tau, ear_distance_m, c, head).double() - truth).square()
+    return speech, sq
+
+
 def recording_tables(rec: Recording, audio: torch.Tensor, length: int, lattice: int,
                      hops: Sequence[int], max_lag_: int, timings: List[str], voices: List[str],
                      basis: torch.Tensor, kernels: torch.Tensor, ear_distance_m: float,
@@ -132,39 +184,16 @@ def recording_tables(rec: Recording, audio: torch.Tensor, length: int, lattice: 
     ``history_length``: samples of the causal selectors' window (``W >= L``);
     ``selector``: the learned selector's weights.
     """
-    fs = rec.sample_rate
-    frames = frame_signal(audio, length, lattice)
-    hist, hist_kernels = None, None
-    if any(v in HISTORY_VOICES for v in voices):
-        w = max(length, history_length)
-        # The windows of every step's frames end where the lattice frames end.
-        hist = history_frames(mono_mix(audio), length, lattice, w)
-        hist_kernels = srmr_spectral_kernels(w, fs, audio.dtype)
-    tau_all, ratio_all, raw_all = multi_features(frames, fs, max_lag_, timings, voices,
-                                                 basis, kernels, onsets=False, history=hist,
-                                                 history_kernels=hist_kernels)
+    tau_all, score_all, raw_all = lattice_features(rec, audio, length, lattice, max_lag_,
+                                                   timings, voices, basis, kernels,
+                                                   history_length)
     out = []
-    lab = rec.labels
     for hop in hops:
         m = hop // lattice
-        tau = tau_all[:, ::m]
-        times = frame_times(tau.shape[-1], length, hop, fs)
-        speech, truth = label_frames(times, lab.start_s, lab.end_s, lab.azimuth_start_deg,
-                                     lab.azimuth_end_deg)
-        sq = (azimuth_from_itd(tau, ear_distance_m, c, head).double() - truth).square()
-        per_voice = []
-        for vi, voice in enumerate(voices):
-            # po: the previous frame of the step's own framing
-            if voice == "po":
-                ratio = onset_ratio(ratio_all[vi, ::m])
-            elif voice == "learned":
-                ratio = learned_ratio(raw_all[::m], onset_ratio(ratio_all[vi, ::m]), selector)
-            elif voice == "silero":
-                ratio = silero_ratio(rec.audio, fs, length, hop).to(ratio_all.dtype)
-            else:
-                ratio = ratio_all[vi, ::m]
-            per_voice.append(sorted_tables(ratio, speech, sq))
-        out.append(per_voice)
+        speech, sq = step_errors(rec, tau_all[:, ::m], length, hop, ear_distance_m, c, head)
+        out.append([sorted_tables(step_ratio(rec, voice, score_all[vi], raw_all, m, length,
+                                             hop, selector), speech, sq)
+                    for vi, voice in enumerate(voices)])
     return out
 
 
@@ -372,12 +401,16 @@ def tpe_search(recordings: Sequence[Recording], objective: str = "joint_reg",
     study = optuna.create_study(study_name=study_name, storage=open_storage(storage, study_name),
                                 sampler=sampler, direction="minimize", load_if_exists=True)
     fs = recordings[0].sample_rate
-    voices, timings = list(space.voice), list(space.timing)
+    voices = list(space.voice)
     K = max_lag(base.ear_distance_m, fs, base.c)
     weights = torch.tensor([r.weight for r in recordings], dtype=torch.float64)
     selector = None
     if on_grid and "learned" in voices:
         selector = [w.detach() for w in load_selector(base.selector_model).weight_list()]
+    # Per framing and recording, the ITD of each timing and the ratio of each voice,
+    # computed the first time a trial needs them (a framing's spectra serve every
+    # method missing at that moment); per (framing, voice, timing), sorted tables.
+    features: Dict[tuple, List[Dict[str, torch.Tensor]]] = {}
     tables: Dict[tuple, list] = {}
 
     def evaluate(kw: dict) -> float:
@@ -388,32 +421,67 @@ def tpe_search(recordings: Sequence[Recording], objective: str = "joint_reg",
         except ValueError:
             return math.inf
 
-    def fill(key: tuple, pool) -> None:
-        length, hop = frame_geometry(key[0], key[1], fs)
-        if length <= K:
-            tables[key] = []
-            return
-        basis, kern = feature_kernels(length, fs, K)
+    def fill(kws: List[dict], pool) -> None:
+        need: Dict[tuple, tuple] = {}
+        for kw in kws:
+            key = (kw["frame_s"], kw["step"])
+            if key + (kw["voice"], kw["timing"]) in tables:
+                continue
+            have = features.get(key, [{}])[0]
+            ts, vs = need.get(key, ([], []))
+            if "tau:" + kw["timing"] not in have and kw["timing"] not in ts:
+                ts.append(kw["timing"])
+            if "ratio:" + kw["voice"] not in have and kw["voice"] not in vs:
+                vs.append(kw["voice"])
+            need[key] = (ts, vs)
+        for key, (ts, vs) in need.items():
+            length, hop = frame_geometry(key[0], key[1], fs)
+            if length <= K:
+                features[key] = []
+                continue
+            if ts or vs:
+                basis, kern = feature_kernels(length, fs, K)
 
-        def one(i):
-            return recording_tables(recordings[i], recordings[i].audio.float(), length, hop,
-                                    [hop], K, timings, voices, basis, kern, base.ear_distance_m,
-                                    base.c, base.head, int(round(base.history_s * fs)),
-                                    selector)[0]
+                def one(i, ts=ts, vs=vs, length=length, hop=hop, basis=basis, kern=kern):
+                    rec = recordings[i]
+                    tau, score, raw = lattice_features(rec, rec.audio.float(), length, hop, K,
+                                                       ts, vs, basis, kern,
+                                                       int(round(base.history_s * fs)))
+                    out = {"tau:" + t: tau[j] for j, t in enumerate(ts)}
+                    out.update({"ratio:" + v: step_ratio(rec, v, score[j], raw, 1, length,
+                                                         hop, selector)
+                                for j, v in enumerate(vs)})
+                    return out
 
-        tables[key] = list(pool.map(one, range(len(recordings))))
+                new = list(pool.map(one, range(len(recordings))))
+                old = features.get(key, [{} for _ in recordings])
+                features[key] = [{**a, **b} for a, b in zip(old, new, strict=True)]
+        for kw in kws:
+            key = (kw["frame_s"], kw["step"])
+            pair = key + (kw["voice"], kw["timing"])
+            if pair in tables:
+                continue
+            if not features[key]:
+                tables[pair] = []
+                continue
+            length, hop = frame_geometry(key[0], key[1], fs)
+            per_rec = []
+            for rec, feat in zip(recordings, features[key], strict=True):
+                speech, sq = step_errors(rec, feat["tau:" + kw["timing"]][None], length, hop,
+                                         base.ear_distance_m, base.c, base.head)
+                per_rec.append(sorted_tables(feat["ratio:" + kw["voice"]], speech, sq))
+            tables[pair] = per_rec
 
     def value_on_grid(kw: dict) -> float:
-        per_rec = tables[(kw["frame_s"], kw["step"])]
+        per_rec = tables[(kw["frame_s"], kw["step"], kw["voice"], kw["timing"])]
         if not per_rec or not 0 < kw["low"] < kw["high"]:
             return math.inf
-        vi, ti = voices.index(kw["voice"]), timings.index(kw["timing"])
         low = torch.tensor([kw["low"]])
         high = torch.tensor([kw["high"]])
         f1, mse, failed = [], [], []
         for tabs in per_rec:
-            cnt = counts_from_tables(tabs[vi], low, high)
-            sc = scores(cnt["n_good"], cnt["n_speech"], cnt["tp"], cnt["sse"][ti])
+            cnt = counts_from_tables(tabs, low, high)
+            sc = scores(cnt["n_good"], cnt["n_speech"], cnt["tp"], cnt["sse"][0])
             f1.append(sc["f1"])
             mse.append(sc["mse"])
             failed.append(sc["failed"])
@@ -432,9 +500,7 @@ def tpe_search(recordings: Sequence[Recording], objective: str = "joint_reg",
                 trials = [study.ask() for _ in range(min(batch, n_trials - done))]
                 suggested = [suggest_params(trial, space, on_grid) for trial in trials]
                 if on_grid:
-                    for kw in suggested:
-                        if (kw["frame_s"], kw["step"]) not in tables:
-                            fill((kw["frame_s"], kw["step"]), pool)
+                    fill(suggested, pool)
                     values = [value_on_grid(kw) for kw in suggested]
                 else:
                     values = list(pool.map(evaluate, suggested))
@@ -442,7 +508,7 @@ def tpe_search(recordings: Sequence[Recording], objective: str = "joint_reg",
                     study.tell(trial, value)
                 done += len(trials)
                 bar.update(len(trials))
-                bar.set_postfix(framings=len(tables))
+                bar.set_postfix(framings=len(features))
     finally:
         torch.set_num_threads(threads)
         bar.close()
@@ -453,4 +519,4 @@ def tpe_search(recordings: Sequence[Recording], objective: str = "joint_reg",
                                frame_s=round(p["frame_s"], 10), step=round(p["step"], 10),
                                low=best.user_attrs["low"], high=best.user_attrs["high"])
     return TPEResult(best_params, best.value, done, time.perf_counter() - t0, finished,
-                     len(tables))
+                     len(features))
