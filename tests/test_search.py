@@ -10,8 +10,18 @@ import torch
 
 from torchdoa.config import Params, SearchSpace
 from torchdoa.dataset import example_path, load_dataset
+from torchdoa.features import feature_kernels, multi_features
+from torchdoa.framing import frame_signal, history_frames
 from torchdoa.pipeline import Pipeline
-from torchdoa.search import grid_search, open_storage, threshold_pairs, tpe_search
+from torchdoa.search import (
+    grid_search,
+    lattice_cache,
+    lattice_take,
+    open_storage,
+    threshold_pairs,
+    tpe_search,
+)
+from torchdoa.voice import mono_mix, srmr_spectral_kernels
 
 
 @pytest.fixture(scope="module")
@@ -45,6 +55,30 @@ def test_grid_equals_single_evaluation_every_combination(example):
                             n_finite += 1
                             assert got == pytest.approx(ref, rel=1e-9)
     assert n_finite > 50
+
+
+def test_lattice_take_equals_each_steps_own_frames(example):
+    """Steps filled one after another from one lattice cache (every 2nd, 3rd, then
+    every frame) give the features of each step's own frames computed afresh."""
+    rec = example.recordings[0]
+    audio = rec.audio.double()
+    L, g, K = 1600, 400, 10
+    basis, kern = feature_kernels(L, rec.sample_rate, K, torch.float64)
+    cache = lattice_cache(rec, audio, L, g, history_length=8000)
+    n = cache.frames.size(0)
+    timings, voices = ["xcorr", "scot"], ["srmr", "po", "srmr_causal"]
+    for m in (2, 3, 1):
+        idx = torch.arange(0, n, m)
+        tau, score, _ = lattice_take(cache, idx, timings, voices, K, basis, kern, chunk=37)
+        own = frame_signal(audio, L, g * m)
+        hist = history_frames(mono_mix(audio), L, g * m, 8000)
+        ref_tau, ref_score, _ = multi_features(
+            own, rec.sample_rate, K, timings, voices, basis, kern, onsets=False, history=hist,
+            history_kernels=srmr_spectral_kernels(8000, rec.sample_rate, torch.float64))
+        assert tau.shape == ref_tau.shape == (2, own.size(0))
+        torch.testing.assert_close(tau, ref_tau, rtol=0, atol=1e-12)
+        torch.testing.assert_close(score, ref_score, rtol=1e-9, atol=0)
+    assert all(bool(d.all()) for d in cache.done.values())
 
 
 def test_threshold_pairs_count():

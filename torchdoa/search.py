@@ -25,7 +25,7 @@ from tqdm.auto import tqdm
 from .config import Params, SearchSpace
 from .dataset import Recording
 from .features import feature_kernels, learned_ratio, multi_features
-from .framing import frame_geometry, frame_signal, frame_times, history_frames
+from .framing import frame_geometry, frame_signal, frame_times, history_frames, num_frames
 from .head import azimuth_from_itd
 from .itd import max_lag
 from .metrics import OBJECTIVES, label_frames, scores, weighted_objectives
@@ -141,6 +141,76 @@ def lattice_features(rec: Recording, audio: torch.Tensor, length: int, lattice: 
         hist_kernels = srmr_spectral_kernels(w, fs, audio.dtype)
     return multi_features(frames, fs, max_lag_, timings, voices, basis, kernels,
                           onsets=False, history=hist, history_kernels=hist_kernels)
+
+
+@dataclass
+class LatticeCache:
+    """One recording's features on the lattice frames of one frame size, each lattice
+    frame computed the first time a step needs it: a step's frames are every
+    ``m``-th lattice frame, so the steps of a frame size share most of their work
+    (TPE tries many steps per frame size: 1000 trials on kemar-dev need 2.2x fewer
+    frames than framing by framing)."""
+
+    rec: Recording
+    length: int
+    lattice: int
+    frames: torch.Tensor  # (n, 2, L), a view of the audio
+    history: Optional[torch.Tensor]  # (n, W) causal windows, or None
+    history_kernels: Optional[torch.Tensor]
+    values: Dict[str, torch.Tensor]  # "tau:<timing>", "score:<voice>", "raw" -> (n, ...)
+    done: Dict[str, torch.Tensor]  # same keys -> bool (n,)
+
+
+def lattice_cache(rec: Recording, audio: torch.Tensor, length: int, lattice: int,
+                  history_length: int = 0) -> LatticeCache:
+    """An empty :class:`LatticeCache` for frames of ``length`` on hop ``lattice``."""
+    frames = frame_signal(audio, length, lattice)
+    w = max(length, history_length)
+    return LatticeCache(rec, length, lattice, frames,
+                        history_frames(mono_mix(audio), length, lattice, w),
+                        srmr_spectral_kernels(w, rec.sample_rate, audio.dtype), {}, {})
+
+
+def lattice_take(cache: LatticeCache, idx: torch.Tensor, timings: List[str],
+                 voices: List[str], max_lag_: int, basis: torch.Tensor,
+                 kernels: torch.Tensor, chunk: int = 1024):
+    """The lattice features at positions ``idx`` (``(k,)``), computing those missing.
+
+    Returns ``(T, k)`` ITD, ``(V, k)`` scores (``onsets=False``: frame powers for
+    ``po`` and ``learned``) and ``(k, 13)`` raw features of the learned selector.
+    """
+    n = cache.frames.size(0)
+    keys = ["tau:" + t for t in timings] + ["score:" + v for v in voices]
+    if "learned" in voices:
+        keys.append("raw")
+    missing = torch.zeros(idx.numel(), dtype=torch.bool)
+    for key in keys:
+        if key not in cache.done:
+            cache.done[key] = torch.zeros(n, dtype=torch.bool)
+        missing |= ~cache.done[key][idx]
+    todo = idx[missing]
+    need_t = [t for t in timings if not bool(cache.done["tau:" + t][todo].all())]
+    need_v = [v for v in voices if not bool(cache.done["score:" + v][todo].all())]
+    history = any(v in HISTORY_VOICES for v in need_v)
+    for start in range(0, todo.numel(), chunk):
+        pos = todo[start:start + chunk]
+        tau, score, raw = multi_features(
+            cache.frames[pos], cache.rec.sample_rate, max_lag_, need_t, need_v, basis,
+            kernels, onsets=False, history=cache.history[pos] if history else None,
+            history_kernels=cache.history_kernels if history else None)
+        rows = [("tau:" + t, tau[j]) for j, t in enumerate(need_t)]
+        rows += [("score:" + v, score[j]) for j, v in enumerate(need_v)]
+        if "learned" in need_v:
+            rows.append(("raw", raw))
+        for key, value in rows:
+            if key not in cache.values:
+                cache.values[key] = value.new_zeros((n,) + tuple(value.shape[1:]))
+            cache.values[key][pos] = value
+            cache.done[key][pos] = True
+    tau = torch.stack([cache.values["tau:" + t][idx] for t in timings])
+    score = torch.stack([cache.values["score:" + v][idx] for v in voices])
+    raw = cache.values["raw"][idx] if "learned" in voices else score.new_empty(0)
+    return tau, score, raw
 
 
 def step_ratio(rec: Recording, voice: str, score: torch.Tensor, raw: torch.Tensor, m: int,
@@ -407,11 +477,13 @@ def tpe_search(recordings: Sequence[Recording], objective: str = "joint_reg",
     selector = None
     if on_grid and "learned" in voices:
         selector = [w.detach() for w in load_selector(base.selector_model).weight_list()]
-    # Per framing and recording, the ITD of each timing and the ratio of each voice,
-    # computed the first time a trial needs them (a framing's spectra serve every
-    # method missing at that moment); per (framing, voice, timing), sorted tables.
-    features: Dict[tuple, List[Dict[str, torch.Tensor]]] = {}
+    # Per frame size and recording, a LatticeCache of the features on the lattice of
+    # every step of the space (the grid's lattice), filled as trials need frames; per
+    # (framing, voice, timing), the sorted tables of counts_from_tables.
+    caches: Dict[float, list] = {}
+    framings = set()
     tables: Dict[tuple, list] = {}
+    history_length = int(round(base.history_s * fs))
 
     def evaluate(kw: dict) -> float:
         if not 0 < kw["low"] < kw["high"]:
@@ -422,55 +494,38 @@ def tpe_search(recordings: Sequence[Recording], objective: str = "joint_reg",
             return math.inf
 
     def fill(kws: List[dict], pool) -> None:
-        need: Dict[tuple, tuple] = {}
         for kw in kws:
-            key = (kw["frame_s"], kw["step"])
-            if key + (kw["voice"], kw["timing"]) in tables:
-                continue
-            have = features.get(key, [{}])[0]
-            ts, vs = need.get(key, ([], []))
-            if "tau:" + kw["timing"] not in have and kw["timing"] not in ts:
-                ts.append(kw["timing"])
-            if "ratio:" + kw["voice"] not in have and kw["voice"] not in vs:
-                vs.append(kw["voice"])
-            need[key] = (ts, vs)
-        for key, (ts, vs) in need.items():
-            length, hop = frame_geometry(key[0], key[1], fs)
-            if length <= K:
-                features[key] = []
-                continue
-            if ts or vs:
-                basis, kern = feature_kernels(length, fs, K)
-
-                def one(i, ts=ts, vs=vs, length=length, hop=hop, basis=basis, kern=kern):
-                    rec = recordings[i]
-                    tau, score, raw = lattice_features(rec, rec.audio.float(), length, hop, K,
-                                                       ts, vs, basis, kern,
-                                                       int(round(base.history_s * fs)))
-                    out = {"tau:" + t: tau[j] for j, t in enumerate(ts)}
-                    out.update({"ratio:" + v: step_ratio(rec, v, score[j], raw, 1, length,
-                                                         hop, selector)
-                                for j, v in enumerate(vs)})
-                    return out
-
-                new = list(pool.map(one, range(len(recordings))))
-                old = features.get(key, [{} for _ in recordings])
-                features[key] = [{**a, **b} for a, b in zip(old, new, strict=True)]
-        for kw in kws:
-            key = (kw["frame_s"], kw["step"])
-            pair = key + (kw["voice"], kw["timing"])
+            frame_s, step = kw["frame_s"], kw["step"]
+            pair = (frame_s, step, kw["voice"], kw["timing"])
             if pair in tables:
                 continue
-            if not features[key]:
+            framings.add((frame_s, step))
+            length, hop = frame_geometry(frame_s, step, fs)
+            if length <= K:
                 tables[pair] = []
                 continue
-            length, hop = frame_geometry(key[0], key[1], fs)
-            per_rec = []
-            for rec, feat in zip(recordings, features[key], strict=True):
-                speech, sq = step_errors(rec, feat["tau:" + kw["timing"]][None], length, hop,
-                                         base.ear_distance_m, base.c, base.head)
-                per_rec.append(sorted_tables(feat["ratio:" + kw["voice"]], speech, sq))
-            tables[pair] = per_rec
+            if frame_s not in caches:
+                hops = [frame_geometry(frame_s, st, fs)[1] for st in space.grid("step")]
+                lattice = reduce(math.gcd, hops + [hop])
+                caches[frame_s] = [lattice_cache(r, r.audio.float(), length, lattice,
+                                                 history_length) for r in recordings]
+            basis, kern = feature_kernels(length, fs, K)
+
+            def one(i, kw=kw, length=length, hop=hop, basis=basis, kern=kern):
+                rec, cache = recordings[i], caches[kw["frame_s"]][i]
+                if hop % cache.lattice:
+                    raise ValueError(f"step {kw['step']} is off the lattice of "
+                                     f"{cache.lattice} samples")
+                m = hop // cache.lattice
+                idx = torch.arange(num_frames(rec.audio.size(-1), length, hop)) * m
+                tau, score, raw = lattice_take(cache, idx, [kw["timing"]], [kw["voice"]], K,
+                                               basis, kern)
+                ratio = step_ratio(rec, kw["voice"], score[0], raw, 1, length, hop, selector)
+                speech, sq = step_errors(rec, tau, length, hop, base.ear_distance_m, base.c,
+                                         base.head)
+                return sorted_tables(ratio, speech, sq)
+
+            tables[pair] = list(pool.map(one, range(len(recordings))))
 
     def value_on_grid(kw: dict) -> float:
         per_rec = tables[(kw["frame_s"], kw["step"], kw["voice"], kw["timing"])]
@@ -508,7 +563,7 @@ def tpe_search(recordings: Sequence[Recording], objective: str = "joint_reg",
                     study.tell(trial, value)
                 done += len(trials)
                 bar.update(len(trials))
-                bar.set_postfix(framings=len(features))
+                bar.set_postfix(framings=len(framings))
     finally:
         torch.set_num_threads(threads)
         bar.close()
@@ -519,4 +574,4 @@ def tpe_search(recordings: Sequence[Recording], objective: str = "joint_reg",
                                frame_s=round(p["frame_s"], 10), step=round(p["step"], 10),
                                low=best.user_attrs["low"], high=best.user_attrs["high"])
     return TPEResult(best_params, best.value, done, time.perf_counter() - t0, finished,
-                     len(features))
+                     len(framings))
