@@ -71,7 +71,8 @@ def main():
     for name, n, wall, rate, p, v in rows:
         desc = "" if p is None else (f"{p.voice}, {p.timing}, {p.frame_s:.3f} s, step {p.step:.2f}, "
                                      f"low {p.low:.2f}, high {p.high:.2f}")
-        print(f"| {name} | {n} | {wall:.1f} | {rate:.3g} | {v:.4f} | {desc} |")
+        value = "" if math.isnan(v) else f"{v:.4f}"
+        print(f"| {name} | {n} | {wall:.1f} | {rate:.3g} | {value} | {desc} |")
 
 
 if __name__ == "__main__":
