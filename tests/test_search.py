@@ -86,14 +86,20 @@ def test_threshold_pairs_count():
     assert SearchSpace().n_combinations() == 16_342_470
 
 
-def test_tpe_on_grid_values_are_the_pipeline_values(example, tmp_path):
+@pytest.mark.parametrize("voices,timings,n_trials", [
+    (("srmr", "po"), ("xcorr", "phat", "scot"), 16),
+    # the causal selectors read the lattice cache's history windows and raw features
+    (("srmr_causal", "learned"), ("phat",), 24),
+])
+def test_tpe_on_grid_values_are_the_pipeline_values(example, tmp_path, voices, timings,
+                                                    n_trials):
     recs = example.split("train")
-    space = SearchSpace(voice=("srmr", "po"), timing=("xcorr", "phat", "scot"),
+    space = SearchSpace(voice=voices, timing=timings,
                         frame_s=(0.2, 0.4, 0.1), step=(0.5, 1.0, 0.25))
     base = Params(ear_distance_m=example.ear_distance_m)
-    res = tpe_search(recs, "joint", space, base, n_trials=16, seed=1,
+    res = tpe_search(recs, "joint", space, base, n_trials=n_trials, seed=1,
                      storage=str(tmp_path / "g.journal"), progress=False)
-    assert res.n_evaluated == 16
+    assert res.n_evaluated == n_trials
     n_finite = 0
     for t in res.trials:
         p = base.replace(voice=t.params["voice"], timing=t.params["timing"],
