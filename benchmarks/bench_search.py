@@ -63,7 +63,7 @@ def main():
             r = tpe_search(recs, "joint_reg", space, Params(ear_distance_m=D), n_trials=n,
                            storage=str(Path(tmp) / "s.journal"), study_name=f"bench{n}",
                            on_grid=on_grid)
-        kind = f"on the grid, {r.n_framings} framings computed" if on_grid else "continuous"
+        kind = f"on the grid, {r.n_framings} framings tried" if on_grid else "continuous"
         rows.append((f"TPE ({kind}), {n} trials", r.n_evaluated, r.wall_s,
                      r.n_evaluated / r.wall_s, r.best_params, r.best_value))
     print("\n| run | evaluated | wall (s) | per second | best joint_reg | best params |")

@@ -30,7 +30,7 @@ from .head import azimuth_from_itd
 from .itd import max_lag
 from .metrics import OBJECTIVES, label_frames, scores, weighted_objectives
 from .pipeline import Pipeline
-from .selector import load_selector
+from .selector import RAW_FEATURES, load_selector
 from .vad import silero_ratio
 from .voice import HISTORY_VOICES, mono_mix, onset_ratio, srmr_spectral_kernels
 
@@ -120,43 +120,19 @@ def pair_counts(ratio: torch.Tensor, speech: torch.Tensor, sq_err: torch.Tensor,
     return counts_from_tables(sorted_tables(ratio, speech, sq_err), low, high)
 
 
-def lattice_features(rec: Recording, audio: torch.Tensor, length: int, lattice: int,
-                     max_lag_: int, timings: List[str], voices: List[str],
-                     basis: torch.Tensor, kernels: torch.Tensor, history_length: int = 0):
-    """One recording's features on the lattice frames of one frame size:
-    :func:`~torchdoa.features.multi_features` with ``onsets=False`` (the onsets and the
-    learned selector belong to each step's own framing: :func:`step_ratio`).
-
-    Returns:
-        ``(T, lattice frames)`` ITD, ``(V, lattice frames)`` scores and the learned
-        selector's raw features.
-    """
-    fs = rec.sample_rate
-    frames = frame_signal(audio, length, lattice)
-    hist, hist_kernels = None, None
-    if any(v in HISTORY_VOICES for v in voices):
-        w = max(length, history_length)
-        # The windows of every step's frames end where the lattice frames end.
-        hist = history_frames(mono_mix(audio), length, lattice, w)
-        hist_kernels = srmr_spectral_kernels(w, fs, audio.dtype)
-    return multi_features(frames, fs, max_lag_, timings, voices, basis, kernels,
-                          onsets=False, history=hist, history_kernels=hist_kernels)
-
-
 @dataclass
 class LatticeCache:
     """One recording's features on the lattice frames of one frame size, each lattice
     frame computed the first time a step needs it: a step's frames are every
-    ``m``-th lattice frame, so the steps of a frame size share most of their work
-    (TPE tries many steps per frame size: 1000 trials on kemar-dev need 2.2x fewer
-    frames than framing by framing)."""
+    ``m``-th lattice frame, so the steps of a frame size share their work (the grid
+    takes every lattice frame at once; TPE tries many steps per frame size, and 1000
+    trials on kemar-dev need 2.2x fewer frames than framing by framing)."""
 
     rec: Recording
-    length: int
     lattice: int
     frames: torch.Tensor  # (n, 2, L), a view of the audio
-    history: Optional[torch.Tensor]  # (n, W) causal windows, or None
-    history_kernels: Optional[torch.Tensor]
+    history: torch.Tensor  # (n, W) causal windows ending with each frame, a view
+    history_kernels: torch.Tensor  # their srmr_spectral_kernels
     values: Dict[str, torch.Tensor]  # "tau:<timing>", "score:<voice>", "raw" -> (n, ...)
     done: Dict[str, torch.Tensor]  # same keys -> bool (n,)
 
@@ -166,20 +142,27 @@ def lattice_cache(rec: Recording, audio: torch.Tensor, length: int, lattice: int
     """An empty :class:`LatticeCache` for frames of ``length`` on hop ``lattice``."""
     frames = frame_signal(audio, length, lattice)
     w = max(length, history_length)
-    return LatticeCache(rec, length, lattice, frames,
+    # The windows of every step's frames end where the lattice frames end.
+    return LatticeCache(rec, lattice, frames,
                         history_frames(mono_mix(audio), length, lattice, w),
                         srmr_spectral_kernels(w, rec.sample_rate, audio.dtype), {}, {})
 
 
 def lattice_take(cache: LatticeCache, idx: torch.Tensor, timings: List[str],
                  voices: List[str], max_lag_: int, basis: torch.Tensor,
-                 kernels: torch.Tensor, chunk: int = 1024):
-    """The lattice features at positions ``idx`` (``(k,)``), computing those missing.
+                 kernels: torch.Tensor, chunk: int = 0):
+    """The lattice features at positions ``idx`` (``(k,)``), computing those missing
+    by :func:`~torchdoa.features.multi_features`, ``chunk`` frames at a time (0: about
+    4e6 samples per channel, which bounds the gathered copy).
 
     Returns ``(T, k)`` ITD, ``(V, k)`` scores (``onsets=False``: frame powers for
     ``po`` and ``learned``) and ``(k, 13)`` raw features of the learned selector.
     """
     n = cache.frames.size(0)
+    if idx.numel() == 0:  # a recording shorter than one frame
+        empty = cache.frames.new_zeros(0)
+        return (empty.new_zeros(len(timings), 0), empty.new_zeros(len(voices), 0),
+                empty.new_zeros(0, len(RAW_FEATURES)) if "learned" in voices else empty)
     keys = ["tau:" + t for t in timings] + ["score:" + v for v in voices]
     if "learned" in voices:
         keys.append("raw")
@@ -192,6 +175,7 @@ def lattice_take(cache: LatticeCache, idx: torch.Tensor, timings: List[str],
     need_t = [t for t in timings if not bool(cache.done["tau:" + t][todo].all())]
     need_v = [v for v in voices if not bool(cache.done["score:" + v][todo].all())]
     history = any(v in HISTORY_VOICES for v in need_v)
+    chunk = chunk or max(1, (1 << 22) // cache.frames.size(-1))
     for start in range(0, todo.numel(), chunk):
         pos = todo[start:start + chunk]
         tau, score, raw = multi_features(
@@ -254,9 +238,9 @@ def recording_tables(rec: Recording, audio: torch.Tensor, length: int, lattice: 
     ``history_length``: samples of the causal selectors' window (``W >= L``);
     ``selector``: the learned selector's weights.
     """
-    tau_all, score_all, raw_all = lattice_features(rec, audio, length, lattice, max_lag_,
-                                                   timings, voices, basis, kernels,
-                                                   history_length)
+    cache = lattice_cache(rec, audio, length, lattice, history_length)
+    tau_all, score_all, raw_all = lattice_take(cache, torch.arange(cache.frames.size(0)),
+                                               timings, voices, max_lag_, basis, kernels)
     out = []
     for hop in hops:
         m = hop // lattice
@@ -417,7 +401,7 @@ class TPEResult:
     n_evaluated: int
     wall_s: float
     trials: list
-    n_framings: int = 0  # (frame, step) pairs whose features were computed (on the grid)
+    n_framings: int = 0  # (frame, step) pairs the trials landed on (on the grid)
 
 
 def suggest_params(trial, space: SearchSpace, on_grid: bool = True) -> dict:
