@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from loop_reference import band_kernels, dtft_bands, frame_loop
+from loop_reference import band_kernels, dtft_bands, frame_loop, padded_bands
 
 from torchdoa.dataset import load_dataset
 from torchdoa.features import feature_kernels, frame_features
@@ -59,7 +59,11 @@ def main():
     dtft = dtft_bands(L, fs)
     t_dtft, ref_dtft = best_of(lambda: frame_loop(audio64, fs, L, H, K, D, kernels=dtft,
                                                   srmr="dtft"), 1)
+    t_pad, ref_pad = best_of(lambda: frame_loop(audio64, fs, L, H, K, D,
+                                                kernels=padded_bands(L, fs),
+                                                srmr="dtft_fft"), 1)
     ratio_gap = float(np.abs(ref_dtft[:, 2] / ref[:, 2] - 1).max())
+    pad_gap = float(np.abs(ref_pad[:, 2] / ref[:, 2] - 1).max())
     seconds = n / fs
     rows = []
     for threads in (1, 2):
@@ -70,14 +74,16 @@ def main():
         rows.append((threads, t_torch, err))
     print(f"{seconds:.0f} s of 16 kHz stereo, frames {L} samples (0.34 s), hop {H} (step 0.9), "
           f"{frames.shape[0]} frames, GCC-PHAT ITD + Woodworth azimuth + SRMR ratio, float32\n")
-    print("| threads | torch batched (s) | x real time | loop, DTFT at 0.25 Hz (s) | speed-up | "
-          "loop, closed-form SRMR (s) | speed-up | max azimuth diff (rad) |")
-    print("|---|---|---|---|---|---|---|---|")
+    print("| threads | torch batched (s) | x real time | loop, DTFT matrix at 0.25 Hz (s) | "
+          "speed-up | loop, DTFT by padded FFT (s) | speed-up | loop, closed-form SRMR (s) | "
+          "speed-up | max azimuth diff (rad) |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for threads, t_torch, err in rows:
         print(f"| {threads} | {t_torch:.3f} | {seconds / t_torch:.0f}x | {t_dtft:.2f} | "
-              f"{t_dtft / t_torch:.1f}x | {t_loop:.2f} | {t_loop / t_torch:.1f}x | {err:.1e} |")
-    print(f"\nThe loops run numpy on one thread. SRMR ratio, DTFT loop vs closed form: max relative "
-          f"difference {ratio_gap:.1e}.")
+              f"{t_dtft / t_torch:.1f}x | {t_pad:.2f} | {t_pad / t_torch:.1f}x | {t_loop:.2f} | "
+              f"{t_loop / t_torch:.1f}x | {err:.1e} |")
+    print(f"\nThe loops run numpy on one thread. SRMR ratio against the closed form, max "
+          f"relative difference: DTFT matrix {ratio_gap:.1e}, DTFT by padded FFT {pad_gap:.1e}.")
 
 
 if __name__ == "__main__":

@@ -32,18 +32,35 @@ def dtft_bands(L: int, fs: float, df: float = 0.25):
     return out
 
 
+def padded_bands(L: int, fs: float, df: float = 0.25):
+    """For ``srmr="dtft_fft"``: the FFT length that samples the DTFT every ``df`` Hz,
+    the bins kept and, per band, the trapezoid abscissae (the band's ends interpolated)."""
+    n = int(round(fs / df))
+    f = np.arange(n // 2 + 1) * fs / n
+    out = []
+    for j in range(8):
+        fc = 4 * 32 ** (j / 7)
+        lo, hi = fc * (np.sqrt(1 + 1 / 16) - 0.25), fc * (np.sqrt(1 + 1 / 16) + 0.25)
+        out.append(np.concatenate([[lo], f[(f > lo) & (f < hi)], [hi]]))
+    top = int(np.ceil(max(b[-1] for b in out) / (fs / n))) + 2
+    return n, f[:top], out
+
+
 def frame_loop(audio: np.ndarray, fs: int, L: int, H: int, K: int, D: float, c: float = 343.0,
                low: float = 1.5, high: float = 7.0, kernels=None, srmr: str = "closed_form"):
     """GCC-PHAT ITD, Woodworth azimuth and SRMR ratio for every frame, one at a time.
 
     ``srmr="dtft"`` integrates the envelope's DTFT sampled at 0.25 Hz (the direct
-    reading of METHOD.md); ``"closed_form"`` uses the FFT autocorrelation and the
-    closed-form band kernels, a loop that already knows the library's shortcut.
+    reading of METHOD.md) by a matrix per band; ``"dtft_fft"`` samples the same DTFT
+    with one zero-padded FFT (``kernels`` from :func:`padded_bands`); ``"closed_form"``
+    uses the FFT autocorrelation and the closed-form band kernels, a loop that already
+    knows the library's shortcut.
 
     Returns an array (frames, 4): ITD s, azimuth rad, ratio, good.
     """
     if kernels is None:
-        kernels = band_kernels(L, fs) if srmr == "closed_form" else dtft_bands(L, fs)
+        kernels = {"closed_form": band_kernels, "dtft": dtft_bands,
+                   "dtft_fft": padded_bands}[srmr](L, fs)
     out = []
     bound = np.pi / 2 + 1
     for start in range(0, audio.shape[1] - L + 1, H):
@@ -64,7 +81,11 @@ def frame_loop(audio: np.ndarray, fs: int, L: int, H: int, K: int, D: float, c: 
         theta = brentq(lambda t, u=u: t + np.sin(t) - u, -np.pi / 2, np.pi / 2)
         env = np.abs(ss.hilbert(fr.mean(0)))
         env = env - env.mean()
-        if srmr == "closed_form":
+        if srmr == "dtft_fft":
+            n_fft, f, grids = kernels
+            power = np.abs(np.fft.rfft(env, n_fft)[:len(f)]) ** 2
+            e = np.array([np.trapezoid(np.interp(g, f, power), g) for g in grids])
+        elif srmr == "closed_form":
             spec = np.fft.rfft(env, 2 * L)
             ac = np.fft.irfft(np.abs(spec) ** 2, 2 * L)[:L]
             e = ac @ kernels
