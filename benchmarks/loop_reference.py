@@ -5,13 +5,20 @@ import scipy.signal as ss
 from scipy.optimize import brentq
 
 
+def band_edges():
+    """Falk et al.'s 8 modulation bands (Q = 2, 4 to 128 Hz), ``(lo, hi)`` in Hz."""
+    out = []
+    for j in range(8):
+        fc = 4 * 32 ** (j / 7)
+        out.append((fc * (np.sqrt(1 + 1 / 16) - 0.25), fc * (np.sqrt(1 + 1 / 16) + 0.25)))
+    return out
+
+
 def band_kernels(L: int, fs: float) -> np.ndarray:
     """(L, 8) closed-form band integrals over the envelope autocorrelation."""
     k = np.arange(1, L)
     cols = []
-    for j in range(8):
-        fc = 4 * 32 ** (j / 7)
-        lo, hi = fc * (np.sqrt(1 + 1 / 16) - 0.25), fc * (np.sqrt(1 + 1 / 16) + 0.25)
+    for lo, hi in band_edges():
         cols.append(np.concatenate([[hi - lo], fs / (np.pi * k) * (np.sin(2 * np.pi * hi * k / fs)
                                                                    - np.sin(2 * np.pi * lo * k / fs))]))
     return np.stack(cols, 1)
@@ -22,9 +29,7 @@ def dtft_bands(L: int, fs: float, df: float = 0.25):
     (METHOD.md: 'sampling the DTFT at 0.25 Hz or finer is accurate enough')."""
     out = []
     n = np.arange(L)
-    for j in range(8):
-        fc = 4 * 32 ** (j / 7)
-        lo, hi = fc * (np.sqrt(1 + 1 / 16) - 0.25), fc * (np.sqrt(1 + 1 / 16) + 0.25)
+    for lo, hi in band_edges():
         f = np.linspace(lo, hi, int(np.ceil((hi - lo) / df)) + 1)
         w = np.full(len(f), f[1] - f[0])
         w[[0, -1]] *= 0.5
@@ -38,9 +43,7 @@ def padded_bands(L: int, fs: float, df: float = 0.25):
     n = int(round(fs / df))
     f = np.arange(n // 2 + 1) * fs / n
     out = []
-    for j in range(8):
-        fc = 4 * 32 ** (j / 7)
-        lo, hi = fc * (np.sqrt(1 + 1 / 16) - 0.25), fc * (np.sqrt(1 + 1 / 16) + 0.25)
+    for lo, hi in band_edges():
         out.append(np.concatenate([[lo], f[(f > lo) & (f < hi)], [hi]]))
     top = int(np.ceil(max(b[-1] for b in out) / (fs / n))) + 2
     return n, f[:top], out

@@ -131,8 +131,12 @@ class LatticeCache:
     rec: Recording
     lattice: int
     frames: torch.Tensor  # (n, 2, L), a view of the audio
-    history: torch.Tensor  # (n, W) causal windows ending with each frame, a view
-    history_kernels: torch.Tensor  # their srmr_spectral_kernels
+    audio: torch.Tensor  # (2, time)
+    history_length: int  # W, samples of the causal windows
+    # (n, W) windows ending with each lattice frame and their SRMR kernels, built the
+    # first time a causal voice needs them
+    history: Optional[torch.Tensor]
+    history_kernels: Optional[torch.Tensor]
     values: Dict[str, torch.Tensor]  # "tau:<timing>", "score:<voice>", "raw" -> (n, ...)
     done: Dict[str, torch.Tensor]  # same keys -> bool (n,)
 
@@ -140,12 +144,8 @@ class LatticeCache:
 def lattice_cache(rec: Recording, audio: torch.Tensor, length: int, lattice: int,
                   history_length: int = 0) -> LatticeCache:
     """An empty :class:`LatticeCache` for frames of ``length`` on hop ``lattice``."""
-    frames = frame_signal(audio, length, lattice)
-    w = max(length, history_length)
-    # The windows of every step's frames end where the lattice frames end.
-    return LatticeCache(rec, lattice, frames,
-                        history_frames(mono_mix(audio), length, lattice, w),
-                        srmr_spectral_kernels(w, rec.sample_rate, audio.dtype), {}, {})
+    return LatticeCache(rec, lattice, frame_signal(audio, length, lattice), audio,
+                        max(length, history_length), None, None, {}, {})
 
 
 def lattice_take(cache: LatticeCache, idx: torch.Tensor, timings: List[str],
@@ -175,6 +175,13 @@ def lattice_take(cache: LatticeCache, idx: torch.Tensor, timings: List[str],
     need_t = [t for t in timings if not bool(cache.done["tau:" + t][todo].all())]
     need_v = [v for v in voices if not bool(cache.done["score:" + v][todo].all())]
     history = any(v in HISTORY_VOICES for v in need_v)
+    if history and cache.history is None:
+        w = cache.history_length
+        # The windows of every step's frames end where the lattice frames end.
+        cache.history = history_frames(mono_mix(cache.audio), cache.frames.size(-1),
+                                       cache.lattice, w)
+        cache.history_kernels = srmr_spectral_kernels(w, cache.rec.sample_rate,
+                                                      cache.audio.dtype)
     chunk = chunk or max(1, (1 << 22) // cache.frames.size(-1))
     for start in range(0, todo.numel(), chunk):
         pos = todo[start:start + chunk]
@@ -195,6 +202,14 @@ def lattice_take(cache: LatticeCache, idx: torch.Tensor, timings: List[str],
     score = torch.stack([cache.values["score:" + v][idx] for v in voices])
     raw = cache.values["raw"][idx] if "learned" in voices else score.new_empty(0)
     return tau, score, raw
+
+
+def step_lattice(frame_s: float, steps: Sequence[float], sample_rate: int):
+    """Frame length, every step's hop and their lattice (the hops' gcd) for one frame
+    size: ``(L, [hop], lattice)``."""
+    geo = [frame_geometry(frame_s, s, sample_rate) for s in steps]
+    hops = [h for _, h in geo]
+    return geo[0][0], hops, reduce(math.gcd, hops)
 
 
 def step_ratio(rec: Recording, voice: str, score: torch.Tensor, raw: torch.Tensor, m: int,
@@ -328,13 +343,10 @@ def grid_search(recordings: Sequence[Recording], space: SearchSpace = SearchSpac
     try:
         with ThreadPoolExecutor(workers) as pool:
             for fi, frame_s in enumerate(frames_s):
-                geo = [frame_geometry(frame_s, s, fs) for s in steps]
-                L = geo[0][0]
+                L, hops, lattice = step_lattice(frame_s, steps, fs)
                 if L <= K:
                     bar.update(len(recordings))
                     continue
-                hops = [h for _, h in geo]
-                lattice = reduce(math.gcd, hops)
                 basis, kern = feature_kernels(L, fs, K, dtype)
 
                 def counts(i, L=L, hops=hops, lattice=lattice, basis=basis, kern=kern):
@@ -465,7 +477,6 @@ def tpe_search(recordings: Sequence[Recording], objective: str = "joint_reg",
     # every step of the space (the grid's lattice), filled as trials need frames; per
     # (framing, voice, timing), the sorted tables of counts_from_tables.
     caches: Dict[float, list] = {}
-    framings = set()
     tables: Dict[tuple, list] = {}
     history_length = int(round(base.history_s * fs))
 
@@ -483,14 +494,12 @@ def tpe_search(recordings: Sequence[Recording], objective: str = "joint_reg",
             pair = (frame_s, step, kw["voice"], kw["timing"])
             if pair in tables:
                 continue
-            framings.add((frame_s, step))
             length, hop = frame_geometry(frame_s, step, fs)
             if length <= K:
                 tables[pair] = []
                 continue
             if frame_s not in caches:
-                hops = [frame_geometry(frame_s, st, fs)[1] for st in space.grid("step")]
-                lattice = reduce(math.gcd, hops + [hop])
+                lattice = step_lattice(frame_s, list(space.grid("step")) + [step], fs)[2]
                 caches[frame_s] = [lattice_cache(r, r.audio.float(), length, lattice,
                                                  history_length) for r in recordings]
             basis, kern = feature_kernels(length, fs, K)
@@ -510,6 +519,9 @@ def tpe_search(recordings: Sequence[Recording], objective: str = "joint_reg",
                 return sorted_tables(ratio, speech, sq)
 
             tables[pair] = list(pool.map(one, range(len(recordings))))
+
+    def n_framings() -> int:
+        return len({pair[:2] for pair in tables})
 
     def value_on_grid(kw: dict) -> float:
         per_rec = tables[(kw["frame_s"], kw["step"], kw["voice"], kw["timing"])]
@@ -547,7 +559,7 @@ def tpe_search(recordings: Sequence[Recording], objective: str = "joint_reg",
                     study.tell(trial, value)
                 done += len(trials)
                 bar.update(len(trials))
-                bar.set_postfix(framings=len(framings))
+                bar.set_postfix(framings=n_framings())
     finally:
         torch.set_num_threads(threads)
         bar.close()
@@ -558,4 +570,4 @@ def tpe_search(recordings: Sequence[Recording], objective: str = "joint_reg",
                                frame_s=round(p["frame_s"], 10), step=round(p["step"], 10),
                                low=best.user_attrs["low"], high=best.user_attrs["high"])
     return TPEResult(best_params, best.value, done, time.perf_counter() - t0, finished,
-                     len(framings))
+                     n_framings())
