@@ -1,7 +1,8 @@
 """The streaming module on the robot's budget: per-chunk compute time of the TorchScript
 module (1 thread, 10 ms chunks at 16 kHz, 0.34 s frames, step 0.9), beside the eager
 module and the torch.export program, and the onset-to-DOA latency of the paper's
-Fig. 18 for 0.35 / 0.45 / 0.6 s frames on kemar-dev.
+Fig. 18 for 0.35 / 0.45 / 0.6 s frames on kemar-dev, with paper_best's thresholds and
+with thresholds fitted on the other recordings (leave-one-recording-out).
 
     python benchmarks/bench_stream.py [--dataset ../shared/data/kemar-dev] [--pt2-seconds 60]
 """
@@ -70,13 +71,19 @@ def main():
 
     print(f"\n## onset-to-DOA latency (Fig. 18), {ds.name} split train, paper_best with "
           f"D = {params.ear_distance_m} m, 10 ms chunks, DOA within 20 deg\n")
-    print(LATENCY_HEADER)
-    rows = latency_table(recs, params, [0.35, 0.45, 0.6])
-    for r in rows:
-        print(r.markdown())
-    first = rows[0]
-    print(f"\n0.35 s frames: mean {first.mean_s:.3f} s vs the paper's {PAPER_LATENCY_S} s: "
-          f"ratio {first.mean_s / PAPER_LATENCY_S:.2f}")
+    for held_out in (False, True):
+        print("\nthresholds fitted on the other recordings (objective joint, `torchdoa "
+              "latency --held-out`)\n" if held_out else "thresholds of paper_best\n")
+        print(LATENCY_HEADER)
+        rows = latency_table(recs, params, [0.35, 0.45, 0.6], held_out=held_out)
+        for r in rows:
+            print(r.markdown())
+        first = rows[0]
+        print(f"\n0.35 s frames: mean {first.mean_s:.3f} s vs the paper's {PAPER_LATENCY_S} s: "
+              f"ratio {first.mean_s / PAPER_LATENCY_S:.2f}")
+        for r in rows:
+            if r.thresholds:
+                print(f"{r.frame_s:.2f} s: {r.thresholds_text([rec.id for rec in recs])}")
 
 
 if __name__ == "__main__":

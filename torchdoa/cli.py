@@ -267,7 +267,8 @@ def cmd_latency(args) -> int:
     frames = _number_list(args.frames, "--frames")
     torch.set_num_threads(args.threads)
     rows = latency_table(ds.split(args.split), base, frames, args.chunk, args.tolerance,
-                         progress=lambda msg: print(msg, file=sys.stderr))
+                         progress=lambda msg: print(msg, file=sys.stderr),
+                         held_out=args.held_out)
     if args.json:
         print(json.dumps({"chunk_s": args.chunk, "tolerance_deg": args.tolerance,
                           "rows": [_jsonable(vars(r)) for r in rows]}))
@@ -276,6 +277,10 @@ def cmd_latency(args) -> int:
               f"DOA within {args.tolerance:g} deg, TorchScript, {args.threads} thread(s)")
         print(LATENCY_HEADER)
         print("\n".join(r.markdown() for r in rows))
+        for r in rows:
+            if r.thresholds:
+                ids = [rec.id for rec in ds.split(args.split)]
+                print(f"held-out thresholds at {r.frame_s:.2f} s: {r.thresholds_text(ids)}")
     if args.plot:
         from .plots import plot_latency
 
@@ -477,6 +482,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--chunk", type=float, default=0.01, help="chunk length in s")
     p.add_argument("--tolerance", type=float, default=20.0, help="DOA tolerance in degrees")
     p.add_argument("--threads", type=int, default=1, help="torch threads (the robot's budget)")
+    p.add_argument("--held-out", action="store_true",
+                   help="stream each recording with the thresholds fitted (objective joint) "
+                        "on the other recordings at each frame size")
     p.add_argument("--json", action="store_true")
     p.add_argument("--plot", type=Path, help="PNG like the paper's Fig. 18")
     p.add_argument("--resample", type=int)

@@ -16,7 +16,7 @@ module's compute per chunk, a twentieth of a millisecond, is left out).
 """
 import math
 from dataclasses import asdict, dataclass
-from typing import Callable, Dict, List, Optional, Sequence, Union
+from typing import Callable, Dict, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 import torch
@@ -29,6 +29,7 @@ from .learn import recording_selector_frames, selector_dataset, train_selector
 from .metrics import label_frames, scores, weighted_objectives
 from .pipeline import Pipeline
 from .search import pair_counts
+from .voice import OPEN_HIGH
 
 SELECTORS = ("srmr", "po", "srmr_causal", "silero", "learned")
 # Selectors whose ratio is a probability: their decision is ``p > 0.5`` unless fitted.
@@ -93,6 +94,34 @@ def fit_thresholds(ratios: Sequence[torch.Tensor], speech: Sequence[torch.Tensor
                               torch.stack(fails, -1), weights, frame_s, lam)[objective]
     best = int(torch.argmin(obj))
     return float(pairs[best, 0]), float(pairs[best, 1])
+
+
+def held_out_thresholds(recordings: Sequence[Recording], params: Params,
+                        objective: str = "joint", lam: float = 0.5) -> List[Tuple[float, float]]:
+    """Leave-one-recording-out thresholds of ``params``' ratio selector at its framing:
+    entry ``i`` is the ``(low, high)`` that :func:`fit_thresholds` picks on every
+    recording but ``i`` (so recording ``i`` can be scored with thresholds that never
+    saw its labels). An open upper end (``inf``) is returned as :data:`OPEN_HIGH`."""
+    if len(recordings) < 2:
+        raise ValueError("leave-one-recording-out needs at least 2 recordings")
+    if params.voice in PROBABILITY_SELECTORS or params.voice not in SELECTORS:
+        raise ValueError(f"held-out thresholds are fitted for the ratio selectors srmr, po "
+                         f"and srmr_causal, not '{params.voice}'")
+    pipe = Pipeline(params, recordings[0].sample_rate)
+    tracks = [pipe.estimate(rec.audio) for rec in recordings]
+    frames_of = [_frames_of(t, rec) for t, rec in zip(tracks, recordings, strict=True)]
+    ratios = [t.ratio.double() for t in tracks]
+    speech = [f["speech"] for f in frames_of]
+    sq_err = [f["error"].square() for f in frames_of]
+    weights = torch.tensor([r.weight for r in recordings], dtype=torch.float64)
+    out = []
+    for i in range(len(recordings)):
+        train = [j for j in range(len(recordings)) if j != i]
+        low, high = fit_thresholds([ratios[j] for j in train], [speech[j] for j in train],
+                                   [sq_err[j] for j in train], weights[train],
+                                   params.frame_s, objective, lam)
+        out.append((low, min(high, OPEN_HIGH)))
+    return out
 
 
 def _availability(times: np.ndarray, frame_length: int, sample_rate: int,

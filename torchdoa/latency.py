@@ -6,10 +6,15 @@ availability time is that chunk's end plus the chunk's measured compute time. Fo
 labelled speech onset the latency is the time from the onset to the first good DOA
 within ``tolerance_deg`` of the truth that becomes available after the onset and before
 the talker's turn is over (its row's end plus one frame, or the next onset).
+
+The thresholds are the configuration's, or, with ``held_out=True``, those that the
+project's threshold fit (:func:`torchdoa.compare.held_out_thresholds`) picks at each
+frame size on the other recordings: each recording is then streamed with thresholds
+that never saw its labels.
 """
 import time
 from dataclasses import dataclass
-from typing import List, Sequence
+from typing import List, Sequence, Tuple
 
 import numpy as np
 import torch
@@ -17,6 +22,7 @@ import torch
 from .config import Params
 from .dataset import Labels, Recording
 from .streaming import StreamingDOA, script
+from .voice import OPEN_HIGH
 
 CHUNK_S = 0.01
 
@@ -89,6 +95,13 @@ class LatencyRow:
     median_s: float
     compute_median_ms: float
     compute_p99_ms: float
+    # Per recording (low, high) when they were fitted on the other recordings.
+    thresholds: Tuple[Tuple[float, float], ...] = ()
+
+    def thresholds_text(self, ids: Sequence[str]) -> str:
+        """The fitted thresholds, one ``id low < r < high`` per recording."""
+        return ", ".join(f"{i} {lo:.3g} < r < {'inf' if hi >= OPEN_HIGH else f'{hi:.3g}'}"
+                         for i, (lo, hi) in zip(ids, self.thresholds, strict=True))
 
     def markdown(self) -> str:
         return (f"| {self.frame_s:.2f} | {self.n_onsets} | {self.n_detected} | "
@@ -114,18 +127,30 @@ def summarize(frame_s: float, latencies: np.ndarray, compute_s: np.ndarray) -> L
 
 def latency_table(recordings: Sequence[Recording], params: Params, frames: Sequence[float],
                   chunk_s: float = CHUNK_S, tolerance_deg: float = 20.0,
-                  progress=None) -> List[LatencyRow]:
+                  progress=None, held_out: bool = False, objective: str = "joint",
+                  lam: float = 0.5) -> List[LatencyRow]:
     """One :class:`LatencyRow` per frame size, streaming every recording through the
-    TorchScript module of ``params`` with that frame size."""
+    TorchScript module of ``params`` with that frame size (and, with ``held_out``, the
+    thresholds fitted by ``objective`` on the other recordings)."""
+    # compare imports this module's onset_latencies.
+    from .compare import held_out_thresholds
+
+    fs = recordings[0].sample_rate
     rows = []
     for frame_s in frames:
-        module = script(StreamingDOA(params.replace(frame_s=frame_s), recordings[0].sample_rate))
+        p = params.replace(frame_s=frame_s)
+        fits = held_out_thresholds(recordings, p, objective, lam) if held_out else []
+        module = script(StreamingDOA(p, fs))
         lat, compute = [], []
-        for rec in recordings:
+        for i, rec in enumerate(recordings):
+            if held_out:
+                module = script(StreamingDOA(p.replace(low=fits[i][0], high=fits[i][1]), fs))
             run = stream_recording(module, rec.audio, rec.sample_rate, chunk_s)
             lat.append(onset_latencies(run, rec.labels, frame_s, tolerance_deg))
             compute.append(run.chunk_compute_s)
-        rows.append(summarize(frame_s, np.concatenate(lat), np.concatenate(compute)))
+        row = summarize(frame_s, np.concatenate(lat), np.concatenate(compute))
+        row.thresholds = tuple(fits)
+        rows.append(row)
         if progress is not None:
             progress(f"frame {frame_s:.2f} s: done")
     return rows

@@ -18,6 +18,9 @@ FRAME_VOICES = ("srmr", "po", "po_literal")
 HISTORY_VOICES = ("srmr_causal", "learned")
 EPS = 1e-12
 N_BANDS = 8
+# An open upper threshold as a parameter: finite (as Params wants), float32's largest
+# (float32 ratios compare with it), and every finite ratio lies below it, as below inf.
+OPEN_HIGH = float(torch.finfo(torch.float32).max)
 
 
 def mono_mix(frames: Tensor) -> Tensor:
