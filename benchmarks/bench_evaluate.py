@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from loop_reference import band_kernels, frame_loop
+from loop_reference import band_kernels, dtft_bands, frame_loop, padded_bands
 
 from torchdoa.config import Params
 from torchdoa.dataset import load_dataset
@@ -22,15 +22,21 @@ from torchdoa.pipeline import Pipeline
 DEFAULT = Path(__file__).resolve().parents[2] / "shared" / "data" / "kemar-dev"
 
 
-def loop_evaluate(recs, p: Params, fs: int):
-    """Per-frame loop over every recording, then the same metrics in numpy."""
+LOOPS = {"closed_form": band_kernels, "dtft": dtft_bands, "dtft_fft": padded_bands}
+LOOP_NAMES = {"dtft": "DTFT matrix at 0.25 Hz", "dtft_fft": "DTFT by padded FFT",
+              "closed_form": "closed-form SRMR"}
+
+
+def loop_evaluate(recs, p: Params, fs: int, srmr: str = "closed_form"):
+    """Per-frame loop over every recording (``srmr`` as in
+    :func:`loop_reference.frame_loop`), then the same metrics in numpy."""
     L, H = frame_geometry(p.frame_s, p.step, fs)
     K = max_lag(p.ear_distance_m, fs)
-    kern = band_kernels(L, fs)
+    kern = LOOPS[srmr](L, fs)
     num = den = 0.0
     for rec in recs:
         out = frame_loop(rec.audio.double().numpy(), fs, L, H, K, p.ear_distance_m,
-                         low=p.low, high=p.high, kernels=kern)
+                         low=p.low, high=p.high, kernels=kern, srmr=srmr)
         t = frame_times(len(out), L, H, fs).numpy()
         lab = np.array(rec.labels.rows())
         speech = np.zeros(len(t), bool)
@@ -58,13 +64,17 @@ def main():
     recs = ds.split("train")
     seconds = sum(r.duration_s for r in recs)
     p = Params(ear_distance_m=ds.ear_distance_m or 0.18)
-    t = time.perf_counter()
-    joint_loop = loop_evaluate(recs, p, ds.sample_rate)
-    t_loop = time.perf_counter() - t
+    loops = {}
+    for srmr in ("dtft", "dtft_fft", "closed_form"):
+        t = time.perf_counter()
+        joint = loop_evaluate(recs, p, ds.sample_rate, srmr)
+        loops[srmr] = (time.perf_counter() - t, joint)
     print(f"{len(recs)} recordings, {seconds:.0f} s, paper_best (srmr, phat, 0.34 s, step 0.9), "
           f"D = {p.ear_distance_m}\n")
-    print("| threads | batched evaluate (s) | per-frame loop (s) | speed-up | joint, batched | joint, loop |")
-    print("|---|---|---|---|---|---|")
+    print("| threads | batched evaluate (s) | " + " | ".join(
+        f"loop, {LOOP_NAMES[k]} (s) | speed-up" for k in loops) + " | joint, batched | "
+        + " | ".join(f"joint, {LOOP_NAMES[k]}" for k in loops) + " |")
+    print("|---" * (3 + 3 * len(loops)) + "|")
     for threads in (1, 2):
         torch.set_num_threads(threads)
         Pipeline(p, ds.sample_rate).evaluate(recs)
@@ -73,8 +83,10 @@ def main():
             t = time.perf_counter()
             ev = Pipeline(p, ds.sample_rate).evaluate(recs)
             best = min(best, time.perf_counter() - t)
-        print(f"| {threads} | {best:.3f} | {t_loop:.2f} | {t_loop / best:.1f}x | "
-              f"{ev.objectives['joint']:.6f} | {joint_loop:.6f} |")
+        print(f"| {threads} | {best:.3f} | "
+              + " | ".join(f"{t_loop:.2f} | {t_loop / best:.1f}x" for t_loop, _ in loops.values())
+              + f" | {ev.objectives['joint']:.6f} | "
+              + " | ".join(f"{j:.6f}" for _, j in loops.values()) + " |")
 
 
 if __name__ == "__main__":
