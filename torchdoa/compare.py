@@ -96,6 +96,16 @@ def fit_thresholds(ratios: Sequence[torch.Tensor], speech: Sequence[torch.Tensor
     return float(pairs[best, 0]), float(pairs[best, 1])
 
 
+def fit_without(i: int, ratios: Sequence[torch.Tensor], speech: Sequence[torch.Tensor],
+                sq_err: Sequence[torch.Tensor], weights: torch.Tensor, frame_s: float,
+                objective: str = "joint", lam: float = 0.5) -> tuple:
+    """:func:`fit_thresholds` over every recording but ``i`` (fold ``i`` of
+    leave-one-recording-out)."""
+    train = [j for j in range(len(ratios)) if j != i]
+    return fit_thresholds([ratios[j] for j in train], [speech[j] for j in train],
+                          [sq_err[j] for j in train], weights[train], frame_s, objective, lam)
+
+
 def held_out_thresholds(recordings: Sequence[Recording], params: Params,
                         objective: str = "joint", lam: float = 0.5) -> List[Tuple[float, float]]:
     """Leave-one-recording-out thresholds of ``params``' ratio selector at its framing:
@@ -116,10 +126,8 @@ def held_out_thresholds(recordings: Sequence[Recording], params: Params,
     weights = torch.tensor([r.weight for r in recordings], dtype=torch.float64)
     out = []
     for i in range(len(recordings)):
-        train = [j for j in range(len(recordings)) if j != i]
-        low, high = fit_thresholds([ratios[j] for j in train], [speech[j] for j in train],
-                                   [sq_err[j] for j in train], weights[train],
-                                   params.frame_s, objective, lam)
+        low, high = fit_without(i, ratios, speech, sq_err, weights, params.frame_s, objective,
+                                lam)
         out.append((low, min(high, OPEN_HIGH)))
     return out
 
@@ -194,15 +202,12 @@ def compare_selectors(recordings: Sequence[Recording], params: Params = Params()
                 fold_ratios = [shared] * n_rec
             goods = []
             for i in range(n_rec):
-                train = [j for j in range(n_rec) if j != i]
                 ratios = fold_ratios[i]
                 if sel in PROBABILITY_SELECTORS and not fit_probability_thresholds:
                     low, high = DECISION
                 else:
-                    low, high = fit_thresholds([ratios[j] for j in train],
-                                               [speech[j] for j in train],
-                                               [sq_err[j] for j in train], weights[train],
-                                               frame_s, objective, lam)
+                    low, high = fit_without(i, ratios, speech, sq_err, weights, frame_s,
+                                            objective, lam)
                 goods.append((ratios[i] > low) & (ratios[i] < high))
             rows.append(score_decisions(sel, frame_s, length, recordings, base, goods, weights,
                                         lam, tolerance_deg, chunk_s))

@@ -140,7 +140,7 @@ def latency_table(recordings: Sequence[Recording], params: Params, frames: Seque
     for frame_s in frames:
         p = params.replace(frame_s=frame_s)
         fits = held_out_thresholds(recordings, p, objective, lam) if held_out else []
-        module = script(StreamingDOA(p, fs))
+        module = None if held_out else script(StreamingDOA(p, fs))
         lat, compute = [], []
         for i, rec in enumerate(recordings):
             if held_out:
