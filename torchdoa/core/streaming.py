@@ -1,0 +1,395 @@
+"""The pipeline on a live stream: chunks of audio in, the rows of completed frames out.
+
+:class:`StreamingDOA` keeps its state in buffers: the last ``B`` samples (the only
+ones a frame still to come can need: ``B = L``, or the history window ``W`` of the
+causal selectors), the previous frame (for the power onsets) and three counters.
+Each chunk completes the frames whose last sample it holds; their features come from
+:func:`torchdoa.features.block_features`, the same function the
+offline pipeline uses, so the rows equal the offline track's.
+
+With the silero selector the module also holds silero-vad's own TorchScript model,
+fed the mono mix in whole 512-sample chunks as they arrive (as offline), and the
+recent chunk probabilities; that model keeps its state inside, so this selector is
+exported with TorchScript only.
+
+:meth:`StreamingDOA.step` is the same computation as a pure function of the state,
+with shapes that depend on the chunk length only (candidate rows and a validity
+mask), which is what ``torch.export`` needs; :class:`ExportedStep` wraps it for
+``torch.export`` and :func:`initial_state` gives the state of a new stream.
+"""
+import json
+import warnings
+from pathlib import Path
+from typing import Dict, List, Optional, Tuple, Union
+
+import torch
+from torch import Tensor, nn
+
+from ..functional.framing import check_finite, frame_geometry
+from ..functional.head import azimuth_from_itd
+from ..functional.itd import max_lag
+from ..functional.voice import (
+    HISTORY_VOICES,
+    frame_power,
+    onset_ratio,
+    power_onset_literal_ratio,
+    select_frames,
+    srmr_spectral_kernels,
+)
+from ..io.config import Params
+from ..selectors.learned import FrameSelector, load_selector
+from ..selectors.silero import chunk_length, new_vad, speech_probability_at
+from .features import block_features, feature_kernels, learned_ratio
+from .pipeline import history_length
+
+ROW_COLUMNS = ("time_s", "itd_s", "azimuth_rad", "ratio", "good")
+SELECTOR_BUFFERS = ("sel_mean", "sel_std", "sel_w1", "sel_b1", "sel_w2", "sel_b2", "sel_w3",
+                    "sel_b3")
+
+
+def initial_state(frame_length: int, buffer_length: Optional[int] = None
+                  ) -> Tuple[Tensor, Tensor, Tensor]:
+    """State of a new stream: ``tail (2, B)`` (``B = buffer_length``, default ``L``),
+    ``previous (2, L)`` float32 zeros and ``counters (3,)`` int64 zeros (samples seen,
+    next frame start, frames done)."""
+    buffer = frame_length if buffer_length is None else buffer_length
+    return (torch.zeros(2, buffer), torch.zeros(2, frame_length),
+            torch.zeros(3, dtype=torch.int64))
+
+
+class _NoVAD(nn.Module):
+    """Stands in for the silero model when the module uses another selector (TorchScript
+    compiles every branch, so the attribute must exist); it is never called."""
+
+    def forward(self, x: Tensor, sr: int) -> Tensor:
+        raise RuntimeError("no silero model in this module")
+
+    @torch.jit.export
+    def reset_states(self) -> None:
+        pass
+
+
+class StreamingDOA(nn.Module):
+    """Stateful DOA for a live stream of float32 ``(2, n)`` chunks, ``n >= 1``.
+
+    ``forward(chunk)`` returns ``(k, 5)`` rows ``time_s, itd_s, azimuth_rad, ratio,
+    good`` for the ``k >= 0`` frames the chunk completes (``time_s`` is the frame
+    centre from the first sample since :meth:`reset`). Memory is bounded: the state
+    is ``O(L)`` whatever the stream's length.
+
+    ``selector``: the learned selector's weights for ``voice = "learned"`` (the
+    package's, or ``params.selector_model``'s, when None).
+    """
+
+    def __init__(self, params: Params = Params(), sample_rate: int = 16000,
+                 selector: Optional[FrameSelector] = None):
+        super().__init__()
+        self.sample_rate = int(sample_rate)
+        self.frame_length, self.hop = frame_geometry(params.frame_s, params.step, sample_rate)
+        self.max_lag = max_lag(params.ear_distance_m, sample_rate, params.c)
+        if self.frame_length <= self.max_lag:
+            raise ValueError(f"frame of {self.frame_length} samples is not longer than the lag "
+                             f"range K = {self.max_lag}")
+        self.timings: List[str] = [params.timing]
+        self.voices: List[str] = [params.voice]
+        self.voice = params.voice
+        self.head = params.head
+        self.ear_distance_m = float(params.ear_distance_m)
+        self.c = float(params.c)
+        self.low = float(params.low)
+        self.high = float(params.high)
+        self.scot_width = int(params.scot_width)
+        basis, kernels = feature_kernels(self.frame_length, sample_rate, self.max_lag)
+        self.register_buffer("basis", basis, persistent=False)
+        self.register_buffer("srmr_kernels", kernels, persistent=False)
+        self.uses_history = params.voice in HISTORY_VOICES
+        self.history_length = (history_length(params, sample_rate) if self.uses_history
+                               else self.frame_length)
+        self.buffer_length = self.history_length
+        self.register_buffer("history_kernels", srmr_spectral_kernels(
+            self.history_length, sample_rate) if self.uses_history else torch.zeros(0),
+            persistent=False)
+        self.uses_beta = params.timing == "phat_beta"
+        self.register_buffer("beta", torch.tensor(params.phat_beta, dtype=torch.float32),
+                             persistent=False)
+        weights = [torch.zeros(0)] * len(SELECTOR_BUFFERS)
+        if params.voice == "learned":
+            sel = selector if selector is not None else load_selector(params.selector_model)
+            weights = [w.detach().float().clone() for w in sel.weight_list()]
+            if len(weights) != len(SELECTOR_BUFFERS):
+                raise ValueError(f"the streaming module takes a selector of "
+                                 f"{len(SELECTOR_BUFFERS) // 2 - 1} layers")
+        # Named buffers (not a list) so that TorchScript and torch.export both keep them.
+        for name, w in zip(SELECTOR_BUFFERS, weights, strict=True):
+            self.register_buffer(name, w, persistent=False)
+        # silero-vad: its model (a TorchScript module with its own recurrent state), the
+        # samples not yet in a whole chunk, the recent chunk probabilities and two counts
+        # (pending samples, chunks done).
+        self.vad_chunk = 512 if sample_rate == 16000 else 256
+        self.n_recent = self.frame_length // self.vad_chunk + 3
+        if params.voice == "silero":
+            chunk_length(sample_rate)  # a clear error for a rate the model cannot take
+            self.vad = new_vad()
+        else:
+            self.vad = _NoVAD()
+        self.register_buffer("vad_pending", torch.zeros(self.vad_chunk))
+        self.register_buffer("vad_recent", torch.zeros(self.n_recent))
+        self.register_buffer("vad_counts", torch.zeros(2, dtype=torch.int64))
+        tail, previous, counters = initial_state(self.frame_length, self.buffer_length)
+        self.register_buffer("tail", tail)
+        self.register_buffer("previous", previous)
+        self.register_buffer("counters", counters)
+
+    @torch.jit.export
+    def reset(self) -> None:
+        """Start a new stream: time 0 is the next chunk's first sample."""
+        self.tail.zero_()
+        self.previous.zero_()
+        self.counters.zero_()
+        self.vad_pending.zero_()
+        self.vad_recent.zero_()
+        self.vad_counts.zero_()
+        self.vad.reset_states()
+
+    def _vad_update(self, chunk: Tensor) -> Tuple[Tensor, int]:
+        """Run silero-vad on the whole chunks this audio completes; returns the recent
+        probabilities (``(R + new,)``) and the chunk index of the first of them."""
+        mono = 0.5 * (chunk[0] + chunk[1])
+        n_pending = int(self.vad_counts[0])
+        buf = torch.cat([self.vad_pending[:n_pending], mono])
+        size = self.vad_chunk
+        n_new = buf.size(0) // size
+        probs: List[Tensor] = [self.vad_recent]
+        with torch.no_grad():
+            for i in range(n_new):
+                probs.append(self.vad(buf[i * size:(i + 1) * size], self.sample_rate).reshape(1))
+        recent = torch.cat(probs)
+        done = int(self.vad_counts[1])
+        first = done - self.n_recent
+        rest = buf[n_new * size:]
+        self.vad_pending[: rest.size(0)] = rest
+        self.vad_counts[0] = rest.size(0)
+        self.vad_counts[1] = done + n_new
+        self.vad_recent.copy_(recent[recent.size(0) - self.n_recent:])
+        return recent, first
+
+    def initial_state(self) -> Tuple[Tensor, Tensor, Tensor]:
+        """The state of a new stream for :meth:`step`."""
+        return initial_state(self.frame_length, self.buffer_length)
+
+    def _history(self, buf: Tensor, offsets: Tensor) -> Tensor:
+        """Mono windows of ``W`` samples ending with the frames at ``offsets`` of ``buf``."""
+        if not self.uses_history:
+            return buf.new_zeros(0)
+        w = self.history_length
+        index = (offsets + self.frame_length - w).unsqueeze(-1) + torch.arange(w, dtype=torch.int64)
+        return 0.5 * (buf[0][index] + buf[1][index])
+
+    def _candidates(self, chunk: Tensor, tail: Tensor,
+                    counters: Tensor) -> Tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+        """The next ``kmax = (n - 1) // H + 2`` frames, of which those that end in the
+        chunk are valid: ``(kmax, 2, L)`` frames, their ``(kmax, W)`` history windows
+        (empty without a causal selector), ``(kmax,)`` starts, ``(kmax,)`` validity, and
+        the extended buffer ``(2, B + n)``.
+
+        At most ``kmax - 1`` frames end in a chunk; the spare candidate keeps the frame
+        count above 1, which ``torch.export`` cannot otherwise trace for every ``n``.
+        """
+        n = chunk.size(-1)
+        length = self.frame_length
+        buf = torch.cat([tail, chunk], -1)
+        seen = counters[0]
+        # Frame ends lie in (seen, seen + n] and are hop apart.
+        kmax = (n - 1) // self.hop + 2
+        starts = counters[1] + torch.arange(kmax, dtype=torch.int64) * self.hop
+        valid = starts + length <= seen + n
+        skew = self.buffer_length - length
+        offsets = (starts - (seen - self.buffer_length)).clamp(skew, skew + n)
+        index = offsets.unsqueeze(-1) + torch.arange(length, dtype=torch.int64)
+        frames = buf[:, index].transpose(0, 1)
+        return frames, self._history(buf, offsets), starts, valid, buf
+
+    def _rows(self, frames: Tensor, history: Tensor, starts: Tensor, previous: Tensor,
+              counters: Tensor, vad_probs: Optional[Tensor] = None,
+              vad_first: int = 0) -> Tensor:
+        """Rows of consecutive frames that follow ``previous``; ``(k, 2, L) -> (k, 5)``.
+
+        ``vad_probs``: silero's recent chunk probabilities, the first of them chunk
+        ``vad_first``."""
+        frames = frames.contiguous()
+        beta: Optional[Tensor] = None
+        if self.uses_beta:
+            beta = self.beta
+        tau, score, raw = block_features(frames, float(self.sample_rate), self.max_lag,
+                                         self.timings, self.voices, self.basis,
+                                         self.srmr_kernels, self.scot_width, history.contiguous(),
+                                         self.history_kernels, beta)
+        tau = tau[0]
+        first = counters[2] == 0
+        onset = score[0]
+        if self.voice == "po" or self.voice == "learned":
+            onset = onset_ratio(torch.cat([frame_power(previous).unsqueeze(0), score[0]]))[1:]
+        elif self.voice == "po_literal":
+            onset = power_onset_literal_ratio(torch.cat([previous.unsqueeze(0), frames]))[1:]
+        if self.voice == "po" or self.voice == "po_literal" or self.voice == "learned":
+            # The stream's first frame has no previous frame: r_0 = 1 as offline.
+            is_first = (torch.arange(onset.size(0)) == 0) & first
+            onset = torch.where(is_first, torch.ones_like(onset), onset)
+        ratio = onset
+        if self.voice == "silero":
+            if vad_probs is None:
+                raise ValueError("the silero selector needs its chunk probabilities")
+            ratio = speech_probability_at(vad_probs, vad_first, self.vad_chunk,
+                                          self.frame_length, starts).to(tau.dtype)
+        if self.voice == "learned":
+            ratio = learned_ratio(raw, onset, [self.sel_mean, self.sel_std, self.sel_w1,
+                                               self.sel_b1, self.sel_w2, self.sel_b2,
+                                               self.sel_w3, self.sel_b3])
+        azimuth = azimuth_from_itd(tau, self.ear_distance_m, self.c, self.head)
+        good = select_frames(ratio, self.low, self.high)
+        times = (starts.to(torch.float64) + self.frame_length / 2.0) / float(self.sample_rate)
+        return torch.stack([times.to(tau.dtype), tau, azimuth, ratio, good.to(tau.dtype)], -1)
+
+    def _check(self, chunk: Tensor) -> None:
+        if chunk.dim() != 2 or chunk.size(0) != 2 or chunk.size(1) < 1:
+            raise ValueError(f"expected a chunk shaped (2, n) with n >= 1, got {list(chunk.shape)}")
+        if chunk.dtype != torch.float32:
+            raise ValueError(f"expected float32 audio, got {chunk.dtype}")
+        check_finite(chunk, "chunk")
+
+    def forward(self, chunk: Tensor) -> Tensor:
+        """``(2, n) -> (k, 5)`` rows of the frames this chunk completes."""
+        self._check(chunk)
+        vad_probs: Optional[Tensor] = None
+        vad_first = 0
+        if self.voice == "silero":
+            vad_probs, vad_first = self._vad_update(chunk)
+        n = chunk.size(-1)
+        length = self.frame_length
+        seen = int(self.counters[0])
+        start = int(self.counters[1])
+        buf = torch.cat([self.tail, chunk], -1)
+        end = seen + n
+        k = (end - length - start) // self.hop + 1 if end >= start + length else 0
+        if k > 0:
+            offset = start - (seen - self.buffer_length)
+            span = buf[:, offset: offset + (k - 1) * self.hop + length]
+            frames = span.unfold(-1, length, self.hop).transpose(0, 1)
+            starts = start + torch.arange(k, dtype=torch.int64) * self.hop
+            offsets = offset + torch.arange(k, dtype=torch.int64) * self.hop
+            rows = self._rows(frames, self._history(buf, offsets), starts, self.previous,
+                              self.counters, vad_probs, vad_first)
+            self.previous.copy_(frames[k - 1])
+        else:
+            rows = torch.zeros(0, 5)
+        self.tail.copy_(buf[:, n:])
+        self.counters[0] += n
+        self.counters[1] += k * self.hop
+        self.counters[2] += k
+        return rows
+
+    def step(self, chunk: Tensor, tail: Tensor, previous: Tensor,
+             counters: Tensor) -> Tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+        """:meth:`forward` as a pure function of the state, with static shapes.
+
+        Args:
+            chunk: ``(2, n)`` float32.
+            tail, previous, counters: the state, from :func:`initial_state` for a new
+                stream or from the previous call.
+
+        Returns:
+            ``rows (kmax, 5)``, ``valid (kmax,)`` bool (the rows to keep, a prefix), and
+            the new ``tail``, ``previous``, ``counters``. ``kmax = (n - 1) // H + 2``.
+        """
+        frames, history, starts, valid, buf = self._candidates(chunk, tail, counters)
+
+        def compute(frames: Tensor, history: Tensor, starts: Tensor, previous: Tensor,
+                    counters: Tensor) -> Tensor:
+            return self._rows(frames, history, starts, previous, counters)
+
+        def skip(frames: Tensor, history: Tensor, starts: Tensor, previous: Tensor,
+                 counters: Tensor) -> Tensor:
+            return frames.new_zeros(frames.size(0), 5)
+
+        # Most chunks of a live stream complete no frame: skip their features.
+        rows = torch.cond(valid.any(), compute, skip,
+                          (frames, history, starts, previous, counters))
+        k = valid.sum()
+        last = (k - 1).clamp(min=0)
+        new_previous = torch.where(k > 0, frames[last], previous)
+        n = chunk.size(-1)
+        new_counters = counters + torch.stack([torch.full_like(k, n), k * self.hop, k])
+        return rows, valid, buf[:, n:], new_previous, new_counters
+
+
+class ExportedStep(nn.Module):
+    """:meth:`StreamingDOA.step` as ``forward``, the module ``torch.export`` traces."""
+
+    def __init__(self, stream: StreamingDOA):
+        super().__init__()
+        self.stream = stream
+
+    def forward(self, chunk: Tensor, tail: Tensor, previous: Tensor,
+                counters: Tensor) -> Tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+        return self.stream.step(chunk, tail, previous, counters)
+
+
+def script(stream: StreamingDOA) -> torch.jit.ScriptModule:
+    """The TorchScript module of a stream (``torch.jit.script``)."""
+    with warnings.catch_warnings():
+        # Deprecated upstream but what the robot PC loads; export_program is the successor.
+        warnings.filterwarnings("ignore", message=".*torch.jit.*deprecated")
+        return torch.jit.script(stream)
+
+
+def export_program(stream: StreamingDOA) -> "torch.export.ExportedProgram":
+    """The stream's :meth:`~StreamingDOA.step` through ``torch.export``, the chunk
+    length dynamic (``1 <= n``)."""
+    if stream.voice == "silero":
+        raise ValueError("the silero selector keeps its model's state inside the model: "
+                         "export it with --format torchscript")
+    n = torch.export.Dim("n", min=1, max=1 << 24)
+    example = (torch.zeros(2, 3 * stream.hop + 7),) + stream.initial_state()
+    # Size-oblivious reasoning keeps one candidate frame (n <= H) inside the range.
+    with torch.fx.experimental._config.patch(backed_size_oblivious=True):
+        return torch.export.export(ExportedStep(stream), example,
+                                   dynamic_shapes=({1: n}, None, None, None))
+
+
+def stream_metadata(stream: StreamingDOA, params: Params) -> Dict:
+    """What a plain-torch consumer needs to know: rate, frame, columns, state shapes."""
+    length = stream.frame_length
+    return {
+        "format": "torchdoa-stream/1",
+        "sample_rate": stream.sample_rate,
+        "frame_length": length,
+        "hop": stream.hop,
+        "params": params.to_dict(),
+        "columns": list(ROW_COLUMNS),
+        "state": {"tail": [2, stream.buffer_length], "previous": [2, length], "counters": [3]},
+    }
+
+
+METADATA_FILE = "torchdoa.json"
+
+
+def save_stream(params: Params, path: Union[str, Path], sample_rate: int = 16000,
+                format: str = "torchscript") -> Path:
+    """Write the streaming module as TorchScript (``torch.jit.load``) or as a
+    ``torch.export`` program (``torch.export.load``, :meth:`StreamingDOA.step`'s
+    signature), with :func:`stream_metadata` as the extra file ``torchdoa.json``."""
+    stream = StreamingDOA(params, sample_rate)
+    meta = json.dumps(stream_metadata(stream, params))
+    path = Path(path)
+    if format not in ("torchscript", "pt2"):
+        raise ValueError(f"unknown export format '{format}': expected torchscript or pt2")
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=".*torch.jit.*deprecated")
+        # The fixed matrices are constants of the program, which the packager notes.
+        warnings.filterwarnings("ignore", message="No complete tensor found")
+        if format == "torchscript":
+            torch.jit.save(script(stream), str(path), _extra_files={METADATA_FILE: meta})
+        else:
+            torch.export.save(export_program(stream), str(path),
+                              extra_files={METADATA_FILE: meta})
+    return path

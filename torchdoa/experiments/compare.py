@@ -1,0 +1,269 @@
+"""Frame selectors side by side at short frames, under leave-one-recording-out
+cross-validation.
+
+For every selector and frame size, each recording in turn is held out: the thresholds
+``low < r < high`` (and, for the learned selector, the model) are fitted on the other
+recordings and the held-out recording is scored with them. The probability selectors
+(silero-vad and the learned selector) decide ``p > 0.5`` as they are meant to be used;
+with ``fit_probability_thresholds`` their thresholds are fitted too, the learned
+selector's on predictions of models that did not see the recording they predict
+(nested leave-one-out), so no held-out label reaches the fit. The paper's own
+configuration, untouched, is the reference row. The table reports the
+held-out F1 and MSE weighted by sigma (as the objectives of METHOD.md), the mean
+absolute error and the onset-to-DOA latency of the paper's Fig. 18: a frame's DOA is
+available at the end of the 10 ms chunk that holds its last sample (the streaming
+module's compute per chunk, a twentieth of a millisecond, is left out).
+"""
+import math
+from dataclasses import asdict, dataclass
+from typing import Callable, Dict, List, Optional, Sequence, Tuple, Union
+
+import numpy as np
+import torch
+
+from ..core.pipeline import Pipeline
+from ..functional.framing import frame_geometry
+from ..functional.metrics import label_frames, scores, weighted_objectives
+from ..functional.voice import OPEN_HIGH
+from ..io.config import Params
+from ..io.dataset import Recording
+from ..tuning.learn import recording_selector_frames, selector_dataset, train_selector
+from ..tuning.search import pair_counts
+from .latency import CHUNK_S, StreamRun, onset_latencies
+
+SELECTORS = ("srmr", "po", "srmr_causal", "silero", "learned")
+# Selectors whose ratio is a probability: their decision is ``p > 0.5`` unless fitted.
+PROBABILITY_SELECTORS = ("silero", "learned")
+DECISION = (0.5, 2.0)
+COMPARE_FRAMES = (0.1, 0.15, 0.2, 0.34)
+
+
+@dataclass
+class CompareRow:
+    selector: str
+    frame_s: float
+    f1: float
+    mse: float
+    mae_deg: float
+    latency_mean_s: float
+    latency_median_s: float
+    n_onsets: int
+    n_detected: int
+
+    def markdown(self) -> str:
+        return (f"| {self.selector} | {self.frame_s:.2f} | {self.f1:.3f} | {self.mse:.4f} | "
+                f"{self.mae_deg:.2f} | {self.latency_mean_s:.3f} | {self.latency_median_s:.3f} | "
+                f"{self.n_detected}/{self.n_onsets} |")
+
+
+COMPARE_HEADER = ("| selector | frame (s) | F1 | MSE (rad^2) | MAE (deg) | latency mean (s) | "
+                  "latency median (s) | onsets detected |\n|---|---|---|---|---|---|---|---|")
+
+
+def candidate_pairs(ratios: Sequence[torch.Tensor], n: int = 11) -> torch.Tensor:
+    """(low, high) candidates with ``low < high`` from quantiles of the pooled finite
+    ratios (plus 0 and infinity), the same rule for every selector: ``(P, 2)``.
+
+    Deciles by default: a finer set lets a fit on a few recordings pick a thin band of
+    frames that happened to be accurate there, which does not carry over."""
+    pooled = torch.cat([r.double().flatten() for r in ratios])
+    pooled = pooled[torch.isfinite(pooled)]
+    q = torch.quantile(pooled, torch.linspace(0, 1, n, dtype=torch.float64)) if pooled.numel() \
+        else torch.zeros(0, dtype=torch.float64)
+    edges = torch.unique(torch.cat([torch.tensor([0.0, math.inf], dtype=torch.float64), q]))
+    lo, hi = torch.meshgrid(edges, edges, indexing="ij")
+    keep = lo < hi
+    # The lowest edge slightly below the smallest ratio, so "everything" is a candidate.
+    return torch.stack([lo[keep] - 1e-12 * lo[keep].abs(), hi[keep]], 1)
+
+
+def fit_thresholds(ratios: Sequence[torch.Tensor], speech: Sequence[torch.Tensor],
+                   sq_err: Sequence[torch.Tensor], weights: torch.Tensor, frame_s: float,
+                   objective: str = "joint", lam: float = 0.5, n_quantiles: int = 11) -> tuple:
+    """The candidate (low, high) with the best ``objective`` over the given recordings."""
+    pairs = candidate_pairs(ratios, n_quantiles)
+    f1s, mses, fails = [], [], []
+    for r, s, e in zip(ratios, speech, sq_err, strict=True):
+        c = pair_counts(r.double(), s, e.double().unsqueeze(0), pairs[:, 0].contiguous(),
+                        pairs[:, 1].contiguous())
+        sc = scores(c["n_good"], c["n_speech"], c["tp"], c["sse"][0])
+        f1s.append(sc["f1"])
+        mses.append(sc["mse"])
+        fails.append(sc["failed"])
+    obj = weighted_objectives(torch.stack(f1s, -1), torch.stack(mses, -1),
+                              torch.stack(fails, -1), weights, frame_s, lam)[objective]
+    best = int(torch.argmin(obj))
+    return float(pairs[best, 0]), float(pairs[best, 1])
+
+
+def fit_without(i: int, ratios: Sequence[torch.Tensor], speech: Sequence[torch.Tensor],
+                sq_err: Sequence[torch.Tensor], weights: torch.Tensor, frame_s: float,
+                objective: str = "joint", lam: float = 0.5) -> tuple:
+    """:func:`fit_thresholds` over every recording but ``i`` (fold ``i`` of
+    leave-one-recording-out)."""
+    train = [j for j in range(len(ratios)) if j != i]
+    return fit_thresholds([ratios[j] for j in train], [speech[j] for j in train],
+                          [sq_err[j] for j in train], weights[train], frame_s, objective, lam)
+
+
+def held_out_thresholds(recordings: Sequence[Recording], params: Params,
+                        objective: str = "joint", lam: float = 0.5) -> List[Tuple[float, float]]:
+    """Leave-one-recording-out thresholds of ``params``' ratio selector at its framing:
+    entry ``i`` is the ``(low, high)`` that :func:`fit_thresholds` picks on every
+    recording but ``i`` (so recording ``i`` can be scored with thresholds that never
+    saw its labels). An open upper end (``inf``) is returned as :data:`OPEN_HIGH`."""
+    if len(recordings) < 2:
+        raise ValueError("leave-one-recording-out needs at least 2 recordings")
+    if params.voice in PROBABILITY_SELECTORS or params.voice not in SELECTORS:
+        raise ValueError(f"held-out thresholds are fitted for the ratio selectors srmr, po "
+                         f"and srmr_causal, not '{params.voice}'")
+    pipe = Pipeline(params, recordings[0].sample_rate)
+    tracks = [pipe.estimate(rec.audio) for rec in recordings]
+    frames_of = [_frames_of(t, rec) for t, rec in zip(tracks, recordings, strict=True)]
+    ratios = [t.ratio.double() for t in tracks]
+    speech = [f["speech"] for f in frames_of]
+    sq_err = [f["error"].square() for f in frames_of]
+    weights = torch.tensor([r.weight for r in recordings], dtype=torch.float64)
+    out = []
+    for i in range(len(recordings)):
+        low, high = fit_without(i, ratios, speech, sq_err, weights, params.frame_s, objective,
+                                lam)
+        out.append((low, min(high, OPEN_HIGH)))
+    return out
+
+
+def _availability(times: np.ndarray, frame_length: int, sample_rate: int,
+                  chunk_s: float) -> np.ndarray:
+    n = max(1, int(round(chunk_s * sample_rate)))
+    end = np.rint(times * sample_rate + frame_length / 2.0)
+    return np.ceil(end / n) * n / sample_rate
+
+
+def compare_selectors(recordings: Sequence[Recording], params: Params = Params(),
+                      selectors: Sequence[str] = SELECTORS,
+                      frames: Sequence[float] = COMPARE_FRAMES, objective: str = "joint",
+                      lam: float = 0.5, tolerance_deg: float = 20.0, chunk_s: float = CHUNK_S,
+                      selector_epochs: int = 200, selector_tolerance_deg: float = 5.0,
+                      fit_probability_thresholds: bool = False,
+                      reference: Union[bool, Params] = True,
+                      progress: Optional[Callable[[str], None]] = None) -> List[CompareRow]:
+    """One :class:`CompareRow` per selector and frame size (see the module docstring),
+    after a ``paper`` row: the paper's Table 5 parameters (``Params()`` with the ear
+    distance, speed of sound and head of ``params``) or the ``reference`` given, as they
+    are, with nothing fitted.
+
+    ``params`` gives the timing method, step, ear distance and history window.
+    """
+    unknown = set(selectors) - set(SELECTORS)
+    if unknown:
+        raise ValueError(f"unknown selectors {sorted(unknown)}: expected some of {SELECTORS}")
+    if len(recordings) < 2:
+        raise ValueError("leave-one-recording-out needs at least 2 recordings")
+    fs = recordings[0].sample_rate
+    n_rec = len(recordings)
+    weights = torch.tensor([r.weight for r in recordings], dtype=torch.float64)
+    # models[(i, j)] is trained without recordings i and j (models[(i, i)] without i only):
+    # the thresholds of fold i are fitted on predictions for recordings the model never saw.
+    models = {}
+    nested = fit_probability_thresholds
+    if "learned" in selectors:
+        data = selector_dataset(recordings, params, frames, selector_tolerance_deg)
+        for i in range(n_rec):
+            for j in range(i, n_rec) if nested else [i]:
+                keep = (data.recording != i) & (data.recording != j)
+                models[(i, j)] = models[(j, i)] = train_selector(
+                    data.features[keep], data.targets[keep], epochs=selector_epochs)
+            if progress is not None:
+                progress(f"learned selector: models of fold {i + 1}/{n_rec} trained")
+    rows = []
+    if reference is not False:
+        ref = reference if isinstance(reference, Params) else Params(
+            ear_distance_m=params.ear_distance_m, c=params.c, head=params.head)
+        pipe = Pipeline(ref, fs)
+        tracks = [pipe.estimate(rec.audio) for rec in recordings]
+        frames_of = [_frames_of(t, rec) for t, rec in zip(tracks, recordings, strict=True)]
+        rows.append(score_decisions("paper", ref.frame_s, pipe.frame_length, recordings,
+                                    frames_of, [t.good for t in tracks], weights, lam,
+                                    tolerance_deg, chunk_s))
+    for frame_s in frames:
+        p = params.replace(frame_s=frame_s)
+        length, _ = frame_geometry(frame_s, p.step, fs)
+        base = [recording_selector_frames(rec, p) for rec in recordings]
+        speech = [b["speech"] for b in base]
+        sq_err = [b["error"].square() for b in base]
+        for sel in selectors:
+            if sel == "learned":
+                with torch.no_grad():
+                    fold_ratios = [[models[(i, j if nested else i)](b["features"]).double()
+                                    for j, b in enumerate(base)] for i in range(n_rec)]
+            else:
+                pipe = Pipeline(p.replace(voice=sel), fs)
+                shared = [pipe.features(rec.audio)[1].double() for rec in recordings]
+                fold_ratios = [shared] * n_rec
+            goods = []
+            for i in range(n_rec):
+                ratios = fold_ratios[i]
+                if sel in PROBABILITY_SELECTORS and not fit_probability_thresholds:
+                    low, high = DECISION
+                else:
+                    low, high = fit_without(i, ratios, speech, sq_err, weights, frame_s,
+                                            objective, lam)
+                goods.append((ratios[i] > low) & (ratios[i] < high))
+            rows.append(score_decisions(sel, frame_s, length, recordings, base, goods, weights,
+                                        lam, tolerance_deg, chunk_s))
+            if progress is not None:
+                progress(f"{sel} at {frame_s:.2f} s: F1 {rows[-1].f1:.3f}, MSE {rows[-1].mse:.4f}")
+    return rows
+
+
+def _frames_of(track, rec: Recording) -> Dict[str, torch.Tensor]:
+    lab = rec.labels
+    speech, truth = label_frames(track.times, lab.start_s, lab.end_s, lab.azimuth_start_deg,
+                                 lab.azimuth_end_deg)
+    return {"speech": speech, "error": track.azimuth.double() - truth, "times": track.times,
+            "azimuth": track.azimuth}
+
+
+def score_decisions(name: str, frame_s: float, frame_length: int,
+                    recordings: Sequence[Recording], frames_of: Sequence[Dict[str, torch.Tensor]],
+                    goods: Sequence[torch.Tensor], weights: torch.Tensor, lam: float,
+                    tolerance_deg: float, chunk_s: float) -> CompareRow:
+    """A :class:`CompareRow` from each recording's good flags and its frames (speech
+    flags, azimuth error, times and azimuths, each ``(frames,)``)."""
+    fs = recordings[0].sample_rate
+    f1, mse, fail, latencies = [], [], [], []
+    sae, tp = 0.0, 0.0
+    for rec, fr, good in zip(recordings, frames_of, goods, strict=True):
+        hit = good & fr["speech"]
+        err = torch.where(hit, fr["error"], torch.zeros_like(fr["error"]))
+        sc = scores(good.sum(), fr["speech"].sum(), hit.sum(), err.square().sum())
+        f1.append(sc["f1"])
+        mse.append(sc["mse"])
+        fail.append(sc["failed"])
+        sae += float(err.abs().sum())
+        tp += float(hit.sum())
+        t = fr["times"].double().numpy()
+        rows = np.stack([t, np.zeros_like(t), fr["azimuth"].double().numpy(), np.zeros_like(t),
+                         good.double().numpy()], 1)
+        run = StreamRun(rows, _availability(t, frame_length, fs, chunk_s), np.zeros(0))
+        latencies.append(onset_latencies(run, rec.labels, frame_s, tolerance_deg))
+    obj = weighted_objectives(torch.stack(f1), torch.stack(mse), torch.stack(fail), weights,
+                              frame_s, lam)
+    lat = np.concatenate(latencies)
+    found = lat[~np.isnan(lat)]
+    return CompareRow(name, frame_s, float((weights * torch.stack(f1)).sum() / weights.sum()),
+                      float(obj["doa"]), math.degrees(sae / tp) if tp else math.inf,
+                      float(found.mean()) if found.size else math.nan,
+                      float(np.median(found)) if found.size else math.nan,
+                      int(lat.size), int(found.size))
+
+
+def rows_to_json(rows: Sequence[CompareRow]) -> List[Dict]:
+    out = []
+    for r in rows:
+        d = asdict(r)
+        for k, v in d.items():
+            if isinstance(v, float) and not math.isfinite(v):
+                d[k] = str(v)
+        out.append(d)
+    return out

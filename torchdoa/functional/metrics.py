@@ -1,0 +1,143 @@
+"""Labels to frames, and the paper's metrics (Eq. 12 to 16, ``../shared/METHOD.md``).
+
+Everything is a torch op over leading batch dimensions, so the same functions score
+one parameter set or millions of (low, high) pairs at once.
+"""
+import math
+from typing import Dict, Tuple
+
+import torch
+from torch import Tensor
+
+OBJECTIVES = ("classification", "doa", "joint", "joint_reg")
+
+
+def label_frames(times: Tensor, start_s: Tensor, end_s: Tensor, azimuth_start_deg: Tensor,
+                 azimuth_end_deg: Tensor) -> Tuple[Tensor, Tensor]:
+    """Which frames are speech, and their true azimuth.
+
+    A frame is speech when its centre lies in ``[start_s, end_s)`` of a row; its
+    azimuth is the row's linear interpolation at that time.
+
+    Args:
+        times: ``(frames,)`` frame centres in seconds.
+        start_s, end_s, azimuth_start_deg, azimuth_end_deg: ``(rows,)``, sorted rows.
+
+    Returns:
+        bool ``(frames,)`` and ``(frames,)`` azimuth in rad (0 outside speech), float64.
+    """
+    t = times.to(torch.float64)
+    if start_s.numel() == 0:
+        return torch.zeros_like(t, dtype=torch.bool), torch.zeros_like(t)
+    row = torch.searchsorted(start_s.contiguous(), t, right=True) - 1
+    safe = row.clamp(min=0)
+    s, e = start_s[safe], end_s[safe]
+    speech = (row >= 0) & (t >= s) & (t < e)
+    frac = (t - s) / (e - s)
+    a0, a1 = azimuth_start_deg[safe], azimuth_end_deg[safe]
+    az = torch.deg2rad(a0 + frac * (a1 - a0))
+    return speech, torch.where(speech, az, torch.zeros_like(az))
+
+
+def frame_counts(good: Tensor, speech: Tensor, error: Tensor) -> Dict[str, Tensor]:
+    """Counts and error sums over frames.
+
+    Args:
+        good: bool ``(..., frames)``.
+        speech: bool ``(frames,)`` (broadcast).
+        error: ``(..., frames)`` azimuth error in rad (estimate minus truth).
+
+    Returns:
+        ``n_good``, ``n_speech``, ``tp`` (good speech frames), ``sse`` (rad^2) and
+        ``sae`` (rad) over the good speech frames, each ``(...)``.
+    """
+    hit = good & speech
+    zero = torch.zeros_like(error)
+    return {
+        "n_good": good.sum(-1),
+        "n_speech": speech.expand_as(good).sum(-1),
+        "tp": hit.sum(-1),
+        "sse": torch.where(hit, error.square(), zero).sum(-1),
+        "sae": torch.where(hit, error.abs(), zero).sum(-1),
+    }
+
+
+def scores(n_good: Tensor, n_speech: Tensor, tp: Tensor, sse: Tensor) -> Dict[str, Tensor]:
+    """Precision, recall, F1, MSE and whether the recording fails.
+
+    F1 is 0 when no frame is good; the MSE is ``+inf`` and the recording fails when no
+    good frame is speech (or none is good).
+
+    Returns:
+        ``precision``, ``recall``, ``f1``, ``mse`` (float64) and ``failed`` (bool), ``(...)``.
+    """
+    n_good = n_good.to(torch.float64)
+    n_speech = n_speech.to(torch.float64)
+    tp = tp.to(torch.float64)
+    sse = sse.to(torch.float64)
+    one = torch.ones_like(tp)
+    precision = torch.where(n_good > 0, tp / torch.maximum(n_good, one), torch.zeros_like(tp))
+    recall = torch.where(n_speech > 0, tp / torch.maximum(n_speech, one), torch.zeros_like(tp))
+    denom = n_good + n_speech
+    f1 = torch.where(denom > 0, 2.0 * tp / torch.maximum(denom, one), torch.zeros_like(tp))
+    failed = tp == 0
+    mse = torch.where(failed, torch.full_like(sse, math.inf), sse / torch.maximum(tp, one))
+    return {"precision": precision, "recall": recall, "f1": f1, "mse": mse, "failed": failed}
+
+
+def weighted_objectives(f1: Tensor, mse: Tensor, failed: Tensor, weights: Tensor,
+                        frame_s, lam: float = 0.5) -> Dict[str, Tensor]:
+    """The four objectives of Eq. 13 to 16 over the recordings of a split.
+
+    Args:
+        f1, mse, failed: ``(..., recordings)``.
+        weights: ``(recordings,)`` sigma.
+        frame_s: frame size in seconds, a float or ``(...)``.
+        lam: the frame-size regularisation lambda.
+
+    Returns:
+        ``classification`` (``-sum(sigma f1) / sum(sigma)``), ``doa``, ``joint`` and
+        ``joint_reg``, each ``(...)``; ``+inf`` where any recording fails.
+    """
+    w = weights.to(torch.float64)
+    total = w.sum()
+    f1 = f1.to(torch.float64)
+    mse = mse.to(torch.float64)
+    fail = failed.any(-1)
+    safe_mse = torch.where(failed, torch.zeros_like(mse), mse)
+    safe_f1 = torch.where(failed, torch.ones_like(f1), f1)
+    ratio = torch.where(failed, torch.zeros_like(mse), safe_mse / safe_f1)
+    inf = torch.full(fail.shape, math.inf, dtype=torch.float64, device=f1.device)
+    classification = -(w * f1).sum(-1) / total
+    doa = (w * safe_mse).sum(-1) / total
+    joint = (w * ratio).sum(-1) / total
+    frame = torch.as_tensor(frame_s, dtype=torch.float64, device=f1.device)
+    out = {
+        "classification": torch.where(fail, inf, classification),
+        "doa": torch.where(fail, inf, doa),
+        "joint": torch.where(fail, inf, joint),
+        "joint_reg": torch.where(fail, inf, joint + lam * frame.abs()),
+    }
+    return out
+
+
+def soft_scores(weight: Tensor, speech: Tensor, sq_error: Tensor,
+                eps: float = 1e-9) -> Dict[str, Tensor]:
+    """F1 and MSE of soft selection weights, differentiable in ``weight`` and the error.
+
+    With ``g`` the weights in ``[0, 1]`` and ``s`` the speech frames: ``tp = sum(g s)``,
+    ``F1 = 2 tp / (sum(g) + sum(s))``, ``MSE = sum(g s e^2) / tp``: the hard scores
+    when ``g`` is 0 or 1.
+
+    Args:
+        weight, sq_error: ``(..., frames)``; speech: bool ``(frames,)``.
+
+    Returns:
+        ``f1`` and ``mse``, ``(...)``.
+    """
+    s = speech.to(weight.dtype)
+    tp = (weight * s).sum(-1)
+    f1 = 2.0 * tp / (weight.sum(-1) + s.sum(-1) + eps)
+    sq = torch.where(speech, sq_error, torch.zeros_like(sq_error))
+    mse = (weight * s * sq).sum(-1) / (tp + eps)
+    return {"f1": f1, "mse": mse}

@@ -1,0 +1,150 @@
+"""The pipeline's parameter record and the search space, read from and written to TOML."""
+import math
+from dataclasses import asdict, dataclass, fields, replace
+from pathlib import Path
+from typing import Dict, List, Union
+
+import tomli_w
+import tomllib
+
+from ..functional.head import MODELS
+from ..functional.itd import TIMING_METHODS
+from ..functional.voice import VOICE_METHODS
+
+
+@dataclass(frozen=True)
+class Params:
+    """One parameter set of the pipeline. The defaults are the paper's Table 5."""
+
+    voice: str = "srmr"
+    timing: str = "phat"
+    frame_s: float = 0.34
+    step: float = 0.90
+    low: float = 1.5
+    high: float = 7.0
+    ear_distance_m: float = 0.18
+    c: float = 343.0
+    head: str = "woodworth"
+    scot_width: int = 4
+    # srmr_causal and learned: the length of the window ending with each frame.
+    history_s: float = 0.5
+    # learned: path of a saved selector; empty means the one shipped in the package.
+    selector_model: str = ""
+    # phat_beta: the GCC exponent of each of B equal-width frequency bands.
+    phat_beta: tuple = ()
+
+    def __post_init__(self):
+        object.__setattr__(self, "phat_beta", tuple(float(b) for b in self.phat_beta))
+        if self.voice not in VOICE_METHODS:
+            raise ValueError(f"voice must be one of {VOICE_METHODS}, got {self.voice!r}")
+        if self.timing not in TIMING_METHODS:
+            raise ValueError(f"timing must be one of {TIMING_METHODS}, got {self.timing!r}")
+        if self.head not in MODELS:
+            raise ValueError(f"head must be one of {MODELS}, got {self.head!r}")
+        for name in ("frame_s", "step", "ear_distance_m", "c"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be a positive number, got {v!r}")
+        if not (math.isfinite(self.low) and math.isfinite(self.high)):
+            raise ValueError(f"low and high must be finite, got {self.low}, {self.high}")
+        if not self.low < self.high:
+            raise ValueError(f"low ({self.low}) must be below high ({self.high})")
+        if self.scot_width < 0:
+            raise ValueError(f"scot_width must be >= 0, got {self.scot_width}")
+        if not (math.isfinite(self.history_s) and self.history_s > 0):
+            raise ValueError(f"history_s must be a positive number, got {self.history_s!r}")
+        if self.timing == "phat_beta" and not self.phat_beta:
+            raise ValueError("timing phat_beta needs its band exponents phat_beta (a list)")
+        if not all(math.isfinite(b) for b in self.phat_beta):
+            raise ValueError(f"phat_beta must be finite, got {self.phat_beta}")
+
+    def to_dict(self) -> Dict:
+        d = asdict(self)
+        d["phat_beta"] = list(self.phat_beta)
+        return d
+
+    @classmethod
+    def from_dict(cls, data: Dict) -> "Params":
+        known = {f.name for f in fields(cls)}
+        unknown = set(data) - known
+        if unknown:
+            raise ValueError(f"unknown parameters {sorted(unknown)}; known: {sorted(known)}")
+        return cls(**data)
+
+    def replace(self, **changes) -> "Params":
+        return replace(self, **{k: v for k, v in changes.items() if v is not None})
+
+
+def load_params(path: Union[str, Path]) -> Params:
+    """Read a parameter TOML (the keys of :class:`Params`, optionally under ``[params]``)."""
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except FileNotFoundError as exc:
+        raise ValueError(f"{path}: config file not found") from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise ValueError(f"{path}: not valid TOML ({exc})") from exc
+    data = data.get("params", data)
+    try:
+        return Params.from_dict(data)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{path}: {exc}") from exc
+
+
+def save_params(params: Params, path: Union[str, Path], comment: str = "") -> None:
+    text = tomli_w.dumps({"params": params.to_dict()})
+    if comment:
+        text = "".join(f"# {line}\n" for line in comment.splitlines()) + text
+    Path(path).write_text(text)
+
+
+def _grid(lo: float, hi: float, step: float) -> List[float]:
+    n = int(round((hi - lo) / step))
+    return [round(lo + i * step, 10) for i in range(n + 1)]
+
+
+@dataclass(frozen=True)
+class SearchSpace:
+    """Table 2: grid values and TPE priors."""
+
+    voice: tuple = ("srmr", "po")
+    timing: tuple = ("xcorr", "phat", "scot")
+    frame_s: tuple = (0.10, 1.00, 0.05)
+    step: tuple = (0.10, 1.00, 0.05)
+    low: tuple = (1.0, 10.0, 0.1)
+    high: tuple = (3.0, 14.0, 0.1)
+    low_prior: tuple = (3.0, 3.0)
+    high_prior: tuple = (10.0, 3.0)
+
+    def grid(self, name: str) -> List[float]:
+        return _grid(*getattr(self, name))
+
+    def n_combinations(self) -> int:
+        lows, highs = self.grid("low"), self.grid("high")
+        pairs = sum(1 for lo in lows for hi in highs if lo < hi)
+        return (len(self.voice) * len(self.timing) * len(self.grid("frame_s"))
+                * len(self.grid("step")) * pairs)
+
+
+def load_space(path: Union[str, Path]) -> SearchSpace:
+    """Read a search-space TOML such as ``configs/table2.toml``."""
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except FileNotFoundError as exc:
+        raise ValueError(f"{path}: search-space file not found") from exc
+    grid = data.get("grid", {})
+    prior = data.get("tpe", {})
+    kw = {}
+    for key in ("voice", "timing"):
+        if key in grid:
+            kw[key] = tuple(grid[key])
+    for key in ("frame_s", "step", "low", "high"):
+        if key in grid:
+            g = grid[key]
+            kw[key] = (float(g["min"]), float(g["max"]), float(g["step"]))
+    if "low" in prior:
+        kw["low_prior"] = (float(prior["low"]["mean"]), float(prior["low"]["std"]))
+    if "high" in prior:
+        kw["high_prior"] = (float(prior["high"]["mean"]), float(prior["high"]["std"]))
+    return SearchSpace(**kw)

@@ -1,0 +1,161 @@
+"""Figures: a track like the paper's Fig. 14 to 16 (more figures in ``search``)."""
+from pathlib import Path
+from typing import Optional, Union
+
+import torch
+
+from .dataset import Labels
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _save(fig, path: Union[str, Path], dpi: int = 100) -> Path:
+    """Lay out, write (creating the folder) and close a figure."""
+    import matplotlib.pyplot as plt
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.tight_layout()
+    fig.savefig(path, dpi=dpi)
+    plt.close(fig)
+    return path
+
+
+def _frame_step_figure(plt, contour, label: str, title: str):
+    """A contour over step (x) and frame size (y), as the paper's Fig. 7 and 9 to 12;
+    ``contour(ax)`` draws it and returns the mappable."""
+    fig, ax = plt.subplots(figsize=(6, 4.5))
+    fig.colorbar(contour(ax), ax=ax, label=label)
+    ax.set_xlabel("step size (fraction of frame)")
+    ax.set_ylabel("frame size (s)")
+    ax.set_title(title)
+    return fig
+
+
+def plot_track(track, path: Union[str, Path], labels: Optional[Labels] = None,
+               title: str = "") -> Path:
+    """Estimated azimuth over time: good frames as dots, the other frames faint,
+    labelled speech periods shaded, the ground truth as a dotted line."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(10, 3.6))
+    t = track.times.double().numpy()
+    az = torch.rad2deg(track.azimuth.double()).numpy()
+    good = track.good.numpy().astype(bool)
+    if labels is not None and len(labels):
+        for i, (s, e, a0, a1) in enumerate(labels.rows()):
+            ax.axvspan(s, e, color="tab:green", alpha=0.18, lw=0,
+                       label="annotated speech" if i == 0 else None)
+            ax.plot([s, e], [a0, a1], ":", color="k", lw=1.4,
+                    label="ground truth" if i == 0 else None)
+    ax.plot(t[~good], az[~good], ".", color="0.75", ms=3, label="rejected frames")
+    ax.plot(t[good], az[good], "o", color="tab:blue", ms=4, label="good frames (DOA)")
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("azimuth (deg, + = left)")
+    ax.set_ylim(-95, 95)
+    ax.set_xlim(0, max(float(t[-1]) if len(t) else 1.0, 1.0))
+    ax.grid(alpha=0.3)
+    ax.legend(loc="upper right", fontsize=7, ncol=4)
+    if title:
+        ax.set_title(title)
+    return _save(fig, path, 110)
+
+
+def plot_grid(res, folder: Union[str, Path], objective: str = "joint_reg") -> list:
+    """Figures like the paper's Fig. 7, 8, 11-13 from a grid search."""
+    plt = _pyplot()
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    paths = []
+    import numpy as np
+
+    frames = np.array(res.frames)
+    steps = np.array(res.steps)
+    for name in ("doa", "classification", "joint", "joint_reg"):
+        best = res.best[name].amin(dim=(0, 1)).numpy()  # (F, S), best over methods and pairs
+        best = np.where(np.isfinite(best), best, np.nan)
+        fig = _frame_step_figure(
+            plt, lambda ax, best=best: ax.contourf(steps, frames, best, levels=20, cmap="viridis"),
+            name, f"grid: best {name} over methods and thresholds")
+        paths.append(_save(fig, folder / f"grid_{name}_frame_step.png"))
+    mean = res.mean_finite[objective].numpy()
+    fig, ax = plt.subplots(figsize=(6, 4))
+    ax.plot(frames, np.nanmean(mean.reshape(-1, len(frames), len(steps)).transpose(1, 0, 2)
+                               .reshape(len(frames), -1), axis=1), "o-")
+    ax.set_xlabel("frame size (s)")
+    ax.set_ylabel(f"mean {objective} (finite trials)")
+    ax.grid(alpha=0.3)
+    paths.append(_save(fig, folder / f"grid_frame_mean_{objective}.png"))
+    return paths
+
+
+def plot_trials(trials, folder: Union[str, Path], objective: str) -> list:
+    """TPE trials over frame and step size (the paper's Fig. 9-12) and frame vs objective."""
+    plt = _pyplot()
+    import numpy as np
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    pts = [(t.params["frame_s"], t.params["step"], t.value) for t in trials
+           if t.value is not None and np.isfinite(t.value)]
+    paths = []
+    if len(pts) < 3:
+        return paths
+    f, s, v = (np.array(x) for x in zip(*pts, strict=True))
+
+    def contour(ax):
+        ax.plot(s, f, "k.", ms=2)
+        return ax.tricontourf(s, f, v, levels=20, cmap="viridis")
+
+    fig = _frame_step_figure(plt, contour, objective,
+                             f"TPE: {objective} over {len(pts)} finite trials")
+    paths.append(_save(fig, folder / f"tpe_{objective}_frame_step.png"))
+    return paths
+
+
+def plot_latency(rows, path: Union[str, Path], paper=((0.35, 0.363),)) -> Path:
+    """Onset-to-DOA latency over frame size (mean +- std), like the paper's Fig. 18."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(5, 3.6))
+    f = [r.frame_s for r in rows]
+    ax.errorbar(f, [r.mean_s for r in rows], yerr=[r.std_s for r in rows], fmt="o-",
+                capsize=4, label="torchdoa (streamed, 10 ms chunks)")
+    ax.plot([p[0] for p in paper], [p[1] for p in paper], "s", color="tab:red",
+            label="paper, REEM-C (0.35 s frames)")
+    ax.plot(f, f, ":", color="0.5", label="one frame length")
+    ax.set_xlabel("frame size (s)")
+    ax.set_ylabel("onset to DOA (s)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    return _save(fig, path, 120)
+
+
+def plot_compare(rows, path: Union[str, Path]) -> Path:
+    """F1, MSE and mean onset-to-DOA latency over frame size, one line per selector
+    (:func:`torchdoa.compare.compare_selectors`), the reference row as a dashed line."""
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, 3, figsize=(13, 4))
+    panels = (("f1", "F1 (held out)"), ("mse", "MSE (rad$^2$, held out)"),
+              ("latency_mean_s", "onset-to-DOA latency (s)"))
+    selectors = [s for s in dict.fromkeys(r.selector for r in rows) if s != "paper"]
+    for ax, (key, label) in zip(axes, panels, strict=True):
+        for sel in selectors:
+            mine = sorted((r for r in rows if r.selector == sel), key=lambda r: r.frame_s)
+            ax.plot([r.frame_s for r in mine], [getattr(r, key) for r in mine], "o-", label=sel)
+        for r in rows:
+            if r.selector == "paper":
+                ax.axhline(getattr(r, key), color="k", ls="--", lw=1,
+                           label=f"paper config ({r.frame_s:.2f} s)")
+        if key == "latency_mean_s":
+            ax.axhline(0.25, color="r", ls=":", lw=1, label="0.25 s")
+        ax.set_xlabel("frame size (s)")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    return _save(fig, path)

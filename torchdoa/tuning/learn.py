@@ -1,0 +1,282 @@
+"""Learning the pipeline: gradient-based tuning of the soft pipeline, and training of
+the learned frame selector.
+
+Gradient tuning (:func:`gradient_tune`) makes the whole pipeline soft: the GCC of the
+learnable ``phat_beta`` weighting (one exponent per frequency band, between ``cc`` at
+0 and ``phat`` at 1), the soft-argmax ITD, the Woodworth azimuth of the ear distance
+``D``, the sigmoid selection ``low < r < high`` (on ``log r``), and soft F1 and MSE
+in the weighted objectives of Eq. 13 to 16. ``torch.optim.Adam`` tunes the band
+exponents, ``D`` and the thresholds; every ``eval_every`` steps the hard pipeline
+(:class:`torchdoa.pipeline.Pipeline`, the very one ``torchdoa evaluate`` runs) scores
+the current parameters, and the best hard value is the result.
+
+Selector training (:func:`selector_dataset`, :func:`train_selector`) labels each frame
+good when it is a speech frame whose azimuth error is within a tolerance, on features
+the pipeline computes anyway (:mod:`torchdoa.selector`).
+"""
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Dict, List, Optional, Sequence, Tuple
+
+import torch
+from torch import Tensor
+from tqdm.auto import tqdm
+
+from ..core.features import multi_features
+from ..core.pipeline import Pipeline
+from ..functional.framing import frame_signal, frame_times, history_frames
+from ..functional.head import azimuth_from_itd
+from ..functional.itd import frame_spectra, gcc_from_spectra, lag_basis, max_lag, soft_peak_lag
+from ..functional.metrics import label_frames, soft_scores, weighted_objectives
+from ..functional.voice import mono_mix, onset_ratio, soft_select_frames
+from ..io.config import Params
+from ..io.dataset import Recording
+from ..selectors.learned import FrameSelector, selector_features
+
+
+@dataclass
+class TuningFrames:
+    """What the soft pipeline needs of one recording, computed once: the frames'
+    spectra ``(frames, 2, 2, bins)``, their (fixed) ratios, speech flags and true
+    azimuths ``(frames,)``, and the recording's weight sigma."""
+
+    spectra: Tensor
+    ratio: Tensor
+    speech: Tensor
+    truth: Tensor
+    weight: float
+
+
+def tuning_frames(recordings: Sequence[Recording], params: Params,
+                  dtype: torch.dtype = torch.float32) -> List[TuningFrames]:
+    """:class:`TuningFrames` of every recording for the framing and voice of ``params``."""
+    out = []
+    for rec in recordings:
+        pipe = Pipeline(params.replace(timing="phat"), rec.sample_rate, dtype)
+        _, ratio = pipe.features(rec.audio)
+        frames = frame_signal(rec.audio.to(dtype), pipe.frame_length, pipe.hop)
+        times = frame_times(frames.size(0), pipe.frame_length, pipe.hop, rec.sample_rate)
+        lab = rec.labels
+        speech, truth = label_frames(times, lab.start_s, lab.end_s, lab.azimuth_start_deg,
+                                     lab.azimuth_end_deg)
+        out.append(TuningFrames(frame_spectra(frames), ratio, speech, truth.to(dtype),
+                                float(rec.weight)))
+    return out
+
+
+def soft_objectives(data: Sequence[TuningFrames], sample_rate: int, beta: Tensor,
+                    ear_distance: Tensor, log_low: Tensor, log_high: Tensor, frame_s: float,
+                    c: float = 343.0, head: str = "woodworth", lam: float = 0.5,
+                    lag_temperature: float = 0.05,
+                    select_temperature: float = 0.1) -> Dict[str, Tensor]:
+    """The four weighted objectives of the soft pipeline, differentiable in ``beta``
+    ``(B,)``, ``ear_distance``, ``log_low`` and ``log_high`` (scalars).
+
+    The lag range is the hard pipeline's for the current ``D``.
+    """
+    k = max_lag(float(ear_distance.detach()), sample_rate, c)
+    f1s, mses = [], []
+    for d in data:
+        bins = d.spectra.size(-1)
+        basis = lag_basis(2 * (bins - 1), k, d.spectra.dtype)
+        corr = gcc_from_spectra(d.spectra, basis, "phat_beta", beta=beta)
+        tau = soft_peak_lag(corr, lag_temperature) / sample_rate
+        az = azimuth_from_itd(tau, ear_distance, c, head)
+        sq = (az - d.truth).square()
+        log_r = torch.log(d.ratio)
+        g = soft_select_frames(log_r, log_low, log_high, select_temperature)
+        s = soft_scores(g, d.speech, sq)
+        f1s.append(s["f1"])
+        mses.append(s["mse"])
+    f1 = torch.stack(f1s)
+    mse = torch.stack(mses)
+    weights = torch.tensor([d.weight for d in data], dtype=torch.float64)
+    return weighted_objectives(f1, mse, torch.zeros_like(f1, dtype=torch.bool), weights,
+                               frame_s, lam)
+
+
+@dataclass
+class GradientResult:
+    best_params: Params
+    best_value: float
+    start_value: float
+    n_steps: int
+    n_evaluated: int  # full-dataset evaluations: gradient steps plus hard checks
+    wall_s: float
+    history: List[Tuple[int, float]] = field(default_factory=list)  # (evaluations, best hard)
+
+
+def _logit(p: float) -> float:
+    p = min(max(p, 1e-3), 1 - 1e-3)
+    return math.log(p / (1 - p))
+
+
+def initial_beta(params: Params, n_bands: int) -> List[float]:
+    """Band exponents to start from: the config's own, else those of its weighting
+    (``cc`` 0, ``phat`` and the rest 1), kept just inside ``(0, 1)`` for the sigmoid."""
+    if params.timing == "phat_beta":
+        beta = list(params.phat_beta)
+        if len(beta) != n_bands:
+            idx = [min(len(beta) - 1, i * len(beta) // n_bands) for i in range(n_bands)]
+            beta = [beta[i] for i in idx]
+        return beta
+    return [0.05 if params.timing == "cc" else 0.95] * n_bands
+
+
+def gradient_tune(recordings: Sequence[Recording], params: Params = Params(),
+                  objective: str = "joint_reg", steps: int = 300, lr: float = 0.05,
+                  n_bands: int = 16, lam: float = 0.5, eval_every: int = 25,
+                  tune_ear_distance: bool = True, lag_temperature: float = 0.05,
+                  select_temperature: float = 0.1, progress: bool = True) -> GradientResult:
+    """Tune the band exponents, ``D`` and the thresholds of ``params`` by gradient
+    descent on the soft ``objective``; voice, frame and step stay those of ``params``.
+
+    Returns the parameters with the best hard objective among the start and the
+    checkpoints, as ``torchdoa evaluate`` scores them.
+    """
+    if not recordings:
+        raise ValueError("no recordings to tune on (is the split empty?)")
+    if params.voice == "po_literal":
+        raise ValueError("gradient tuning needs a ratio per frame: po_literal is not supported")
+    t0 = time.perf_counter()
+    fs = recordings[0].sample_rate
+    data = tuning_frames(recordings, params)
+    theta = torch.tensor([_logit(b) for b in initial_beta(params, n_bands)], requires_grad=True)
+    ear = torch.tensor(float(params.ear_distance_m), requires_grad=tune_ear_distance)
+    log_low = torch.tensor(math.log(params.low) if params.low > 0 else -5.0, requires_grad=True)
+    log_high = torch.tensor(math.log(params.high), requires_grad=True)
+    opt = torch.optim.Adam([{"params": [theta, log_low, log_high], "lr": lr},
+                            {"params": [ear], "lr": lr * 1e-3}])
+
+    def current() -> Params:
+        beta = torch.sigmoid(theta).detach().tolist()
+        return params.replace(timing="phat_beta", phat_beta=tuple(beta),
+                              ear_distance_m=float(ear.detach()),
+                              low=math.exp(float(log_low.detach())),
+                              high=math.exp(float(log_high.detach())))
+
+    def hard(p: Params) -> float:
+        if not 0 < p.low < p.high:
+            return math.inf
+        return Pipeline(p, fs).evaluate(recordings, lam).objectives[objective]
+
+    start_value = Pipeline(params, fs).evaluate(recordings, lam).objectives[objective]
+    best_params, best_value = params, start_value
+    evaluations = 1
+    history = [(evaluations, best_value)]
+    bar = tqdm(total=steps, desc=f"gradient: {objective}", unit="step", disable=not progress)
+    for step in range(1, steps + 1):
+        opt.zero_grad()
+        obj = soft_objectives(data, fs, torch.sigmoid(theta), ear, log_low, log_high,
+                              params.frame_s, params.c, params.head, lam, lag_temperature,
+                              select_temperature)[objective]
+        obj.backward()
+        opt.step()
+        with torch.no_grad():
+            ear.clamp_(0.05, 0.5)
+        evaluations += 1
+        if step % eval_every == 0 or step == steps:
+            p = current()
+            value = hard(p)
+            evaluations += 1
+            if value < best_value:
+                best_params, best_value = p, value
+            bar.set_postfix(soft=f"{float(obj.detach()):.4f}", hard=f"{value:.4f}", best=f"{best_value:.4f}")
+        history.append((evaluations, best_value))
+        bar.update(1)
+    bar.close()
+    return GradientResult(best_params, best_value, start_value, steps, evaluations,
+                          time.perf_counter() - t0, history)
+
+
+# --- the learned selector -------------------------------------------------------------
+
+@dataclass
+class SelectorData:
+    """Training frames of the learned selector: features ``(N, 14)``, targets ``(N,)``
+    (1 when the frame is speech and its azimuth within the tolerance), the recording
+    index ``(N,)`` (for leave-one-recording-out folds) and the frame size of each row."""
+
+    features: Tensor
+    targets: Tensor
+    recording: Tensor
+    frame_s: Tensor
+
+
+def recording_selector_frames(rec: Recording, params: Params) -> Dict[str, Tensor]:
+    """One recording's selector features with the ITD, speech flags and azimuth error
+    of each frame of ``params``' framing (its voice is ignored): ``features (frames,
+    14)``, ``error`` (rad), ``speech``, ``times``, ``azimuth`` ``(frames,)``."""
+    fs = rec.sample_rate
+    # The pipeline of a history voice holds the framing, lag range and kernels.
+    pipe = Pipeline(params.replace(voice="srmr_causal"), fs)
+    length, hop = pipe.frame_length, pipe.hop
+    audio = rec.audio.to(torch.float32)
+    frames = frame_signal(audio, length, hop)
+    hist = history_frames(mono_mix(audio), length, hop, pipe.history_length)
+    tau, power, raw = multi_features(frames, fs, pipe.max_lag, [params.timing], ["learned"],
+                                     pipe.basis, pipe.srmr_kernels, params.scot_width,
+                                     onsets=False, history=hist,
+                                     history_kernels=pipe.history_kernels, beta=pipe.beta)
+    feats = selector_features(raw, onset_ratio(power[0]))
+    times = frame_times(frames.size(0), length, hop, fs)
+    lab = rec.labels
+    speech, truth = label_frames(times, lab.start_s, lab.end_s, lab.azimuth_start_deg,
+                                 lab.azimuth_end_deg)
+    az = azimuth_from_itd(tau[0], params.ear_distance_m, params.c, params.head)
+    return {"features": feats, "error": (az.double() - truth), "speech": speech,
+            "times": times, "azimuth": az}
+
+
+def selector_dataset(recordings: Sequence[Recording], params: Params,
+                     frame_sizes: Sequence[float], tolerance_deg: float = 10.0,
+                     progress: bool = False) -> SelectorData:
+    """Features and targets of every frame of every recording at every frame size."""
+    feats, targets, recs, sizes = [], [], [], []
+    tol = math.radians(tolerance_deg)
+    jobs = [(i, f) for f in frame_sizes for i in range(len(recordings))]
+    for i, frame_s in tqdm(jobs, desc="selector features", disable=not progress):
+        d = recording_selector_frames(recordings[i], params.replace(frame_s=frame_s))
+        feats.append(d["features"])
+        targets.append((d["speech"] & (d["error"].abs() <= tol)).float())
+        recs.append(torch.full((d["features"].size(0),), i, dtype=torch.int64))
+        sizes.append(torch.full((d["features"].size(0),), frame_s))
+    return SelectorData(torch.cat(feats), torch.cat(targets), torch.cat(recs), torch.cat(sizes))
+
+
+def train_selector(features: Tensor, targets: Tensor, hidden: int = 48, epochs: int = 400,
+                   lr: float = 1e-2, weight_decay: float = 1e-4, seed: int = 0,
+                   sample_weight: Optional[Tensor] = None) -> FrameSelector:
+    """Fit a :class:`FrameSelector` by full-batch Adam on the binary cross-entropy.
+
+    Args:
+        features: ``(N, 14)``; targets: ``(N,)`` in ``{0, 1}``; sample_weight: ``(N,)``.
+    """
+    if features.dim() != 2 or features.size(0) != targets.numel():
+        raise ValueError(f"expected features (N, F) and targets (N,), got "
+                         f"{list(features.shape)} and {list(targets.shape)}")
+    if features.size(0) == 0:
+        raise ValueError("no frames to train the selector on")
+    gen = torch.Generator().manual_seed(seed)
+    sel = FrameSelector(features.size(1), hidden)
+    with torch.no_grad():
+        for p in sel.net.parameters():
+            if p.dim() == 2:
+                bound = 1.0 / math.sqrt(p.size(1))
+                p.copy_(torch.empty_like(p).uniform_(-bound, bound, generator=gen))
+            else:
+                p.zero_()
+        sel.mean.copy_(features.mean(0))
+        sel.std.copy_(features.std(0).clamp(min=1e-6))
+    opt = torch.optim.Adam(sel.net.parameters(), lr=lr, weight_decay=weight_decay)
+    x = features.float()
+    y = targets.float()
+    w = None if sample_weight is None else sample_weight.float()
+    for _ in range(epochs):
+        opt.zero_grad()
+        loss = torch.nn.functional.binary_cross_entropy_with_logits(sel.logits(x), y, weight=w)
+        loss.backward()
+        opt.step()
+    sel.eval()
+    return sel
