@@ -13,9 +13,10 @@ import numpy as np
 import torch
 from loop_reference import band_kernels, dtft_bands, frame_loop, padded_bands
 
+from torchdoa.config import Params
+from torchdoa.core.frame_model import FrameModel
 from torchdoa.dataset import load_dataset
-from torchdoa.features import feature_kernels, frame_features
-from torchdoa.framing import frame_geometry, frame_signal
+from torchdoa.framing import FrameGeometry, frame_geometry, frame_signal
 from torchdoa.head import woodworth_azimuth
 from torchdoa.itd import max_lag
 
@@ -46,12 +47,12 @@ def main():
     D = 0.18
     L, H = frame_geometry(0.34, 0.9, fs)
     K = max_lag(D, fs)
-    basis, kern = feature_kernels(L, fs, K)
+    model = FrameModel(FrameGeometry(fs, L, H, K, L), ["phat"], ["srmr"], Params())
     frames = frame_signal(audio, L, H)
 
     def batched():
-        tau, ratio = frame_features(frames, fs, K, "phat", "srmr", basis, kern)
-        return woodworth_azimuth(tau, D), ratio
+        tau, rows = model.features(frames)
+        return woodworth_azimuth(tau[0], D), model.sequence_ratios(rows)[0]
 
     audio64 = audio.double().numpy()
     np_kern = band_kernels(L, fs)

@@ -36,7 +36,7 @@ def main():
     space = SearchSpace()
     rows = []
     if not args.skip_grid:
-        res = grid_search(recs, space, D)
+        res = grid_search(recs, space, Params(ear_distance_m=D))
         best = res.argbest("joint_reg").replace(ear_distance_m=D)
         value = Pipeline(best, ds.sample_rate).evaluate(recs).objectives["joint_reg"]
         rows.append(("grid, every combination", res.n_evaluated, res.wall_s,

@@ -22,7 +22,8 @@ def test_evaluate_json_on_example():
     data = json.loads(out.stdout)  # exactly one JSON object
     assert set(data) == {"recordings", "objectives"}
     assert set(data["objectives"]) == {"classification", "doa", "joint", "joint_reg"}
-    keys = {"id", "f1", "precision", "recall", "mse", "mae_deg", "n_frames", "n_speech", "n_good"}
+    keys = {"id", "f1", "precision", "recall", "mse", "mae_deg", "n_frames", "n_speech", "n_good",
+            "n_confused"}
     assert all(set(r) == keys for r in data["recordings"])
     assert len(data["recordings"]) == 3
 

@@ -110,8 +110,9 @@ def test_resample(tmp_path):
     ("start_s,end_s,azimuth_start_deg,azimuth_end_deg\n1.0,1.0,0,0\n", "row 2: end_s 1.0 <= start_s"),
     ("start_s,end_s,azimuth_start_deg,azimuth_end_deg\n0,1,0,0\n0.5,2,0,0\n", "row 3: row overlaps"),
     ("start_s,end_s,azimuth_start_deg,azimuth_end_deg\n3,4,0,0\n1,2,0,0\n", "row 3: rows are not sorted"),
-    ("start_s,end_s,azimuth_start_deg,azimuth_end_deg\n0,1,95,0\n", "row 2: azimuth 95.0 outside"),
-    ("start_s,end_s,azimuth_start_deg,azimuth_end_deg\n0,1,0,-90.5\n", "azimuth -90.5 outside"),
+    # the full circle is [-180, 180): +180 is written -180
+    ("start_s,end_s,azimuth_start_deg,azimuth_end_deg\n0,1,180,0\n", "row 2: azimuth 180.0 outside"),
+    ("start_s,end_s,azimuth_start_deg,azimuth_end_deg\n0,1,0,-180.5\n", "azimuth -180.5 outside"),
     ("start_s,end_s,azimuth_start_deg,azimuth_end_deg\n0,x,0,0\n", "row 2: not a number"),
     ("start_s,end_s,azimuth_start_deg,azimuth_end_deg\n0,1,0\n", "row 2: expected 4 values"),
 ])

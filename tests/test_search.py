@@ -9,9 +9,9 @@ import pytest
 import torch
 
 from torchdoa.config import Params, SearchSpace
+from torchdoa.core.frame_model import FrameModel
 from torchdoa.dataset import example_path, load_dataset
-from torchdoa.features import feature_kernels, multi_features
-from torchdoa.framing import frame_signal, history_frames
+from torchdoa.framing import FrameGeometry, frame_signal, history_frames
 from torchdoa.pipeline import Pipeline
 from torchdoa.search import (
     grid_search,
@@ -21,7 +21,7 @@ from torchdoa.search import (
     threshold_pairs,
     tpe_search,
 )
-from torchdoa.voice import mono_mix, srmr_spectral_kernels
+from torchdoa.voice import mono_mix
 
 
 @pytest.fixture(scope="module")
@@ -35,7 +35,8 @@ def test_grid_equals_single_evaluation_every_combination(example):
                         frame_s=(0.2, 0.3, 0.1), step=(0.5, 1.0, 0.5),
                         low=(1.0, 2.0, 0.5), high=(2.0, 5.0, 1.5))
     D = example.ear_distance_m
-    res = grid_search(recs, space, D, dtype=torch.float64, progress=False, keep_all="joint_reg")
+    res = grid_search(recs, space, Params(ear_distance_m=D), dtype=torch.float64, progress=False,
+                      keep_all="joint_reg")
     pairs = threshold_pairs(space).tolist()
     assert res.n_evaluated == space.n_combinations() == res.all_values.numel()
     n_finite = 0
@@ -63,21 +64,21 @@ def test_lattice_take_equals_each_steps_own_frames(example):
     rec = example.recordings[0]
     audio = rec.audio.double()
     L, g, K = 1600, 400, 10
-    basis, kern = feature_kernels(L, rec.sample_rate, K, torch.float64)
-    cache = lattice_cache(rec, audio, L, g, history_length=8000)
-    n = cache.frames.size(0)
     timings, voices = ["xcorr", "scot"], ["srmr", "po", "srmr_causal"]
+    model = FrameModel(FrameGeometry(rec.sample_rate, L, g, K, 8000), timings, voices,
+                       Params(), dtype=torch.float64)
+    cache = lattice_cache(rec, audio, L, g)
+    n = cache.frames.size(0)
     for m in (2, 3, 1):
         idx = torch.arange(0, n, m)
-        tau, score, _ = lattice_take(cache, idx, timings, voices, K, basis, kern, chunk=37)
+        tau, rows = lattice_take(cache, idx, model, timings, voices, chunk=37)
         own = frame_signal(audio, L, g * m)
         hist = history_frames(mono_mix(audio), L, g * m, 8000)
-        ref_tau, ref_score, _ = multi_features(
-            own, rec.sample_rate, K, timings, voices, basis, kern, onsets=False, history=hist,
-            history_kernels=srmr_spectral_kernels(8000, rec.sample_rate, torch.float64))
+        ref_tau, ref_rows = model.features(own, hist)
         assert tau.shape == ref_tau.shape == (2, own.size(0))
         torch.testing.assert_close(tau, ref_tau, rtol=0, atol=1e-12)
-        torch.testing.assert_close(score, ref_score, rtol=1e-9, atol=0)
+        for got, ref in zip(rows, ref_rows, strict=True):
+            torch.testing.assert_close(got, ref, rtol=1e-9, atol=0)
     assert all(bool(d.all()) for d in cache.done.values())
 
 

@@ -181,8 +181,8 @@ def test_grid_with_the_new_selectors_equals_single_evaluation(example):
                         frame_s=(0.2, 0.3, 0.1), step=(0.5, 1.0, 0.5),
                         low=(0.2, 1.4, 0.6), high=(0.8, 2.0, 0.6))
     D = example.ear_distance_m
-    res = grid_search(recs, space, D, dtype=torch.float64, progress=False, keep_all="joint",
-                      history_s=0.45)
+    res = grid_search(recs, space, Params(ear_distance_m=D, history_s=0.45), dtype=torch.float64,
+                      progress=False, keep_all="joint")
     n_finite = 0
     for vi, v in enumerate(res.voices):
         for fi, f in enumerate(res.frames):

@@ -1,6 +1,6 @@
-"""Moved to :mod:`torchdoa.core.features`; this path re-exports it for one release."""
-from .core import features as _impl
-from .core.features import *  # noqa: F401,F403
+"""Moved to :mod:`torchdoa.core.frame_model`; this path re-exports it for one release."""
+from .core import frame_model as _impl
+from .core.frame_model import *  # noqa: F401,F403
 
 
 def __getattr__(name):

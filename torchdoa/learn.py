@@ -1,7 +1,4 @@
-"""Moved to :mod:`torchdoa.tuning.learn`; this path re-exports it for one release."""
-from .tuning import learn as _impl
-from .tuning.learn import *  # noqa: F401,F403
-
-
-def __getattr__(name):
-    return getattr(_impl, name)
+"""Moved to :mod:`torchdoa.tuning.gradient` and :mod:`torchdoa.tuning.selector_training`;
+this path re-exports them for one release."""
+from .tuning.gradient import *  # noqa: F401,F403
+from .tuning.selector_training import *  # noqa: F401,F403

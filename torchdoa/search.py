@@ -1,7 +1,6 @@
-"""Moved to :mod:`torchdoa.tuning.search`; this path re-exports it for one release."""
-from .tuning import search as _impl
-from .tuning.search import *  # noqa: F401,F403
-
-
-def __getattr__(name):
-    return getattr(_impl, name)
+"""Moved to :mod:`torchdoa.tuning` (``grid``, ``tpe``, ``lattice``) and
+:mod:`torchdoa.functional.counts`; this path re-exports them for one release."""
+from .functional.counts import *  # noqa: F401,F403
+from .tuning.grid import *  # noqa: F401,F403
+from .tuning.lattice import *  # noqa: F401,F403
+from .tuning.tpe import *  # noqa: F401,F403

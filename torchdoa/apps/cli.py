@@ -88,7 +88,8 @@ def cmd_estimate(args) -> int:
 
 
 def cmd_evaluate(args) -> int:
-    from ..core.pipeline import Pipeline, calibrate_ear_distance
+    from ..core.pipeline import Pipeline
+    from ..experiments.calibration import calibrate_ear_distance
 
     ds = _load(args.dataset, args.resample)
     params = resolve_params(args, ds)
@@ -115,7 +116,7 @@ def cmd_evaluate(args) -> int:
 
 
 def cmd_calibrate(args) -> int:
-    from ..core.pipeline import calibrate_ear_distance
+    from ..experiments.calibration import calibrate_ear_distance
 
     ds = _load(args.dataset, args.resample)
     params = resolve_params(args, ds)
@@ -147,11 +148,9 @@ def cmd_optimize(args) -> int:
     t0 = time.perf_counter()
     summary = []
     if args.method == "grid":
-        from ..tuning.search import grid_search
+        from ..tuning.grid import grid_search
 
-        res = grid_search(recs, space, base.ear_distance_m, base.c, args.lam, base.head,
-                          progress=not args.no_progress, history_s=base.history_s,
-                          selector_model=base.selector_model)
+        res = grid_search(recs, space, base, args.lam, progress=not args.no_progress)
         n_eval = res.n_evaluated
         best = res.argbest(args.objective).replace(ear_distance_m=base.ear_distance_m,
                                                    c=base.c, head=base.head)
@@ -165,7 +164,7 @@ def cmd_optimize(args) -> int:
             for path in plot_grid(res, args.plots, args.objective):
                 print(f"wrote {path}", file=sys.stderr)
     elif args.method == "gradient":
-        from ..tuning.learn import gradient_tune
+        from ..tuning.gradient import gradient_tune
 
         res = gradient_tune(recs, base, args.objective, args.steps, args.lr, args.bands,
                             args.lam, args.eval_every, not args.fixed_ear_distance,
@@ -176,7 +175,7 @@ def cmd_optimize(args) -> int:
         print(f"gradient: hard {args.objective} {res.start_value:.4f} at the start, "
               f"{res.best_value:.4f} after {res.n_steps} steps", file=sys.stderr)
     else:
-        from ..tuning.search import tpe_search
+        from ..tuning.tpe import tpe_search
 
         res = tpe_search(recs, args.objective, space, base, args.lam, args.trials, args.seed,
                          args.storage, args.study, args.batch, progress=not args.no_progress,
@@ -205,10 +204,10 @@ def cmd_optimize(args) -> int:
                                              f"--objective {args.objective}")
         print(f"wrote {args.write_config}", file=sys.stderr)
     if args.json:
-        from ..core.pipeline import _json_number
+        from ..io.reports import json_number
 
-        out["best"]["objective"] = _json_number(out["best"]["objective"])
-        out["best"]["mse"] = _json_number(out["best"]["mse"])
+        out["best"]["objective"] = json_number(out["best"]["objective"])
+        out["best"]["mse"] = json_number(out["best"]["mse"])
         print(json.dumps(out))
     else:
         print(f"{args.method} search, {n_eval} evaluated in {wall:.1f} s\n")
@@ -289,14 +288,14 @@ def cmd_latency(args) -> int:
 
 
 def _jsonable(d):
-    from ..core.pipeline import _json_number
+    from ..io.reports import jsonable
 
-    return {k: _json_number(v) for k, v in d.items()}
+    return jsonable(d)
 
 
 def cmd_train_selector(args) -> int:
     from ..selectors.learned import save_selector
-    from ..tuning.learn import selector_dataset, train_selector
+    from ..tuning.selector_training import selector_dataset, train_selector
 
     ds = _load(args.dataset, args.resample)
     base = resolve_params(args, ds)

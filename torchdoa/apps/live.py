@@ -19,6 +19,7 @@ import numpy as np
 import torch
 
 from ..core.streaming import StreamingDOA
+from ..io.columns import AZIMUTH, GOOD, ITD, RATIO, TIME
 
 BLOCK_S = 0.01
 
@@ -115,7 +116,7 @@ def replay_file(audio: torch.Tensor, sample_rate: int, blocks: BlockQueue,
 
 def format_row(row, wall: float, jsonl: bool) -> str:
     """One output line for a good frame (``row`` as in :data:`~torchdoa.streaming.ROW_COLUMNS`)."""
-    t, itd, az, ratio, _ = (float(v) for v in row)
+    t, itd, az, ratio = (float(row[c]) for c in (TIME, ITD, AZIMUTH, RATIO))
     stamp = datetime.fromtimestamp(wall, timezone.utc).isoformat(timespec="milliseconds")
     deg = float(np.degrees(az))
     if jsonl:
@@ -142,7 +143,7 @@ def run_loop(module: StreamingDOA, blocks: BlockQueue, emit: Callable[[str], Non
             stats.blocks += 1
             stats.samples += block.shape[1]
             stats.frames += rows.size(0)
-            for row in rows[rows[:, 4] > 0]:
+            for row in rows[rows[:, GOOD] > 0]:
                 stats.good += 1
                 emit(format_row(row.tolist(), wall, jsonl))
     except KeyboardInterrupt:

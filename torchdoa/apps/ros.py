@@ -23,6 +23,7 @@ import numpy as np
 import torch
 
 from ..core.streaming import StreamingDOA
+from ..io.columns import AZIMUTH, GOOD, TIME
 from ..io.config import Params, load_params
 from .live import BlockQueue, find_input_device
 
@@ -115,7 +116,8 @@ class DoaNode(Node):
             seconds = block.shape[1] / self.module.sample_rate
             self.start = self.get_clock().now() - Duration(nanoseconds=int(seconds * 1e9))
         rows = self.module(torch.from_numpy(block))
-        for t, _, az, _, good in rows.tolist():
+        for row in rows.tolist():
+            t, az, good = row[TIME], row[AZIMUTH], row[GOOD]
             if good:
                 stamp = self.start + Duration(nanoseconds=int(t * 1e9))
                 self.publisher.publish(direction_message(az, stamp.to_msg(), self.frame_id))

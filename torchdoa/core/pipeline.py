@@ -2,25 +2,21 @@
 import csv
 import math
 from dataclasses import dataclass, field
-from pathlib import Path
-from typing import Dict, List, Optional, Sequence, Tuple, Union
+from typing import Dict, List, Optional, Sequence, Tuple
 
-import numpy as np
 import torch
 from torch import Tensor
 
-from ..functional.framing import frame_geometry, frame_signal, frame_times, history_frames
-from ..functional.head import azimuth_from_itd, fit_ear_distance
-from ..functional.itd import max_lag
-from ..functional.metrics import frame_counts, label_frames, scores, weighted_objectives
-from ..functional.voice import HISTORY_VOICES, mono_mix, select_frames, srmr_spectral_kernels
+from ..functional.framing import frame_times
+from ..functional.head import azimuth_from_itd
+from ..functional.metrics import OBJECTIVES, angular_error, frame_counts, objectives_from_counts
+from ..functional.voice import select_frames
+from ..io.columns import TRACK_HEADER
 from ..io.config import Params
 from ..io.dataset import Recording
-from ..selectors.learned import FrameSelector, load_selector
-from ..selectors.silero import silero_ratio
-from .features import feature_kernels, frame_features
-
-TRACK_HEADER = ["time_s", "itd_s", "azimuth_deg", "ratio", "good"]
+from ..io.reports import json_number, load_track_csv
+from ..selectors.learned import FrameSelector, LearnedSelector
+from .frame_model import FrameModel, geometry_of
 
 
 @dataclass
@@ -66,6 +62,9 @@ class RecordingResult:
     n_speech: int
     n_good: int
     failed: bool
+    tp: int = 0  # good speech frames
+    sse: float = 0.0  # their squared azimuth error, rad^2
+    n_confused: int = 0  # of them, front-back confusions
 
 
 @dataclass
@@ -77,10 +76,10 @@ class Evaluation:
 
     def to_json(self) -> Dict:
         keys = ("id", "f1", "precision", "recall", "mse", "mae_deg", "n_frames", "n_speech",
-                "n_good")
+                "n_good", "n_confused")
         return {
-            "recordings": [{k: _json_number(getattr(r, k)) for k in keys} for r in self.recordings],
-            "objectives": {k: _json_number(v) for k, v in self.objectives.items()},
+            "recordings": [{k: json_number(getattr(r, k)) for k in keys} for r in self.recordings],
+            "objectives": {k: json_number(v) for k, v in self.objectives.items()},
         }
 
     def table(self) -> str:
@@ -97,14 +96,6 @@ class Evaluation:
         return "\n".join(lines)
 
 
-def _json_number(v):
-    if isinstance(v, float) and math.isinf(v):
-        return "inf" if v > 0 else "-inf"
-    if isinstance(v, float) and math.isnan(v):
-        return "nan"
-    return v
-
-
 class Pipeline:
     """The DOA pipeline for one parameter set at one sample rate.
 
@@ -118,42 +109,21 @@ class Pipeline:
         self.params = params
         self.sample_rate = sample_rate
         self.dtype = dtype
-        self.frame_length, self.hop = frame_geometry(params.frame_s, params.step, sample_rate)
-        self.max_lag = max_lag(params.ear_distance_m, sample_rate, params.c)
-        if self.frame_length <= self.max_lag:
-            raise ValueError(f"frame of {self.frame_length} samples is not longer than the lag "
-                             f"range K = {self.max_lag}")
-        self.basis, self.srmr_kernels = feature_kernels(self.frame_length, sample_rate,
-                                                        self.max_lag, dtype)
-        self.history_length = history_length(params, sample_rate)
-        self.history_kernels = (srmr_spectral_kernels(self.history_length, sample_rate, dtype)
-                                if params.voice in HISTORY_VOICES else None)
-        self.selector: Optional[List[Tensor]] = None
-        if params.voice == "learned":
-            sel = selector if selector is not None else load_selector(params.selector_model)
-            self.selector = [w.detach().to(dtype) for w in sel.weight_list()]
-        self.beta = (torch.tensor(params.phat_beta, dtype=dtype)
-                     if params.timing == "phat_beta" else None)
+        modules = {}
+        if selector is not None and params.voice == "learned":
+            geometry = geometry_of(params, sample_rate)
+            modules["learned"] = LearnedSelector(geometry, model=selector)
+        self.model = FrameModel.from_params(params, sample_rate, modules, dtype)
+        geo = self.model.geometry
+        self.frame_length, self.hop = geo.frame_length, geo.hop
+        self.max_lag, self.history_length = geo.max_lag, geo.history_length
 
     def features(self, audio: Tensor) -> Tuple[Tensor, Tensor]:
         """``(..., 2, time) -> (..., frames)`` ITD in seconds and ratio."""
-        audio = audio.to(self.dtype)
-        frames = frame_signal(audio, self.frame_length, self.hop)
-        p = self.params
-        history = None
-        if p.voice in HISTORY_VOICES:
-            history = history_frames(mono_mix(audio), self.frame_length, self.hop,
-                                     self.history_length)
-        tau, ratio = frame_features(frames, self.sample_rate, self.max_lag, p.timing, p.voice,
-                                    self.basis, self.srmr_kernels, p.scot_width,
-                                    history=history, history_kernels=self.history_kernels,
-                                    beta=self.beta, selector=self.selector)
-        if p.voice == "silero":
-            if audio.dim() != 2:
-                raise ValueError("the silero selector takes one (2, time) recording at a time")
-            ratio = silero_ratio(audio, self.sample_rate, self.frame_length,
-                                 self.hop).to(ratio.dtype)
-        return tau, ratio
+        # The selector's model weights need no gradient unless the audio asks for one.
+        with torch.set_grad_enabled(audio.requires_grad):
+            tau, ratio = self.model.offline(audio.to(self.dtype))
+        return tau[0], ratio[0]
 
     def estimate(self, audio: Tensor) -> Track:
         """The per-frame track of a ``(2, time)`` recording."""
@@ -184,98 +154,34 @@ class Pipeline:
 
 def history_length(params: Params, sample_rate: int) -> int:
     """Samples of the causal selectors' window: ``history_s``, at least one frame."""
-    frame_length, _ = frame_geometry(params.frame_s, params.step, sample_rate)
-    return max(frame_length, int(round(params.history_s * sample_rate)))
+    return geometry_of(params, sample_rate).history_length
 
 
 def score_track(track: Track, rec: Recording) -> RecordingResult:
     """Per-recording metrics of a track against the recording's labels."""
-    lab = rec.labels
-    speech, truth = label_frames(track.times, lab.start_s, lab.end_s, lab.azimuth_start_deg,
-                                 lab.azimuth_end_deg)
-    error = track.azimuth.to(torch.float64) - truth
-    counts = frame_counts(track.good, speech, error)
-    s = scores(counts["n_good"], counts["n_speech"], counts["tp"], counts["sse"])
+    speech, truth = rec.labels.frames(track.times)
+    error, confused = angular_error(track.azimuth.to(torch.float64), truth)
+    counts = frame_counts(track.good, speech, error, confused)
+    s = objectives_from_counts(counts["n_good"], counts["n_speech"], counts["tp"],
+                               counts["sse"], torch.ones(()), 1.0)
     tp = int(counts["tp"])
     mae = math.degrees(float(counts["sae"]) / tp) if tp else math.inf
     return RecordingResult(rec.id, rec.weight, float(s["precision"]), float(s["recall"]),
                            float(s["f1"]), float(s["mse"]), mae, len(track),
-                           int(counts["n_speech"]), int(counts["n_good"]), bool(s["failed"]))
+                           int(counts["n_speech"]), int(counts["n_good"]), bool(s["failed"]),
+                           tp, float(counts["sse"]), int(counts["n_confused"]))
 
 
 def objectives_of(results: Sequence[RecordingResult], frame_s: float,
                   lam: float = 0.5) -> Dict[str, float]:
-    f1 = torch.tensor([r.f1 for r in results], dtype=torch.float64)
-    mse = torch.tensor([r.mse for r in results], dtype=torch.float64)
-    failed = torch.tensor([r.failed for r in results])
-    weights = torch.tensor([r.weight for r in results], dtype=torch.float64)
-    obj = weighted_objectives(f1, mse, failed, weights, frame_s, lam)
-    return {k: float(v) for k, v in obj.items()}
+    """The four weighted objectives of per-recording results."""
+    def col(name, dtype=torch.float64):
+        return torch.tensor([getattr(r, name) for r in results], dtype=dtype)
+
+    obj = objectives_from_counts(col("n_good"), col("n_speech"), col("tp"), col("sse"),
+                                 col("weight"), frame_s, lam)
+    return {k: float(obj[k]) for k in OBJECTIVES}
 
 
-@dataclass
-class Calibration:
-    ear_distance_m: float
-    std_m: float
-    n_frames: int
-    n_rows: int
-    ci95_m: Tuple[float, float] = (math.nan, math.nan)
-
-
-def calibrate_ear_distance(recordings: Sequence[Recording], params: Params = Params(),
-                           max_distance_m: float = 0.4, n_boot: int = 200,
-                           seed: int = 0) -> Calibration:
-    """Fit the ear distance to the ITDs of labelled speech frames (the paper's Sec. 1.2).
-
-    ITDs are measured with ``params.timing`` over the lag range of
-    ``max_distance_m`` (so a head wider than the nominal one is not clipped), on the
-    speech frames of every recording; :func:`torchdoa.head.fit_ear_distance` gives a
-    robust fit and a bootstrap over label rows (turns, whose frames share one
-    reflection pattern) gives its standard deviation and 95 % interval.
-    """
-    if not recordings:
-        raise ValueError("no recordings to calibrate on (is the split empty?)")
-    wide = params.replace(ear_distance_m=max_distance_m)
-    taus, azs, groups = [], [], []
-    offset = 0
-    for rec in recordings:
-        pipe = Pipeline(wide, rec.sample_rate)
-        tau, _ = pipe.features(rec.audio)
-        times = frame_times(tau.numel(), pipe.frame_length, pipe.hop, rec.sample_rate)
-        lab = rec.labels
-        speech, truth = label_frames(times, lab.start_s, lab.end_s, lab.azimuth_start_deg,
-                                     lab.azimuth_end_deg)
-        row = torch.searchsorted(lab.start_s.contiguous(), times.double(), right=True) - 1
-        taus.append(tau[speech].double())
-        azs.append(truth[speech])
-        groups.append(row[speech] + offset)
-        offset += len(lab)
-    tau = torch.cat(taus)
-    az = torch.cat(azs)
-    group = torch.cat(groups)
-    d = fit_ear_distance(tau, az, params.c, params.head)
-    uniq = torch.unique(group)
-    rng = np.random.default_rng(seed)
-    boots = []
-    members = [torch.nonzero(group == g).flatten() for g in uniq.tolist()]
-    for _ in range(n_boot):
-        pick = rng.integers(0, len(members), len(members))
-        idx = torch.cat([members[i] for i in pick])
-        try:
-            boots.append(fit_ear_distance(tau[idx], az[idx], params.c, params.head))
-        except ValueError:
-            continue
-    arr = np.array(boots) if boots else np.array([math.nan])
-    return Calibration(d, float(arr.std(ddof=1)) if len(arr) > 1 else math.nan, int(tau.numel()),
-                       len(members), (float(np.percentile(arr, 2.5)),
-                                      float(np.percentile(arr, 97.5))))
-
-
-def load_track_csv(path: Union[str, Path]) -> Dict[str, np.ndarray]:
-    """Read a track CSV written by :meth:`Track.write_csv`."""
-    data = np.genfromtxt(path, delimiter=",", names=True)
-    return {k: np.atleast_1d(data[k]) for k in TRACK_HEADER}
-
-
-__all__ = ["Pipeline", "Track", "history_length", "Evaluation", "RecordingResult", "calibrate_ear_distance",
-           "Calibration", "score_track", "objectives_of", "load_track_csv"]
+__all__ = ["Pipeline", "Track", "history_length", "Evaluation", "RecordingResult", "score_track",
+           "objectives_of", "load_track_csv", "json_number"]

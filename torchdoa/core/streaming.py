@@ -20,53 +20,28 @@ mask), which is what ``torch.export`` needs; :class:`ExportedStep` wraps it for
 import json
 import warnings
 from pathlib import Path
-from typing import Dict, List, Optional, Tuple, Union
+from typing import Dict, Optional, Tuple, Union
 
 import torch
 from torch import Tensor, nn
 
-from ..functional.framing import check_finite, frame_geometry
+from ..functional.framing import check_finite
 from ..functional.head import azimuth_from_itd
-from ..functional.itd import max_lag
-from ..functional.voice import (
-    HISTORY_VOICES,
-    frame_power,
-    onset_ratio,
-    power_onset_literal_ratio,
-    select_frames,
-    srmr_spectral_kernels,
-)
+from ..functional.voice import select_frames
+from ..io.columns import N_COLUMNS, ROW_COLUMNS
 from ..io.config import Params
-from ..selectors.learned import FrameSelector, load_selector
-from ..selectors.silero import chunk_length, new_vad, speech_probability_at
-from .features import block_features, feature_kernels, learned_ratio
-from .pipeline import history_length
-
-ROW_COLUMNS = ("time_s", "itd_s", "azimuth_rad", "ratio", "good")
-SELECTOR_BUFFERS = ("sel_mean", "sel_std", "sel_w1", "sel_b1", "sel_w2", "sel_b2", "sel_w3",
-                    "sel_b3")
+from ..selectors.learned import FrameSelector, LearnedSelector
+from .frame_model import FrameModel, geometry_of
 
 
-def initial_state(frame_length: int, buffer_length: Optional[int] = None
-                  ) -> Tuple[Tensor, Tensor, Tensor]:
+def initial_state(frame_length: int, buffer_length: Optional[int] = None,
+                  previous_width: int = 1) -> Tuple[Tensor, Tensor, Tensor]:
     """State of a new stream: ``tail (2, B)`` (``B = buffer_length``, default ``L``),
-    ``previous (2, L)`` float32 zeros and ``counters (3,)`` int64 zeros (samples seen,
-    next frame start, frames done)."""
+    ``previous (S,)`` (the selector's row of the last frame) float32 zeros and
+    ``counters (3,)`` int64 zeros (samples seen, next frame start, frames done)."""
     buffer = frame_length if buffer_length is None else buffer_length
-    return (torch.zeros(2, buffer), torch.zeros(2, frame_length),
+    return (torch.zeros(2, buffer), torch.zeros(previous_width),
             torch.zeros(3, dtype=torch.int64))
-
-
-class _NoVAD(nn.Module):
-    """Stands in for the silero model when the module uses another selector (TorchScript
-    compiles every branch, so the attribute must exist); it is never called."""
-
-    def forward(self, x: Tensor, sr: int) -> Tensor:
-        raise RuntimeError("no silero model in this module")
-
-    @torch.jit.export
-    def reset_states(self) -> None:
-        pass
 
 
 class StreamingDOA(nn.Module):
@@ -77,65 +52,36 @@ class StreamingDOA(nn.Module):
     centre from the first sample since :meth:`reset`). Memory is bounded: the state
     is ``O(L)`` whatever the stream's length.
 
-    ``selector``: the learned selector's weights for ``voice = "learned"`` (the
-    package's, or ``params.selector_model``'s, when None).
+    The per-frame work is the :class:`~torchdoa.core.frame_model.FrameModel`'s, the
+    offline pipeline's own; this module only keeps the stream's state and says which
+    frames a chunk completes. ``selector``: the learned selector's weights for
+    ``voice = "learned"`` (the package's, or ``params.selector_model``'s, when None).
     """
 
     def __init__(self, params: Params = Params(), sample_rate: int = 16000,
                  selector: Optional[FrameSelector] = None):
         super().__init__()
+        modules = {}
+        if selector is not None and params.voice == "learned":
+            modules["learned"] = LearnedSelector(geometry_of(params, sample_rate), model=selector)
+        self.model = FrameModel.from_params(params, sample_rate, modules)
+        geo = self.model.geometry
         self.sample_rate = int(sample_rate)
-        self.frame_length, self.hop = frame_geometry(params.frame_s, params.step, sample_rate)
-        self.max_lag = max_lag(params.ear_distance_m, sample_rate, params.c)
-        if self.frame_length <= self.max_lag:
-            raise ValueError(f"frame of {self.frame_length} samples is not longer than the lag "
-                             f"range K = {self.max_lag}")
-        self.timings: List[str] = [params.timing]
-        self.voices: List[str] = [params.voice]
+        self.frame_length, self.hop = geo.frame_length, geo.hop
+        self.max_lag = geo.max_lag
         self.voice = params.voice
         self.head = params.head
         self.ear_distance_m = float(params.ear_distance_m)
         self.c = float(params.c)
         self.low = float(params.low)
         self.high = float(params.high)
-        self.scot_width = int(params.scot_width)
-        basis, kernels = feature_kernels(self.frame_length, sample_rate, self.max_lag)
-        self.register_buffer("basis", basis, persistent=False)
-        self.register_buffer("srmr_kernels", kernels, persistent=False)
-        self.uses_history = params.voice in HISTORY_VOICES
-        self.history_length = (history_length(params, sample_rate) if self.uses_history
-                               else self.frame_length)
+        self.uses_history = self.model.needs_history
+        self.history_length = geo.history_length if self.uses_history else geo.frame_length
         self.buffer_length = self.history_length
-        self.register_buffer("history_kernels", srmr_spectral_kernels(
-            self.history_length, sample_rate) if self.uses_history else torch.zeros(0),
-            persistent=False)
-        self.uses_beta = params.timing == "phat_beta"
-        self.register_buffer("beta", torch.tensor(params.phat_beta, dtype=torch.float32),
-                             persistent=False)
-        weights = [torch.zeros(0)] * len(SELECTOR_BUFFERS)
-        if params.voice == "learned":
-            sel = selector if selector is not None else load_selector(params.selector_model)
-            weights = [w.detach().float().clone() for w in sel.weight_list()]
-            if len(weights) != len(SELECTOR_BUFFERS):
-                raise ValueError(f"the streaming module takes a selector of "
-                                 f"{len(SELECTOR_BUFFERS) // 2 - 1} layers")
-        # Named buffers (not a list) so that TorchScript and torch.export both keep them.
-        for name, w in zip(SELECTOR_BUFFERS, weights, strict=True):
-            self.register_buffer(name, w, persistent=False)
-        # silero-vad: its model (a TorchScript module with its own recurrent state), the
-        # samples not yet in a whole chunk, the recent chunk probabilities and two counts
-        # (pending samples, chunks done).
-        self.vad_chunk = 512 if sample_rate == 16000 else 256
-        self.n_recent = self.frame_length // self.vad_chunk + 3
-        if params.voice == "silero":
-            chunk_length(sample_rate)  # a clear error for a rate the model cannot take
-            self.vad = new_vad()
-        else:
-            self.vad = _NoVAD()
-        self.register_buffer("vad_pending", torch.zeros(self.vad_chunk))
-        self.register_buffer("vad_recent", torch.zeros(self.n_recent))
-        self.register_buffer("vad_counts", torch.zeros(2, dtype=torch.int64))
-        tail, previous, counters = initial_state(self.frame_length, self.buffer_length)
+        self.stream_level = self.model.stream_level[0]
+        self.n_columns = N_COLUMNS
+        self.previous_width = self.model.widths()[0]
+        tail, previous, counters = self.initial_state()
         self.register_buffer("tail", tail)
         self.register_buffer("previous", previous)
         self.register_buffer("counters", counters)
@@ -146,36 +92,12 @@ class StreamingDOA(nn.Module):
         self.tail.zero_()
         self.previous.zero_()
         self.counters.zero_()
-        self.vad_pending.zero_()
-        self.vad_recent.zero_()
-        self.vad_counts.zero_()
-        self.vad.reset_states()
-
-    def _vad_update(self, chunk: Tensor) -> Tuple[Tensor, int]:
-        """Run silero-vad on the whole chunks this audio completes; returns the recent
-        probabilities (``(R + new,)``) and the chunk index of the first of them."""
-        mono = 0.5 * (chunk[0] + chunk[1])
-        n_pending = int(self.vad_counts[0])
-        buf = torch.cat([self.vad_pending[:n_pending], mono])
-        size = self.vad_chunk
-        n_new = buf.size(0) // size
-        probs: List[Tensor] = [self.vad_recent]
-        with torch.no_grad():
-            for i in range(n_new):
-                probs.append(self.vad(buf[i * size:(i + 1) * size], self.sample_rate).reshape(1))
-        recent = torch.cat(probs)
-        done = int(self.vad_counts[1])
-        first = done - self.n_recent
-        rest = buf[n_new * size:]
-        self.vad_pending[: rest.size(0)] = rest
-        self.vad_counts[0] = rest.size(0)
-        self.vad_counts[1] = done + n_new
-        self.vad_recent.copy_(recent[recent.size(0) - self.n_recent:])
-        return recent, first
+        for s in self.model.selectors:
+            s.reset()
 
     def initial_state(self) -> Tuple[Tensor, Tensor, Tensor]:
         """The state of a new stream for :meth:`step`."""
-        return initial_state(self.frame_length, self.buffer_length)
+        return initial_state(self.frame_length, self.buffer_length, self.previous_width)
 
     def _history(self, buf: Tensor, offsets: Tensor) -> Tensor:
         """Mono windows of ``W`` samples ending with the frames at ``offsets`` of ``buf``."""
@@ -210,45 +132,17 @@ class StreamingDOA(nn.Module):
         return frames, self._history(buf, offsets), starts, valid, buf
 
     def _rows(self, frames: Tensor, history: Tensor, starts: Tensor, previous: Tensor,
-              counters: Tensor, vad_probs: Optional[Tensor] = None,
-              vad_first: int = 0) -> Tensor:
-        """Rows of consecutive frames that follow ``previous``; ``(k, 2, L) -> (k, 5)``.
-
-        ``vad_probs``: silero's recent chunk probabilities, the first of them chunk
-        ``vad_first``."""
-        frames = frames.contiguous()
-        beta: Optional[Tensor] = None
-        if self.uses_beta:
-            beta = self.beta
-        tau, score, raw = block_features(frames, float(self.sample_rate), self.max_lag,
-                                         self.timings, self.voices, self.basis,
-                                         self.srmr_kernels, self.scot_width, history.contiguous(),
-                                         self.history_kernels, beta)
-        tau = tau[0]
-        first = counters[2] == 0
-        onset = score[0]
-        if self.voice == "po" or self.voice == "learned":
-            onset = onset_ratio(torch.cat([frame_power(previous).unsqueeze(0), score[0]]))[1:]
-        elif self.voice == "po_literal":
-            onset = power_onset_literal_ratio(torch.cat([previous.unsqueeze(0), frames]))[1:]
-        if self.voice == "po" or self.voice == "po_literal" or self.voice == "learned":
-            # The stream's first frame has no previous frame: r_0 = 1 as offline.
-            is_first = (torch.arange(onset.size(0)) == 0) & first
-            onset = torch.where(is_first, torch.ones_like(onset), onset)
-        ratio = onset
-        if self.voice == "silero":
-            if vad_probs is None:
-                raise ValueError("the silero selector needs its chunk probabilities")
-            ratio = speech_probability_at(vad_probs, vad_first, self.vad_chunk,
-                                          self.frame_length, starts).to(tau.dtype)
-        if self.voice == "learned":
-            ratio = learned_ratio(raw, onset, [self.sel_mean, self.sel_std, self.sel_w1,
-                                               self.sel_b1, self.sel_w2, self.sel_b2,
-                                               self.sel_w3, self.sel_b3])
+              counters: Tensor) -> Tuple[Tensor, Tensor]:
+        """Rows of consecutive frames that follow the frame whose selector row is
+        ``previous``: ``(k, 2, L) -> (k, 5)``, and the selector rows ``(k, S)``."""
+        taus, scores = self.model.block(frames.contiguous(), history.contiguous())
+        tau = taus[0]
+        ratio = self.model.ratios(scores, [previous], counters[2] > 0, starts)[0].to(tau.dtype)
         azimuth = azimuth_from_itd(tau, self.ear_distance_m, self.c, self.head)
         good = select_frames(ratio, self.low, self.high)
         times = (starts.to(torch.float64) + self.frame_length / 2.0) / float(self.sample_rate)
-        return torch.stack([times.to(tau.dtype), tau, azimuth, ratio, good.to(tau.dtype)], -1)
+        rows = torch.stack([times.to(tau.dtype), tau, azimuth, ratio, good.to(tau.dtype)], -1)
+        return rows, scores[0].to(tau.dtype)
 
     def _check(self, chunk: Tensor) -> None:
         if chunk.dim() != 2 or chunk.size(0) != 2 or chunk.size(1) < 1:
@@ -260,10 +154,9 @@ class StreamingDOA(nn.Module):
     def forward(self, chunk: Tensor) -> Tensor:
         """``(2, n) -> (k, 5)`` rows of the frames this chunk completes."""
         self._check(chunk)
-        vad_probs: Optional[Tensor] = None
-        vad_first = 0
-        if self.voice == "silero":
-            vad_probs, vad_first = self._vad_update(chunk)
+        if self.stream_level:
+            for s in self.model.selectors:
+                s.observe(chunk)
         n = chunk.size(-1)
         length = self.frame_length
         seen = int(self.counters[0])
@@ -277,11 +170,11 @@ class StreamingDOA(nn.Module):
             frames = span.unfold(-1, length, self.hop).transpose(0, 1)
             starts = start + torch.arange(k, dtype=torch.int64) * self.hop
             offsets = offset + torch.arange(k, dtype=torch.int64) * self.hop
-            rows = self._rows(frames, self._history(buf, offsets), starts, self.previous,
-                              self.counters, vad_probs, vad_first)
-            self.previous.copy_(frames[k - 1])
+            rows, scores = self._rows(frames, self._history(buf, offsets), starts,
+                                      self.previous, self.counters)
+            self.previous.copy_(scores[k - 1])
         else:
-            rows = torch.zeros(0, 5)
+            rows = torch.zeros(0, self.n_columns)
         self.tail.copy_(buf[:, n:])
         self.counters[0] += n
         self.counters[1] += k * self.hop
@@ -302,21 +195,23 @@ class StreamingDOA(nn.Module):
             the new ``tail``, ``previous``, ``counters``. ``kmax = (n - 1) // H + 2``.
         """
         frames, history, starts, valid, buf = self._candidates(chunk, tail, counters)
+        width = self.previous_width
 
         def compute(frames: Tensor, history: Tensor, starts: Tensor, previous: Tensor,
-                    counters: Tensor) -> Tensor:
+                    counters: Tensor) -> Tuple[Tensor, Tensor]:
             return self._rows(frames, history, starts, previous, counters)
 
         def skip(frames: Tensor, history: Tensor, starts: Tensor, previous: Tensor,
-                 counters: Tensor) -> Tensor:
-            return frames.new_zeros(frames.size(0), 5)
+                 counters: Tensor) -> Tuple[Tensor, Tensor]:
+            return (frames.new_zeros(frames.size(0), self.n_columns),
+                    frames.new_zeros(frames.size(0), width))
 
         # Most chunks of a live stream complete no frame: skip their features.
-        rows = torch.cond(valid.any(), compute, skip,
-                          (frames, history, starts, previous, counters))
+        rows, scores = torch.cond(valid.any(), compute, skip,
+                                  (frames, history, starts, previous, counters))
         k = valid.sum()
         last = (k - 1).clamp(min=0)
-        new_previous = torch.where(k > 0, frames[last], previous)
+        new_previous = torch.where(k > 0, scores[last], previous)
         n = chunk.size(-1)
         new_counters = counters + torch.stack([torch.full_like(k, n), k * self.hop, k])
         return rows, valid, buf[:, n:], new_previous, new_counters
@@ -345,8 +240,8 @@ def script(stream: StreamingDOA) -> torch.jit.ScriptModule:
 def export_program(stream: StreamingDOA) -> "torch.export.ExportedProgram":
     """The stream's :meth:`~StreamingDOA.step` through ``torch.export``, the chunk
     length dynamic (``1 <= n``)."""
-    if stream.voice == "silero":
-        raise ValueError("the silero selector keeps its model's state inside the model: "
+    if stream.stream_level:
+        raise ValueError(f"the {stream.voice} selector keeps its model's state inside the model: "
                          "export it with --format torchscript")
     n = torch.export.Dim("n", min=1, max=1 << 24)
     example = (torch.zeros(2, 3 * stream.hop + 7),) + stream.initial_state()
@@ -366,7 +261,8 @@ def stream_metadata(stream: StreamingDOA, params: Params) -> Dict:
         "hop": stream.hop,
         "params": params.to_dict(),
         "columns": list(ROW_COLUMNS),
-        "state": {"tail": [2, stream.buffer_length], "previous": [2, length], "counters": [3]},
+        "state": {"tail": [2, stream.buffer_length], "previous": [stream.previous_width],
+                  "counters": [3]},
     }
 
 

@@ -16,24 +16,25 @@ module's compute per chunk, a twentieth of a millisecond, is left out).
 """
 import math
 from dataclasses import asdict, dataclass
-from typing import Callable, Dict, List, Optional, Sequence, Tuple, Union
+from typing import Callable, Dict, List, Optional, Sequence, Union
 
 import numpy as np
 import torch
 
 from ..core.pipeline import Pipeline
 from ..functional.framing import frame_geometry
-from ..functional.metrics import label_frames, scores, weighted_objectives
-from ..functional.voice import OPEN_HIGH
+from ..functional.metrics import frame_counts, objectives_from_counts
+from ..io.columns import AZIMUTH, GOOD, ROW_COLUMNS, TIME
 from ..io.config import Params
 from ..io.dataset import Recording
-from ..tuning.learn import recording_selector_frames, selector_dataset, train_selector
-from ..tuning.search import pair_counts
+from ..selectors import get_selector
+from ..tuning.selector_training import recording_selector_frames, selector_dataset, train_selector
+from ..tuning.thresholds import fit_without, track_frames
 from .latency import CHUNK_S, StreamRun, onset_latencies
 
+# The selectors compared by default (any registered selector may be named); those
+# whose ratio is a probability decide ``p > 0.5`` unless fitted.
 SELECTORS = ("srmr", "po", "srmr_causal", "silero", "learned")
-# Selectors whose ratio is a probability: their decision is ``p > 0.5`` unless fitted.
-PROBABILITY_SELECTORS = ("silero", "learned")
 DECISION = (0.5, 2.0)
 COMPARE_FRAMES = (0.1, 0.15, 0.2, 0.34)
 
@@ -60,78 +61,6 @@ COMPARE_HEADER = ("| selector | frame (s) | F1 | MSE (rad^2) | MAE (deg) | laten
                   "latency median (s) | onsets detected |\n|---|---|---|---|---|---|---|---|")
 
 
-def candidate_pairs(ratios: Sequence[torch.Tensor], n: int = 11) -> torch.Tensor:
-    """(low, high) candidates with ``low < high`` from quantiles of the pooled finite
-    ratios (plus 0 and infinity), the same rule for every selector: ``(P, 2)``.
-
-    Deciles by default: a finer set lets a fit on a few recordings pick a thin band of
-    frames that happened to be accurate there, which does not carry over."""
-    pooled = torch.cat([r.double().flatten() for r in ratios])
-    pooled = pooled[torch.isfinite(pooled)]
-    q = torch.quantile(pooled, torch.linspace(0, 1, n, dtype=torch.float64)) if pooled.numel() \
-        else torch.zeros(0, dtype=torch.float64)
-    edges = torch.unique(torch.cat([torch.tensor([0.0, math.inf], dtype=torch.float64), q]))
-    lo, hi = torch.meshgrid(edges, edges, indexing="ij")
-    keep = lo < hi
-    # The lowest edge slightly below the smallest ratio, so "everything" is a candidate.
-    return torch.stack([lo[keep] - 1e-12 * lo[keep].abs(), hi[keep]], 1)
-
-
-def fit_thresholds(ratios: Sequence[torch.Tensor], speech: Sequence[torch.Tensor],
-                   sq_err: Sequence[torch.Tensor], weights: torch.Tensor, frame_s: float,
-                   objective: str = "joint", lam: float = 0.5, n_quantiles: int = 11) -> tuple:
-    """The candidate (low, high) with the best ``objective`` over the given recordings."""
-    pairs = candidate_pairs(ratios, n_quantiles)
-    f1s, mses, fails = [], [], []
-    for r, s, e in zip(ratios, speech, sq_err, strict=True):
-        c = pair_counts(r.double(), s, e.double().unsqueeze(0), pairs[:, 0].contiguous(),
-                        pairs[:, 1].contiguous())
-        sc = scores(c["n_good"], c["n_speech"], c["tp"], c["sse"][0])
-        f1s.append(sc["f1"])
-        mses.append(sc["mse"])
-        fails.append(sc["failed"])
-    obj = weighted_objectives(torch.stack(f1s, -1), torch.stack(mses, -1),
-                              torch.stack(fails, -1), weights, frame_s, lam)[objective]
-    best = int(torch.argmin(obj))
-    return float(pairs[best, 0]), float(pairs[best, 1])
-
-
-def fit_without(i: int, ratios: Sequence[torch.Tensor], speech: Sequence[torch.Tensor],
-                sq_err: Sequence[torch.Tensor], weights: torch.Tensor, frame_s: float,
-                objective: str = "joint", lam: float = 0.5) -> tuple:
-    """:func:`fit_thresholds` over every recording but ``i`` (fold ``i`` of
-    leave-one-recording-out)."""
-    train = [j for j in range(len(ratios)) if j != i]
-    return fit_thresholds([ratios[j] for j in train], [speech[j] for j in train],
-                          [sq_err[j] for j in train], weights[train], frame_s, objective, lam)
-
-
-def held_out_thresholds(recordings: Sequence[Recording], params: Params,
-                        objective: str = "joint", lam: float = 0.5) -> List[Tuple[float, float]]:
-    """Leave-one-recording-out thresholds of ``params``' ratio selector at its framing:
-    entry ``i`` is the ``(low, high)`` that :func:`fit_thresholds` picks on every
-    recording but ``i`` (so recording ``i`` can be scored with thresholds that never
-    saw its labels). An open upper end (``inf``) is returned as :data:`OPEN_HIGH`."""
-    if len(recordings) < 2:
-        raise ValueError("leave-one-recording-out needs at least 2 recordings")
-    if params.voice in PROBABILITY_SELECTORS or params.voice not in SELECTORS:
-        raise ValueError(f"held-out thresholds are fitted for the ratio selectors srmr, po "
-                         f"and srmr_causal, not '{params.voice}'")
-    pipe = Pipeline(params, recordings[0].sample_rate)
-    tracks = [pipe.estimate(rec.audio) for rec in recordings]
-    frames_of = [_frames_of(t, rec) for t, rec in zip(tracks, recordings, strict=True)]
-    ratios = [t.ratio.double() for t in tracks]
-    speech = [f["speech"] for f in frames_of]
-    sq_err = [f["error"].square() for f in frames_of]
-    weights = torch.tensor([r.weight for r in recordings], dtype=torch.float64)
-    out = []
-    for i in range(len(recordings)):
-        low, high = fit_without(i, ratios, speech, sq_err, weights, params.frame_s, objective,
-                                lam)
-        out.append((low, min(high, OPEN_HIGH)))
-    return out
-
-
 def _availability(times: np.ndarray, frame_length: int, sample_rate: int,
                   chunk_s: float) -> np.ndarray:
     n = max(1, int(round(chunk_s * sample_rate)))
@@ -154,9 +83,8 @@ def compare_selectors(recordings: Sequence[Recording], params: Params = Params()
 
     ``params`` gives the timing method, step, ear distance and history window.
     """
-    unknown = set(selectors) - set(SELECTORS)
-    if unknown:
-        raise ValueError(f"unknown selectors {sorted(unknown)}: expected some of {SELECTORS}")
+    for sel in selectors:
+        get_selector(sel)  # a clear error for an unknown name
     if len(recordings) < 2:
         raise ValueError("leave-one-recording-out needs at least 2 recordings")
     fs = recordings[0].sample_rate
@@ -181,7 +109,7 @@ def compare_selectors(recordings: Sequence[Recording], params: Params = Params()
             ear_distance_m=params.ear_distance_m, c=params.c, head=params.head)
         pipe = Pipeline(ref, fs)
         tracks = [pipe.estimate(rec.audio) for rec in recordings]
-        frames_of = [_frames_of(t, rec) for t, rec in zip(tracks, recordings, strict=True)]
+        frames_of = [track_frames(t, rec) for t, rec in zip(tracks, recordings, strict=True)]
         rows.append(score_decisions("paper", ref.frame_s, pipe.frame_length, recordings,
                                     frames_of, [t.good for t in tracks], weights, lam,
                                     tolerance_deg, chunk_s))
@@ -203,7 +131,7 @@ def compare_selectors(recordings: Sequence[Recording], params: Params = Params()
             goods = []
             for i in range(n_rec):
                 ratios = fold_ratios[i]
-                if sel in PROBABILITY_SELECTORS and not fit_probability_thresholds:
+                if get_selector(sel).probability and not fit_probability_thresholds:
                     low, high = DECISION
                 else:
                     low, high = fit_without(i, ratios, speech, sq_err, weights, frame_s,
@@ -216,14 +144,6 @@ def compare_selectors(recordings: Sequence[Recording], params: Params = Params()
     return rows
 
 
-def _frames_of(track, rec: Recording) -> Dict[str, torch.Tensor]:
-    lab = rec.labels
-    speech, truth = label_frames(track.times, lab.start_s, lab.end_s, lab.azimuth_start_deg,
-                                 lab.azimuth_end_deg)
-    return {"speech": speech, "error": track.azimuth.double() - truth, "times": track.times,
-            "azimuth": track.azimuth}
-
-
 def score_decisions(name: str, frame_s: float, frame_length: int,
                     recordings: Sequence[Recording], frames_of: Sequence[Dict[str, torch.Tensor]],
                     goods: Sequence[torch.Tensor], weights: torch.Tensor, lam: float,
@@ -231,27 +151,22 @@ def score_decisions(name: str, frame_s: float, frame_length: int,
     """A :class:`CompareRow` from each recording's good flags and its frames (speech
     flags, azimuth error, times and azimuths, each ``(frames,)``)."""
     fs = recordings[0].sample_rate
-    f1, mse, fail, latencies = [], [], [], []
-    sae, tp = 0.0, 0.0
+    counts, latencies = [], []
     for rec, fr, good in zip(recordings, frames_of, goods, strict=True):
-        hit = good & fr["speech"]
-        err = torch.where(hit, fr["error"], torch.zeros_like(fr["error"]))
-        sc = scores(good.sum(), fr["speech"].sum(), hit.sum(), err.square().sum())
-        f1.append(sc["f1"])
-        mse.append(sc["mse"])
-        fail.append(sc["failed"])
-        sae += float(err.abs().sum())
-        tp += float(hit.sum())
+        counts.append(frame_counts(good, fr["speech"], fr["error"]))
         t = fr["times"].double().numpy()
-        rows = np.stack([t, np.zeros_like(t), fr["azimuth"].double().numpy(), np.zeros_like(t),
-                         good.double().numpy()], 1)
+        rows = np.zeros((t.size, len(ROW_COLUMNS)))
+        rows[:, TIME], rows[:, AZIMUTH], rows[:, GOOD] = t, fr["azimuth"].double().numpy(), \
+            good.double().numpy()
         run = StreamRun(rows, _availability(t, frame_length, fs, chunk_s), np.zeros(0))
         latencies.append(onset_latencies(run, rec.labels, frame_s, tolerance_deg))
-    obj = weighted_objectives(torch.stack(f1), torch.stack(mse), torch.stack(fail), weights,
-                              frame_s, lam)
+    total = {k: torch.stack([c[k] for c in counts]) for k in counts[0]}
+    obj = objectives_from_counts(total["n_good"], total["n_speech"], total["tp"], total["sse"],
+                                 weights, frame_s, lam)
+    sae, tp = float(total["sae"].sum()), float(total["tp"].sum())
     lat = np.concatenate(latencies)
     found = lat[~np.isnan(lat)]
-    return CompareRow(name, frame_s, float((weights * torch.stack(f1)).sum() / weights.sum()),
+    return CompareRow(name, frame_s, float((weights * obj["f1"]).sum() / weights.sum()),
                       float(obj["doa"]), math.degrees(sae / tp) if tp else math.inf,
                       float(found.mean()) if found.size else math.nan,
                       float(np.median(found)) if found.size else math.nan,

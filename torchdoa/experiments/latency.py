@@ -21,8 +21,10 @@ import torch
 
 from ..core.streaming import StreamingDOA, script
 from ..functional.voice import OPEN_HIGH
+from ..io.columns import AZIMUTH, GOOD, ROW_COLUMNS, TIME
 from ..io.config import Params
 from ..io.dataset import Labels, Recording
+from ..tuning.thresholds import held_out_thresholds
 
 CHUNK_S = 0.01
 
@@ -56,7 +58,7 @@ def stream_recording(module, audio: torch.Tensor, sample_rate: int,
             rows.append(out.double().numpy())
             end_s = (i + chunk.size(1)) / sample_rate
             available.append(np.full(out.size(0), end_s + dt))
-    return StreamRun(np.concatenate(rows) if rows else np.zeros((0, 5)),
+    return StreamRun(np.concatenate(rows) if rows else np.zeros((0, len(ROW_COLUMNS))),
                      np.concatenate(available) if available else np.zeros(0),
                      np.asarray(compute))
 
@@ -69,7 +71,7 @@ def onset_latencies(run: StreamRun, labels: Labels, frame_s: float,
     end = labels.end_s.numpy()
     az0 = labels.azimuth_start_deg.numpy()
     az1 = labels.azimuth_end_deg.numpy()
-    t, az, good = run.rows[:, 0], np.degrees(run.rows[:, 2]), run.rows[:, 4] > 0
+    t, az, good = run.rows[:, TIME], np.degrees(run.rows[:, AZIMUTH]), run.rows[:, GOOD] > 0
     out = np.full(len(start), np.nan)
     for i in range(len(start)):
         stop = end[i] + frame_s
@@ -132,9 +134,6 @@ def latency_table(recordings: Sequence[Recording], params: Params, frames: Seque
     """One :class:`LatencyRow` per frame size, streaming every recording through the
     TorchScript module of ``params`` with that frame size (and, with ``held_out``, the
     thresholds fitted by ``objective`` on the other recordings)."""
-    # compare imports this module's onset_latencies.
-    from .compare import held_out_thresholds
-
     fs = recordings[0].sample_rate
     rows = []
     for frame_s in frames:

@@ -4,6 +4,7 @@ Frame length ``L = round(frame_s * fs)``, hop ``H = max(1, round(step * L))``
 (Python's round half to even); frames start at ``0, H, 2H, ...`` while the whole
 frame fits, and a frame's time is its centre ``(start + L / 2) / fs``.
 """
+from dataclasses import dataclass
 from typing import Tuple
 
 import torch
@@ -114,3 +115,36 @@ def history_frames(mono: Tensor, frame_length: int, hop: int, history_length: in
         return mono.new_zeros(list(mono.shape[:-1]) + [0, history_length])
     n = (mono.size(-1) - frame_length) // hop + 1
     return padded.unfold(-1, history_length, hop)[..., :n, :]
+
+
+@dataclass(frozen=True)
+class FrameGeometry:
+    """The sizes every per-frame computation shares, validated once.
+
+    ``frame_length`` ``L`` and ``hop`` ``H`` in samples, the lag range ``max_lag`` ``K``
+    (``L > K``), and ``history_length`` ``W >= L``, the mono window ending with each
+    frame that the causal selectors analyse.
+    """
+
+    sample_rate: int
+    frame_length: int
+    hop: int
+    max_lag: int
+    history_length: int
+
+    def __post_init__(self):
+        if self.frame_length <= self.max_lag:
+            raise ValueError(f"frame of {self.frame_length} samples is not longer than the lag "
+                             f"range K = {self.max_lag}: use longer frames")
+        if self.history_length < self.frame_length:
+            raise ValueError(f"history of {self.history_length} samples is shorter than the "
+                             f"frame ({self.frame_length})")
+
+    @classmethod
+    def of(cls, frame_s: float, step: float, sample_rate: int, max_lag: int,
+           history_s: float = 0.5) -> "FrameGeometry":
+        """The geometry of frames of ``frame_s`` seconds, hop ``step`` of a frame, and
+        a history window of ``history_s`` seconds (at least one frame)."""
+        length, hop = frame_geometry(frame_s, step, sample_rate)
+        history = max(length, int(round(history_s * sample_rate)))
+        return cls(int(sample_rate), length, hop, int(max_lag), history)

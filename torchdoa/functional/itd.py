@@ -20,7 +20,6 @@ from torch import Tensor
 
 from .framing import check_finite
 
-TIMING_METHODS = ("xcorr", "cc", "phat", "scot", "phat_beta")
 EPS = 1e-12
 SCOT_WIDTH = 4
 
@@ -233,16 +232,18 @@ def gcc_scot(frames: Tensor, max_lag: int, scot_width: int = SCOT_WIDTH) -> Tens
 
 
 def correlate(frames: Tensor, max_lag: int, method: str = "phat",
-              scot_width: int = SCOT_WIDTH) -> Tensor:
-    """Correlation over lags by ``xcorr``, ``cc``, ``phat`` or ``scot``.
+              scot_width: int = SCOT_WIDTH, beta: Optional[Tensor] = None) -> Tensor:
+    """Correlation over lags by ``xcorr``, ``cc``, ``phat``, ``scot`` or ``phat_beta``
+    (with its band exponents ``beta (B,)``).
 
     ``(..., 2, L) -> (..., 2K + 1)``.
     """
     if method == "xcorr":
         return xcorr(frames, max_lag)
-    if method in ("cc", "phat", "scot"):
-        return gcc(frames, max_lag, method, scot_width)
-    raise ValueError(f"unknown timing method '{method}': expected xcorr, cc, phat or scot")
+    if method in ("cc", "phat", "scot", "phat_beta"):
+        return gcc(frames, max_lag, method, scot_width, beta=beta)
+    raise ValueError(f"unknown timing method '{method}': expected xcorr, cc, phat, scot or "
+                     f"phat_beta")
 
 
 def peak_lag(corr: Tensor) -> Tensor:
@@ -294,7 +295,7 @@ def soft_peak_lag(corr: Tensor, temperature: float = 0.05) -> Tensor:
 
 
 def itd(frames: Tensor, sample_rate: float, max_lag: int, method: str = "phat",
-        scot_width: int = SCOT_WIDTH) -> Tensor:
+        scot_width: int = SCOT_WIDTH, beta: Optional[Tensor] = None) -> Tensor:
     """ITD in seconds of each frame: ``peak_lag(correlate(frames)) / fs``.
 
     Args:
@@ -303,4 +304,4 @@ def itd(frames: Tensor, sample_rate: float, max_lag: int, method: str = "phat",
     Returns:
         ``(...,)`` seconds, ``> 0`` when the left ear hears the sound first.
     """
-    return peak_lag(correlate(frames, max_lag, method, scot_width)) / sample_rate
+    return peak_lag(correlate(frames, max_lag, method, scot_width, beta)) / sample_rate

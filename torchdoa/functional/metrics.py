@@ -4,7 +4,7 @@ Everything is a torch op over leading batch dimensions, so the same functions sc
 one parameter set or millions of (low, high) pairs at once.
 """
 import math
-from typing import Dict, Tuple
+from typing import Dict, Optional, Tuple
 
 import torch
 from torch import Tensor
@@ -39,7 +39,43 @@ def label_frames(times: Tensor, start_s: Tensor, end_s: Tensor, azimuth_start_de
     return speech, torch.where(speech, az, torch.zeros_like(az))
 
 
-def frame_counts(good: Tensor, speech: Tensor, error: Tensor) -> Dict[str, Tensor]:
+# True azimuths within this band (degrees from straight ahead, either side) are near the
+# interaural axis, where front and back meet: no front-back confusion is counted there.
+CONFUSION_BAND_DEG = (75.0, 105.0)
+
+
+def wrap_angle(x: Tensor) -> Tensor:
+    """Angles in rad wrapped to ``[-pi, pi)``."""
+    return torch.remainder(x + math.pi, 2 * math.pi) - math.pi
+
+
+def mirror_azimuth(azimuth: Tensor) -> Tensor:
+    """The front-back mirror ``pi - a`` (``-pi - a`` for ``a < 0``), rad: the direction
+    a two-microphone ITD cannot tell from ``a``."""
+    return torch.where(azimuth >= 0, math.pi - azimuth, -math.pi - azimuth)
+
+
+def angular_error(estimate: Tensor, truth: Tensor) -> Tuple[Tensor, Tensor]:
+    """Error of a frontal-only estimate and whether it is a front-back confusion.
+
+    A talker behind the head (``|truth| > 90 deg``) is scored against the truth's
+    mirror, the frontal direction with the same ITD; a frame is *confused* when its
+    truth lies outside :data:`CONFUSION_BAND_DEG` and the estimate is nearer the
+    mirror than the truth. On frontal labels the error is ``estimate - truth``.
+
+    ``(...)`` rad -> ``(...)`` error in rad, wrapped, and bool.
+    """
+    mirror = mirror_azimuth(truth)
+    behind = truth.abs() > math.pi / 2
+    err = wrap_angle(estimate - torch.where(behind, mirror, truth))
+    lo, hi = (math.radians(a) for a in CONFUSION_BAND_DEG)
+    outside = (truth.abs() < lo) | (truth.abs() > hi)
+    nearer_mirror = wrap_angle(estimate - mirror).abs() < wrap_angle(estimate - truth).abs()
+    return err, outside & nearer_mirror
+
+
+def frame_counts(good: Tensor, speech: Tensor, error: Tensor,
+                 confused: Optional[Tensor] = None) -> Dict[str, Tensor]:
     """Counts and error sums over frames.
 
     Args:
@@ -48,8 +84,9 @@ def frame_counts(good: Tensor, speech: Tensor, error: Tensor) -> Dict[str, Tenso
         error: ``(..., frames)`` azimuth error in rad (estimate minus truth).
 
     Returns:
-        ``n_good``, ``n_speech``, ``tp`` (good speech frames), ``sse`` (rad^2) and
-        ``sae`` (rad) over the good speech frames, each ``(...)``.
+        ``n_good``, ``n_speech``, ``tp`` (good speech frames), ``sse`` (rad^2),
+        ``sae`` (rad) and ``n_confused`` (front-back confusions, where ``confused``
+        is given) over the good speech frames, each ``(...)``.
     """
     hit = good & speech
     zero = torch.zeros_like(error)
@@ -59,6 +96,8 @@ def frame_counts(good: Tensor, speech: Tensor, error: Tensor) -> Dict[str, Tenso
         "tp": hit.sum(-1),
         "sse": torch.where(hit, error.square(), zero).sum(-1),
         "sae": torch.where(hit, error.abs(), zero).sum(-1),
+        "n_confused": (hit & confused).sum(-1) if confused is not None else torch.zeros_like(
+            good.sum(-1)),
     }
 
 
@@ -141,3 +180,22 @@ def soft_scores(weight: Tensor, speech: Tensor, sq_error: Tensor,
     sq = torch.where(speech, sq_error, torch.zeros_like(sq_error))
     mse = (weight * s * sq).sum(-1) / (tp + eps)
     return {"f1": f1, "mse": mse}
+
+
+def objectives_from_counts(n_good: Tensor, n_speech: Tensor, tp: Tensor, sse: Tensor,
+                           weights: Tensor, frame_s, lam: float = 0.5) -> Dict[str, Tensor]:
+    """The one place the objectives are assembled from per-recording counts.
+
+    Args:
+        n_good, n_speech, tp, sse: ``(..., recordings)`` counts (:func:`frame_counts`,
+            or :mod:`torchdoa.functional.counts` for many threshold pairs at once).
+        weights: ``(recordings,)`` sigma; frame_s, lam: as :func:`weighted_objectives`.
+
+    Returns:
+        the four objectives ``(...)`` of :data:`OBJECTIVES`, and the per-recording
+        ``f1``, ``mse``, ``precision``, ``recall`` and ``failed`` ``(..., recordings)``.
+    """
+    s = scores(n_good, n_speech, tp, sse)
+    out = weighted_objectives(s["f1"], s["mse"], s["failed"], weights, frame_s, lam)
+    out.update(s)
+    return out

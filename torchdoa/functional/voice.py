@@ -11,11 +11,9 @@ from torch import Tensor
 
 from .framing import check_finite
 
-VOICE_METHODS = ("srmr", "po", "po_literal", "srmr_causal", "learned", "silero")
-# The ratios that the frames alone define (the others need a history window, a model).
+# The ratios that the frames alone define, :func:`voice_ratio`'s methods (the registered
+# selectors of :mod:`torchdoa.selectors` also need history windows, models, streams).
 FRAME_VOICES = ("srmr", "po", "po_literal")
-# The selectors that analyse the mono history window ending with each frame.
-HISTORY_VOICES = ("srmr_causal", "learned")
 EPS = 1e-12
 N_BANDS = 8
 # An open upper threshold as a parameter: finite (as Params wants), float32's largest

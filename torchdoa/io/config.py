@@ -8,8 +8,8 @@ import tomli_w
 import tomllib
 
 from ..functional.head import MODELS
-from ..functional.itd import TIMING_METHODS
-from ..functional.voice import VOICE_METHODS
+from ..selectors import SELECTORS
+from ..weightings import WEIGHTINGS
 
 
 @dataclass(frozen=True)
@@ -35,10 +35,11 @@ class Params:
 
     def __post_init__(self):
         object.__setattr__(self, "phat_beta", tuple(float(b) for b in self.phat_beta))
-        if self.voice not in VOICE_METHODS:
-            raise ValueError(f"voice must be one of {VOICE_METHODS}, got {self.voice!r}")
-        if self.timing not in TIMING_METHODS:
-            raise ValueError(f"timing must be one of {TIMING_METHODS}, got {self.timing!r}")
+        # The registries, so a method registered by the user is a valid choice too.
+        if self.voice not in SELECTORS:
+            raise ValueError(f"voice must be one of {tuple(SELECTORS)}, got {self.voice!r}")
+        if self.timing not in WEIGHTINGS:
+            raise ValueError(f"timing must be one of {tuple(WEIGHTINGS)}, got {self.timing!r}")
         if self.head not in MODELS:
             raise ValueError(f"head must be one of {MODELS}, got {self.head!r}")
         for name in ("frame_s", "step", "ear_distance_m", "c"):

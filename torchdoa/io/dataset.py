@@ -10,15 +10,18 @@ import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import List, Optional, Union
+from typing import List, Optional, Tuple, Union
 
 import numpy as np
 import soundfile as sf
 import torch
 from torch import Tensor
 
+from ..functional.metrics import label_frames
+
 FORMAT = "torchdoa-dataset/1"
 LABEL_HEADER = ["start_s", "end_s", "azimuth_start_deg", "azimuth_end_deg"]
+YAW_HEADER = ["time_s", "yaw_deg"]
 SPLITS = ("train", "test")
 
 
@@ -47,6 +50,32 @@ class Labels:
         return torch.stack([self.start_s, self.end_s, self.azimuth_start_deg,
                             self.azimuth_end_deg], 1).tolist()
 
+    def frames(self, times: Tensor) -> Tuple[Tensor, Tensor]:
+        """Which frames (centres ``times (frames,)`` in s) are speech, and their true
+        azimuth relative to the head in rad (0 outside speech): bool and float64
+        ``(frames,)``, as :func:`torchdoa.functional.metrics.label_frames`."""
+        return label_frames(times, self.start_s, self.end_s, self.azimuth_start_deg,
+                            self.azimuth_end_deg)
+
+
+@dataclass
+class YawTrack:
+    """The head's yaw in the world frame (``REC.yaw.csv``): knots ``(knots,)`` float64,
+    linear between knots and constant outside them; positive is turned left."""
+
+    time_s: Tensor
+    yaw_deg: Tensor
+
+    def at(self, times: Tensor) -> Tensor:
+        """Yaw in degrees at ``times`` ``(n,)``: ``(n,)`` float64."""
+        t = times.to(torch.float64)
+        k = self.time_s
+        if k.numel() == 1:
+            return self.yaw_deg.expand(t.shape).clone()
+        i = (torch.searchsorted(k.contiguous(), t, right=True) - 1).clamp(0, k.numel() - 2)
+        frac = ((t - k[i]) / (k[i + 1] - k[i])).clamp(0.0, 1.0)
+        return self.yaw_deg[i] + frac * (self.yaw_deg[i + 1] - self.yaw_deg[i])
+
 
 @dataclass
 class Recording:
@@ -59,6 +88,7 @@ class Recording:
     split: str = "train"
     weight: float = 1.0
     notes: str = ""
+    yaw: Optional[YawTrack] = None
 
     @property
     def duration_s(self) -> float:
@@ -115,8 +145,9 @@ def read_labels(path: Union[str, Path]) -> Labels:
         if end <= start:
             raise DatasetError(f"{where}: end_s {end} <= start_s {start}")
         for a in (a0, a1):
-            if not -90.0 <= a <= 90.0:
-                raise DatasetError(f"{where}: azimuth {a} outside [-90, 90] degrees")
+            # [-180, 180): the full circle of the format's extension (+-90 frontal).
+            if not -180.0 <= a < 180.0:
+                raise DatasetError(f"{where}: azimuth {a} outside [-180, 180) degrees")
         if start < prev_end:
             if rows and start < rows[-1][0]:
                 raise DatasetError(f"{where}: rows are not sorted by start_s")
@@ -124,6 +155,50 @@ def read_labels(path: Union[str, Path]) -> Labels:
         rows.append([start, end, a0, a1])
         prev_end = end
     return Labels.from_rows(rows)
+
+
+def read_yaw(path: Union[str, Path]) -> YawTrack:
+    """Read and check a head-yaw CSV (``time_s,yaw_deg``, knots in time order)."""
+    path = Path(path)
+    try:
+        with open(path, newline="") as fh:
+            reader = csv.reader(fh)
+            header = next(reader, None)
+            body = [(i, row) for i, row in enumerate(reader, start=2) if any(c.strip() for c in row)]
+    except (OSError, UnicodeDecodeError) as exc:
+        raise DatasetError(f"{path}: cannot read yaw file ({exc})") from exc
+    if header is None or [h.strip() for h in header] != YAW_HEADER:
+        raise DatasetError(f"{path}: yaw header must be {','.join(YAW_HEADER)}, "
+                           f"got {','.join(header or [])!r}")
+    knots = []
+    for line, row in body:
+        try:
+            t, yaw = (float(v) for v in row)
+        except ValueError as exc:
+            raise DatasetError(f"{path}, row {line}: expected two numbers ({exc})") from exc
+        if not (math.isfinite(t) and math.isfinite(yaw)):
+            raise DatasetError(f"{path}, row {line}: values must be finite")
+        if knots and t <= knots[-1][0]:
+            raise DatasetError(f"{path}, row {line}: time_s {t} not after the previous knot")
+        knots.append((t, yaw))
+    if not knots:
+        raise DatasetError(f"{path}: no yaw knots")
+    arr = torch.tensor(knots, dtype=torch.float64)
+    return YawTrack(arr[:, 0], arr[:, 1])
+
+
+def write_yaw(yaw: YawTrack, path: Union[str, Path]) -> None:
+    with open(path, "w", newline="") as fh:
+        writer = csv.writer(fh)
+        writer.writerow(YAW_HEADER)
+        for t, a in zip(yaw.time_s.tolist(), yaw.yaw_deg.tolist(), strict=True):
+            writer.writerow([f"{t:.6g}", f"{a:.6g}"])
+
+
+def yaw_path(audio_path: Union[str, Path]) -> Path:
+    """``REC.yaw.csv`` beside ``REC.flac`` (same stem)."""
+    p = Path(audio_path)
+    return p.with_name(p.stem + ".yaw.csv")
 
 
 def write_labels(labels: Labels, path: Union[str, Path]) -> None:
@@ -210,8 +285,10 @@ def load_dataset(root: Union[str, Path], resample_to: Optional[int] = None) -> D
             raise DatasetError(f"{where} ({entry['id']}): weight must be positive, got {weight!r}")
         audio, file_rate = read_audio(root / entry["audio"], rate, resample_to)
         labels = read_labels(root / entry["labels"])
+        yaw_file = yaw_path(root / entry["audio"])
+        yaw = read_yaw(yaw_file) if yaw_file.is_file() else None
         recordings.append(Recording(entry["id"], audio, file_rate, labels, split, float(weight),
-                                    entry.get("notes", "")))
+                                    entry.get("notes", ""), yaw))
     return Dataset(meta.get("name", root.name), resample_to or rate, recordings,
                    float(ear) if ear is not None else None, root)
 
@@ -229,6 +306,8 @@ def write_dataset(dataset: Dataset, root: Union[str, Path], audio_format: str = 
         sf.write(str(root / audio_name), rec.audio.T.numpy(), rec.sample_rate,
                  subtype="PCM_16" if audio_format in ("flac", "wav") else None)
         write_labels(rec.labels, root / f"{rec.id}.csv")
+        if rec.yaw is not None:
+            write_yaw(rec.yaw, yaw_path(root / audio_name))
         entries.append({"id": rec.id, "audio": audio_name, "labels": f"{rec.id}.csv",
                         "split": rec.split, "weight": rec.weight, "notes": rec.notes})
     manifest = {"format": FORMAT, "name": dataset.name, "sample_rate": dataset.sample_rate,

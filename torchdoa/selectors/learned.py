@@ -8,6 +8,7 @@ every other ratio is. Features and probability are pure functions over tensors; 
 weights travel as a list of tensors so that the streaming module scripts them.
 Training lives in :mod:`torchdoa.learn`.
 """
+import copy
 import json
 from pathlib import Path
 from typing import List, Optional, Union
@@ -15,7 +16,10 @@ from typing import List, Optional, Union
 import torch
 from torch import Tensor, nn
 
+from ..functional.framing import FrameGeometry
 from ..functional.itd import gcc_from_spectra
+from ..functional.voice import frame_power, srmr_band_energies, srmr_spectral_kernels
+from .base import Selector, onset_with_previous
 
 RAW_FEATURES = ("log_srmr", "share_0", "share_1", "share_2", "share_3", "share_4", "share_5",
                 "share_6", "share_7", "log_power", "phat_peak", "phat_sharpness", "frame_s")
@@ -92,7 +96,7 @@ class FrameSelector(nn.Module):
 
     def forward(self, features: Tensor) -> Tensor:
         """``(..., F) -> (...)`` probability."""
-        return selector_probability(features, self.weight_list())
+        return torch.sigmoid(self.logits(features))
 
     def logits(self, features: Tensor) -> Tensor:
         return self.net((features - self.mean) / self.std).squeeze(-1)
@@ -125,3 +129,46 @@ def load_selector(path: Union[str, Path, None] = None) -> FrameSelector:
 def selector_meta(path: Union[str, Path, None] = None) -> dict:
     path = Path(path) if path else DEFAULT_MODEL
     return json.loads(json.dumps(torch.load(path, map_location="cpu", weights_only=True)["meta"]))
+
+
+class LearnedSelector(Selector):
+    """``learned``: the MLP's probability that the frame's DOA is good (module docstring).
+
+    Its row is the 13 raw features and the frame power (``S = 14``); the onset, which
+    needs the previous frame's power, joins them in :meth:`ratio`. ``model``: a
+    :class:`FrameSelector` (default: ``selector_model``'s file, or the packaged one).
+    """
+
+    name = "learned"
+    needs_spectra = True
+    needs_history = True
+    needs_previous = True
+    probability = True
+    options = ("selector_model",)
+
+    def __init__(self, geometry: FrameGeometry, selector_model: str = "",
+                 model: Optional[FrameSelector] = None):
+        super().__init__(geometry)
+        self.n_raw = N_RAW
+        # A frozen copy: the selector runs inference (train_selector fits a FrameSelector).
+        model = copy.deepcopy(model) if model is not None else load_selector(selector_model)
+        self.model = model.requires_grad_(False)
+        self.register_buffer("history_kernels", srmr_spectral_kernels(
+            geometry.history_length, geometry.sample_rate, torch.float64), persistent=False)
+
+    def width(self) -> int:
+        return self.n_raw + 1
+
+    def scores(self, frames: Tensor, spectra: Tensor, basis: Tensor, history: Tensor) -> Tensor:
+        energies = srmr_band_energies(history, float(self.sample_rate),
+                                      self.history_kernels.to(history.dtype))
+        power = frame_power(frames)
+        raw = raw_selector_features(spectra, basis, energies, power,
+                                    self.frame_length / float(self.sample_rate))
+        return torch.cat([raw, power.unsqueeze(-1)], -1)
+
+    def ratio(self, scores: Tensor, previous: Tensor, has_previous: Tensor,
+              starts: Tensor) -> Tensor:
+        n = self.n_raw
+        onset = onset_with_previous(scores[..., n], previous[..., n], has_previous)
+        return self.model(selector_features(scores[..., :n], onset))

@@ -9,12 +9,13 @@ other ratio; the selection is ``low < p < high`` as for the paper's ratios.
 import threading
 import warnings
 import weakref
-from typing import Dict, Tuple
+from typing import Dict, List, Tuple
 
 import torch
 from torch import Tensor
 
-from ..functional.framing import num_frames
+from ..functional.framing import FrameGeometry, num_frames
+from .base import Selector
 
 _MODEL = None
 # The model keeps its recurrent state inside: one caller at a time (the grid's threads).
@@ -132,3 +133,72 @@ def silero_ratio(audio: Tensor, sample_rate: int, frame_length: int, hop: int) -
             _CACHE[key] = (weakref.ref(audio, lambda _: _CACHE.pop(key, None)), probs)
     n = num_frames(audio.size(-1), frame_length, hop)
     return frame_speech_probability(probs, chunk_length(sample_rate), frame_length, hop, n)
+
+
+class SileroSelector(Selector):
+    """``silero``: silero-vad's speech probability of the frame (module docstring).
+
+    Offline, :meth:`offline_ratio` runs the model over the whole recording. In a
+    stream, :meth:`observe` feeds it the mono mix in whole chunks as they arrive (as
+    offline) and keeps the recent chunk probabilities, from which :meth:`ratio` takes
+    each completed frame's; the model keeps its recurrent state inside, so this
+    selector is exported with TorchScript only.
+    """
+
+    name = "silero"
+    probability = True
+    stream_level = True
+
+    def __init__(self, geometry: FrameGeometry):
+        super().__init__(geometry)
+        self.chunk = chunk_length(geometry.sample_rate)  # a clear error for other rates
+        self.n_recent = geometry.frame_length // self.chunk + 3
+        self.vad = new_vad()
+        # samples not yet in a whole chunk, the recent chunk probabilities, and two
+        # counts: pending samples, chunks done
+        self.register_buffer("pending", torch.zeros(self.chunk))
+        self.register_buffer("recent", torch.zeros(self.n_recent))
+        self.register_buffer("counts", torch.zeros(2, dtype=torch.int64))
+        self.register_buffer("probs", torch.zeros(0))
+        self.first_chunk = 0
+
+    def scores(self, frames: Tensor, spectra: Tensor, basis: Tensor, history: Tensor) -> Tensor:
+        # The ratio comes from the stream (observe), not from a frame's row.
+        return frames.new_zeros(frames.shape[:-2] + (1,))
+
+    def offline_ratio(self, audio: Tensor, hop: int) -> Tensor:
+        return silero_ratio(audio, self.sample_rate, self.frame_length, hop)
+
+    @torch.jit.export
+    def reset(self) -> None:
+        self.pending.zero_()
+        self.recent.zero_()
+        self.counts.zero_()
+        self.vad.reset_states()
+
+    @torch.jit.export
+    def observe(self, chunk: Tensor) -> None:
+        mono = 0.5 * (chunk[0] + chunk[1])
+        n_pending = int(self.counts[0])
+        buf = torch.cat([self.pending[:n_pending], mono])
+        size = self.chunk
+        n_new = buf.size(0) // size
+        probs: List[Tensor] = [self.recent]
+        with torch.no_grad():
+            for i in range(n_new):
+                probs.append(self.vad(buf[i * size:(i + 1) * size], self.sample_rate).reshape(1))
+        recent = torch.cat(probs)
+        done = int(self.counts[1])
+        rest = buf[n_new * size:]
+        self.pending[: rest.size(0)] = rest
+        self.counts[0] = rest.size(0)
+        self.counts[1] = done + n_new
+        self.recent.copy_(recent[recent.size(0) - self.n_recent:])
+        # the probabilities the frames completed by this chunk read
+        self.probs = recent
+        self.first_chunk = done - self.n_recent
+
+    def ratio(self, scores: Tensor, previous: Tensor, has_previous: Tensor,
+              starts: Tensor) -> Tensor:
+        return speech_probability_at(self.probs, self.first_chunk, self.chunk,
+                                     self.frame_length, starts)

@@ -1,38 +1,31 @@
-"""Learning the pipeline: gradient-based tuning of the soft pipeline, and training of
-the learned frame selector.
+"""Gradient tuning of the soft pipeline.
 
-Gradient tuning (:func:`gradient_tune`) makes the whole pipeline soft: the GCC of the
-learnable ``phat_beta`` weighting (one exponent per frequency band, between ``cc`` at
-0 and ``phat`` at 1), the soft-argmax ITD, the Woodworth azimuth of the ear distance
-``D``, the sigmoid selection ``low < r < high`` (on ``log r``), and soft F1 and MSE
-in the weighted objectives of Eq. 13 to 16. ``torch.optim.Adam`` tunes the band
-exponents, ``D`` and the thresholds; every ``eval_every`` steps the hard pipeline
-(:class:`torchdoa.pipeline.Pipeline`, the very one ``torchdoa evaluate`` runs) scores
-the current parameters, and the best hard value is the result.
-
-Selector training (:func:`selector_dataset`, :func:`train_selector`) labels each frame
-good when it is a speech frame whose azimuth error is within a tolerance, on features
-the pipeline computes anyway (:mod:`torchdoa.selector`).
+:func:`gradient_tune` makes the whole pipeline soft: the GCC of the learnable
+``phat_beta`` weighting (one exponent per frequency band, between ``cc`` at 0 and
+``phat`` at 1), the soft-argmax ITD, the Woodworth azimuth of the ear distance ``D``,
+the sigmoid selection ``low < r < high`` (on ``log r``), and soft F1 and MSE in the
+weighted objectives of Eq. 13 to 16. ``torch.optim.Adam`` tunes the band exponents,
+``D`` and the thresholds; every ``eval_every`` steps the hard pipeline
+(:class:`torchdoa.core.pipeline.Pipeline`, the very one ``torchdoa evaluate`` runs)
+scores the current parameters, and the best hard value is the result.
 """
 import math
 import time
 from dataclasses import dataclass, field
-from typing import Dict, List, Optional, Sequence, Tuple
+from typing import Dict, List, Sequence, Tuple
 
 import torch
 from torch import Tensor
 from tqdm.auto import tqdm
 
-from ..core.features import multi_features
 from ..core.pipeline import Pipeline
-from ..functional.framing import frame_signal, frame_times, history_frames
+from ..functional.framing import frame_signal, frame_times
 from ..functional.head import azimuth_from_itd
 from ..functional.itd import frame_spectra, gcc_from_spectra, lag_basis, max_lag, soft_peak_lag
-from ..functional.metrics import label_frames, soft_scores, weighted_objectives
-from ..functional.voice import mono_mix, onset_ratio, soft_select_frames
+from ..functional.metrics import soft_scores, weighted_objectives
+from ..functional.voice import soft_select_frames
 from ..io.config import Params
 from ..io.dataset import Recording
-from ..selectors.learned import FrameSelector, selector_features
 
 
 @dataclass
@@ -57,9 +50,7 @@ def tuning_frames(recordings: Sequence[Recording], params: Params,
         _, ratio = pipe.features(rec.audio)
         frames = frame_signal(rec.audio.to(dtype), pipe.frame_length, pipe.hop)
         times = frame_times(frames.size(0), pipe.frame_length, pipe.hop, rec.sample_rate)
-        lab = rec.labels
-        speech, truth = label_frames(times, lab.start_s, lab.end_s, lab.azimuth_start_deg,
-                                     lab.azimuth_end_deg)
+        speech, truth = rec.labels.frames(times)
         out.append(TuningFrames(frame_spectra(frames), ratio, speech, truth.to(dtype),
                                 float(rec.weight)))
     return out
@@ -188,95 +179,3 @@ def gradient_tune(recordings: Sequence[Recording], params: Params = Params(),
     bar.close()
     return GradientResult(best_params, best_value, start_value, steps, evaluations,
                           time.perf_counter() - t0, history)
-
-
-# --- the learned selector -------------------------------------------------------------
-
-@dataclass
-class SelectorData:
-    """Training frames of the learned selector: features ``(N, 14)``, targets ``(N,)``
-    (1 when the frame is speech and its azimuth within the tolerance), the recording
-    index ``(N,)`` (for leave-one-recording-out folds) and the frame size of each row."""
-
-    features: Tensor
-    targets: Tensor
-    recording: Tensor
-    frame_s: Tensor
-
-
-def recording_selector_frames(rec: Recording, params: Params) -> Dict[str, Tensor]:
-    """One recording's selector features with the ITD, speech flags and azimuth error
-    of each frame of ``params``' framing (its voice is ignored): ``features (frames,
-    14)``, ``error`` (rad), ``speech``, ``times``, ``azimuth`` ``(frames,)``."""
-    fs = rec.sample_rate
-    # The pipeline of a history voice holds the framing, lag range and kernels.
-    pipe = Pipeline(params.replace(voice="srmr_causal"), fs)
-    length, hop = pipe.frame_length, pipe.hop
-    audio = rec.audio.to(torch.float32)
-    frames = frame_signal(audio, length, hop)
-    hist = history_frames(mono_mix(audio), length, hop, pipe.history_length)
-    tau, power, raw = multi_features(frames, fs, pipe.max_lag, [params.timing], ["learned"],
-                                     pipe.basis, pipe.srmr_kernels, params.scot_width,
-                                     onsets=False, history=hist,
-                                     history_kernels=pipe.history_kernels, beta=pipe.beta)
-    feats = selector_features(raw, onset_ratio(power[0]))
-    times = frame_times(frames.size(0), length, hop, fs)
-    lab = rec.labels
-    speech, truth = label_frames(times, lab.start_s, lab.end_s, lab.azimuth_start_deg,
-                                 lab.azimuth_end_deg)
-    az = azimuth_from_itd(tau[0], params.ear_distance_m, params.c, params.head)
-    return {"features": feats, "error": (az.double() - truth), "speech": speech,
-            "times": times, "azimuth": az}
-
-
-def selector_dataset(recordings: Sequence[Recording], params: Params,
-                     frame_sizes: Sequence[float], tolerance_deg: float = 10.0,
-                     progress: bool = False) -> SelectorData:
-    """Features and targets of every frame of every recording at every frame size."""
-    feats, targets, recs, sizes = [], [], [], []
-    tol = math.radians(tolerance_deg)
-    jobs = [(i, f) for f in frame_sizes for i in range(len(recordings))]
-    for i, frame_s in tqdm(jobs, desc="selector features", disable=not progress):
-        d = recording_selector_frames(recordings[i], params.replace(frame_s=frame_s))
-        feats.append(d["features"])
-        targets.append((d["speech"] & (d["error"].abs() <= tol)).float())
-        recs.append(torch.full((d["features"].size(0),), i, dtype=torch.int64))
-        sizes.append(torch.full((d["features"].size(0),), frame_s))
-    return SelectorData(torch.cat(feats), torch.cat(targets), torch.cat(recs), torch.cat(sizes))
-
-
-def train_selector(features: Tensor, targets: Tensor, hidden: int = 48, epochs: int = 400,
-                   lr: float = 1e-2, weight_decay: float = 1e-4, seed: int = 0,
-                   sample_weight: Optional[Tensor] = None) -> FrameSelector:
-    """Fit a :class:`FrameSelector` by full-batch Adam on the binary cross-entropy.
-
-    Args:
-        features: ``(N, 14)``; targets: ``(N,)`` in ``{0, 1}``; sample_weight: ``(N,)``.
-    """
-    if features.dim() != 2 or features.size(0) != targets.numel():
-        raise ValueError(f"expected features (N, F) and targets (N,), got "
-                         f"{list(features.shape)} and {list(targets.shape)}")
-    if features.size(0) == 0:
-        raise ValueError("no frames to train the selector on")
-    gen = torch.Generator().manual_seed(seed)
-    sel = FrameSelector(features.size(1), hidden)
-    with torch.no_grad():
-        for p in sel.net.parameters():
-            if p.dim() == 2:
-                bound = 1.0 / math.sqrt(p.size(1))
-                p.copy_(torch.empty_like(p).uniform_(-bound, bound, generator=gen))
-            else:
-                p.zero_()
-        sel.mean.copy_(features.mean(0))
-        sel.std.copy_(features.std(0).clamp(min=1e-6))
-    opt = torch.optim.Adam(sel.net.parameters(), lr=lr, weight_decay=weight_decay)
-    x = features.float()
-    y = targets.float()
-    w = None if sample_weight is None else sample_weight.float()
-    for _ in range(epochs):
-        opt.zero_grad()
-        loss = torch.nn.functional.binary_cross_entropy_with_logits(sel.logits(x), y, weight=w)
-        loss.backward()
-        opt.step()
-    sel.eval()
-    return sel

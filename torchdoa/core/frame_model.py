@@ -1,0 +1,235 @@
+"""The frame model: the one place that turns frames into ITDs and selection ratios.
+
+A :class:`FrameModel` is built from one :class:`~torchdoa.io.config.Params` (the
+pipeline, the streaming module) or from lists of method names (the grid and TPE
+lattice). It owns the validated :class:`~torchdoa.functional.framing.FrameGeometry`,
+the GCC lag basis, and its timing methods and selectors as submodules (their kernels
+and model weights as buffers). Everything else calls it:
+
+- :meth:`FrameModel.block`: per block of frames, the two channels' spectra once
+  (when any method needs them), every timing method's ITD and every selector's rows;
+- :meth:`FrameModel.ratios`: each selector's ratio of consecutive frames from their
+  rows and the previous frame's row (the only place the onset, learned and silero
+  rules run);
+- :meth:`FrameModel.features`: whole framed recordings, block by block (blocks
+  sized to stay in cache), for the offline pipeline and the lattice.
+"""
+from typing import Any, Dict, List, Optional, Sequence, Tuple
+
+import torch
+from torch import Tensor, nn
+
+from ..functional.framing import FrameGeometry, check_finite, frame_signal, history_frames
+from ..functional.itd import frame_spectra, lag_basis, max_lag, peak_lag
+from ..functional.voice import mono_mix
+from ..io.config import Params
+from ..selectors import get_selector
+from ..weightings import get_weighting
+
+# Samples per channel in one block of frames: about 1e5 keeps a block's spectra and
+# their element-wise temporaries in a core's L2 cache (measured: 0.1 s to 1.0 s frames
+# were fastest between 0.5e5 and 2e5; 128 frames of 0.34 s ran 1.3x slower).
+BLOCK_SAMPLES = 1 << 17
+
+
+def block_frames(frame_length: int) -> int:
+    """Frames per block for frames of ``frame_length`` samples, between 4 and 256."""
+    return max(4, min(256, BLOCK_SAMPLES // max(frame_length, 1)))
+
+
+def _options(cls, params: Any) -> Dict[str, Any]:
+    return {name: getattr(params, name) for name in cls.options}
+
+
+class FrameModel(nn.Module):
+    """Timing methods and selectors over one frame geometry (module docstring).
+
+    Args:
+        geometry: the frame, hop, lag range and history window.
+        timings, voices: registered names (:mod:`torchdoa.weightings`,
+            :mod:`torchdoa.selectors`).
+        params: where each method's declared ``options`` are read (a ``Params``).
+        dtype: of the fixed matrices and weights (float32 or float64).
+        modules: ready-made selector modules by name (e.g. a learned selector with a
+            model trained in memory), used instead of building them.
+    """
+
+    def __init__(self, geometry: FrameGeometry, timings: Sequence[str], voices: Sequence[str],
+                 params: Any = None, modules: Optional[Dict[str, nn.Module]] = None,
+                 dtype: torch.dtype = torch.float32):
+        super().__init__()
+        self.geometry = geometry
+        self.sample_rate = int(geometry.sample_rate)
+        self.frame_length = int(geometry.frame_length)
+        self.hop = int(geometry.hop)
+        self.max_lag = int(geometry.max_lag)
+        self.history_length = int(geometry.history_length)
+        self.timing_names: List[str] = list(timings)
+        self.voice_names: List[str] = list(voices)
+        modules = modules or {}
+        w_classes = [get_weighting(t) for t in self.timing_names]
+        s_classes = [get_selector(v) for v in self.voice_names]
+        self.weightings = nn.ModuleList([cls(geometry, **_options(cls, params)) for cls in w_classes])
+        self.selectors = nn.ModuleList([
+            modules[v] if v in modules else cls(geometry, **_options(cls, params))
+            for v, cls in zip(self.voice_names, s_classes, strict=True)])
+        self.needs_spectra = (any(c.needs_spectra for c in w_classes)
+                              or any(c.needs_spectra for c in s_classes))
+        self.needs_history = any(c.needs_history for c in s_classes)
+        self.stream_level = [bool(c.stream_level) for c in s_classes]
+        self.register_buffer("basis", lag_basis(2 * geometry.frame_length, geometry.max_lag,
+                                                torch.float64), persistent=False)
+        # The fixed matrices are computed in float64 and cast once, as the functions do.
+        self.to(dtype)
+
+    @classmethod
+    def from_params(cls, params: Any, sample_rate: int,
+                    modules: Optional[Dict[str, nn.Module]] = None,
+                    dtype: torch.dtype = torch.float32) -> "FrameModel":
+        """The model of one parameter set: its timing method and its selector."""
+        return cls(geometry_of(params, sample_rate), [params.timing], [params.voice], params,
+                   modules, dtype)
+
+    def widths(self) -> List[int]:
+        """Each selector's row length ``S``."""
+        return [int(s.width()) for s in self.selectors]
+
+    def block(self, frames: Tensor, history: Tensor) -> Tuple[List[Tensor], List[Tensor]]:
+        """``(..., frames, 2, L)`` -> per timing method ``(..., frames)`` ITD in seconds,
+        per selector ``(..., frames, S)`` rows. ``history``: ``(..., frames, W)`` (an
+        empty tensor unless a selector needs it)."""
+        spectra = frame_spectra(frames) if self.needs_spectra else frames.new_empty(0)
+        basis = self.basis.to(frames.dtype)
+        taus: List[Tensor] = []
+        for w in self.weightings:
+            taus.append(peak_lag(w.correlation(frames, spectra, basis)) / float(self.sample_rate))
+        rows: List[Tensor] = []
+        for s in self.selectors:
+            rows.append(s.scores(frames, spectra, basis, history))
+        return taus, rows
+
+    def ratios(self, rows: List[Tensor], previous: List[Tensor], has_previous: Tensor,
+               starts: Tensor) -> List[Tensor]:
+        """Each selector's ``(..., frames)`` ratio from its ``(..., frames, S)`` rows and
+        ``previous`` ``(..., S)`` row; ``starts`` ``(frames,)`` are the frames' first
+        samples."""
+        out: List[Tensor] = []
+        for i, s in enumerate(self.selectors):
+            out.append(s.ratio(rows[i], previous[i], has_previous, starts))
+        return out
+
+    # --- offline: whole recordings -------------------------------------------------
+
+    def history(self, audio: Tensor) -> Optional[Tensor]:
+        """``(..., 2, time) -> (..., frames, W)`` windows, None when no selector needs them."""
+        if not self.needs_history:
+            return None
+        return history_frames(mono_mix(audio), self.frame_length, self.hop, self.history_length)
+
+    def features(self, frames: Tensor, history: Optional[Tensor] = None, block: int = 0,
+                 timings: Optional[List[int]] = None, voices: Optional[List[int]] = None
+                 ) -> Tuple[Tensor, List[Tensor]]:
+        """Every frame's ITDs and rows, ``block`` frames at a time (0: :func:`block_frames`).
+
+        ``timings``, ``voices``: indices of the methods to compute (default all), for
+        a lattice that already holds the others.
+
+        Returns ``(timings, ..., frames)`` ITD in seconds and per selector
+        ``(..., frames, S)`` rows.
+        """
+        if frames.dim() < 3 or frames.size(-2) != 2:
+            raise ValueError(f"expected frames shaped (..., frames, 2, L), got {list(frames.shape)}")
+        if frames.size(-1) != self.frame_length:
+            raise ValueError(f"frames of {frames.size(-1)} samples, the model's are "
+                             f"{self.frame_length}")
+        check_finite(frames, "frames")
+        ti = list(range(len(self.weightings))) if timings is None else list(timings)
+        vi = list(range(len(self.selectors))) if voices is None else list(voices)
+        weightings = [self.weightings[i] for i in ti]
+        selectors = [self.selectors[i] for i in vi]
+        if any(s.needs_history for s in selectors) and history is None:
+            raise ValueError(f"the selectors {self.voice_names} need the history windows")
+        spectra_needed = (any(w.needs_spectra for w in weightings)
+                          or any(s.needs_spectra for s in selectors))
+        empty = frames.new_empty(0)
+        basis = self.basis.to(frames.dtype)
+        n = frames.size(-3)
+        block = block if block > 0 else block_frames(self.frame_length)
+        taus: List[List[Tensor]] = []
+        rows: List[List[Tensor]] = []
+        # The scripted block() loops over every method (TorchScript cannot index a
+        # ModuleList by a variable); offline a subset is computed in this loop.
+        for start in range(0, max(n, 1), block):
+            blk = frames[..., start:start + block, :, :].contiguous()
+            hist = empty if history is None else history[..., start:start + block, :].to(
+                frames.dtype).contiguous()
+            spectra = frame_spectra(blk) if spectra_needed else empty
+            taus.append([peak_lag(w.correlation(blk, spectra, basis)) / float(self.sample_rate)
+                         for w in weightings])
+            rows.append([s.scores(blk, spectra, basis, hist) for s in selectors])
+        lead = list(frames.shape[:-3])
+        tau_out = (torch.stack([torch.cat([t[i] for t in taus], -1) for i in range(len(ti))])
+                   if ti else frames.new_zeros([0] + lead + [n]))
+        row_out = [torch.cat([r[i] for r in rows], -2) for i in range(len(vi))]
+        return tau_out, row_out
+
+    def sequence_ratio(self, index: int, rows: Tensor, hop: int) -> Tensor:
+        """Selector ``index``'s ratio of ``(..., frames, S)`` rows of consecutive frames,
+        ``hop`` samples apart, that start a stream (no previous frame)."""
+        s = self.selectors[index]
+        previous = rows.new_zeros(list(rows.shape[:-2]) + [rows.size(-1)])
+        starts = torch.arange(rows.size(-2), dtype=torch.int64) * hop
+        return s.ratio(rows, previous, torch.tensor(False), starts)
+
+    def sequence_ratios(self, rows: List[Tensor], hop: Optional[int] = None) -> List[Tensor]:
+        """:meth:`sequence_ratio` of every selector (``hop`` default the model's)."""
+        hop = self.hop if hop is None else hop
+        return [self.sequence_ratio(i, r, hop) for i, r in enumerate(rows)]
+
+    def offline(self, audio: Tensor, block: int = 0) -> Tuple[Tensor, Tensor]:
+        """``(..., 2, time)`` -> ``(timings, ..., frames)`` ITD in seconds and
+        ``(voices, ..., frames)`` ratios: the offline pipeline."""
+        frames = frame_signal(audio, self.frame_length, self.hop)
+        tau, rows = self.features(frames, self.history(audio), block)
+        ratios = self.sequence_ratios(rows)
+        for i, s in enumerate(self.selectors):
+            if self.stream_level[i]:
+                if audio.dim() != 2:
+                    raise ValueError(f"the {s.name} selector takes one (2, time) recording "
+                                     f"at a time")
+                ratios[i] = s.offline_ratio(audio, self.hop).to(tau.dtype)
+        lead = list(frames.shape[:-3]) + [frames.size(-3)]
+        ratio = torch.stack(ratios) if ratios else frames.new_zeros([0] + lead)
+        return tau, ratio
+
+
+def geometry_of(params: Any, sample_rate: int) -> FrameGeometry:
+    """The frame geometry of a ``Params`` at ``sample_rate``."""
+    return FrameGeometry.of(params.frame_s, params.step, sample_rate,
+                            max_lag(params.ear_distance_m, sample_rate, params.c),
+                            params.history_s)
+
+
+def frame_features(frames: Tensor, sample_rate: int, max_lag: int, timing: str = "phat",
+                   voice: str = "srmr", block: int = 0, history: Optional[Tensor] = None,
+                   params: Any = None) -> Tuple[Tensor, Tensor]:
+    """ITD and selection ratio of every frame of one framing, for a caller holding
+    frames rather than a ``Params``.
+
+    Args:
+        frames: ``(..., frames, 2, L)`` consecutive frames (the power onsets compare
+            neighbours along ``frames``).
+        timing, voice: registered names; the options they declare are read from
+            ``params`` (a ``Params``; default: its defaults).
+        history: ``(..., frames, W)`` windows for the history selectors.
+
+    Returns:
+        ``(..., frames)`` ITD in seconds and ``(..., frames)`` ratio.
+    """
+    params = Params() if params is None else params
+    length = frames.size(-1)
+    width = length if history is None else history.size(-1)
+    geometry = FrameGeometry(int(sample_rate), length, length, int(max_lag), width)
+    model = FrameModel(geometry, [timing], [voice], params, dtype=frames.dtype)
+    tau, rows = model.features(frames, history, block)
+    return tau[0], model.sequence_ratios(rows)[0]

@@ -1,0 +1,90 @@
+"""What every frame selector is: an ``nn.Module`` with two pure steps.
+
+1. :meth:`Selector.scores`: a row of ``S`` numbers per frame from that frame alone
+   (its samples, the two channels' spectra, the mono history window ending with it),
+   so any set of frames can be computed in any order, in blocks, on a lattice.
+2. :meth:`Selector.ratio`: the ratio ``r`` of consecutive frames from their rows and
+   the row of the frame before the first (``previous``), which is all the state a
+   stream carries between chunks. ``low < r < high`` selects the frame.
+
+A subclass declares what it needs (spectra, history window, previous frame, a model,
+the whole stream) and which :class:`~torchdoa.io.config.Params` fields it takes as
+constructor options; :func:`torchdoa.selectors.register_selector` makes it known by
+name to the pipeline, the searches, ``compare`` and the streaming module.
+"""
+from typing import Tuple
+
+import torch
+from torch import Tensor, nn
+
+from ..functional.framing import FrameGeometry
+from ..functional.voice import onset_ratio
+
+
+class Selector(nn.Module):
+    """Base class of frame selectors (see the module docstring).
+
+    Class attributes: ``name``; ``needs_spectra`` (the ``(..., frames, 2, 2, L + 1)``
+    spectra of :func:`torchdoa.functional.itd.frame_spectra`); ``needs_history`` (the
+    ``(..., frames, W)`` windows); ``needs_previous`` (its ratio depends on the
+    previous frame's row); ``probability`` (its ratio is a probability, decided by
+    ``p > 0.5``); ``stream_level`` (the ratio comes from the whole stream, not from
+    rows: :meth:`offline_ratio` and :meth:`observe`); ``options`` (names of the
+    ``Params`` fields passed to ``__init__`` as keywords).
+    """
+
+    name: str = ""
+    needs_spectra: bool = False
+    needs_history: bool = False
+    needs_previous: bool = False
+    probability: bool = False
+    stream_level: bool = False
+    options: Tuple[str, ...] = ()
+
+    def __init__(self, geometry: FrameGeometry):
+        super().__init__()
+        self.sample_rate = int(geometry.sample_rate)
+        self.frame_length = int(geometry.frame_length)
+        self.hop = int(geometry.hop)
+        self.history_length = int(geometry.history_length)
+
+    def width(self) -> int:
+        """``S``, the length of a frame's row."""
+        return 1
+
+    def scores(self, frames: Tensor, spectra: Tensor, basis: Tensor, history: Tensor) -> Tensor:
+        """``(..., frames, 2, L) -> (..., frames, S)``; ``spectra``, ``history`` are empty
+        tensors unless declared needed, ``basis`` is the GCC lag basis ``(2, L + 1, 2K + 1)``."""
+        raise NotImplementedError
+
+    def ratio(self, scores: Tensor, previous: Tensor, has_previous: Tensor,
+              starts: Tensor) -> Tensor:
+        """``(..., frames, S) -> (..., frames)`` ratios of consecutive frames.
+
+        ``previous``: ``(..., S)`` row of the frame before the first, used where
+        ``has_previous`` (a bool scalar) holds; ``starts``: ``(frames,)`` int64 first
+        samples of the frames since the stream began.
+        """
+        return scores[..., 0]
+
+    def observe(self, chunk: Tensor) -> None:
+        """A stream-level selector's update with each new ``(2, n)`` chunk."""
+
+    def reset(self) -> None:
+        """Forget the stream (a stream-level selector's state)."""
+
+    def offline_ratio(self, audio: Tensor, hop: int) -> Tensor:
+        """A stream-level selector's ratio of every frame, ``hop`` apart, of
+        ``(2, time)`` audio."""
+        raise NotImplementedError
+
+
+def onset_with_previous(power: Tensor, previous: Tensor, has_previous: Tensor) -> Tensor:
+    """Power onset of consecutive frames continuing from the frame before them.
+
+    ``power``: ``(..., frames)``; ``previous``: ``(...)``. Without a previous frame
+    (a stream's first frame) the first ratio is 1, as :func:`onset_ratio` gives.
+    """
+    ratio = onset_ratio(torch.cat([previous.unsqueeze(-1), power], -1))[..., 1:]
+    first = torch.arange(power.size(-1), device=power.device) == 0
+    return torch.where(first & ~has_previous, torch.ones_like(ratio), ratio)

@@ -1,0 +1,204 @@
+"""The exhaustive grid over the paper's Table 2: every combination, none sampled.
+
+The features that do not depend on a parameter are computed once: per frame size on
+the lattice of every step (:mod:`torchdoa.tuning.lattice`), and for all (low, high)
+pairs at once by the count algebra of :mod:`torchdoa.functional.counts`; the scores
+are :func:`torchdoa.functional.metrics.objectives_from_counts`, as for the single
+evaluation.
+"""
+import math
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from typing import Dict, List, Optional, Sequence
+
+import torch
+from tqdm.auto import tqdm
+
+from ..core.frame_model import FrameModel
+from ..functional.counts import counts_from_tables, sorted_tables
+from ..functional.framing import FrameGeometry, frame_times, num_frames
+from ..functional.head import azimuth_from_itd
+from ..functional.itd import max_lag
+from ..functional.metrics import OBJECTIVES, objectives_from_counts
+from ..io.config import Params, SearchSpace
+from ..io.dataset import Recording
+from .lattice import lattice_cache, lattice_take, step_lattice, step_ratio
+
+
+@dataclass
+class GridResult:
+    """Per (voice, timing, frame, step): the best value and (low, high) of each objective."""
+
+    space: SearchSpace
+    voices: List[str]
+    timings: List[str]
+    frames: List[float]
+    steps: List[float]
+    pairs: torch.Tensor  # (P, 2) low, high
+    best: Dict[str, torch.Tensor]  # objective -> (V, T, F, S) min over pairs
+    best_pair: Dict[str, torch.Tensor]  # objective -> (V, T, F, S) argmin pair index
+    mean_finite: Dict[str, torch.Tensor]  # objective -> (V, T, F, S) mean over finite pairs
+    n_evaluated: int = 0
+    wall_s: float = 0.0
+    all_values: Optional[torch.Tensor] = None  # (V, T, F, S, P) of ``keep_all``
+    base: Params = Params()
+
+    def argbest(self, objective: str) -> Params:
+        arr = self.best[objective]
+        flat = int(torch.argmin(arr.flatten()))
+        v, t, f, s = (int(i) for i in torch.unravel_index(torch.tensor(flat), arr.shape))
+        low, high = self.pairs[int(self.best_pair[objective][v, t, f, s])].tolist()
+        return self.base.replace(voice=self.voices[v], timing=self.timings[t],
+                                 frame_s=self.frames[f], step=self.steps[s],
+                                 low=round(low, 10), high=round(high, 10))
+
+
+def threshold_pairs(space: SearchSpace, dtype=torch.float64) -> torch.Tensor:
+    """All (low, high) of the grid with ``low < high``: ``(P, 2)``."""
+    lows = torch.tensor(space.grid("low"), dtype=torch.float64)
+    highs = torch.tensor(space.grid("high"), dtype=torch.float64)
+    lo, hi = torch.meshgrid(lows, highs, indexing="ij")
+    keep = lo < hi
+    return torch.stack([lo[keep], hi[keep]], 1).to(dtype)
+
+def step_errors(rec: Recording, tau: torch.Tensor, length: int, hop: int, base: Params):
+    """Speech flags and squared azimuth errors of one step's frames.
+
+    ``tau``: ``(T, frames)``. Returns bool ``(frames,)`` and float64 ``(T, frames)``.
+    """
+    times = frame_times(tau.shape[-1], length, hop, rec.sample_rate)
+    speech, truth = rec.labels.frames(times)
+    sq = (azimuth_from_itd(tau, base.ear_distance_m, base.c, base.head).double() - truth).square()
+    return speech, sq
+
+
+def recording_tables(rec: Recording, audio: torch.Tensor, model: FrameModel, lattice: int,
+                     hops: Sequence[int], base: Params) -> List[List[Dict[str, torch.Tensor]]]:
+    """One recording's :func:`sorted_tables` for every step of one frame size and
+    every voice of the ``model`` (``[step][voice]``), the features computed once on
+    the lattice."""
+    length = model.frame_length
+    cache = lattice_cache(rec, audio, length, lattice)
+    tau_all, rows_all = lattice_take(cache, torch.arange(cache.frames.size(0)), model,
+                                     model.timing_names, model.voice_names)
+    out = []
+    for hop in hops:
+        m = hop // lattice
+        n = num_frames(audio.size(-1), length, hop)
+        speech, sq = step_errors(rec, tau_all[:, ::m][:, :n], length, hop, base)
+        out.append([sorted_tables(step_ratio(cache, model, v, rows_all[vi], m, hop)[:n],
+                                  speech, sq) for vi, v in enumerate(model.voice_names)])
+    return out
+
+
+def recording_counts(rec: Recording, audio: torch.Tensor, model: FrameModel, lattice: int,
+                     hops: Sequence[int], low: torch.Tensor, high: torch.Tensor,
+                     base: Params) -> Dict[str, torch.Tensor]:
+    """One recording's counts for every step of one frame size and every (low, high).
+
+    Returns:
+        ``n_good`` and ``tp`` ``(V, S, P)``, ``sse`` ``(V, T, S, P)``, ``n_speech`` ``(S,)``.
+    """
+    tables = recording_tables(rec, audio, model, lattice, hops, base)
+    V, T = len(model.voice_names), len(model.timing_names)
+    S, P = len(hops), low.numel()
+    out = {"n_good": torch.zeros(V, S, P, dtype=torch.float64),
+           "tp": torch.zeros(V, S, P, dtype=torch.float64),
+           "sse": torch.zeros(V, T, S, P, dtype=torch.float64),
+           "n_speech": torch.zeros(S, dtype=torch.float64)}
+    for si in range(S):
+        for vi in range(V):
+            cnt = counts_from_tables(tables[si][vi], low, high)
+            out["n_good"][vi, si] = cnt["n_good"]
+            out["tp"][vi, si] = cnt["tp"]
+            out["sse"][vi, :, si] = cnt["sse"]
+            out["n_speech"][si] = cnt["n_speech"]
+    return out
+
+
+def grid_search(recordings: Sequence[Recording], space: SearchSpace = SearchSpace(),
+                base: Params = Params(), lam: float = 0.5, dtype: torch.dtype = torch.float32,
+                progress: bool = True, keep_all: Optional[str] = None,
+                workers: Optional[int] = None) -> GridResult:
+    """Every combination of the grid, none sampled or skipped.
+
+    ``base`` gives everything the space does not vary: the ear distance, speed of
+    sound and head model, and the options of the methods (``history_s``,
+    ``selector_model``, ``scot_width``...).
+
+    Recordings are processed by ``workers`` threads (default: torch's thread count),
+    each with one intra-op thread: the per-block ops are too small to share well
+    between threads, whole recordings are not. ``keep_all`` names an objective whose
+    value for every combination is kept in ``all_values`` (``(V, T, F, S, P)``; for
+    small grids and tests). Long runs should flush denormals first
+    (``torch.set_flush_denormal(True)``, as the command line does): near-silent frames
+    otherwise slow the FFT work several-fold.
+    """
+    if not recordings:
+        raise ValueError("no recordings to search on (is the split empty?)")
+    t0 = time.perf_counter()
+    fs = recordings[0].sample_rate
+    voices, timings = list(space.voice), list(space.timing)
+    frames_s, steps = space.grid("frame_s"), space.grid("step")
+    pairs = threshold_pairs(space)
+    low, high = pairs[:, 0].to(dtype).contiguous(), pairs[:, 1].to(dtype).contiguous()
+    weights = torch.tensor([r.weight for r in recordings], dtype=torch.float64)
+    K = max_lag(base.ear_distance_m, fs, base.c)
+    shape = (len(voices), len(timings), len(frames_s), len(steps))
+    best = {o: torch.full(shape, math.inf, dtype=torch.float64) for o in OBJECTIVES}
+    best_pair = {o: torch.zeros(shape, dtype=torch.long) for o in OBJECTIVES}
+    mean_finite = {o: torch.full(shape, math.nan, dtype=torch.float64) for o in OBJECTIVES}
+    audio = [r.audio.to(dtype) for r in recordings]
+    all_values = (torch.full(shape + (len(pairs),), math.inf, dtype=torch.float64)
+                  if keep_all else None)
+    bar = tqdm(total=len(frames_s) * len(recordings), desc="grid: features", unit="rec",
+               disable=not progress)
+    n_eval = 0
+    threads = torch.get_num_threads()
+    workers = workers or threads
+    torch.set_num_threads(1)
+    try:
+        with ThreadPoolExecutor(workers) as pool:
+            for fi, frame_s in enumerate(frames_s):
+                L, hops, lattice = step_lattice(frame_s, steps, fs)
+                if L <= K:
+                    bar.update(len(recordings))
+                    continue
+                geometry = FrameGeometry.of(frame_s, steps[0], fs, K, base.history_s)
+                model = FrameModel(geometry, timings, voices, base, dtype=dtype)
+
+                def counts(i, L=L, hops=hops, lattice=lattice, model=model):
+                    out = recording_counts(recordings[i], audio[i], model, lattice, hops,
+                                           low, high, base)
+                    bar.update(1)
+                    return out
+
+                per_rec = list(pool.map(counts, range(len(recordings))))
+                # (V, R, S, P), (V, T, R, S, P), (R, S)
+                n_good = torch.stack([r["n_good"] for r in per_rec], 1)
+                tp = torch.stack([r["tp"] for r in per_rec], 1)
+                sse = torch.stack([r["sse"] for r in per_rec], 2)
+                n_speech = torch.stack([r["n_speech"] for r in per_rec], 0)
+                for si in range(len(steps)):
+                    for vi in range(len(voices)):
+                        for ti in range(len(timings)):
+                            obj = objectives_from_counts(  # (P, R) counts -> (P,)
+                                n_good[vi, :, si].T, n_speech[:, si], tp[vi, :, si].T,
+                                sse[vi, ti, :, si].T, weights, frame_s, lam)
+                            if all_values is not None:
+                                all_values[vi, ti, fi, si] = obj[keep_all]
+                            for o in OBJECTIVES:
+                                v = obj[o]
+                                j = int(torch.argmin(v))
+                                best[o][vi, ti, fi, si] = v[j]
+                                best_pair[o][vi, ti, fi, si] = j
+                                fin = torch.isfinite(v)
+                                if bool(fin.any()):
+                                    mean_finite[o][vi, ti, fi, si] = v[fin].mean()
+                            n_eval += len(pairs)
+    finally:
+        torch.set_num_threads(threads)
+        bar.close()
+    return GridResult(space, voices, timings, frames_s, steps, pairs, best, best_pair,
+                      mean_finite, n_eval, time.perf_counter() - t0, all_values, base)

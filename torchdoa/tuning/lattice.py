@@ -1,0 +1,109 @@
+"""The lattice of one frame size: every step's frames at once.
+
+For a frame size, every step size's frame starts lie on one lattice (hop ``g = gcd``
+of the hops), so each lattice frame's ITDs and selector rows are computed once, by
+the :class:`~torchdoa.core.frame_model.FrameModel`, the first time a step needs
+them; a step's frames are every ``m``-th lattice frame and its ratios come from
+their rows (previous-frame onsets included, over the step's own frames).
+"""
+import math
+from dataclasses import dataclass, field
+from functools import reduce
+from typing import Dict, List, Optional, Sequence, Tuple
+
+import torch
+
+from ..core.frame_model import FrameModel
+from ..functional.framing import frame_geometry, frame_signal, history_frames
+from ..functional.voice import mono_mix
+from ..io.dataset import Recording
+
+
+@dataclass
+class LatticeCache:
+    """One recording's features on the lattice frames of one frame size, each lattice
+    frame computed the first time a step needs it (the grid takes every lattice frame
+    at once; TPE tries many steps per frame size, and 1000 trials on kemar-dev need
+    2.2x fewer frames than framing by framing)."""
+
+    rec: Recording
+    lattice: int
+    frames: torch.Tensor  # (n, 2, L), a view of the audio
+    audio: torch.Tensor  # (2, time)
+    # (n, W) windows ending with each lattice frame, built when a selector first needs them
+    history: Optional[torch.Tensor] = None
+    values: Dict[str, torch.Tensor] = field(default_factory=dict)  # "tau:<t>", "rows:<v>"
+    done: Dict[str, torch.Tensor] = field(default_factory=dict)  # same keys -> bool (n,)
+
+
+def lattice_cache(rec: Recording, audio: torch.Tensor, length: int, lattice: int) -> LatticeCache:
+    """An empty :class:`LatticeCache` for frames of ``length`` on hop ``lattice``."""
+    return LatticeCache(rec, lattice, frame_signal(audio, length, lattice), audio)
+
+
+def lattice_take(cache: LatticeCache, idx: torch.Tensor, model: FrameModel,
+                 timings: Sequence[str], voices: Sequence[str], chunk: int = 0
+                 ) -> Tuple[torch.Tensor, List[torch.Tensor]]:
+    """The lattice features at positions ``idx`` (``(k,)``) of the ``model``'s methods
+    named in ``timings`` and ``voices``, computing the missing ones ``chunk`` frames at
+    a time (0: about 4e6 samples per channel, which bounds the gathered copy).
+
+    Returns ``(T, k)`` ITD and per voice ``(k, S)`` rows.
+    """
+    n = cache.frames.size(0)
+    ti = [model.timing_names.index(t) for t in timings]
+    vi = [model.voice_names.index(v) for v in voices]
+    widths = model.widths()
+    if idx.numel() == 0:  # a recording shorter than one frame
+        empty = cache.frames.new_zeros(0)
+        return empty.new_zeros(len(ti), 0), [empty.new_zeros(0, widths[i]) for i in vi]
+    keys = ["tau:" + t for t in timings] + ["rows:" + v for v in voices]
+    for key in keys:
+        if key not in cache.done:
+            cache.done[key] = torch.zeros(n, dtype=torch.bool)
+    missing = torch.zeros(idx.numel(), dtype=torch.bool)
+    for key in keys:
+        missing |= ~cache.done[key][idx]
+    todo = idx[missing]
+    need_t = [i for i, t in zip(ti, timings, strict=True)
+              if not bool(cache.done["tau:" + t][todo].all())]
+    need_v = [i for i, v in zip(vi, voices, strict=True)
+              if not bool(cache.done["rows:" + v][todo].all())]
+    history = any(model.selectors[i].needs_history for i in need_v)
+    if history and cache.history is None:
+        # The windows of every step's frames end where the lattice frames end.
+        cache.history = history_frames(mono_mix(cache.audio), cache.frames.size(-1),
+                                       cache.lattice, model.history_length)
+    chunk = chunk or max(1, (1 << 22) // cache.frames.size(-1))
+    for start in range(0, todo.numel(), chunk):
+        pos = todo[start:start + chunk]
+        tau, rows = model.features(cache.frames[pos], cache.history[pos] if history else None,
+                                   timings=need_t, voices=need_v)
+        out = [("tau:" + model.timing_names[i], tau[j]) for j, i in enumerate(need_t)]
+        out += [("rows:" + model.voice_names[i], rows[j]) for j, i in enumerate(need_v)]
+        for key, value in out:
+            if key not in cache.values:
+                cache.values[key] = value.new_zeros((n,) + tuple(value.shape[1:]))
+            cache.values[key][pos] = value
+            cache.done[key][pos] = True
+    tau = torch.stack([cache.values["tau:" + t][idx] for t in timings])
+    return tau, [cache.values["rows:" + v][idx] for v in voices]
+
+
+def step_lattice(frame_s: float, steps: Sequence[float], sample_rate: int):
+    """Frame length, every step's hop and their lattice (the hops' gcd) for one frame
+    size: ``(L, [hop], lattice)``."""
+    geo = [frame_geometry(frame_s, s, sample_rate) for s in steps]
+    hops = [h for _, h in geo]
+    return geo[0][0], hops, reduce(math.gcd, hops)
+
+
+def step_ratio(cache: LatticeCache, model: FrameModel, voice: str, rows: torch.Tensor,
+               m: int, hop: int) -> torch.Tensor:
+    """The ratio of ``voice`` for the step taking every ``m``-th lattice frame (hop
+    ``hop``), from its lattice rows: ``(lattice frames, S) -> (frames,)``."""
+    i = model.voice_names.index(voice)
+    if model.stream_level[i]:
+        return model.selectors[i].offline_ratio(cache.rec.audio, hop).to(rows.dtype)
+    with torch.no_grad():
+        return model.sequence_ratio(i, rows[::m], hop)

@@ -1,0 +1,93 @@
+"""Thresholds chosen on some recordings and used on others: the ``(low, high)`` fit
+of leave-one-recording-out (``compare``, ``latency --held-out``)."""
+import math
+from typing import Dict, List, Sequence, Tuple
+
+import torch
+
+from ..core.pipeline import Pipeline
+from ..functional.counts import pair_counts
+from ..functional.metrics import angular_error, objectives_from_counts
+from ..functional.voice import OPEN_HIGH
+from ..io.config import Params
+from ..io.dataset import Recording
+from ..selectors import get_selector
+
+
+def candidate_pairs(ratios: Sequence[torch.Tensor], n: int = 11) -> torch.Tensor:
+    """(low, high) candidates with ``low < high`` from quantiles of the pooled finite
+    ratios (plus 0 and infinity), the same rule for every selector: ``(P, 2)``.
+
+    Deciles by default: a finer set lets a fit on a few recordings pick a thin band of
+    frames that happened to be accurate there, which does not carry over."""
+    pooled = torch.cat([r.double().flatten() for r in ratios])
+    pooled = pooled[torch.isfinite(pooled)]
+    q = torch.quantile(pooled, torch.linspace(0, 1, n, dtype=torch.float64)) if pooled.numel() \
+        else torch.zeros(0, dtype=torch.float64)
+    edges = torch.unique(torch.cat([torch.tensor([0.0, math.inf], dtype=torch.float64), q]))
+    lo, hi = torch.meshgrid(edges, edges, indexing="ij")
+    keep = lo < hi
+    # The lowest edge slightly below the smallest ratio, so "everything" is a candidate.
+    return torch.stack([lo[keep] - 1e-12 * lo[keep].abs(), hi[keep]], 1)
+
+
+def fit_thresholds(ratios: Sequence[torch.Tensor], speech: Sequence[torch.Tensor],
+                   sq_err: Sequence[torch.Tensor], weights: torch.Tensor, frame_s: float,
+                   objective: str = "joint", lam: float = 0.5, n_quantiles: int = 11) -> tuple:
+    """The candidate (low, high) with the best ``objective`` over the given recordings."""
+    pairs = candidate_pairs(ratios, n_quantiles)
+    counts = [pair_counts(r.double(), s, e.double().unsqueeze(0), pairs[:, 0].contiguous(),
+                          pairs[:, 1].contiguous())
+              for r, s, e in zip(ratios, speech, sq_err, strict=True)]
+    obj = objectives_from_counts(torch.stack([c["n_good"] for c in counts], -1),
+                                 torch.stack([c["n_speech"].expand(pairs.size(0)) for c in counts], -1),
+                                 torch.stack([c["tp"] for c in counts], -1),
+                                 torch.stack([c["sse"][0] for c in counts], -1),
+                                 weights, frame_s, lam)[objective]
+    best = int(torch.argmin(obj))
+    return float(pairs[best, 0]), float(pairs[best, 1])
+
+
+def fit_without(i: int, ratios: Sequence[torch.Tensor], speech: Sequence[torch.Tensor],
+                sq_err: Sequence[torch.Tensor], weights: torch.Tensor, frame_s: float,
+                objective: str = "joint", lam: float = 0.5) -> tuple:
+    """:func:`fit_thresholds` over every recording but ``i`` (fold ``i`` of
+    leave-one-recording-out)."""
+    train = [j for j in range(len(ratios)) if j != i]
+    return fit_thresholds([ratios[j] for j in train], [speech[j] for j in train],
+                          [sq_err[j] for j in train], weights[train], frame_s, objective, lam)
+
+
+def held_out_thresholds(recordings: Sequence[Recording], params: Params,
+                        objective: str = "joint", lam: float = 0.5) -> List[Tuple[float, float]]:
+    """Leave-one-recording-out thresholds of ``params``' ratio selector at its framing:
+    entry ``i`` is the ``(low, high)`` that :func:`fit_thresholds` picks on every
+    recording but ``i`` (so recording ``i`` can be scored with thresholds that never
+    saw its labels). An open upper end (``inf``) is returned as :data:`OPEN_HIGH`."""
+    if len(recordings) < 2:
+        raise ValueError("leave-one-recording-out needs at least 2 recordings")
+    if get_selector(params.voice).probability:
+        raise ValueError(f"held-out thresholds are fitted for the ratio selectors srmr, po "
+                         f"and srmr_causal, not '{params.voice}'")
+    pipe = Pipeline(params, recordings[0].sample_rate)
+    tracks = [pipe.estimate(rec.audio) for rec in recordings]
+    frames_of = [track_frames(t, rec) for t, rec in zip(tracks, recordings, strict=True)]
+    ratios = [t.ratio.double() for t in tracks]
+    speech = [f["speech"] for f in frames_of]
+    sq_err = [f["error"].square() for f in frames_of]
+    weights = torch.tensor([r.weight for r in recordings], dtype=torch.float64)
+    out = []
+    for i in range(len(recordings)):
+        low, high = fit_without(i, ratios, speech, sq_err, weights, params.frame_s, objective,
+                                lam)
+        out.append((low, min(high, OPEN_HIGH)))
+    return out
+
+
+def track_frames(track, rec: Recording) -> Dict[str, torch.Tensor]:
+    """A track's frames against the labels: ``speech``, azimuth ``error`` (rad, as the
+    pipeline scores it), ``confused``, ``times`` and ``azimuth``, each ``(frames,)``."""
+    speech, truth = rec.labels.frames(track.times)
+    error, confused = angular_error(track.azimuth.double(), truth)
+    return {"speech": speech, "error": error, "confused": confused, "times": track.times,
+            "azimuth": track.azimuth}

@@ -1,0 +1,41 @@
+"""Timing methods (correlation weightings) by name: one file per method and a registry.
+
+>>> sorted(WEIGHTINGS)
+['cc', 'phat', 'phat_beta', 'scot', 'xcorr']
+
+A new weighting is a :class:`Weighting` subclass and one :func:`register_weighting`
+call; the pipeline, the searches and the streaming module then take it by name.
+"""
+from typing import Dict, Type
+
+from .base import Weighting
+from .cc import PlainGCC
+from .phat import PHAT
+from .phat_beta import PHATBeta
+from .scot import SCOT
+from .xcorr import CrossCorrelation
+
+WEIGHTINGS: Dict[str, Type[Weighting]] = {}
+
+
+def register_weighting(cls: Type[Weighting]) -> Type[Weighting]:
+    """Make ``cls`` known by ``cls.name`` (usable as a class decorator)."""
+    if not (isinstance(cls, type) and issubclass(cls, Weighting)) or not cls.name:
+        raise ValueError(f"a weighting is a Weighting subclass with a name, got {cls!r}")
+    WEIGHTINGS[cls.name] = cls
+    return cls
+
+
+def get_weighting(name: str) -> Type[Weighting]:
+    """The registered weighting class called ``name`` (a clear error otherwise)."""
+    try:
+        return WEIGHTINGS[name]
+    except KeyError:
+        raise ValueError(f"unknown timing method '{name}': expected one of "
+                         f"{', '.join(WEIGHTINGS)}") from None
+
+
+for _cls in (CrossCorrelation, PlainGCC, PHAT, SCOT, PHATBeta):
+    register_weighting(_cls)
+
+__all__ = ["Weighting", "WEIGHTINGS", "register_weighting", "get_weighting"]
