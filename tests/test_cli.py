@@ -71,3 +71,23 @@ def test_evaluate_kemar_split(kemar):
     assert len(json.loads(out.stdout)["recordings"]) == 8
     with pytest.raises(SystemExit):
         main(["evaluate", str(KEMAR), "--split", "dev"])
+
+
+def test_version_and_examples_in_help():
+    from torchdoa import __version__
+
+    out = run_cli("--version")
+    assert out.returncode == 0 and out.stdout.strip() == f"torchdoa {__version__}"
+    top = run_cli("--help").stdout
+    assert "``" not in top and "example:  torchdoa evaluate" in top
+    for cmd in ("estimate", "evaluate", "calibrate", "optimize", "train-selector", "compare",
+                "export", "listen", "latency"):
+        text = run_cli(cmd, "--help").stdout
+        assert text.rstrip().splitlines()[-1].startswith(f"example:  torchdoa {cmd}"), cmd
+
+
+def test_calibrate_json_on_example():
+    out = run_cli("calibrate", "--json")
+    assert out.returncode == 0, out.stderr
+    data = json.loads(out.stdout)
+    assert 0.1 < data["ear_distance_m"] < 0.3 and data["n_frames"] > 0

@@ -1,4 +1,10 @@
-"""The ``torchdoa`` command line."""
+"""torchdoa: where a talker is, from the two microphones of a robot head.
+
+Evaluate, tune and stream the binaural DOA pipeline of Barot, Mombaur and MacDonald.
+Without a dataset argument the commands use the small example dataset in the package.
+
+example:  torchdoa evaluate --config configs/paper_best.toml --calibrate --plot-dir out
+"""
 import argparse
 import json
 import os
@@ -121,9 +127,16 @@ def cmd_calibrate(args) -> int:
     ds = _load(args.dataset, args.resample)
     params = resolve_params(args, ds)
     cal = calibrate_ear_distance(ds.split(args.split), params)
-    print(f"ear distance D = {cal.ear_distance_m:.4f} m +- {cal.std_m:.4f} m "
-          f"(95% interval {cal.ci95_m[0]:.4f} .. {cal.ci95_m[1]:.4f}; {cal.n_frames} speech "
-          f"frames in {cal.n_rows} labelled turns, timing {params.timing})")
+    if args.json:
+        from ..io.reports import jsonable
+
+        print(json.dumps(jsonable({"ear_distance_m": cal.ear_distance_m, "std_m": cal.std_m,
+                                   "ci95_m": list(cal.ci95_m), "n_frames": cal.n_frames,
+                                   "n_rows": cal.n_rows, "timing": params.timing})))
+    else:
+        print(f"ear distance D = {cal.ear_distance_m:.4f} m +- {cal.std_m:.4f} m "
+              f"(95% interval {cal.ci95_m[0]:.4f} .. {cal.ci95_m[1]:.4f}; {cal.n_frames} speech "
+              f"frames in {cal.n_rows} labelled turns, timing {params.timing})")
     if args.write_config:
         save_params(params.replace(ear_distance_m=round(cal.ear_distance_m, 5)), args.write_config,
                     f"ear distance calibrated on {ds.name} split {args.split}: "
@@ -358,12 +371,43 @@ def _toml_keys(path: Path) -> set:
     return set(raw.get("params", raw))
 
 
+# The one example command each subcommand's help ends with.
+EXAMPLES = {
+    "estimate": "torchdoa estimate REC.flac --labels REC.csv --out track.csv --plot track.png",
+    "evaluate": "torchdoa evaluate ../shared/data/kemar-dev --config configs/paper_best.toml --json",
+    "calibrate": "torchdoa calibrate ../shared/data/kemar-dev --write-config my_head.toml",
+    "optimize": "torchdoa optimize ../shared/data/kemar-dev --method tpe --write-config tuned.toml",
+    "train-selector": "torchdoa train-selector ../shared/data/kemar-dev -o selector.pt",
+    "compare": "torchdoa compare ../shared/data/kemar-dev --frames 0.2,0.34 --plot compare.png",
+    "export": "torchdoa export --config configs/paper_best.toml -o doa.ts",
+    "listen": "torchdoa listen --file REC.flac --realtime --jsonl",
+    "latency": "torchdoa latency ../shared/data/kemar-dev --held-out --plot fig18.png",
+}
+
+
+def _command(sub, name: str, common, **kw) -> argparse.ArgumentParser:
+    """A subcommand with the shared parameter flags and its example."""
+    return sub.add_parser(name, parents=[common], epilog=f"example:  {EXAMPLES[name]}",
+                          formatter_class=argparse.RawDescriptionHelpFormatter, **kw)
+
+
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("torchdoa")
+    except PackageNotFoundError:  # a source tree that was never installed
+        return "0+unknown"
+
+
 def build_parser() -> argparse.ArgumentParser:
     common = param_parser()
-    parser = argparse.ArgumentParser(prog="torchdoa", description=__doc__)
+    parser = argparse.ArgumentParser(prog="torchdoa", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--version", action="version", version=f"torchdoa {_version()}")
     sub = parser.add_subparsers(dest="command", required=True)
 
-    p = sub.add_parser("estimate", parents=[common], help="per-frame DOA track of a recording")
+    p = _command(sub, "estimate", common, help="per-frame DOA track of a recording")
     p.add_argument("recording", type=Path)
     p.add_argument("--labels", type=Path, help="label CSV: score the track, draw the truth")
     p.add_argument("--out", type=Path, help="track CSV (default: standard output)")
@@ -371,7 +415,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resample", type=int, help="resample the recording to this rate")
     p.set_defaults(func=cmd_estimate)
 
-    p = sub.add_parser("evaluate", parents=[common], help="metrics and objectives of a dataset")
+    p = _command(sub, "evaluate", common, help="metrics and objectives of a dataset")
     p.add_argument("dataset", type=Path, nargs="?", help="dataset folder (default: the example)")
     p.add_argument("--split", default="train", choices=["train", "test", "all"])
     p.add_argument("--lambda", dest="lam", type=float, default=0.5)
@@ -382,15 +426,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resample", type=int)
     p.set_defaults(func=cmd_evaluate)
 
-    p = sub.add_parser("calibrate", parents=[common], help="fit the ear distance to labels")
+    p = _command(sub, "calibrate", common, help="fit the ear distance to labels")
     p.add_argument("dataset", type=Path, nargs="?")
     p.add_argument("--split", default="train", choices=["train", "test", "all"])
     p.add_argument("--write-config", type=Path, help="store the parameters with D")
+    p.add_argument("--json", action="store_true", help="one JSON object on standard output")
     p.add_argument("--resample", type=int)
     p.set_defaults(func=cmd_calibrate)
 
-    p = sub.add_parser("optimize", parents=[common],
-                       help="grid or TPE search over Table 2, or gradient tuning")
+    p = _command(sub, "optimize", common, help="grid or TPE search over Table 2, or gradient tuning")
     p.add_argument("dataset", type=Path, nargs="?")
     p.add_argument("--method", choices=["grid", "tpe", "gradient"], default="tpe")
     p.add_argument("--objective", choices=list(OBJECTIVE_NAMES), default="joint_reg")
@@ -419,8 +463,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_optimize)
 
-    p = sub.add_parser("train-selector", parents=[common],
-                       help="train the learned frame selector on labelled recordings")
+    p = _command(sub, "train-selector", common, help="train the learned frame selector")
     p.add_argument("dataset", type=Path, nargs="?")
     p.add_argument("-o", "--output", type=Path, required=True, help="model file, e.g. selector.pt")
     p.add_argument("--split", default="train", choices=["train", "test", "all"])
@@ -434,8 +477,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_train_selector)
 
-    p = sub.add_parser("compare", parents=[common],
-                       help="frame selectors side by side, leave-one-recording-out")
+    p = _command(sub, "compare", common, help="frame selectors side by side, leave-one-recording-out")
     p.add_argument("dataset", type=Path, nargs="?")
     p.add_argument("--split", default="train", choices=["train", "test", "all"])
     p.add_argument("--selectors", default="srmr,po,srmr_causal,silero,learned")
@@ -458,13 +500,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_compare)
 
-    p = sub.add_parser("export", parents=[common], help="write the streaming module to one file")
+    p = _command(sub, "export", common, help="write the streaming module to one file")
     p.add_argument("-o", "--output", type=Path, required=True, help="e.g. doa.ts or doa.pt2")
     p.add_argument("--format", choices=["torchscript", "pt2"], default="torchscript")
     p.add_argument("--sample-rate", type=int, default=16000)
     p.set_defaults(func=cmd_export)
 
-    p = sub.add_parser("listen", parents=[common], help="live DOA from a 2-channel input")
+    p = _command(sub, "listen", common, help="live DOA from a 2-channel input")
     p.add_argument("--device", help="input device name or index (default: the system's)")
     p.add_argument("--file", type=Path, help="replay a recording through the same loop")
     p.add_argument("--realtime", action="store_true", help="replay --file at real-time pace")
@@ -473,8 +515,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sample-rate", type=int, default=16000)
     p.set_defaults(func=cmd_listen)
 
-    p = sub.add_parser("latency", parents=[common],
-                       help="onset-to-DOA latency by streaming (the paper's Fig. 18)")
+    p = _command(sub, "latency", common, help="onset-to-DOA latency by streaming (the paper's Fig. 18)")
     p.add_argument("dataset", type=Path, nargs="?")
     p.add_argument("--frames", default="0.35,0.45,0.6", help="frame sizes in s, comma-separated")
     p.add_argument("--split", default="train", choices=["train", "test", "all"])
