@@ -12,7 +12,7 @@ import sys
 from pathlib import Path
 from typing import Optional
 
-from ..io.config import Params, load_params, save_params
+from ..io.config import Params, params_from_table, params_table, save_params
 from ..io.dataset import Dataset, DatasetError, example_path, load_dataset, read_audio, read_labels
 
 PARAM_FLAGS = {
@@ -44,13 +44,11 @@ def param_parser() -> argparse.ArgumentParser:
 
 def resolve_params(args, dataset: Optional[Dataset] = None) -> Params:
     """``--config`` file, then the parameter flags; D falls back to the dataset's nominal."""
-    import tomllib
-
     data = {}
     if args.config is not None:
-        load_params(args.config)  # validates the file
-        raw = tomllib.loads(Path(args.config).read_text())
-        data = dict(raw.get("params", raw))
+        table = params_table(args.config)
+        params_from_table(table, args.config)  # the file alone is valid
+        data = dict(table)
     for dest, _, _ in PARAM_FLAGS.values():
         v = getattr(args, dest, None)
         if v is not None:
@@ -341,9 +339,12 @@ def cmd_compare(args) -> int:
     recs = ds.split(args.split)
     frames = _number_list(args.frames, "--frames")
     selectors = [s.strip() for s in args.selectors.split(",")]
-    reference = load_params(args.reference) if args.reference else None
-    if reference is not None and "ear_distance_m" not in _toml_keys(args.reference):
-        reference = reference.replace(ear_distance_m=base.ear_distance_m)
+    reference = None
+    if args.reference:
+        table = params_table(args.reference)
+        reference = params_from_table(table, args.reference)
+        if "ear_distance_m" not in table:
+            reference = reference.replace(ear_distance_m=base.ear_distance_m)
     say = None if args.no_progress else (lambda m: print(m, file=sys.stderr))
     rows = compare_selectors(recs, base, selectors, frames, args.objective, args.lam,
                              args.tolerance, selector_epochs=args.epochs,
@@ -362,13 +363,6 @@ def cmd_compare(args) -> int:
 
         print(f"wrote {plot_compare(rows, args.plot)}", file=sys.stderr)
     return 0
-
-
-def _toml_keys(path: Path) -> set:
-    import tomllib
-
-    raw = tomllib.loads(Path(path).read_text())
-    return set(raw.get("params", raw))
 
 
 # The one example command each subcommand's help ends with.

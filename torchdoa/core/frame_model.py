@@ -50,12 +50,12 @@ class FrameModel(nn.Module):
             :mod:`torchdoa.selectors`).
         params: where each method's declared ``options`` are read (a ``Params``).
         dtype: of the fixed matrices and weights (float32 or float64).
-        modules: ready-made selector modules by name (e.g. a learned selector with a
-            model trained in memory), used instead of building them.
+        models: by selector name, the ``model`` a selector that ``needs_model`` is
+            built with (e.g. a learned selector trained in memory) instead of its file.
     """
 
     def __init__(self, geometry: FrameGeometry, timings: Sequence[str], voices: Sequence[str],
-                 params: Any = None, modules: Optional[Dict[str, nn.Module]] = None,
+                 params: Any = None, models: Optional[Dict[str, nn.Module]] = None,
                  dtype: torch.dtype = torch.float32):
         super().__init__()
         self.geometry = geometry
@@ -66,12 +66,13 @@ class FrameModel(nn.Module):
         self.history_length = int(geometry.history_length)
         self.timing_names: List[str] = list(timings)
         self.voice_names: List[str] = list(voices)
-        modules = modules or {}
+        models = models or {}
         w_classes = [get_weighting(t) for t in self.timing_names]
         s_classes = [get_selector(v) for v in self.voice_names]
         self.weightings = nn.ModuleList([cls(geometry, **_options(cls, params)) for cls in w_classes])
         self.selectors = nn.ModuleList([
-            modules[v] if v in modules else cls(geometry, **_options(cls, params))
+            cls(geometry, **_options(cls, params),
+                **({"model": models[v]} if cls.needs_model and v in models else {}))
             for v, cls in zip(self.voice_names, s_classes, strict=True)])
         self.needs_spectra = (any(c.needs_spectra for c in w_classes)
                               or any(c.needs_spectra for c in s_classes))
@@ -83,12 +84,13 @@ class FrameModel(nn.Module):
         self.to(dtype)
 
     @classmethod
-    def from_params(cls, params: Any, sample_rate: int,
-                    modules: Optional[Dict[str, nn.Module]] = None,
+    def from_params(cls, params: Any, sample_rate: int, model: Optional[nn.Module] = None,
                     dtype: torch.dtype = torch.float32) -> "FrameModel":
-        """The model of one parameter set: its timing method and its selector."""
+        """The model of one parameter set: its timing method and its selector (built
+        with ``model`` where the selector takes one)."""
+        models = {params.voice: model} if model is not None else None
         return cls(geometry_of(params, sample_rate), [params.timing], [params.voice], params,
-                   modules, dtype)
+                   models, dtype)
 
     def widths(self) -> List[int]:
         """Each selector's row length ``S``."""
@@ -191,13 +193,14 @@ class FrameModel(nn.Module):
         ``(voices, ..., frames)`` ratios: the offline pipeline."""
         frames = frame_signal(audio, self.frame_length, self.hop)
         tau, rows = self.features(frames, self.history(audio), block)
-        ratios = self.sequence_ratios(rows)
+        ratios = []
         for i, s in enumerate(self.selectors):
-            if self.stream_level[i]:
-                if audio.dim() != 2:
-                    raise ValueError(f"the {s.name} selector takes one (2, time) recording "
-                                     f"at a time")
-                ratios[i] = s.offline_ratio(audio, self.hop).to(tau.dtype)
+            if not self.stream_level[i]:
+                ratios.append(self.sequence_ratio(i, rows[i], self.hop))
+                continue
+            if audio.dim() != 2:
+                raise ValueError(f"the {s.name} selector takes one (2, time) recording at a time")
+            ratios.append(s.offline_ratio(audio, self.hop).to(tau.dtype))
         lead = list(frames.shape[:-3]) + [frames.size(-3)]
         ratio = torch.stack(ratios) if ratios else frames.new_zeros([0] + lead)
         return tau, ratio

@@ -9,13 +9,13 @@ from torch import Tensor
 
 from ..functional.framing import frame_times
 from ..functional.head import azimuth_from_itd
-from ..functional.metrics import OBJECTIVES, angular_error, frame_counts, objectives_from_counts
+from ..functional.metrics import OBJECTIVES, angular_error, frame_counts, objectives_from_counts, scores
 from ..functional.voice import select_frames
 from ..io.columns import TRACK_HEADER
 from ..io.config import Params
 from ..io.dataset import Recording
 from ..io.reports import json_number, load_track_csv
-from ..selectors.learned import FrameSelector, LearnedSelector
+from ..selectors.learned import FrameSelector
 from .frame_model import FrameModel, geometry_of
 
 
@@ -109,20 +109,14 @@ class Pipeline:
         self.params = params
         self.sample_rate = sample_rate
         self.dtype = dtype
-        modules = {}
-        if selector is not None and params.voice == "learned":
-            geometry = geometry_of(params, sample_rate)
-            modules["learned"] = LearnedSelector(geometry, model=selector)
-        self.model = FrameModel.from_params(params, sample_rate, modules, dtype)
+        self.model = FrameModel.from_params(params, sample_rate, selector, dtype)
         geo = self.model.geometry
         self.frame_length, self.hop = geo.frame_length, geo.hop
         self.max_lag, self.history_length = geo.max_lag, geo.history_length
 
     def features(self, audio: Tensor) -> Tuple[Tensor, Tensor]:
         """``(..., 2, time) -> (..., frames)`` ITD in seconds and ratio."""
-        # The selector's model weights need no gradient unless the audio asks for one.
-        with torch.set_grad_enabled(audio.requires_grad):
-            tau, ratio = self.model.offline(audio.to(self.dtype))
+        tau, ratio = self.model.offline(audio.to(self.dtype))
         return tau[0], ratio[0]
 
     def estimate(self, audio: Tensor) -> Track:
@@ -162,8 +156,7 @@ def score_track(track: Track, rec: Recording) -> RecordingResult:
     speech, truth = rec.labels.frames(track.times)
     error, confused = angular_error(track.azimuth.to(torch.float64), truth)
     counts = frame_counts(track.good, speech, error, confused)
-    s = objectives_from_counts(counts["n_good"], counts["n_speech"], counts["tp"],
-                               counts["sse"], torch.ones(()), 1.0)
+    s = scores(counts["n_good"], counts["n_speech"], counts["tp"], counts["sse"])
     tp = int(counts["tp"])
     mae = math.degrees(float(counts["sae"]) / tp) if tp else math.inf
     return RecordingResult(rec.id, rec.weight, float(s["precision"]), float(s["recall"]),

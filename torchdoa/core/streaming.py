@@ -30,8 +30,8 @@ from ..functional.head import azimuth_from_itd
 from ..functional.voice import select_frames
 from ..io.columns import N_COLUMNS, ROW_COLUMNS
 from ..io.config import Params
-from ..selectors.learned import FrameSelector, LearnedSelector
-from .frame_model import FrameModel, geometry_of
+from ..selectors.learned import FrameSelector
+from .frame_model import FrameModel
 
 
 def initial_state(frame_length: int, buffer_length: Optional[int] = None,
@@ -61,10 +61,7 @@ class StreamingDOA(nn.Module):
     def __init__(self, params: Params = Params(), sample_rate: int = 16000,
                  selector: Optional[FrameSelector] = None):
         super().__init__()
-        modules = {}
-        if selector is not None and params.voice == "learned":
-            modules["learned"] = LearnedSelector(geometry_of(params, sample_rate), model=selector)
-        self.model = FrameModel.from_params(params, sample_rate, modules)
+        self.model = FrameModel.from_params(params, sample_rate, selector)
         geo = self.model.geometry
         self.sample_rate = int(sample_rate)
         self.frame_length, self.hop = geo.frame_length, geo.hop

@@ -76,20 +76,34 @@ class Params:
         return replace(self, **{k: v for k, v in changes.items() if v is not None})
 
 
-def load_params(path: Union[str, Path]) -> Params:
-    """Read a parameter TOML (the keys of :class:`Params`, optionally under ``[params]``)."""
+def read_toml(path: Union[str, Path], what: str = "config") -> Dict:
+    """A TOML file's table, with errors that name the file."""
     path = Path(path)
     try:
-        data = tomllib.loads(path.read_text())
+        return tomllib.loads(path.read_text())
     except FileNotFoundError as exc:
-        raise ValueError(f"{path}: config file not found") from exc
+        raise ValueError(f"{path}: {what} file not found") from exc
     except tomllib.TOMLDecodeError as exc:
         raise ValueError(f"{path}: not valid TOML ({exc})") from exc
-    data = data.get("params", data)
+
+
+def params_table(path: Union[str, Path]) -> Dict:
+    """The parameter keys of a config TOML (under ``[params]`` or at the top level)."""
+    data = read_toml(path)
+    return data.get("params", data)
+
+
+def params_from_table(table: Dict, path: Union[str, Path]) -> Params:
+    """:class:`Params` of a :func:`params_table`, its errors naming the file."""
     try:
-        return Params.from_dict(data)
+        return Params.from_dict(table)
     except (TypeError, ValueError) as exc:
         raise ValueError(f"{path}: {exc}") from exc
+
+
+def load_params(path: Union[str, Path]) -> Params:
+    """Read a parameter TOML (the keys of :class:`Params`, optionally under ``[params]``)."""
+    return params_from_table(params_table(path), path)
 
 
 def save_params(params: Params, path: Union[str, Path], comment: str = "") -> None:
@@ -129,11 +143,7 @@ class SearchSpace:
 
 def load_space(path: Union[str, Path]) -> SearchSpace:
     """Read a search-space TOML such as ``configs/table2.toml``."""
-    path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except FileNotFoundError as exc:
-        raise ValueError(f"{path}: search-space file not found") from exc
+    data = read_toml(path, "search-space")
     grid = data.get("grid", {})
     prior = data.get("tpe", {})
     kw = {}

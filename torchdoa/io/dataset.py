@@ -113,21 +113,27 @@ class Dataset:
         return [r for r in self.recordings if r.split == split]
 
 
+def _csv_body(path: Path, header: List[str], what: str) -> List[Tuple[int, List[str]]]:
+    """The non-empty rows of a CSV with its line numbers, after checking its header."""
+    try:
+        with open(path, newline="") as fh:
+            reader = csv.reader(fh)
+            found = next(reader, None)
+            body = [(i, row) for i, row in enumerate(reader, start=2) if any(c.strip() for c in row)]
+    except (OSError, UnicodeDecodeError) as exc:
+        raise DatasetError(f"{path}: cannot read {what} file ({exc})") from exc
+    if found is None or [h.strip() for h in found] != header:
+        raise DatasetError(f"{path}: {what} header must be {','.join(header)}, "
+                           f"got {','.join(found or [])!r}")
+    return body
+
+
 def read_labels(path: Union[str, Path]) -> Labels:
     """Read and check a label CSV (header, numbers, order, overlaps, azimuth range)."""
     path = Path(path)
     if not path.is_file():
         raise DatasetError(f"{path}: label file not found")
-    try:
-        with open(path, newline="") as fh:
-            reader = csv.reader(fh)
-            header = next(reader, None)
-            body = [(i, row) for i, row in enumerate(reader, start=2) if any(c.strip() for c in row)]
-    except (OSError, UnicodeDecodeError) as exc:
-        raise DatasetError(f"{path}: cannot read label file ({exc})") from exc
-    if header is None or [h.strip() for h in header] != LABEL_HEADER:
-        raise DatasetError(f"{path}: label header must be {','.join(LABEL_HEADER)}, "
-                           f"got {','.join(header or [])!r}")
+    body = _csv_body(path, LABEL_HEADER, "label")
     rows = []
     prev_end = -math.inf
     for line, row in body:
@@ -160,16 +166,7 @@ def read_labels(path: Union[str, Path]) -> Labels:
 def read_yaw(path: Union[str, Path]) -> YawTrack:
     """Read and check a head-yaw CSV (``time_s,yaw_deg``, knots in time order)."""
     path = Path(path)
-    try:
-        with open(path, newline="") as fh:
-            reader = csv.reader(fh)
-            header = next(reader, None)
-            body = [(i, row) for i, row in enumerate(reader, start=2) if any(c.strip() for c in row)]
-    except (OSError, UnicodeDecodeError) as exc:
-        raise DatasetError(f"{path}: cannot read yaw file ({exc})") from exc
-    if header is None or [h.strip() for h in header] != YAW_HEADER:
-        raise DatasetError(f"{path}: yaw header must be {','.join(YAW_HEADER)}, "
-                           f"got {','.join(header or [])!r}")
+    body = _csv_body(path, YAW_HEADER, "yaw")
     knots = []
     for line, row in body:
         try:

@@ -29,7 +29,8 @@ class Selector(nn.Module):
     ``(..., frames, W)`` windows); ``needs_previous`` (its ratio depends on the
     previous frame's row); ``probability`` (its ratio is a probability, decided by
     ``p > 0.5``); ``stream_level`` (the ratio comes from the whole stream, not from
-    rows: :meth:`offline_ratio` and :meth:`observe`); ``options`` (names of the
+    rows: :meth:`offline_ratio` and :meth:`observe`); ``needs_model`` (its
+    ``__init__`` takes a ``model``, e.g. one trained in memory); ``options`` (names of the
     ``Params`` fields passed to ``__init__`` as keywords).
     """
 
@@ -39,6 +40,7 @@ class Selector(nn.Module):
     needs_previous: bool = False
     probability: bool = False
     stream_level: bool = False
+    needs_model: bool = False
     options: Tuple[str, ...] = ()
 
     def __init__(self, geometry: FrameGeometry):

@@ -144,6 +144,7 @@ class LearnedSelector(Selector):
     needs_history = True
     needs_previous = True
     probability = True
+    needs_model = True
     options = ("selector_model",)
 
     def __init__(self, geometry: FrameGeometry, selector_model: str = "",

@@ -17,7 +17,7 @@ from tqdm.auto import tqdm
 
 from ..core.frame_model import FrameModel
 from ..functional.counts import counts_from_tables, sorted_tables
-from ..functional.framing import FrameGeometry, frame_times, num_frames
+from ..functional.framing import FrameGeometry, frame_times
 from ..functional.head import azimuth_from_itd
 from ..functional.itd import max_lag
 from ..functional.metrics import OBJECTIVES, objectives_from_counts
@@ -85,10 +85,9 @@ def recording_tables(rec: Recording, audio: torch.Tensor, model: FrameModel, lat
     out = []
     for hop in hops:
         m = hop // lattice
-        n = num_frames(audio.size(-1), length, hop)
-        speech, sq = step_errors(rec, tau_all[:, ::m][:, :n], length, hop, base)
-        out.append([sorted_tables(step_ratio(cache, model, v, rows_all[vi], m, hop)[:n],
-                                  speech, sq) for vi, v in enumerate(model.voice_names)])
+        speech, sq = step_errors(rec, tau_all[:, ::m], length, hop, base)
+        out.append([sorted_tables(step_ratio(cache, model, v, rows_all[vi], m, hop), speech, sq)
+                    for vi, v in enumerate(model.voice_names)])
     return out
 
 

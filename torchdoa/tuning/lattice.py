@@ -105,5 +105,4 @@ def step_ratio(cache: LatticeCache, model: FrameModel, voice: str, rows: torch.T
     i = model.voice_names.index(voice)
     if model.stream_level[i]:
         return model.selectors[i].offline_ratio(cache.rec.audio, hop).to(rows.dtype)
-    with torch.no_grad():
-        return model.sequence_ratio(i, rows[::m], hop)
+    return model.sequence_ratio(i, rows[::m], hop)
