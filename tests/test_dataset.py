@@ -134,3 +134,30 @@ def test_bad_labels_load_nothing(tmp_path):
 def test_copy_of_example(tmp_path):
     shutil.copytree(example_path(), tmp_path / "ex")
     assert load_dataset(tmp_path / "ex" / "dataset.json").name == "torchdoa-example"
+
+
+def test_full_circle_labels_and_yaw_round_trip(tmp_path):
+    """The format's extension: a talker behind the head on the left (+135 deg), and a
+    head turning 30 deg left between 1 s and 2 s, written and read back."""
+    from torchdoa.io.dataset import YawTrack, read_yaw
+
+    audio = torch.zeros(2, 48000)
+    yaw = YawTrack(torch.tensor([1.0, 2.0], dtype=torch.float64),
+                   torch.tensor([0.0, 30.0], dtype=torch.float64))
+    rec = Recording("r0", audio, 16000, Labels.from_rows([[0.2, 2.8, 135.0, 105.0]]), yaw=yaw)
+    write_dataset(Dataset("circle", 16000, [rec]), tmp_path)
+    assert (tmp_path / "r0.yaw.csv").read_text().splitlines()[0] == "time_s,yaw_deg"
+    got = load_dataset(tmp_path).recordings[0]
+    assert got.labels.rows() == [[0.2, 2.8, 135.0, 105.0]]
+    # linear between knots, constant outside them
+    t = torch.tensor([0.0, 1.0, 1.5, 2.0, 3.0])
+    assert got.yaw.at(t).tolist() == [0.0, 0.0, 15.0, 30.0, 30.0]
+    speech, truth = got.labels.frames(torch.tensor([0.1, 0.2, 1.5, 2.8], dtype=torch.float64))
+    assert speech.tolist() == [False, True, True, False]
+    assert torch.rad2deg(truth[2]).item() == pytest.approx(135.0 - 30.0 * 1.3 / 2.6)
+    (tmp_path / "bad.yaw.csv").write_text("time,yaw\n0,1\n")
+    with pytest.raises(DatasetError, match="yaw header must be time_s,yaw_deg"):
+        read_yaw(tmp_path / "bad.yaw.csv")
+    (tmp_path / "bad.yaw.csv").write_text("time_s,yaw_deg\n1,0\n1,5\n")
+    with pytest.raises(DatasetError, match="not after the previous knot"):
+        read_yaw(tmp_path / "bad.yaw.csv")

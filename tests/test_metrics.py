@@ -142,3 +142,29 @@ def test_kemar_end_to_end_with_calibrated_d(kemar):
     assert again == ev.objectives
     assert -1 < ev.objectives["classification"] < -0.5  # F1 well above chance
     assert 0 < ev.objectives["doa"] < 0.5
+
+
+def test_front_back_confusion_and_mirror_error():
+    """A frontal estimate of a talker behind the head is scored against the truth's
+    mirror and counted as a confusion; near the interaural axis (75-105 deg) it is not."""
+    from torchdoa.core.pipeline import Track
+
+    # truth: 135 (behind left), 30 (front), 90 (on the axis), -150 (behind right)
+    rows = [[0.0, 1.0, 135.0, 135.0], [1.0, 2.0, 30.0, 30.0], [2.0, 3.0, 90.0, 90.0],
+            [3.0, 4.0, -150.0, -150.0]]
+    rec = Recording("r", torch.zeros(2, 64000), 16000, Labels.from_rows(rows))
+    est_deg = [44.0, 30.0, 80.0, -31.0]  # mirrors: 45, 150, 90, -30
+    track = Track(torch.tensor([0.5, 1.5, 2.5, 3.5], dtype=torch.float64),
+                  torch.zeros(4), torch.deg2rad(torch.tensor(est_deg, dtype=torch.float64)),
+                  torch.ones(4), torch.ones(4, dtype=torch.bool))
+    res = score_track(track, rec)
+    assert res.n_confused == 2  # the two back talkers; 90 deg lies in the band
+    errors_deg = np.array([44 - 45, 30 - 30, 80 - 90, -31 - (-30)])
+    assert res.mse == pytest.approx(np.mean(np.deg2rad(errors_deg) ** 2), rel=1e-12)
+    assert res.mae_deg == pytest.approx(np.mean(np.abs(errors_deg)), rel=1e-12)
+    # a frontal talker estimated at its mirror's side is a confusion too
+    rec2 = Recording("r", torch.zeros(2, 16000), 16000, Labels.from_rows([[0, 1, 20.0, 20.0]]))
+    back = Track(torch.tensor([0.5], dtype=torch.float64), torch.zeros(1),
+                 torch.deg2rad(torch.tensor([155.0], dtype=torch.float64)), torch.ones(1),
+                 torch.ones(1, dtype=torch.bool))
+    assert score_track(back, rec2).n_confused == 1
