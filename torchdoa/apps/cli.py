@@ -379,10 +379,19 @@ EXAMPLES = {
 }
 
 
-def _command(sub, name: str, common, **kw) -> argparse.ArgumentParser:
-    """A subcommand with the shared parameter flags and its example."""
-    return sub.add_parser(name, parents=[common], epilog=f"example:  {EXAMPLES[name]}",
+def _command(sub, name: str, parents, **kw) -> argparse.ArgumentParser:
+    """A subcommand with the shared ``parents`` arguments and its example."""
+    return sub.add_parser(name, parents=parents, epilog=f"example:  {EXAMPLES[name]}",
                           formatter_class=argparse.RawDescriptionHelpFormatter, **kw)
+
+
+def dataset_parser() -> argparse.ArgumentParser:
+    """The arguments of every command that reads a dataset."""
+    p = argparse.ArgumentParser(add_help=False)
+    p.add_argument("dataset", type=Path, nargs="?", help="dataset folder (default: the example)")
+    p.add_argument("--split", default="train", choices=["train", "test", "all"])
+    p.add_argument("--resample", type=int, help="resample the dataset to this rate")
+    return p
 
 
 def _version() -> str:
@@ -396,12 +405,13 @@ def _version() -> str:
 
 def build_parser() -> argparse.ArgumentParser:
     common = param_parser()
+    data = dataset_parser()
     parser = argparse.ArgumentParser(prog="torchdoa", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--version", action="version", version=f"torchdoa {_version()}")
     sub = parser.add_subparsers(dest="command", required=True)
 
-    p = _command(sub, "estimate", common, help="per-frame DOA track of a recording")
+    p = _command(sub, "estimate", [common], help="per-frame DOA track of a recording")
     p.add_argument("recording", type=Path)
     p.add_argument("--labels", type=Path, help="label CSV: score the track, draw the truth")
     p.add_argument("--out", type=Path, help="track CSV (default: standard output)")
@@ -409,30 +419,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resample", type=int, help="resample the recording to this rate")
     p.set_defaults(func=cmd_estimate)
 
-    p = _command(sub, "evaluate", common, help="metrics and objectives of a dataset")
-    p.add_argument("dataset", type=Path, nargs="?", help="dataset folder (default: the example)")
-    p.add_argument("--split", default="train", choices=["train", "test", "all"])
+    p = _command(sub, "evaluate", [common, data], help="metrics and objectives of a dataset")
     p.add_argument("--lambda", dest="lam", type=float, default=0.5)
     p.add_argument("--calibrate", action="store_true",
                    help="calibrate the ear distance on split train first")
     p.add_argument("--json", action="store_true", help="one JSON object on standard output")
     p.add_argument("--plot-dir", type=Path, help="write a track plot per recording")
-    p.add_argument("--resample", type=int)
     p.set_defaults(func=cmd_evaluate)
 
-    p = _command(sub, "calibrate", common, help="fit the ear distance to labels")
-    p.add_argument("dataset", type=Path, nargs="?")
-    p.add_argument("--split", default="train", choices=["train", "test", "all"])
+    p = _command(sub, "calibrate", [common, data], help="fit the ear distance to labels")
     p.add_argument("--write-config", type=Path, help="store the parameters with D")
     p.add_argument("--json", action="store_true", help="one JSON object on standard output")
-    p.add_argument("--resample", type=int)
     p.set_defaults(func=cmd_calibrate)
 
-    p = _command(sub, "optimize", common, help="grid or TPE search over Table 2, or gradient tuning")
-    p.add_argument("dataset", type=Path, nargs="?")
+    p = _command(sub, "optimize", [common, data], help="grid or TPE search over Table 2, or gradient tuning")
     p.add_argument("--method", choices=["grid", "tpe", "gradient"], default="tpe")
     p.add_argument("--objective", choices=list(OBJECTIVE_NAMES), default="joint_reg")
-    p.add_argument("--split", default="train", choices=["train", "test", "all"])
     p.add_argument("--lambda", dest="lam", type=float, default=0.5)
     p.add_argument("--space", type=Path, help="search space TOML (default configs/table2.toml's)")
     p.add_argument("--trials", type=int, default=1000)
@@ -453,27 +455,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--write-config", type=Path, help="store the best parameters as TOML")
     p.add_argument("--json", action="store_true")
     p.add_argument("--plots", type=Path, help="folder for PNG figures like the paper's Fig. 7-13")
-    p.add_argument("--resample", type=int)
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_optimize)
 
-    p = _command(sub, "train-selector", common, help="train the learned frame selector")
-    p.add_argument("dataset", type=Path, nargs="?")
+    p = _command(sub, "train-selector", [common, data], help="train the learned frame selector")
     p.add_argument("-o", "--output", type=Path, required=True, help="model file, e.g. selector.pt")
-    p.add_argument("--split", default="train", choices=["train", "test", "all"])
     p.add_argument("--frames", default="0.1,0.15,0.2,0.34", help="frame sizes in s")
     p.add_argument("--steps", default="0.5", help="step sizes to train on")
     p.add_argument("--tolerance", type=float, default=5.0,
                    help="a frame's DOA is good within this many degrees")
     p.add_argument("--epochs", type=int, default=200)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--resample", type=int)
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_train_selector)
 
-    p = _command(sub, "compare", common, help="frame selectors side by side, leave-one-recording-out")
-    p.add_argument("dataset", type=Path, nargs="?")
-    p.add_argument("--split", default="train", choices=["train", "test", "all"])
+    p = _command(sub, "compare", [common, data], help="frame selectors side by side, leave-one-recording-out")
     p.add_argument("--selectors", default="srmr,po,srmr_causal,silero,learned")
     p.add_argument("--frames", default="0.1,0.15,0.2,0.34", help="frame sizes in s")
     p.add_argument("--objective", choices=list(OBJECTIVE_NAMES), default="joint",
@@ -490,17 +486,16 @@ def build_parser() -> argparse.ArgumentParser:
                    help="fit silero's and the learned selector's thresholds too (nested)")
     p.add_argument("--json", action="store_true")
     p.add_argument("--plot", type=Path, help="PNG of F1, MSE and latency per frame size")
-    p.add_argument("--resample", type=int)
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_compare)
 
-    p = _command(sub, "export", common, help="write the streaming module to one file")
+    p = _command(sub, "export", [common], help="write the streaming module to one file")
     p.add_argument("-o", "--output", type=Path, required=True, help="e.g. doa.ts or doa.pt2")
     p.add_argument("--format", choices=["torchscript", "pt2"], default="torchscript")
     p.add_argument("--sample-rate", type=int, default=16000)
     p.set_defaults(func=cmd_export)
 
-    p = _command(sub, "listen", common, help="live DOA from a 2-channel input")
+    p = _command(sub, "listen", [common], help="live DOA from a 2-channel input")
     p.add_argument("--device", help="input device name or index (default: the system's)")
     p.add_argument("--file", type=Path, help="replay a recording through the same loop")
     p.add_argument("--realtime", action="store_true", help="replay --file at real-time pace")
@@ -509,10 +504,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sample-rate", type=int, default=16000)
     p.set_defaults(func=cmd_listen)
 
-    p = _command(sub, "latency", common, help="onset-to-DOA latency by streaming (the paper's Fig. 18)")
-    p.add_argument("dataset", type=Path, nargs="?")
+    p = _command(sub, "latency", [common, data],
+                 help="onset-to-DOA latency by streaming (the paper's Fig. 18)")
     p.add_argument("--frames", default="0.35,0.45,0.6", help="frame sizes in s, comma-separated")
-    p.add_argument("--split", default="train", choices=["train", "test", "all"])
     p.add_argument("--chunk", type=float, default=0.01, help="chunk length in s")
     p.add_argument("--tolerance", type=float, default=20.0, help="DOA tolerance in degrees")
     p.add_argument("--threads", type=int, default=1, help="torch threads (the robot's budget)")
@@ -521,7 +515,6 @@ def build_parser() -> argparse.ArgumentParser:
                         "on the other recordings at each frame size")
     p.add_argument("--json", action="store_true")
     p.add_argument("--plot", type=Path, help="PNG like the paper's Fig. 18")
-    p.add_argument("--resample", type=int)
     p.set_defaults(func=cmd_latency)
     return parser
 
