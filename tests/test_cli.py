@@ -12,7 +12,7 @@ from torchdoa.dataset import example_path
 
 
 def run_cli(*args):
-    return subprocess.run([sys.executable, "-m", "torchdoa.cli", *map(str, args)],
+    return subprocess.run([sys.executable, "-m", "torchdoa", *map(str, args)],
                           capture_output=True, text=True, timeout=300)
 
 

@@ -21,7 +21,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def listen_cmd(*args):
-    return [sys.executable, "-m", "torchdoa.cli", "listen", *map(str, args)]
+    return [sys.executable, "-m", "torchdoa", "listen", *map(str, args)]
 
 
 @pytest.fixture(scope="module")

@@ -37,7 +37,7 @@ def test_node_publishes_the_offline_good_frames(ros_env):
     track = Pipeline(Params()).estimate(rec.audio)
     expected = track.azimuth.numpy()[track.good.numpy()]
     node_proc = subprocess.Popen(
-        [sys.executable, "-m", "torchdoa.ros", "--ros-args", "-p", f"config:={CONFIG}",
+        [sys.executable, "-m", "torchdoa.apps.ros", "--ros-args", "-p", f"config:={CONFIG}",
          "-p", "audio_topic:=/test/audio", "-p", "doa_topic:=/test/doa", "-p", "frame_id:=head"],
         env=ros_env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     context = rclpy.Context()

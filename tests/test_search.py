@@ -136,7 +136,7 @@ def _finished(path, name="s"):
 
 
 def _optimize(path, trials, seed=0):
-    return subprocess.Popen([sys.executable, "-m", "torchdoa.cli", "optimize", "--method", "tpe",
+    return subprocess.Popen([sys.executable, "-m", "torchdoa", "optimize", "--method", "tpe",
                              "--trials", str(trials), "--storage", str(path), "--study", "s",
                              "--objective", "joint", "--seed", str(seed), "--batch", "1",
                              "--no-progress", "--json"],

@@ -5,3 +5,7 @@ from .apps.ros import *  # noqa: F401,F403
 
 def __getattr__(name):
     return getattr(_impl, name)
+
+
+if __name__ == "__main__":
+    main()  # noqa: F405
