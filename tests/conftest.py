@@ -41,3 +41,58 @@ def stereo_with_delay(src: np.ndarray, delay: float, snr_db: float, rng) -> torc
     noise = rng.standard_normal((2, len(src))) * np.sqrt(p / 10 ** (snr_db / 10))
     return torch.from_numpy(np.stack([left, right]) + noise)
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+
+
+def assert_grid_equals_pipeline(recordings, space, base, objective="joint", rel=1e-9,
+                                dtype=torch.float64) -> int:
+    """Run the grid over ``space`` and check every combination's ``objective`` against
+    ``Pipeline.evaluate`` of that combination; returns how many were finite."""
+    import math
+
+    from torchdoa.pipeline import Pipeline
+    from torchdoa.search import grid_search, threshold_pairs
+
+    res = grid_search(recordings, space, base, dtype=dtype, progress=False, keep_all=objective)
+    assert res.n_evaluated == space.n_combinations() == res.all_values.numel()
+    pairs = threshold_pairs(space).tolist()
+    n_finite = 0
+    for vi, v in enumerate(res.voices):
+        for ti, t in enumerate(res.timings):
+            for fi, f in enumerate(res.frames):
+                for si, s in enumerate(res.steps):
+                    for pi, (lo, hi) in enumerate(pairs):
+                        p = base.replace(voice=v, timing=t, frame_s=f, step=s, low=lo, high=hi)
+                        ref = Pipeline(p, recordings[0].sample_rate, dtype).evaluate(recordings)
+                        ref = ref.objectives[objective]
+                        got = float(res.all_values[vi, ti, fi, si, pi])
+                        if math.isinf(ref):
+                            assert math.isinf(got), (p, got)
+                        else:
+                            n_finite += 1
+                            assert got == pytest.approx(ref, rel=rel), p
+    return n_finite
+
+
+def assert_trials_equal_pipeline(recordings, trials, base, objective="joint", rel=1e-6) -> int:
+    """Check each on-grid TPE trial's value against ``Pipeline.evaluate`` of its
+    parameters; returns how many were finite."""
+    import math
+
+    from torchdoa.pipeline import Pipeline
+
+    n_finite = 0
+    for t in trials:
+        low, high = t.user_attrs["low"], t.user_attrs["high"]
+        if not 0 < low < high:
+            assert math.isinf(t.value)
+            continue
+        p = base.replace(voice=t.params["voice"], timing=t.params["timing"],
+                         frame_s=round(t.params["frame_s"], 10), step=round(t.params["step"], 10),
+                         low=low, high=high)
+        ref = Pipeline(p, recordings[0].sample_rate).evaluate(recordings).objectives[objective]
+        if math.isinf(ref):
+            assert math.isinf(t.value), p
+        else:
+            n_finite += 1
+            assert t.value == pytest.approx(ref, rel=rel), p
+    return n_finite

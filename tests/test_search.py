@@ -1,4 +1,3 @@
-import math
 import signal
 import subprocess
 import sys
@@ -7,14 +6,13 @@ import time
 import optuna
 import pytest
 import torch
+from conftest import assert_grid_equals_pipeline, assert_trials_equal_pipeline
 
 from torchdoa.config import Params, SearchSpace
 from torchdoa.core.frame_model import FrameModel
 from torchdoa.dataset import example_path, load_dataset
 from torchdoa.framing import FrameGeometry, frame_signal, history_frames
-from torchdoa.pipeline import Pipeline
 from torchdoa.search import (
-    grid_search,
     lattice_cache,
     lattice_take,
     open_storage,
@@ -30,32 +28,22 @@ def example():
 
 
 def test_grid_equals_single_evaluation_every_combination(example):
-    recs = example.split("train")
     space = SearchSpace(voice=("srmr", "po"), timing=("xcorr", "phat", "scot"),
                         frame_s=(0.2, 0.3, 0.1), step=(0.5, 1.0, 0.5),
                         low=(1.0, 2.0, 0.5), high=(2.0, 5.0, 1.5))
-    D = example.ear_distance_m
-    res = grid_search(recs, space, Params(ear_distance_m=D), dtype=torch.float64, progress=False,
-                      keep_all="joint_reg")
-    pairs = threshold_pairs(space).tolist()
-    assert res.n_evaluated == space.n_combinations() == res.all_values.numel()
-    n_finite = 0
-    for vi, v in enumerate(res.voices):
-        for ti, t in enumerate(res.timings):
-            for fi, f in enumerate(res.frames):
-                for si, s in enumerate(res.steps):
-                    for pi, (lo, hi) in enumerate(pairs):
-                        p = Params(voice=v, timing=t, frame_s=f, step=s, low=lo, high=hi,
-                                   ear_distance_m=D)
-                        ref = Pipeline(p, example.sample_rate, torch.float64).evaluate(recs)
-                        ref = ref.objectives["joint_reg"]
-                        got = float(res.all_values[vi, ti, fi, si, pi])
-                        if math.isinf(ref):
-                            assert math.isinf(got)
-                        else:
-                            n_finite += 1
-                            assert got == pytest.approx(ref, rel=1e-9)
+    n_finite = assert_grid_equals_pipeline(example.split("train"), space,
+                                           Params(ear_distance_m=example.ear_distance_m),
+                                           "joint_reg")
     assert n_finite > 50
+
+
+def test_grid_with_the_new_selectors_equals_single_evaluation(example):
+    space = SearchSpace(voice=("srmr_causal", "learned", "silero"), timing=("phat",),
+                        frame_s=(0.2, 0.3, 0.1), step=(0.5, 1.0, 0.5),
+                        low=(0.2, 1.4, 0.6), high=(0.8, 2.0, 0.6))
+    base = Params(ear_distance_m=example.ear_distance_m, history_s=0.45)
+    n_finite = assert_grid_equals_pipeline(example.split("train"), space, base, rel=1e-6)
+    assert n_finite > 20
 
 
 def test_lattice_take_equals_each_steps_own_frames(example):
@@ -101,22 +89,9 @@ def test_tpe_on_grid_values_are_the_pipeline_values(example, tmp_path, voices, t
     res = tpe_search(recs, "joint", space, base, n_trials=n_trials, seed=1,
                      storage=str(tmp_path / "g.journal"), progress=False)
     assert res.n_evaluated == n_trials
-    n_finite = 0
     for t in res.trials:
-        p = base.replace(voice=t.params["voice"], timing=t.params["timing"],
-                         frame_s=round(t.params["frame_s"], 10), step=round(t.params["step"], 10),
-                         low=t.user_attrs["low"], high=t.user_attrs["high"]) \
-            if 0 < t.user_attrs["low"] < t.user_attrs["high"] else None
         assert round(t.params["frame_s"], 10) in (0.2, 0.3, 0.4)
-        if p is None:
-            assert math.isinf(t.value)
-            continue
-        ref = Pipeline(p, example.sample_rate).evaluate(recs).objectives["joint"]
-        if math.isinf(ref):
-            assert math.isinf(t.value)
-        else:
-            n_finite += 1
-            assert t.value == pytest.approx(ref, rel=1e-6)
+    n_finite = assert_trials_equal_pipeline(recs, res.trials, base)
     assert n_finite >= 5
 
 

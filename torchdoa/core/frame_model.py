@@ -7,12 +7,17 @@ the GCC lag basis, and its timing methods and selectors as submodules (their ker
 and model weights as buffers). Everything else calls it:
 
 - :meth:`FrameModel.block`: per block of frames, the two channels' spectra once
-  (when any method needs them), every timing method's ITD and every selector's rows;
+  (when any method needs them), every timing method's ITD (and the state a stateful
+  one carries after each frame) and every selector's rows;
 - :meth:`FrameModel.ratios`: each selector's ratio of consecutive frames from their
   rows and the previous frame's row (the only place the onset, learned and silero
   rules run);
 - :meth:`FrameModel.features`: whole framed recordings, block by block (blocks
-  sized to stay in cache), for the offline pipeline and the lattice.
+  sized to stay in cache, the stateful weightings' state carried from block to block),
+  for the offline pipeline and the lattice.
+
+A stream's state between frames is one vector, :meth:`FrameModel.frame_state`: the
+last frame's selector rows followed by the weightings' carried states.
 """
 from typing import Any, Dict, List, Optional, Sequence, Tuple
 
@@ -78,6 +83,9 @@ class FrameModel(nn.Module):
                               or any(c.needs_spectra for c in s_classes))
         self.needs_history = any(c.needs_history for c in s_classes)
         self.stream_level = [bool(c.stream_level) for c in s_classes]
+        self.stateful = [bool(c.stateful) for c in w_classes]
+        self.row_widths: List[int] = [int(s.width()) for s in self.selectors]
+        self.state_widths: List[int] = [int(w.state_width()) for w in self.weightings]
         self.register_buffer("basis", lag_basis(2 * geometry.frame_length, geometry.max_lag,
                                                 torch.float64), persistent=False)
         # The fixed matrices are computed in float64 and cast once, as the functions do.
@@ -94,21 +102,46 @@ class FrameModel(nn.Module):
 
     def widths(self) -> List[int]:
         """Each selector's row length ``S``."""
-        return [int(s.width()) for s in self.selectors]
+        return list(self.row_widths)
 
-    def block(self, frames: Tensor, history: Tensor) -> Tuple[List[Tensor], List[Tensor]]:
-        """``(..., frames, 2, L)`` -> per timing method ``(..., frames)`` ITD in seconds,
-        per selector ``(..., frames, S)`` rows. ``history``: ``(..., frames, W)`` (an
-        empty tensor unless a selector needs it)."""
+    def state_width(self) -> int:
+        """Length of :meth:`frame_state`: every selector's ``S`` and weighting's ``R``."""
+        return sum(self.row_widths) + sum(self.state_widths)
+
+    def frame_state(self, rows: List[Tensor], carried: List[Tensor]) -> Tensor:
+        """``(..., frames, S)`` rows and ``(..., frames, R)`` carried states ->
+        ``(..., frames, state_width)``, what a stream keeps of its last frame."""
+        return torch.cat(rows + carried, -1)
+
+    def split_state(self, state: Tensor) -> Tuple[List[Tensor], List[Tensor]]:
+        """:meth:`frame_state`'s ``(..., state_width)`` -> the selectors' previous rows
+        ``(..., S)`` and the weightings' states ``(..., R)``."""
+        out: List[Tensor] = []
+        at = 0
+        for width in self.row_widths + self.state_widths:
+            out.append(state[..., at:at + width])
+            at += width
+        n = len(self.row_widths)
+        return out[:n], out[n:]
+
+    def block(self, frames: Tensor, history: Tensor, states: List[Tensor]
+              ) -> Tuple[List[Tensor], List[Tensor], List[Tensor]]:
+        """``(..., frames, 2, L)`` -> per timing method ``(..., frames)`` ITD in seconds
+        and ``(..., frames, R)`` carried states (continuing from ``states``, each
+        ``(..., R)``), per selector ``(..., frames, S)`` rows. ``history``:
+        ``(..., frames, W)`` (an empty tensor unless a selector needs it)."""
         spectra = frame_spectra(frames) if self.needs_spectra else frames.new_empty(0)
         basis = self.basis.to(frames.dtype)
         taus: List[Tensor] = []
-        for w in self.weightings:
-            taus.append(peak_lag(w.correlation(frames, spectra, basis)) / float(self.sample_rate))
+        carried: List[Tensor] = []
+        for i, w in enumerate(self.weightings):
+            corr, after = w.sequence(frames, spectra, basis, states[i])
+            taus.append(peak_lag(corr) / float(self.sample_rate))
+            carried.append(after)
         rows: List[Tensor] = []
         for s in self.selectors:
             rows.append(s.scores(frames, spectra, basis, history))
-        return taus, rows
+        return taus, rows, carried
 
     def ratios(self, rows: List[Tensor], previous: List[Tensor], has_previous: Tensor,
                starts: Tensor) -> List[Tensor]:
@@ -157,6 +190,9 @@ class FrameModel(nn.Module):
         basis = self.basis.to(frames.dtype)
         n = frames.size(-3)
         block = block if block > 0 else block_frames(self.frame_length)
+        lead = list(frames.shape[:-3])
+        # A stream's first frame continues from the zero state, as in StreamingDOA.
+        states = [frames.new_zeros(lead + [w.state_width()]) for w in weightings]
         taus: List[List[Tensor]] = []
         rows: List[List[Tensor]] = []
         # The scripted block() loops over every method (TorchScript cannot index a
@@ -166,10 +202,11 @@ class FrameModel(nn.Module):
             hist = empty if history is None else history[..., start:start + block, :].to(
                 frames.dtype).contiguous()
             spectra = frame_spectra(blk) if spectra_needed else empty
-            taus.append([peak_lag(w.correlation(blk, spectra, basis)) / float(self.sample_rate)
-                         for w in weightings])
+            out = [w.sequence(blk, spectra, basis, st) for w, st in zip(weightings, states, strict=True)]
+            if blk.size(-3):
+                states = [after[..., -1, :] for _, after in out]
+            taus.append([peak_lag(corr) / float(self.sample_rate) for corr, _ in out])
             rows.append([s.scores(blk, spectra, basis, hist) for s in selectors])
-        lead = list(frames.shape[:-3])
         tau_out = (torch.stack([torch.cat([t[i] for t in taus], -1) for i in range(len(ti))])
                    if ti else frames.new_zeros([0] + lead + [n]))
         row_out = [torch.cat([r[i] for r in rows], -2) for i in range(len(vi))]

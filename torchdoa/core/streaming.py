@@ -2,10 +2,11 @@
 
 :class:`StreamingDOA` keeps its state in buffers: the last ``B`` samples (the only
 ones a frame still to come can need: ``B = L``, or the history window ``W`` of the
-causal selectors), the previous frame (for the power onsets) and three counters.
-Each chunk completes the frames whose last sample it holds; their features come from
-:func:`torchdoa.features.block_features`, the same function the
-offline pipeline uses, so the rows equal the offline track's.
+causal selectors), the last frame's state (the selector's row, for the power onsets,
+and a stateful weighting's carried state: :meth:`FrameModel.frame_state`) and three
+counters. Each chunk completes the frames whose last sample it holds; their features
+come from the :class:`~torchdoa.core.frame_model.FrameModel` the offline pipeline
+uses, so the rows equal the offline track's.
 
 With the silero selector the module also holds silero-vad's own TorchScript model,
 fed the mono mix in whole 512-sample chunks as they arrive (as offline), and the
@@ -37,7 +38,7 @@ from .frame_model import FrameModel
 def initial_state(frame_length: int, buffer_length: Optional[int] = None,
                   previous_width: int = 1) -> Tuple[Tensor, Tensor, Tensor]:
     """State of a new stream: ``tail (2, B)`` (``B = buffer_length``, default ``L``),
-    ``previous (S,)`` (the selector's row of the last frame) float32 zeros and
+    ``previous (P,)`` (the last frame's :meth:`FrameModel.frame_state`) float32 zeros and
     ``counters (3,)`` int64 zeros (samples seen, next frame start, frames done)."""
     buffer = frame_length if buffer_length is None else buffer_length
     return (torch.zeros(2, buffer), torch.zeros(previous_width),
@@ -77,7 +78,7 @@ class StreamingDOA(nn.Module):
         self.buffer_length = self.history_length
         self.stream_level = self.model.stream_level[0]
         self.n_columns = N_COLUMNS
-        self.previous_width = self.model.widths()[0]
+        self.previous_width = self.model.state_width()
         tail, previous, counters = self.initial_state()
         self.register_buffer("tail", tail)
         self.register_buffer("previous", previous)
@@ -130,16 +131,18 @@ class StreamingDOA(nn.Module):
 
     def _rows(self, frames: Tensor, history: Tensor, starts: Tensor, previous: Tensor,
               counters: Tensor) -> Tuple[Tensor, Tensor]:
-        """Rows of consecutive frames that follow the frame whose selector row is
-        ``previous``: ``(k, 2, L) -> (k, 5)``, and the selector rows ``(k, S)``."""
-        taus, scores = self.model.block(frames.contiguous(), history.contiguous())
+        """Rows of consecutive frames that follow the frame whose state is ``previous``:
+        ``(k, 2, L) -> (k, 5)``, and each frame's state ``(k, P)``."""
+        previous_rows, states = self.model.split_state(previous)
+        taus, scores, carried = self.model.block(frames.contiguous(), history.contiguous(),
+                                                 states)
         tau = taus[0]
-        ratio = self.model.ratios(scores, [previous], counters[2] > 0, starts)[0].to(tau.dtype)
+        ratio = self.model.ratios(scores, previous_rows, counters[2] > 0, starts)[0].to(tau.dtype)
         azimuth = azimuth_from_itd(tau, self.ear_distance_m, self.c, self.head)
         good = select_frames(ratio, self.low, self.high)
         times = (starts.to(torch.float64) + self.frame_length / 2.0) / float(self.sample_rate)
         rows = torch.stack([times.to(tau.dtype), tau, azimuth, ratio, good.to(tau.dtype)], -1)
-        return rows, scores[0].to(tau.dtype)
+        return rows, self.model.frame_state(scores, carried).to(tau.dtype)
 
     def _check(self, chunk: Tensor) -> None:
         if chunk.dim() != 2 or chunk.size(0) != 2 or chunk.size(1) < 1:

@@ -4,13 +4,28 @@
 from .counts import counts_from_tables, pair_counts, sorted_tables
 from .framing import FrameGeometry, frame_geometry, frame_signal, frame_times, history_frames
 from .head import azimuth_from_itd, free_field_azimuth, itd_from_azimuth, woodworth_azimuth
-from .itd import correlate, gcc, gcc_phat, gcc_scot, itd, max_lag, peak_lag, soft_peak_lag, xcorr
+from .itd import (
+                  correlate,
+                  cross_spectrum,
+                  frame_spectra,
+                  gcc,
+                  gcc_phat,
+                  gcc_scot,
+                  itd,
+                  lag_basis,
+                  lags_from_cross_spectrum,
+                  max_lag,
+                  peak_lag,
+                  soft_peak_lag,
+                  xcorr,
+)
 from .metrics import angular_error, frame_counts, label_frames, objectives_from_counts, scores
 from .voice import power_onset_ratio, select_frames, soft_select_frames, srmr_ratio
 
 __all__ = ["counts_from_tables", "pair_counts", "sorted_tables", "FrameGeometry", "frame_geometry",
            "frame_signal", "frame_times", "history_frames", "azimuth_from_itd",
-           "free_field_azimuth", "itd_from_azimuth", "woodworth_azimuth", "correlate", "gcc",
+           "free_field_azimuth", "itd_from_azimuth", "woodworth_azimuth", "correlate",
+           "cross_spectrum", "frame_spectra", "gcc", "lag_basis", "lags_from_cross_spectrum",
            "gcc_phat", "gcc_scot", "itd", "max_lag", "peak_lag", "soft_peak_lag", "xcorr",
            "angular_error", "frame_counts", "label_frames", "objectives_from_counts", "scores",
            "power_onset_ratio", "select_frames", "soft_select_frames", "srmr_ratio"]

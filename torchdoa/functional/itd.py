@@ -12,7 +12,7 @@ learnable ``phat_beta`` (``psi = |G_xy|^-beta`` with one exponent per frequency 
 ``beta = 0`` is ``cc``, ``beta = 1`` is ``phat``), which gradient tuning fits.
 """
 import math
-from typing import Optional
+from typing import Optional, Tuple
 
 import torch
 import torch.nn.functional as F
@@ -166,9 +166,7 @@ def gcc_from_spectra(spectra: Tensor, basis: Tensor, weighting: str = "phat",
     ai = spectra[..., 0, 1, :]
     br = spectra[..., 1, 0, :]
     bi = spectra[..., 1, 1, :]
-    # G = X_left conj(X_right) in real arithmetic: complex kernels are slow on CPU.
-    gr = torch.addcmul(ar * br, ai, bi)
-    gi = torch.addcmul(ai * br, ar, bi, value=-1.0)
+    gr, gi = cross_spectrum(spectra)
     if weighting == "cc":
         pass
     elif weighting == "phat" or weighting == "scot":
@@ -194,6 +192,26 @@ def gcc_from_spectra(spectra: Tensor, basis: Tensor, weighting: str = "phat",
     else:
         raise ValueError(f"unknown GCC weighting '{weighting}': expected cc, phat, scot or "
                          f"phat_beta")
+    return lags_from_cross_spectrum(gr, gi, basis)
+
+
+def cross_spectrum(spectra: Tensor) -> Tuple[Tensor, Tensor]:
+    """``G_xy = X_left conj(X_right)`` of :func:`frame_spectra`, as its real and
+    imaginary parts: ``(..., 2, 2, bins) -> (..., bins), (..., bins)``.
+
+    Real arithmetic because complex kernels are slow on CPU.
+    """
+    ar = spectra[..., 0, 0, :]
+    ai = spectra[..., 0, 1, :]
+    br = spectra[..., 1, 0, :]
+    bi = spectra[..., 1, 1, :]
+    return torch.addcmul(ar * br, ai, bi), torch.addcmul(ai * br, ar, bi, value=-1.0)
+
+
+def lags_from_cross_spectrum(gr: Tensor, gi: Tensor, basis: Tensor) -> Tensor:
+    """The inverse FFT of a (weighted) cross-spectrum at lags ``-K..K``:
+    ``(..., bins), (..., bins)`` and :func:`lag_basis` ``(2, bins, 2K + 1)`` ->
+    ``(..., 2K + 1)``."""
     return gr @ basis[0] + gi @ basis[1]
 
 

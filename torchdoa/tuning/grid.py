@@ -17,13 +17,13 @@ from tqdm.auto import tqdm
 
 from ..core.frame_model import FrameModel
 from ..functional.counts import counts_from_tables, sorted_tables
-from ..functional.framing import FrameGeometry, frame_times
+from ..functional.framing import FrameGeometry, frame_times, num_frames
 from ..functional.head import azimuth_from_itd
 from ..functional.itd import max_lag
 from ..functional.metrics import OBJECTIVES, objectives_from_counts
 from ..io.config import Params, SearchSpace
 from ..io.dataset import Recording
-from .lattice import lattice_cache, lattice_take, step_lattice, step_ratio
+from .lattice import lattice_cache, lattice_step, step_lattice, step_ratio
 
 
 @dataclass
@@ -80,13 +80,13 @@ def recording_tables(rec: Recording, audio: torch.Tensor, model: FrameModel, lat
     the lattice."""
     length = model.frame_length
     cache = lattice_cache(rec, audio, length, lattice)
-    tau_all, rows_all = lattice_take(cache, torch.arange(cache.frames.size(0)), model,
-                                     model.timing_names, model.voice_names)
     out = []
     for hop in hops:
         m = hop // lattice
-        speech, sq = step_errors(rec, tau_all[:, ::m], length, hop, base)
-        out.append([sorted_tables(step_ratio(cache, model, v, rows_all[vi], m, hop), speech, sq)
+        n = num_frames(audio.size(-1), length, hop)
+        tau, rows = lattice_step(cache, m, n, model, model.timing_names, model.voice_names)
+        speech, sq = step_errors(rec, tau, length, hop, base)
+        out.append([sorted_tables(step_ratio(cache, model, v, rows[vi], hop), speech, sq)
                     for vi, v in enumerate(model.voice_names)])
     return out
 

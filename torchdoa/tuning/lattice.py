@@ -5,6 +5,10 @@ of the hops), so each lattice frame's ITDs and selector rows are computed once, 
 the :class:`~torchdoa.core.frame_model.FrameModel`, the first time a step needs
 them; a step's frames are every ``m``-th lattice frame and its ratios come from
 their rows (previous-frame onsets included, over the step's own frames).
+
+A stateful weighting's ITD depends on the frames before it at the step's own hop,
+so it is computed per step over that step's frames (a strided view of the lattice,
+no copy) and cached by step.
 """
 import math
 from dataclasses import dataclass, field
@@ -32,7 +36,8 @@ class LatticeCache:
     audio: torch.Tensor  # (2, time)
     # (n, W) windows ending with each lattice frame, built when a selector first needs them
     history: Optional[torch.Tensor] = None
-    values: Dict[str, torch.Tensor] = field(default_factory=dict)  # "tau:<t>", "rows:<v>"
+    # "tau:<t>", "rows:<v>"; a stateful weighting's "tau:<t>@<m>" per step m
+    values: Dict[str, torch.Tensor] = field(default_factory=dict)
     done: Dict[str, torch.Tensor] = field(default_factory=dict)  # same keys -> bool (n,)
 
 
@@ -86,8 +91,36 @@ def lattice_take(cache: LatticeCache, idx: torch.Tensor, model: FrameModel,
                 cache.values[key] = value.new_zeros((n,) + tuple(value.shape[1:]))
             cache.values[key][pos] = value
             cache.done[key][pos] = True
-    tau = torch.stack([cache.values["tau:" + t][idx] for t in timings])
+    tau = (torch.stack([cache.values["tau:" + t][idx] for t in timings]) if timings
+           else cache.frames.new_zeros(0, idx.numel()))
     return tau, [cache.values["rows:" + v][idx] for v in voices]
+
+
+def lattice_step(cache: LatticeCache, m: int, n: int, model: FrameModel,
+                 timings: Sequence[str], voices: Sequence[str]
+                 ) -> Tuple[torch.Tensor, List[torch.Tensor]]:
+    """The features of the step taking the first ``n`` of every ``m``-th lattice frame:
+    ``(T, n)`` ITD and per voice ``(n, S)`` rows, as the ``model`` gives for that
+    step's own frames.
+
+    The stateless methods come from :func:`lattice_take`; a stateful weighting runs
+    over the step's frames in order, once per step.
+    """
+    plain = [t for t in timings if not model.stateful[model.timing_names.index(t)]]
+    tau_plain, rows = lattice_take(cache, torch.arange(n) * m, model, plain, voices)
+    taus = dict(zip(plain, tau_plain, strict=True))
+    for t in timings:
+        if t in taus:
+            continue
+        key = f"tau:{t}@{m}"
+        if key not in cache.values:
+            frames = cache.frames[::m][:n]
+            tau, _ = model.features(frames, timings=[model.timing_names.index(t)], voices=[])
+            cache.values[key] = tau[0]
+        taus[t] = cache.values[key]
+    tau = (torch.stack([taus[t] for t in timings]) if timings
+           else cache.frames.new_zeros(0, n))
+    return tau, rows
 
 
 def step_lattice(frame_s: float, steps: Sequence[float], sample_rate: int):
@@ -99,10 +132,10 @@ def step_lattice(frame_s: float, steps: Sequence[float], sample_rate: int):
 
 
 def step_ratio(cache: LatticeCache, model: FrameModel, voice: str, rows: torch.Tensor,
-               m: int, hop: int) -> torch.Tensor:
-    """The ratio of ``voice`` for the step taking every ``m``-th lattice frame (hop
-    ``hop``), from its lattice rows: ``(lattice frames, S) -> (frames,)``."""
+               hop: int) -> torch.Tensor:
+    """The ratio of ``voice`` for the step of hop ``hop`` from the rows of its frames
+    (:func:`lattice_step`): ``(frames, S) -> (frames,)``."""
     i = model.voice_names.index(voice)
     if model.stream_level[i]:
         return model.selectors[i].offline_ratio(cache.rec.audio, hop).to(rows.dtype)
-    return model.sequence_ratio(i, rows[::m], hop)
+    return model.sequence_ratio(i, rows, hop)

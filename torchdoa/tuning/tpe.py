@@ -26,7 +26,7 @@ from ..functional.metrics import objectives_from_counts
 from ..io.config import Params, SearchSpace
 from ..io.dataset import Recording
 from .grid import step_errors
-from .lattice import lattice_cache, lattice_take, step_lattice, step_ratio
+from .lattice import lattice_cache, lattice_step, step_lattice, step_ratio
 
 
 def normal_quantile(q: float, mean: float, std: float) -> float:
@@ -134,9 +134,9 @@ class GridTables:
         if hop % cache.lattice:
             raise ValueError(f"step {kw['step']} is off the lattice of {cache.lattice} samples")
         m = hop // cache.lattice
-        idx = torch.arange(num_frames(rec.audio.size(-1), length, hop)) * m
-        tau, rows = lattice_take(cache, idx, model, [kw["timing"]], [kw["voice"]])
-        ratio = step_ratio(cache, model, kw["voice"], rows[0], 1, hop)
+        n = num_frames(rec.audio.size(-1), length, hop)
+        tau, rows = lattice_step(cache, m, n, model, [kw["timing"]], [kw["voice"]])
+        ratio = step_ratio(cache, model, kw["voice"], rows[0], hop)
         speech, sq = step_errors(rec, tau, length, hop, self.base)
         return sorted_tables(ratio, speech, sq)
 
