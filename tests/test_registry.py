@@ -97,6 +97,14 @@ def running_phat_itd(audio: np.ndarray, length: int, hop: int, max_lag: int, fs:
     return np.array(out)
 
 
+@pytest.fixture(scope="module", autouse=True)
+def unregister_toys():
+    """The toys stay registered for this file's tests only."""
+    yield
+    SELECTORS.pop(ToyFramePower.name, None)
+    WEIGHTINGS.pop(ToyRunningPHAT.name, None)
+
+
 @pytest.fixture(scope="module")
 def example():
     return load_dataset(example_path())
