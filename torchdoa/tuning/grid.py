@@ -116,6 +116,50 @@ def recording_counts(rec: Recording, audio: torch.Tensor, model: FrameModel, lat
     return out
 
 
+class GridTable:
+    """The grid's running results, ``(V, T, F, S)`` per objective: best over the
+    (low, high) pairs, its pair, the mean over finite pairs, and optionally every
+    pair's value of ``keep_all`` (``(V, T, F, S, P)``)."""
+
+    def __init__(self, shape, n_pairs: int, keep_all: Optional[str] = None):
+        self.best = {o: torch.full(shape, math.inf, dtype=torch.float64) for o in OBJECTIVES}
+        self.best_pair = {o: torch.zeros(shape, dtype=torch.long) for o in OBJECTIVES}
+        self.mean_finite = {o: torch.full(shape, math.nan, dtype=torch.float64)
+                            for o in OBJECTIVES}
+        self.keep_all = keep_all
+        self.all_values = (torch.full(tuple(shape) + (n_pairs,), math.inf, dtype=torch.float64)
+                           if keep_all else None)
+
+    def add(self, fi: int, per_rec: List[Dict[str, torch.Tensor]], weights: torch.Tensor,
+            frame_s: float, lam: float) -> int:
+        """Score frame size ``fi`` from each recording's :func:`recording_counts`;
+        returns the number of combinations scored."""
+        # (V, R, S, P), (V, T, R, S, P), (R, S)
+        n_good = torch.stack([r["n_good"] for r in per_rec], 1)
+        tp = torch.stack([r["tp"] for r in per_rec], 1)
+        sse = torch.stack([r["sse"] for r in per_rec], 2)
+        n_speech = torch.stack([r["n_speech"] for r in per_rec], 0)
+        V, T, _, S, P = sse.shape
+        for si in range(S):
+            for vi in range(V):
+                for ti in range(T):
+                    obj = objectives_from_counts(  # (P, R) counts -> (P,)
+                        n_good[vi, :, si].T, n_speech[:, si], tp[vi, :, si].T,
+                        sse[vi, ti, :, si].T, weights, frame_s, lam)
+                    at = (vi, ti, fi, si)
+                    if self.all_values is not None:
+                        self.all_values[at] = obj[self.keep_all]
+                    for o in OBJECTIVES:
+                        v = obj[o]
+                        j = int(torch.argmin(v))
+                        self.best[o][at] = v[j]
+                        self.best_pair[o][at] = j
+                        fin = torch.isfinite(v)
+                        if bool(fin.any()):
+                            self.mean_finite[o][at] = v[fin].mean()
+        return V * T * S * P
+
+
 def grid_search(recordings: Sequence[Recording], space: SearchSpace = SearchSpace(),
                 base: Params = Params(), lam: float = 0.5, dtype: torch.dtype = torch.float32,
                 progress: bool = True, keep_all: Optional[str] = None,
@@ -144,13 +188,9 @@ def grid_search(recordings: Sequence[Recording], space: SearchSpace = SearchSpac
     low, high = pairs[:, 0].to(dtype).contiguous(), pairs[:, 1].to(dtype).contiguous()
     weights = torch.tensor([r.weight for r in recordings], dtype=torch.float64)
     K = max_lag(base.ear_distance_m, fs, base.c)
-    shape = (len(voices), len(timings), len(frames_s), len(steps))
-    best = {o: torch.full(shape, math.inf, dtype=torch.float64) for o in OBJECTIVES}
-    best_pair = {o: torch.zeros(shape, dtype=torch.long) for o in OBJECTIVES}
-    mean_finite = {o: torch.full(shape, math.nan, dtype=torch.float64) for o in OBJECTIVES}
+    table = GridTable((len(voices), len(timings), len(frames_s), len(steps)), len(pairs),
+                      keep_all)
     audio = [r.audio.to(dtype) for r in recordings]
-    all_values = (torch.full(shape + (len(pairs),), math.inf, dtype=torch.float64)
-                  if keep_all else None)
     bar = tqdm(total=len(frames_s) * len(recordings), desc="grid: features", unit="rec",
                disable=not progress)
     n_eval = 0
@@ -174,30 +214,10 @@ def grid_search(recordings: Sequence[Recording], space: SearchSpace = SearchSpac
                     return out
 
                 per_rec = list(pool.map(counts, range(len(recordings))))
-                # (V, R, S, P), (V, T, R, S, P), (R, S)
-                n_good = torch.stack([r["n_good"] for r in per_rec], 1)
-                tp = torch.stack([r["tp"] for r in per_rec], 1)
-                sse = torch.stack([r["sse"] for r in per_rec], 2)
-                n_speech = torch.stack([r["n_speech"] for r in per_rec], 0)
-                for si in range(len(steps)):
-                    for vi in range(len(voices)):
-                        for ti in range(len(timings)):
-                            obj = objectives_from_counts(  # (P, R) counts -> (P,)
-                                n_good[vi, :, si].T, n_speech[:, si], tp[vi, :, si].T,
-                                sse[vi, ti, :, si].T, weights, frame_s, lam)
-                            if all_values is not None:
-                                all_values[vi, ti, fi, si] = obj[keep_all]
-                            for o in OBJECTIVES:
-                                v = obj[o]
-                                j = int(torch.argmin(v))
-                                best[o][vi, ti, fi, si] = v[j]
-                                best_pair[o][vi, ti, fi, si] = j
-                                fin = torch.isfinite(v)
-                                if bool(fin.any()):
-                                    mean_finite[o][vi, ti, fi, si] = v[fin].mean()
-                            n_eval += len(pairs)
+                n_eval += table.add(fi, per_rec, weights, frame_s, lam)
     finally:
         torch.set_num_threads(threads)
         bar.close()
-    return GridResult(space, voices, timings, frames_s, steps, pairs, best, best_pair,
-                      mean_finite, n_eval, time.perf_counter() - t0, all_values, base)
+    return GridResult(space, voices, timings, frames_s, steps, pairs, table.best,
+                      table.best_pair, table.mean_finite, n_eval, time.perf_counter() - t0,
+                      table.all_values, base)

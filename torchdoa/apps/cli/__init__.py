@@ -1,0 +1,26 @@
+"""The ``torchdoa`` command line: one module per command, the shared flags in
+:mod:`~torchdoa.apps.cli.parser`.
+
+Each command module holds ``NAME``, ``HELP``, ``EXAMPLE`` (the example its help ends
+with), ``PARENTS`` (the shared argument groups it takes), ``add_arguments(parser)``
+and ``run(args) -> exit status``.
+"""
+from . import (
+    calibrate,
+    compare,
+    estimate,
+    evaluate,
+    export,
+    latency,
+    listen,
+    optimize,
+    train_selector,
+)
+
+COMMANDS = (estimate, evaluate, calibrate, optimize, train_selector, compare, export, listen,
+            latency)
+EXAMPLES = {c.NAME: c.EXAMPLE for c in COMMANDS}
+
+from .parser import build_parser, main, resolve_params  # noqa: E402
+
+__all__ = ["main", "build_parser", "resolve_params", "COMMANDS", "EXAMPLES"]

@@ -1,0 +1,62 @@
+"""``torchdoa compare``: frame selectors side by side, leave-one-recording-out."""
+import json
+import sys
+from pathlib import Path
+
+from ...io.config import params_from_table, params_table
+from .parser import OBJECTIVE_NAMES, load_dataset_arg, number_list, resolve_params, say
+
+NAME = "compare"
+HELP = "frame selectors side by side, leave-one-recording-out"
+EXAMPLE = "torchdoa compare ../shared/data/kemar-dev --frames 0.2,0.34 --plot compare.png"
+PARENTS = ("params", "dataset", "json", "progress")
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--selectors", default="srmr,po,srmr_causal,silero,learned")
+    p.add_argument("--frames", default="0.1,0.15,0.2,0.34", help="frame sizes in s")
+    p.add_argument("--objective", choices=list(OBJECTIVE_NAMES), default="joint",
+                   help="what the thresholds are fitted for on each fold")
+    p.add_argument("--lambda", dest="lam", type=float, default=0.5)
+    p.add_argument("--reference", type=Path,
+                   help="config of the reference row (default: the paper's Table 5)")
+    p.add_argument("--tolerance", type=float, default=20.0,
+                   help="latency: a DOA within this many degrees counts")
+    p.add_argument("--selector-tolerance", type=float, default=5.0,
+                   help="learned selector: a frame's DOA is good within this many degrees")
+    p.add_argument("--epochs", type=int, default=200, help="learned selector training epochs")
+    p.add_argument("--fit-probability-thresholds", action="store_true",
+                   help="fit silero's and the learned selector's thresholds too (nested)")
+    p.add_argument("--plot", type=Path, help="PNG of F1, MSE and latency per frame size")
+
+
+def run(args) -> int:
+    from ...experiments.compare import COMPARE_HEADER, compare_selectors, rows_to_json
+
+    ds = load_dataset_arg(args)
+    base = resolve_params(args, ds)
+    reference = None
+    if args.reference:
+        table = params_table(args.reference)
+        reference = params_from_table(table, args.reference)
+        if "ear_distance_m" not in table:
+            reference = reference.replace(ear_distance_m=base.ear_distance_m)
+    rows = compare_selectors(ds.split(args.split), base,
+                             [s.strip() for s in args.selectors.split(",")],
+                             number_list(args.frames, "--frames"), args.objective, args.lam,
+                             args.tolerance, selector_epochs=args.epochs,
+                             selector_tolerance_deg=args.selector_tolerance,
+                             fit_probability_thresholds=args.fit_probability_thresholds,
+                             reference=reference if reference is not None else True,
+                             progress=say(args))
+    if args.json:
+        print(json.dumps({"rows": rows_to_json(rows)}))
+    else:
+        print(COMPARE_HEADER)
+        for r in rows:
+            print(r.markdown())
+    if args.plot:
+        from ...io.plots import plot_compare
+
+        print(f"wrote {plot_compare(rows, args.plot)}", file=sys.stderr)
+    return 0

@@ -1,0 +1,43 @@
+"""``torchdoa estimate``: the per-frame DOA track of one recording."""
+import sys
+from pathlib import Path
+
+from .parser import resolve_params
+
+NAME = "estimate"
+HELP = "per-frame DOA track of a recording"
+EXAMPLE = "torchdoa estimate REC.flac --labels REC.csv --out track.csv --plot track.png"
+PARENTS = ("params",)
+
+
+def add_arguments(p) -> None:
+    p.add_argument("recording", type=Path)
+    p.add_argument("--labels", type=Path, help="label CSV: score the track, draw the truth")
+    p.add_argument("--out", type=Path, help="track CSV (default: standard output)")
+    p.add_argument("--plot", type=Path, help="PNG like the paper's Fig. 14")
+    p.add_argument("--resample", type=int, help="resample the recording to this rate")
+
+
+def run(args) -> int:
+    from ...core.pipeline import Pipeline, score_track
+    from ...io.dataset import Recording, read_audio, read_labels
+
+    audio, rate = read_audio(args.recording, resample_to=args.resample)
+    params = resolve_params(args)
+    track = Pipeline(params, rate).estimate(audio)
+    labels = read_labels(args.labels) if args.labels else None
+    if args.out is None:
+        track.write_csv(sys.stdout)
+    else:
+        track.write_csv(args.out)
+        print(f"wrote {len(track)} frames to {args.out}", file=sys.stderr)
+    if labels is not None:
+        res = score_track(track, Recording(Path(args.recording).stem, audio, rate, labels))
+        print(f"f1 {res.f1:.3f}  precision {res.precision:.3f}  recall {res.recall:.3f}  "
+              f"mse {res.mse:.4f} rad^2  mae {res.mae_deg:.2f} deg", file=sys.stderr)
+    if args.plot:
+        from ...io.plots import plot_track
+
+        plot_track(track, args.plot, labels, title=Path(args.recording).name)
+        print(f"wrote {args.plot}", file=sys.stderr)
+    return 0

@@ -1,0 +1,26 @@
+"""``torchdoa export``: the streaming module as one TorchScript or pt2 file."""
+import sys
+from pathlib import Path
+
+from .parser import resolve_params
+
+NAME = "export"
+HELP = "write the streaming module to one file"
+EXAMPLE = "torchdoa export --config configs/paper_best.toml -o doa.ts"
+PARENTS = ("params",)
+
+
+def add_arguments(p) -> None:
+    p.add_argument("-o", "--output", type=Path, required=True, help="e.g. doa.ts or doa.pt2")
+    p.add_argument("--format", choices=["torchscript", "pt2"], default="torchscript")
+    p.add_argument("--sample-rate", type=int, default=16000)
+
+
+def run(args) -> int:
+    from ...core.streaming import save_stream
+
+    params = resolve_params(args)
+    path = save_stream(params, args.output, args.sample_rate, args.format)
+    print(f"wrote {args.format} streaming module to {path} ({params.to_dict()}, "
+          f"{args.sample_rate} Hz)", file=sys.stderr)
+    return 0

@@ -1,0 +1,164 @@
+"""What the commands share: the parameter flags, the parent parsers, the example
+dataset fallback, and the top-level parser and ``main``."""
+import argparse
+import os
+import sys
+from pathlib import Path
+from typing import Optional
+
+from ...io.config import Params, params_from_table, params_table
+from ...io.dataset import Dataset, DatasetError, example_path, load_dataset
+
+DESCRIPTION = """torchdoa: where a talker is, from the two microphones of a robot head.
+
+Evaluate, tune and stream the binaural DOA pipeline of Barot, Mombaur and MacDonald.
+Without a dataset argument the commands use the small example dataset in the package.
+
+example:  torchdoa evaluate --config configs/paper_best.toml --calibrate --plot-dir out
+"""
+
+OBJECTIVE_NAMES = ("classification", "doa", "joint", "joint_reg")
+
+PARAM_FLAGS = {
+    # flag: (field, type, help)
+    "--voice": ("voice", str, "frame selection: srmr, po, po_literal, srmr_causal, learned "
+                "or silero"),
+    "--timing": ("timing", str, "ITD method: xcorr, cc, phat, scot or phat_beta"),
+    "--frame": ("frame_s", float, "frame size in seconds"),
+    "--step": ("step", float, "hop as a fraction of the frame"),
+    "--low": ("low", float, "low threshold of the ratio"),
+    "--high": ("high", float, "high threshold of the ratio"),
+    "--ear-distance": ("ear_distance_m", float, "ear distance D in metres"),
+    "--head": ("head", str, "head model: woodworth or free_field"),
+    "--speed-of-sound": ("c", float, "speed of sound in m/s"),
+    "--scot-width": ("scot_width", int, "SCOT smoothing half-width in bins"),
+    "--history": ("history_s", float, "window of srmr_causal and learned in seconds"),
+    "--selector-model": ("selector_model", str, "learned selector file (default: packaged)"),
+}
+
+
+def param_parser() -> argparse.ArgumentParser:
+    """``--config`` and the parameter flags of every command that runs the pipeline."""
+    p = argparse.ArgumentParser(add_help=False)
+    g = p.add_argument_group("pipeline parameters (override --config)")
+    g.add_argument("--config", type=Path, help="parameter TOML, e.g. configs/paper_best.toml")
+    for flag, (dest, typ, help_) in PARAM_FLAGS.items():
+        g.add_argument(flag, dest=dest, type=typ, help=help_)
+    return p
+
+
+def dataset_parser() -> argparse.ArgumentParser:
+    """The arguments of every command that reads a dataset."""
+    p = argparse.ArgumentParser(add_help=False)
+    p.add_argument("dataset", type=Path, nargs="?", help="dataset folder (default: the example)")
+    p.add_argument("--split", default="train", choices=["train", "test", "all"])
+    p.add_argument("--resample", type=int, help="resample the dataset to this rate")
+    return p
+
+
+def json_parser() -> argparse.ArgumentParser:
+    """``--json`` of every command that prints results."""
+    p = argparse.ArgumentParser(add_help=False)
+    p.add_argument("--json", action="store_true", help="one JSON object on standard output")
+    return p
+
+
+def progress_parser() -> argparse.ArgumentParser:
+    """``--no-progress`` of the long-running commands."""
+    p = argparse.ArgumentParser(add_help=False)
+    p.add_argument("--no-progress", action="store_true", help="no progress bars or messages")
+    return p
+
+
+def resolve_params(args, dataset: Optional[Dataset] = None) -> Params:
+    """``--config`` file, then the parameter flags; D falls back to the dataset's nominal."""
+    data = {}
+    if args.config is not None:
+        table = params_table(args.config)
+        params_from_table(table, args.config)  # the file alone is valid
+        data = dict(table)
+    for dest, _, _ in PARAM_FLAGS.values():
+        v = getattr(args, dest, None)
+        if v is not None:
+            data[dest] = v
+    if "ear_distance_m" not in data and dataset is not None and dataset.ear_distance_m:
+        data["ear_distance_m"] = dataset.ear_distance_m
+    return Params.from_dict(data)
+
+
+def load_dataset_arg(args) -> Dataset:
+    """The dataset a command names (``dataset``, ``--resample``), or the example."""
+    path = args.dataset
+    if path is None:
+        path = example_path()
+        print(f"no dataset given: using the example dataset at {path}", file=sys.stderr)
+    return load_dataset(path, resample_to=args.resample)
+
+
+def number_list(text: str, flag: str) -> list:
+    """The numbers of a comma-separated flag such as ``--frames 0.35,0.45``."""
+    try:
+        values = [float(f) for f in text.split(",") if f.strip()]
+    except ValueError:
+        raise ValueError(f"{flag} takes comma-separated numbers, got {text!r}") from None
+    if not values:
+        raise ValueError(f"{flag} is empty")
+    return values
+
+
+def add_command(sub, name: str, example: str, parents, help: str) -> argparse.ArgumentParser:
+    """A subcommand with the shared ``parents`` arguments, ending its help with ``example``."""
+    return sub.add_parser(name, parents=parents, help=help, epilog=f"example:  {example}",
+                          formatter_class=argparse.RawDescriptionHelpFormatter)
+
+
+def say(args):
+    """A progress printer to standard error, or None under ``--no-progress``."""
+    return None if getattr(args, "no_progress", False) else (lambda m: print(m, file=sys.stderr))
+
+
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("torchdoa")
+    except PackageNotFoundError:  # a source tree that was never installed
+        return "0+unknown"
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``torchdoa`` parser: each command module adds its subcommand."""
+    from . import COMMANDS
+
+    parents = {"params": param_parser(), "dataset": dataset_parser(), "json": json_parser(),
+               "progress": progress_parser()}
+    parser = argparse.ArgumentParser(prog="torchdoa", description=DESCRIPTION,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--version", action="version", version=f"torchdoa {_version()}")
+    sub = parser.add_subparsers(dest="command", required=True)
+    for command in COMMANDS:
+        p = add_command(sub, command.NAME, command.EXAMPLE,
+                        [parents[k] for k in command.PARENTS], command.HELP)
+        command.add_arguments(p)
+        p.set_defaults(func=command.run)
+    return parser
+
+
+def main(argv=None) -> int:
+    """Run one command; a bad dataset or parameter is one line on standard error, exit 2."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    import torch
+
+    # Denormal floats (near-silent frames) slow the FFT work several-fold; flushing
+    # them to zero changes nothing measurable, and every command does the same.
+    torch.set_flush_denormal(True)
+    try:
+        return args.func(args)
+    except (DatasetError, ValueError) as exc:
+        print(f"torchdoa {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except BrokenPipeError:
+        # The reader went away (`| head`): end quietly, as Unix tools do.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
