@@ -51,7 +51,7 @@ def main():
     frames = frame_signal(audio, L, H)
 
     def batched():
-        tau, rows = model.features(frames)
+        tau, rows, _ = model.features(frames)
         return woodworth_azimuth(tau[0], D), model.sequence_ratios(rows)[0]
 
     audio64 = audio.double().numpy()

@@ -50,7 +50,7 @@ def test_estimate_csv_and_plot(tmp_path):
                   tmp_path / "t.csv", "--plot", tmp_path / "t.png", "--timing", "scot")
     assert out.returncode == 0, out.stderr
     rows = list(csv.reader(open(tmp_path / "t.csv")))
-    assert rows[0] == ["time_s", "itd_s", "azimuth_deg", "ratio", "good"]
+    assert rows[0] == ["time_s", "itd_s", "azimuth_deg", "ratio", "good", "confidence"]
     assert len(rows) > 10 and {r[4] for r in rows[1:]} <= {"0", "1"}
     assert (tmp_path / "t.png").stat().st_size > 10000
     assert "f1" in out.stderr

@@ -179,3 +179,43 @@ def test_soft_peak_tends_to_peak():
     lags = torch.arange(-10, 11, dtype=torch.float64)
     corr = torch.exp(-((lags - 4) ** 2))
     assert float(itd.soft_peak_lag(corr, 0.01)) == pytest.approx(4.0, abs=1e-6)
+
+
+def numpy_peak_ratio(c: np.ndarray, max_ratio: float = 100.0) -> float:
+    """Peak over its strongest rival (another local maximum or a range end), by loops."""
+    n = len(c)
+    main = int(np.argmax(c))
+    rivals = [c[i] for i in range(n) if i != main and (
+        i in (0, n - 1) or (c[i] > c[i - 1] and c[i] >= c[i + 1]))]
+    peak = c[main]
+    if peak <= 0:
+        return 1.0
+    second = max(max(rivals), peak / max_ratio)
+    return float(np.clip(peak / second, 1.0, max_ratio))
+
+
+def test_peak_ratio_against_loops():
+    rng = np.random.default_rng(3)
+    corr = rng.standard_normal((200, 17)).cumsum(-1) * 0.1 + 0.3
+    got = itd.peak_ratio(torch.from_numpy(corr))
+    ref = [numpy_peak_ratio(c) for c in corr]
+    np.testing.assert_allclose(got.numpy(), ref, rtol=1e-12)
+    hand = torch.tensor([[0.0, 1, 3, 1, 0, 2, 0],   # rival 2 at lag +2: 3 / 2
+                         [0, 0, 0, 0, 0, 0, 0],     # silence
+                         [1, 2, 4, 2, 1, 0.5, 0.1]])  # rival: the left end, 1
+    torch.testing.assert_close(itd.peak_ratio(hand), torch.tensor([1.5, 1.0, 4.0]))
+
+
+def test_peak_ratio_separates_one_source_from_two(speech):
+    """One delayed talker gives a confident PHAT peak; two equal talkers at other
+    delays give two equal peaks, a ratio near 1."""
+    rng = np.random.default_rng(0)
+    L, K = 4096, 12
+    one = stereo_with_delay(speech[:L], 3.0, 30.0, rng).unsqueeze(0)
+    other = np.roll(speech, 5000)[:L]
+    other = other * np.sqrt(np.mean(speech[:L] ** 2) / np.mean(other ** 2))
+    two = (stereo_with_delay(speech[:L], -6.0, 30.0, rng)
+           + stereo_with_delay(other, 6.0, 30.0, rng)).unsqueeze(0)
+    r_one = float(itd.peak_ratio(itd.gcc_phat(one, K)))
+    r_two = float(itd.peak_ratio(itd.gcc_phat(two, K)))
+    assert r_one > 10.0 and r_two < 2.0

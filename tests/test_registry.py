@@ -141,7 +141,7 @@ def stream_rows_equal_estimate(params: Params, audio: Tensor, sample_rate: int) 
     """TorchScript (160-sample chunks) and pt2 (1000-sample chunks) rows equal estimate's."""
     track = Pipeline(params, sample_rate).estimate(audio)
     ref = torch.stack([track.times.float(), track.itd, track.azimuth, track.ratio,
-                       track.good.float()], 1)
+                       track.good.float(), track.confidence], 1)
     module = script(StreamingDOA(params, sample_rate))
     rows = torch.cat([module(c) for c in torch.split(audio, 160, -1)])
     torch.testing.assert_close(rows, ref, rtol=1e-5, atol=1e-6)
@@ -177,7 +177,7 @@ def test_estimate_with_a_stateful_weighting(example):
     plain = Pipeline(STATEFUL.replace(timing="phat"), rec.sample_rate, torch.float64)
     assert not torch.allclose(plain.estimate(rec.audio).itd, track.itd, atol=1e-6)
     # Blocks of 7 frames carry the state across their boundaries.
-    tau, _ = pipe.model.offline(rec.audio.double(), block=7)
+    tau, _, _ = pipe.model.offline(rec.audio.double(), block=7)
     torch.testing.assert_close(tau[0], track.itd, rtol=0, atol=1e-12)
 
 

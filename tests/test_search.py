@@ -62,7 +62,7 @@ def test_lattice_take_equals_each_steps_own_frames(example):
         tau, rows = lattice_take(cache, idx, model, timings, voices, chunk=37)
         own = frame_signal(audio, L, g * m)
         hist = history_frames(mono_mix(audio), L, g * m, 8000)
-        ref_tau, ref_rows = model.features(own, hist)
+        ref_tau, ref_rows, _ = model.features(own, hist)
         assert tau.shape == ref_tau.shape == (2, own.size(0))
         torch.testing.assert_close(tau, ref_tau, rtol=0, atol=1e-12)
         for got, ref in zip(rows, ref_rows, strict=True):

@@ -46,7 +46,7 @@ def estimate_rows(wav, flags, tmp_path) -> np.ndarray:
     assert main(["estimate", str(wav), "--out", str(out), *flags]) == 0
     with open(out) as fh:
         reader = csv.reader(fh)
-        assert next(reader) == ["time_s", "itd_s", "azimuth_deg", "ratio", "good"]
+        assert next(reader) == ["time_s", "itd_s", "azimuth_deg", "ratio", "good", "confidence"]
         rows = np.array([[float(v) for v in row] for row in reader])
     rows[:, 2] = np.deg2rad(rows[:, 2])
     return rows
@@ -70,6 +70,7 @@ def assert_rows_equal(rows: np.ndarray, ref: np.ndarray) -> None:
     np.testing.assert_allclose(rows[:, 2], ref[:, 2], atol=1e-4)          # azimuth
     np.testing.assert_allclose(rows[:, 3], ref[:, 3], rtol=1e-4)          # ratio
     np.testing.assert_array_equal(rows[:, 4], ref[:, 4])                 # good
+    np.testing.assert_allclose(rows[:, 5], ref[:, 5], rtol=1e-4)          # confidence
 
 
 def sizes_for(kind, total, rng):
@@ -164,7 +165,7 @@ CONSUMER = textwrap.dedent("""
             rows, valid, *state = step(audio[:, i:i + n].contiguous(), *state)
             out.append(rows[valid])
             i += n
-    assert meta["columns"] == ["time_s", "itd_s", "azimuth_rad", "ratio", "good"]
+    assert meta["columns"] == ["time_s", "itd_s", "azimuth_rad", "ratio", "good", "confidence"]
     assert "torchdoa" not in sys.modules
     np.save(out_path, torch.cat(out).double().numpy())
 """)

@@ -19,7 +19,7 @@ import numpy as np
 import torch
 
 from ..core.streaming import StreamingDOA
-from ..io.columns import AZIMUTH, GOOD, ITD, RATIO, TIME
+from ..io.columns import AZIMUTH, CONFIDENCE, GOOD, ITD, RATIO, TIME
 
 BLOCK_S = 0.01
 
@@ -116,13 +116,15 @@ def replay_file(audio: torch.Tensor, sample_rate: int, blocks: BlockQueue,
 
 def format_row(row, wall: float, jsonl: bool) -> str:
     """One output line for a good frame (``row`` as in :data:`~torchdoa.streaming.ROW_COLUMNS`)."""
-    t, itd, az, ratio = (float(row[c]) for c in (TIME, ITD, AZIMUTH, RATIO))
+    t, itd, az, ratio, conf = (float(row[c]) for c in (TIME, ITD, AZIMUTH, RATIO, CONFIDENCE))
     stamp = datetime.fromtimestamp(wall, timezone.utc).isoformat(timespec="milliseconds")
     deg = float(np.degrees(az))
     if jsonl:
         return json.dumps({"wall_time": stamp, "unix_time": round(wall, 6), "time_s": round(t, 6),
-                           "azimuth_deg": round(deg, 4), "itd_s": itd, "ratio": ratio})
-    return f"{stamp}  t {t:9.3f} s  azimuth {deg:+7.2f} deg  ratio {ratio:7.3f}"
+                           "azimuth_deg": round(deg, 4), "itd_s": itd, "ratio": ratio,
+                           "confidence": conf})
+    return (f"{stamp}  t {t:9.3f} s  azimuth {deg:+7.2f} deg  ratio {ratio:7.3f}  "
+            f"confidence {conf:6.2f}")
 
 
 def run_loop(module: StreamingDOA, blocks: BlockQueue, emit: Callable[[str], None],

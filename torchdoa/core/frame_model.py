@@ -7,8 +7,9 @@ the GCC lag basis, and its timing methods and selectors as submodules (their ker
 and model weights as buffers). Everything else calls it:
 
 - :meth:`FrameModel.block`: per block of frames, the two channels' spectra once
-  (when any method needs them), every timing method's ITD (and the state a stateful
-  one carries after each frame) and every selector's rows;
+  (when any method needs them), every timing method's ITD and the confidence of its
+  peak (:func:`~torchdoa.functional.itd.peak_ratio`; and the state a stateful one
+  carries after each frame) and every selector's rows;
 - :meth:`FrameModel.ratios`: each selector's ratio of consecutive frames from their
   rows and the previous frame's row (the only place the onset, learned and silero
   rules run);
@@ -25,7 +26,7 @@ import torch
 from torch import Tensor, nn
 
 from ..functional.framing import FrameGeometry, check_finite, frame_signal, history_frames
-from ..functional.itd import frame_spectra, lag_basis, max_lag, peak_lag
+from ..functional.itd import frame_spectra, lag_basis, max_lag, peak_lag, peak_ratio
 from ..functional.voice import mono_mix
 from ..io.config import Params
 from ..selectors import get_selector
@@ -125,23 +126,26 @@ class FrameModel(nn.Module):
         return out[:n], out[n:]
 
     def block(self, frames: Tensor, history: Tensor, states: List[Tensor]
-              ) -> Tuple[List[Tensor], List[Tensor], List[Tensor]]:
-        """``(..., frames, 2, L)`` -> per timing method ``(..., frames)`` ITD in seconds
-        and ``(..., frames, R)`` carried states (continuing from ``states``, each
-        ``(..., R)``), per selector ``(..., frames, S)`` rows. ``history``:
-        ``(..., frames, W)`` (an empty tensor unless a selector needs it)."""
+              ) -> Tuple[List[Tensor], List[Tensor], List[Tensor], List[Tensor]]:
+        """``(..., frames, 2, L)`` -> per timing method ``(..., frames)`` ITD in seconds,
+        ``(..., frames)`` peak confidence and ``(..., frames, R)`` carried states
+        (continuing from ``states``, each ``(..., R)``); per selector
+        ``(..., frames, S)`` rows. ``history``: ``(..., frames, W)`` (an empty tensor
+        unless a selector needs it)."""
         spectra = frame_spectra(frames) if self.needs_spectra else frames.new_empty(0)
         basis = self.basis.to(frames.dtype)
         taus: List[Tensor] = []
+        confidences: List[Tensor] = []
         carried: List[Tensor] = []
         for i, w in enumerate(self.weightings):
             corr, after = w.sequence(frames, spectra, basis, states[i])
             taus.append(peak_lag(corr) / float(self.sample_rate))
+            confidences.append(peak_ratio(corr))
             carried.append(after)
         rows: List[Tensor] = []
         for s in self.selectors:
             rows.append(s.scores(frames, spectra, basis, history))
-        return taus, rows, carried
+        return taus, confidences, rows, carried
 
     def ratios(self, rows: List[Tensor], previous: List[Tensor], has_previous: Tensor,
                starts: Tensor) -> List[Tensor]:
@@ -163,14 +167,14 @@ class FrameModel(nn.Module):
 
     def features(self, frames: Tensor, history: Optional[Tensor] = None, block: int = 0,
                  timings: Optional[List[int]] = None, voices: Optional[List[int]] = None
-                 ) -> Tuple[Tensor, List[Tensor]]:
+                 ) -> Tuple[Tensor, List[Tensor], Tensor]:
         """Every frame's ITDs and rows, ``block`` frames at a time (0: :func:`block_frames`).
 
         ``timings``, ``voices``: indices of the methods to compute (default all), for
         a lattice that already holds the others.
 
-        Returns ``(timings, ..., frames)`` ITD in seconds and per selector
-        ``(..., frames, S)`` rows.
+        Returns ``(timings, ..., frames)`` ITD in seconds, per selector
+        ``(..., frames, S)`` rows, and ``(timings, ..., frames)`` peak confidences.
         """
         if frames.dim() < 3 or frames.size(-2) != 2:
             raise ValueError(f"expected frames shaped (..., frames, 2, L), got {list(frames.shape)}")
@@ -194,6 +198,7 @@ class FrameModel(nn.Module):
         # A stream's first frame continues from the zero state, as in StreamingDOA.
         states = [frames.new_zeros(lead + [w.state_width()]) for w in weightings]
         taus: List[List[Tensor]] = []
+        confs: List[List[Tensor]] = []
         rows: List[List[Tensor]] = []
         # The scripted block() loops over every method (TorchScript cannot index a
         # ModuleList by a variable); offline a subset is computed in this loop.
@@ -206,11 +211,15 @@ class FrameModel(nn.Module):
             if blk.size(-3):
                 states = [after[..., -1, :] for _, after in out]
             taus.append([peak_lag(corr) / float(self.sample_rate) for corr, _ in out])
+            confs.append([peak_ratio(corr) for corr, _ in out])
             rows.append([s.scores(blk, spectra, basis, hist) for s in selectors])
-        tau_out = (torch.stack([torch.cat([t[i] for t in taus], -1) for i in range(len(ti))])
-                   if ti else frames.new_zeros([0] + lead + [n]))
+        def stacked(parts: List[List[Tensor]]) -> Tensor:
+            if not ti:
+                return frames.new_zeros([0] + lead + [n])
+            return torch.stack([torch.cat([p[i] for p in parts], -1) for i in range(len(ti))])
+
         row_out = [torch.cat([r[i] for r in rows], -2) for i in range(len(vi))]
-        return tau_out, row_out
+        return stacked(taus), row_out, stacked(confs)
 
     def sequence_ratio(self, index: int, rows: Tensor, hop: int) -> Tensor:
         """Selector ``index``'s ratio of ``(..., frames, S)`` rows of consecutive frames,
@@ -225,11 +234,12 @@ class FrameModel(nn.Module):
         hop = self.hop if hop is None else hop
         return [self.sequence_ratio(i, r, hop) for i, r in enumerate(rows)]
 
-    def offline(self, audio: Tensor, block: int = 0) -> Tuple[Tensor, Tensor]:
-        """``(..., 2, time)`` -> ``(timings, ..., frames)`` ITD in seconds and
-        ``(voices, ..., frames)`` ratios: the offline pipeline."""
+    def offline(self, audio: Tensor, block: int = 0) -> Tuple[Tensor, Tensor, Tensor]:
+        """``(..., 2, time)`` -> ``(timings, ..., frames)`` ITD in seconds,
+        ``(voices, ..., frames)`` ratios and ``(timings, ..., frames)`` peak
+        confidences: the offline pipeline."""
         frames = frame_signal(audio, self.frame_length, self.hop)
-        tau, rows = self.features(frames, self.history(audio), block)
+        tau, rows, confidence = self.features(frames, self.history(audio), block)
         ratios = []
         for i, s in enumerate(self.selectors):
             if not self.stream_level[i]:
@@ -240,7 +250,7 @@ class FrameModel(nn.Module):
             ratios.append(s.offline_ratio(audio, self.hop).to(tau.dtype))
         lead = list(frames.shape[:-3]) + [frames.size(-3)]
         ratio = torch.stack(ratios) if ratios else frames.new_zeros([0] + lead)
-        return tau, ratio
+        return tau, ratio, confidence
 
 
 def geometry_of(params: Any, sample_rate: int) -> FrameGeometry:
@@ -271,5 +281,5 @@ def frame_features(frames: Tensor, sample_rate: int, max_lag: int, timing: str =
     width = length if history is None else history.size(-1)
     geometry = FrameGeometry(int(sample_rate), length, length, int(max_lag), width)
     model = FrameModel(geometry, [timing], [voice], params, dtype=frames.dtype)
-    tau, rows = model.features(frames, history, block)
+    tau, rows, _ = model.features(frames, history, block)
     return tau[0], model.sequence_ratios(rows)[0]

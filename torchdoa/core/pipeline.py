@@ -28,12 +28,14 @@ class Track:
     azimuth: Tensor
     ratio: Tensor
     good: Tensor
+    confidence: Optional[Tensor] = None  # the ITD's peak_ratio; None where not computed
 
     def __len__(self) -> int:
         return int(self.times.numel())
 
     def write_csv(self, path_or_file) -> None:
-        """CSV with header ``time_s,itd_s,azimuth_deg,ratio,good`` (a path or a text file)."""
+        """CSV with header ``time_s,itd_s,azimuth_deg,ratio,good,confidence`` (a path or a
+        text file)."""
         if hasattr(path_or_file, "write"):
             self._write(path_or_file)
         else:
@@ -44,9 +46,12 @@ class Track:
         writer = csv.writer(fh, lineterminator="\n")
         writer.writerow(TRACK_HEADER)
         deg = torch.rad2deg(self.azimuth.double())
-        for t, i, a, r, g in zip(self.times.tolist(), self.itd.tolist(), deg.tolist(),
-                                 self.ratio.tolist(), self.good.tolist(), strict=True):
-            writer.writerow([f"{t:.6f}", f"{i:.9g}", f"{a:.6f}", f"{r:.9g}", int(g)])
+        conf = (self.confidence if self.confidence is not None
+                else torch.full_like(self.ratio, math.nan))
+        for t, i, a, r, g, c in zip(self.times.tolist(), self.itd.tolist(), deg.tolist(),
+                                    self.ratio.tolist(), self.good.tolist(), conf.tolist(),
+                                    strict=True):
+            writer.writerow([f"{t:.6f}", f"{i:.9g}", f"{a:.6f}", f"{r:.9g}", int(g), f"{c:.6g}"])
 
 
 @dataclass
@@ -116,19 +121,20 @@ class Pipeline:
 
     def features(self, audio: Tensor) -> Tuple[Tensor, Tensor]:
         """``(..., 2, time) -> (..., frames)`` ITD in seconds and ratio."""
-        tau, ratio = self.model.offline(audio.to(self.dtype))
+        tau, ratio, _ = self.model.offline(audio.to(self.dtype))
         return tau[0], ratio[0]
 
     def estimate(self, audio: Tensor) -> Track:
         """The per-frame track of a ``(2, time)`` recording."""
         if audio.dim() != 2:
             raise ValueError(f"expected audio shaped (2, time), got {list(audio.shape)}")
-        tau, ratio = self.features(audio)
+        taus, ratios, confidences = self.model.offline(audio.to(self.dtype))
+        tau, ratio = taus[0], ratios[0]
         p = self.params
         az = azimuth_from_itd(tau, p.ear_distance_m, p.c, p.head)
         good = select_frames(ratio, p.low, p.high)
         times = frame_times(tau.size(-1), self.frame_length, self.hop, self.sample_rate)
-        return Track(times, tau, az, ratio, good)
+        return Track(times, tau, az, ratio, good, confidences[0])
 
     def evaluate(self, recordings: Sequence[Recording], lam: float = 0.5) -> Evaluation:
         """Metrics of METHOD.md per recording and the four weighted objectives."""

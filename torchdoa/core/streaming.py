@@ -48,9 +48,10 @@ def initial_state(frame_length: int, buffer_length: Optional[int] = None,
 class StreamingDOA(nn.Module):
     """Stateful DOA for a live stream of float32 ``(2, n)`` chunks, ``n >= 1``.
 
-    ``forward(chunk)`` returns ``(k, 5)`` rows ``time_s, itd_s, azimuth_rad, ratio,
-    good`` for the ``k >= 0`` frames the chunk completes (``time_s`` is the frame
-    centre from the first sample since :meth:`reset`). Memory is bounded: the state
+    ``forward(chunk)`` returns ``(k, 6)`` rows ``time_s, itd_s, azimuth_rad, ratio,
+    good, confidence`` (:data:`~torchdoa.io.columns.ROW_COLUMNS`) for the ``k >= 0``
+    frames the chunk completes (``time_s`` is the frame centre from the first sample
+    since :meth:`reset`). Memory is bounded: the state
     is ``O(L)`` whatever the stream's length.
 
     The per-frame work is the :class:`~torchdoa.core.frame_model.FrameModel`'s, the
@@ -132,16 +133,17 @@ class StreamingDOA(nn.Module):
     def _rows(self, frames: Tensor, history: Tensor, starts: Tensor, previous: Tensor,
               counters: Tensor) -> Tuple[Tensor, Tensor]:
         """Rows of consecutive frames that follow the frame whose state is ``previous``:
-        ``(k, 2, L) -> (k, 5)``, and each frame's state ``(k, P)``."""
+        ``(k, 2, L) -> (k, 6)``, and each frame's state ``(k, P)``."""
         previous_rows, states = self.model.split_state(previous)
-        taus, scores, carried = self.model.block(frames.contiguous(), history.contiguous(),
+        taus, confidences, scores, carried = self.model.block(frames.contiguous(), history.contiguous(),
                                                  states)
         tau = taus[0]
         ratio = self.model.ratios(scores, previous_rows, counters[2] > 0, starts)[0].to(tau.dtype)
         azimuth = azimuth_from_itd(tau, self.ear_distance_m, self.c, self.head)
         good = select_frames(ratio, self.low, self.high)
         times = (starts.to(torch.float64) + self.frame_length / 2.0) / float(self.sample_rate)
-        rows = torch.stack([times.to(tau.dtype), tau, azimuth, ratio, good.to(tau.dtype)], -1)
+        rows = torch.stack([times.to(tau.dtype), tau, azimuth, ratio, good.to(tau.dtype),
+                            confidences[0]], -1)
         return rows, self.model.frame_state(scores, carried).to(tau.dtype)
 
     def _check(self, chunk: Tensor) -> None:
@@ -152,7 +154,7 @@ class StreamingDOA(nn.Module):
         check_finite(chunk, "chunk")
 
     def forward(self, chunk: Tensor) -> Tensor:
-        """``(2, n) -> (k, 5)`` rows of the frames this chunk completes."""
+        """``(2, n) -> (k, 6)`` rows of the frames this chunk completes."""
         self._check(chunk)
         if self.stream_level:
             for s in self.model.selectors:
@@ -191,7 +193,7 @@ class StreamingDOA(nn.Module):
                 stream or from the previous call.
 
         Returns:
-            ``rows (kmax, 5)``, ``valid (kmax,)`` bool (the rows to keep, a prefix), and
+            ``rows (kmax, 6)``, ``valid (kmax,)`` bool (the rows to keep, a prefix), and
             the new ``tail``, ``previous``, ``counters``. ``kmax = (n - 1) // H + 2``.
         """
         frames, history, starts, valid, buf = self._candidates(chunk, tail, counters)

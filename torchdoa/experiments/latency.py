@@ -31,7 +31,7 @@ CHUNK_S = 0.01
 
 @dataclass
 class StreamRun:
-    """Rows of a streamed recording (``(frames, 5)``), when each became available
+    """Rows of a streamed recording (``(frames, 6)``), when each became available
     (seconds of stream time) and the compute time of every chunk (seconds)."""
 
     rows: np.ndarray

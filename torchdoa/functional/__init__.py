@@ -16,6 +16,7 @@ from .itd import (
                   lags_from_cross_spectrum,
                   max_lag,
                   peak_lag,
+    peak_ratio,
                   soft_peak_lag,
                   xcorr,
 )
@@ -26,6 +27,6 @@ __all__ = ["counts_from_tables", "pair_counts", "sorted_tables", "FrameGeometry"
            "frame_signal", "frame_times", "history_frames", "azimuth_from_itd",
            "free_field_azimuth", "itd_from_azimuth", "woodworth_azimuth", "correlate",
            "cross_spectrum", "frame_spectra", "gcc", "lag_basis", "lags_from_cross_spectrum",
-           "gcc_phat", "gcc_scot", "itd", "max_lag", "peak_lag", "soft_peak_lag", "xcorr",
+           "gcc_phat", "gcc_scot", "itd", "max_lag", "peak_lag", "peak_ratio", "soft_peak_lag", "xcorr",
            "angular_error", "frame_counts", "label_frames", "objectives_from_counts", "scores",
            "power_onset_ratio", "select_frames", "soft_select_frames", "srmr_ratio"]

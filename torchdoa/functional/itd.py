@@ -292,6 +292,33 @@ def peak_lag(corr: Tensor) -> Tensor:
     return torch.where(flat, torch.zeros_like(lag), lag).squeeze(-1)
 
 
+def peak_ratio(corr: Tensor, max_ratio: float = 100.0) -> Tensor:
+    """Confidence of a correlation's peak: its height over its strongest rival.
+
+    The rival is the highest other local maximum over the lags, or an end of the lag
+    range where that is higher (an end bounds a peak beyond the range). ``1`` means
+    two equal peaks (no telling which is the talker); the ratio is clamped to
+    ``[1, max_ratio]``, ``max_ratio`` where no rival is above zero, and a
+    correlation whose peak is not above zero (silence) gives 1.
+
+    Args:
+        corr: ``(..., 2K + 1)``, ``K >= 1``.
+
+    Returns:
+        ``(...,)`` ratio in ``[1, max_ratio]``.
+    """
+    n = corr.size(-1)
+    lags = torch.arange(n, device=corr.device)
+    left = torch.cat([corr[..., :1], corr[..., :-1]], -1)
+    right = torch.cat([corr[..., 1:], corr[..., -1:]], -1)
+    rival = ((corr > left) & (corr >= right)) | (lags == 0) | (lags == n - 1)
+    main = corr.argmax(-1, keepdim=True)
+    peak = corr.gather(-1, main).squeeze(-1)
+    second = torch.where(rival & (lags != main), corr, torch.full_like(corr, -math.inf)).amax(-1)
+    ratio = peak / torch.maximum(second, peak / max_ratio)
+    return torch.where(peak > 0, ratio, torch.ones_like(ratio)).clamp(1.0, max_ratio)
+
+
 def soft_peak_lag(corr: Tensor, temperature: float = 0.05) -> Tensor:
     """Differentiable peak lag: the mean lag under ``softmax(corr / (T max|corr|))``.
 

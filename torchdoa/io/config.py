@@ -9,6 +9,7 @@ import tomllib
 
 from ..functional.head import MODELS
 from ..selectors import SELECTORS
+from ..selectors.confidence import CONFIDENCE_TIMINGS
 from ..weightings import WEIGHTINGS
 
 
@@ -32,6 +33,8 @@ class Params:
     selector_model: str = ""
     # phat_beta: the GCC exponent of each of B equal-width frequency bands.
     phat_beta: tuple = ()
+    # confidence: the correlation whose peak ratio the selector reads (xcorr, cc, phat, scot).
+    confidence_timing: str = "phat"
 
     def __post_init__(self):
         object.__setattr__(self, "phat_beta", tuple(float(b) for b in self.phat_beta))
@@ -56,6 +59,9 @@ class Params:
             raise ValueError(f"history_s must be a positive number, got {self.history_s!r}")
         if self.timing == "phat_beta" and not self.phat_beta:
             raise ValueError("timing phat_beta needs its band exponents phat_beta (a list)")
+        if self.confidence_timing not in CONFIDENCE_TIMINGS:
+            raise ValueError(f"confidence_timing must be one of {CONFIDENCE_TIMINGS}, got "
+                             f"{self.confidence_timing!r}")
         if not all(math.isfinite(b) for b in self.phat_beta):
             raise ValueError(f"phat_beta must be finite, got {self.phat_beta}")
 

@@ -92,7 +92,31 @@ def plot_grid(res, folder: Union[str, Path], objective: str = "joint_reg") -> li
     ax.set_ylabel(f"mean {objective} (finite trials)")
     ax.grid(alpha=0.3)
     paths.append(_save(fig, folder / f"grid_frame_mean_{objective}.png"))
+    if res.held_out is not None:
+        paths.append(_plot_held_out_gap(plt, res, objective, folder / f"grid_{objective}_"
+                                        "in_sample_vs_held_out.png"))
     return paths
+
+
+def _plot_held_out_gap(plt, res, objective: str, path: Path) -> Path:
+    """The frame-step plane's best ``objective`` over methods, in-sample beside
+    cross-validated (one colour scale): the gap is what the search flatters."""
+    import numpy as np
+
+    ins = res.best[objective].amin(dim=(0, 1)).numpy()
+    held = res.held_out[objective].amin(dim=(0, 1)).numpy()
+    ins, held = (np.where(np.isfinite(a), a, np.nan) for a in (ins, held))
+    both = np.concatenate([ins[np.isfinite(ins)], held[np.isfinite(held)]])
+    levels = np.linspace(both.min(), both.max(), 21) if both.size and both.max() > both.min() \
+        else 20
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.5), sharey=True)
+    for ax, arr, title in ((axes[0], ins, "in-sample"), (axes[1], held, "held out")):
+        cs = ax.contourf(res.steps, res.frames, arr, levels=levels, cmap="viridis")
+        ax.set_xlabel("step size (fraction of frame)")
+        ax.set_title(f"{title} {objective}")
+    axes[0].set_ylabel("frame size (s)")
+    fig.colorbar(cs, ax=axes, label=objective)
+    return _save(fig, path)
 
 
 def plot_trials(trials, folder: Union[str, Path], objective: str) -> list:
@@ -159,3 +183,30 @@ def plot_compare(rows, path: Union[str, Path]) -> Path:
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=8)
     return _save(fig, path)
+
+
+def plot_confidence(report, path: Union[str, Path], title: str = "") -> Path:
+    """Held-out error per confidence decile, and the error of the frames a confidence
+    gate keeps against the fraction kept
+    (:func:`torchdoa.experiments.confidence.confidence_report`)."""
+    plt = _pyplot()
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(10, 3.8))
+    x = list(range(1, len(report.deciles) + 1))
+    for key, style in (("mae_deg", "o-"), ("rmse_deg", "s-"), ("median_deg", "^-")):
+        ax1.plot(x, [getattr(r, key) for r in report.deciles], style, label=key[:-4].upper())
+    ax1.set_xlabel("confidence decile (cut on the other recordings)")
+    ax1.set_ylabel("held-out error (deg)")
+    ax1.set_xticks(x)
+    ax1.grid(alpha=0.3)
+    ax1.legend(fontsize=8)
+    kept = [r.kept for r in report.gates]
+    ax2.plot(kept, [r.rmse_deg for r in report.gates], "s-", label="RMSE")
+    ax2.plot(kept, [r.mae_deg for r in report.gates], "o-", label="MAE")
+    ax2.set_xlabel("fraction of speech frames kept (highest confidence)")
+    ax2.set_ylabel("held-out error (deg)")
+    ax2.invert_xaxis()
+    ax2.grid(alpha=0.3)
+    ax2.legend(fontsize=8)
+    if title:
+        fig.suptitle(title)
+    return _save(fig, path, 120)

@@ -24,7 +24,8 @@ def jsonable(d: Dict) -> Dict:
 def load_track_csv(path: Union[str, Path]) -> Dict[str, np.ndarray]:
     """Read a track CSV written by :meth:`torchdoa.core.pipeline.Track.write_csv`."""
     data = np.genfromtxt(path, delimiter=",", names=True)
-    return {k: np.atleast_1d(data[k]) for k in TRACK_HEADER}
+    # Tracks of earlier releases have no confidence column.
+    return {k: np.atleast_1d(data[k]) for k in TRACK_HEADER if k in data.dtype.names}
 
 
 def markdown_table(header: Sequence[str], rows: Sequence[Sequence]) -> str:

@@ -2,7 +2,7 @@
 pyroomacoustics keeps its ``doa.algorithms``.
 
 >>> sorted(SELECTORS)[:3]
-['learned', 'po', 'po_literal']
+['confidence', 'learned', 'po']
 
 A new selector is a :class:`Selector` subclass and one :func:`register_selector`
 call; the pipeline, the grid and TPE searches, ``compare`` and the streaming module
@@ -11,6 +11,7 @@ call; the pipeline, the grid and TPE searches, ``compare`` and the streaming mod
 from typing import Dict, Type
 
 from .base import Selector, onset_with_previous
+from .confidence import ConfidenceSelector
 from .learned import LearnedSelector
 from .power_onset import PowerOnset
 from .power_onset_literal import LiteralPowerOnset
@@ -38,7 +39,8 @@ def get_selector(name: str) -> Type[Selector]:
                          f"{', '.join(SELECTORS)}") from None
 
 
-for _cls in (SRMR, PowerOnset, LiteralPowerOnset, CausalSRMR, LearnedSelector, SileroSelector):
+for _cls in (SRMR, PowerOnset, LiteralPowerOnset, CausalSRMR, LearnedSelector, SileroSelector,
+             ConfidenceSelector):
     register_selector(_cls)
 
 __all__ = ["Selector", "SELECTORS", "register_selector", "get_selector", "onset_with_previous"]

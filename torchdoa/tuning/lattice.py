@@ -82,7 +82,7 @@ def lattice_take(cache: LatticeCache, idx: torch.Tensor, model: FrameModel,
     chunk = chunk or max(1, (1 << 22) // cache.frames.size(-1))
     for start in range(0, todo.numel(), chunk):
         pos = todo[start:start + chunk]
-        tau, rows = model.features(cache.frames[pos], cache.history[pos] if history else None,
+        tau, rows, _ = model.features(cache.frames[pos], cache.history[pos] if history else None,
                                    timings=need_t, voices=need_v)
         out = [("tau:" + model.timing_names[i], tau[j]) for j, i in enumerate(need_t)]
         out += [("rows:" + model.voice_names[i], rows[j]) for j, i in enumerate(need_v)]
@@ -115,7 +115,7 @@ def lattice_step(cache: LatticeCache, m: int, n: int, model: FrameModel,
         key = f"tau:{t}@{m}"
         if key not in cache.values:
             frames = cache.frames[::m][:n]
-            tau, _ = model.features(frames, timings=[model.timing_names.index(t)], voices=[])
+            tau, _, _ = model.features(frames, timings=[model.timing_names.index(t)], voices=[])
             cache.values[key] = tau[0]
         taus[t] = cache.values[key]
     tau = (torch.stack([taus[t] for t in timings]) if timings

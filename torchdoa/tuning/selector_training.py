@@ -41,7 +41,7 @@ def recording_selector_frames(rec: Recording, params: Params) -> Dict[str, Tenso
     audio = rec.audio.to(torch.float32)
     frames = frame_signal(audio, model.frame_length, model.hop)
     with torch.no_grad():
-        tau, rows = model.features(frames, model.history(audio))
+        tau, rows, _ = model.features(frames, model.history(audio))
     feats = selector_features(rows[0][:, :N_RAW], onset_ratio(rows[0][:, N_RAW]))
     times = frame_times(frames.size(0), model.frame_length, model.hop, fs)
     speech, truth = rec.labels.frames(times)

@@ -8,6 +8,7 @@ and ``run(args) -> exit status``.
 from . import (
     calibrate,
     compare,
+    confidence,
     estimate,
     evaluate,
     export,
@@ -17,8 +18,8 @@ from . import (
     train_selector,
 )
 
-COMMANDS = (estimate, evaluate, calibrate, optimize, train_selector, compare, export, listen,
-            latency)
+COMMANDS = (estimate, evaluate, calibrate, optimize, train_selector, compare, confidence, export,
+            listen, latency)
 EXAMPLES = {c.NAME: c.EXAMPLE for c in COMMANDS}
 
 from .parser import build_parser, main, resolve_params  # noqa: E402

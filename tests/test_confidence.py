@@ -1,0 +1,129 @@
+"""The confidence of each estimate (the track's and the stream's last column) and the
+``confidence`` selector that gates on it, through estimate, grid, TPE and streaming."""
+import numpy as np
+import pytest
+import torch
+from conftest import assert_grid_equals_pipeline, assert_trials_equal_pipeline
+from test_itd import numpy_peak_ratio
+
+from torchdoa import Params, Pipeline, SearchSpace, StreamingDOA, load_dataset
+from torchdoa.core.streaming import export_program, initial_state, script
+from torchdoa.dataset import example_path
+from torchdoa.framing import frame_signal
+from torchdoa.itd import gcc
+from torchdoa.tuning.tpe import tpe_search
+
+
+@pytest.fixture(scope="module")
+def example():
+    return load_dataset(example_path())
+
+
+@pytest.mark.parametrize("timing", ["phat", "scot", "xcorr"])
+def test_track_confidence_is_the_peak_ratio_of_its_correlation(example, timing):
+    rec = example.recordings[0]
+    p = Params(timing=timing, frame_s=0.2, step=0.5)
+    pipe = Pipeline(p, rec.sample_rate, torch.float64)
+    track = pipe.estimate(rec.audio)
+    frames = frame_signal(rec.audio.double(), pipe.frame_length, pipe.hop)
+    if timing == "xcorr":
+        # Eq. 2 by numpy: sum_n l[n] r[n + k] at lags -K..K
+        n = pipe.frame_length
+        corr = np.array([[np.sum(f[0][max(0, -k):n - max(0, k)] * f[1][max(0, k):n - max(0, -k)])
+                          for k in range(-pipe.max_lag, pipe.max_lag + 1)]
+                         for f in frames.numpy()])
+    else:
+        corr = gcc(frames, pipe.max_lag, timing).numpy()
+    ref = [numpy_peak_ratio(c) for c in corr]
+    np.testing.assert_allclose(track.confidence.numpy(), ref, rtol=1e-9)
+    assert 1.0 <= float(track.confidence.min()) and float(track.confidence.max()) <= 100.0
+
+
+@pytest.mark.parametrize("timing", ["phat", "scot"])
+def test_confidence_selector_reads_the_tracks_confidence(example, timing):
+    rec = example.recordings[1]
+    p = Params(voice="confidence", timing=timing, confidence_timing=timing, low=3.0, high=100.0)
+    track = Pipeline(p, rec.sample_rate, torch.float64).estimate(rec.audio)
+    torch.testing.assert_close(track.ratio, track.confidence, rtol=0, atol=0)
+    assert track.good.tolist() == [3.0 < c < 100.0 for c in track.confidence.tolist()]
+    assert 0 < int(track.good.sum()) < len(track)
+
+
+def test_confidence_option_is_checked():
+    with pytest.raises(ValueError, match="confidence_timing must be one of"):
+        Params(confidence_timing="music")
+
+
+def test_grid_and_tpe_with_the_confidence_selector(example, tmp_path):
+    recs = example.split("train")
+    space = SearchSpace(voice=("confidence", "srmr"), timing=("phat", "xcorr"),
+                        frame_s=(0.2, 0.3, 0.1), step=(0.5, 1.0, 0.5),
+                        low=(1.5, 4.5, 1.5), high=(6.0, 100.0, 47.0))
+    base = Params(ear_distance_m=example.ear_distance_m)
+    assert assert_grid_equals_pipeline(recs, space, base) > 20
+    tpe = tpe_search(recs, "joint", SearchSpace(voice=("confidence",), timing=("phat",)), base,
+                     n_trials=10, seed=0, storage=str(tmp_path / "c.journal"), progress=False)
+    # float32 features in blocks of another size: agreement to float32 precision
+    assert assert_trials_equal_pipeline(recs, tpe.trials, base, rel=1e-4) > 0
+
+
+def test_stream_rows_carry_the_confidence(example):
+    rec = example.recordings[2]
+    p = Params(voice="confidence", frame_s=0.2, step=0.5, low=2.0, high=100.0)
+    audio = rec.audio.float()
+    track = Pipeline(p, rec.sample_rate).estimate(audio)
+    ref = torch.stack([track.times.float(), track.itd, track.azimuth, track.ratio,
+                       track.good.float(), track.confidence], 1)
+    module = script(StreamingDOA(p, rec.sample_rate))
+    rows = torch.cat([module(c) for c in torch.split(audio, 160, -1)])
+    torch.testing.assert_close(rows, ref, rtol=1e-5, atol=1e-6)
+    stream = StreamingDOA(p, rec.sample_rate)
+    step = export_program(stream).module()
+    state = initial_state(stream.frame_length, stream.buffer_length, stream.previous_width)
+    got = []
+    for c in torch.split(audio, 1000, -1):
+        out, valid, *state = step(c, *state)
+        got.append(out[valid])
+    torch.testing.assert_close(torch.cat(got), ref, rtol=1e-5, atol=1e-6)
+
+
+def test_confidence_report_bins_each_fold_by_the_other_recordings(example):
+    from torchdoa.experiments.confidence import confidence_report, speech_errors
+
+    recs = example.recordings
+    p = Params(ear_distance_m=example.ear_distance_m)
+    report = confidence_report(recs, p, bins=4, keep=(1.0, 0.5))
+    per = {r.id: [t.numpy() for t in speech_errors(r, p)] for r in recs}
+    errs = [[] for _ in range(4)]
+    kept_half, all_err = [], []
+    for rec in recs:
+        conf, err, _ = per[rec.id]
+        train = np.concatenate([per[r.id][0] for r in recs if r.id != rec.id])
+        edges = np.quantile(train, [0.25, 0.5, 0.75])
+        which = np.digitize(conf, edges)
+        for b in range(4):
+            errs[b].append(err[which == b])
+        kept_half.append(err[conf > np.quantile(train, 0.5)])
+        all_err.append(err)
+    for b, row in enumerate(report.deciles):
+        e = np.concatenate(errs[b])
+        assert row.n_frames == len(e)
+        assert row.mae_deg == pytest.approx(e.mean(), rel=1e-9)
+        assert row.rmse_deg == pytest.approx(np.sqrt(np.mean(e ** 2)), rel=1e-9)
+    assert report.gates[0].n_frames == sum(len(e) for e in all_err)
+    half = np.concatenate(kept_half)
+    assert report.gates[1].n_frames == len(half)
+    assert report.gates[1].rmse_deg == pytest.approx(np.sqrt(np.mean(half ** 2)), rel=1e-9)
+    assert set(report.per_recording) == {r.id for r in recs}
+
+
+def test_confidence_cli(tmp_path, capsys):
+    import json
+
+    from torchdoa.cli import main
+
+    assert main(["confidence", "--split", "all", "--json", "--plot", str(tmp_path / "c.png")]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert len(out["deciles"]) == 10 and [g["label"] for g in out["gates"]][0] == "keep 100%"
+    assert sum(d["n_frames"] for d in out["deciles"]) == out["gates"][0]["n_frames"] > 100
+    assert (tmp_path / "c.png").stat().st_size > 10_000
