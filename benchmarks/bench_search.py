@@ -1,6 +1,12 @@
 """The full Table 2 grid (joint_reg) and TPE on kemar-dev's train split.
 
     python benchmarks/bench_search.py [--dataset ...] [--tpe-trials 1000 5000] [--sample 200]
+        [--validate loo]
+
+With ``--validate`` the grid runs a second time with that cross-validation (the same
+features, thresholds fitted per fold from the counts): the row gives its time and
+its ratio to the plain grid's, and the held-out joint_reg of the configuration it
+ranks first.
 """
 import argparse
 import math
@@ -25,6 +31,8 @@ def main():
     ap.add_argument("--sample", type=int, default=200)
     ap.add_argument("--tpe-trials", type=int, nargs="*", default=[1000, 5000])
     ap.add_argument("--skip-grid", action="store_true")
+    ap.add_argument("--validate", default="",
+                    help="also the cross-validated grid (loo, kfold:K)")
     ap.add_argument("--continuous", type=int, default=0,
                     help="also this many TPE trials with continuous frame and step")
     args = ap.parse_args()
@@ -41,6 +49,17 @@ def main():
         value = Pipeline(best, ds.sample_rate).evaluate(recs).objectives["joint_reg"]
         rows.append(("grid, every combination", res.n_evaluated, res.wall_s,
                      res.n_evaluated / res.wall_s, best, value))
+        if args.validate:
+            from torchdoa.tuning.validation import parse_validate
+
+            cv = grid_search(recs, space, Params(ear_distance_m=D),
+                             folds=parse_validate(args.validate, len(recs)))
+            idx = cv.best_index("joint_reg", held_out=True)
+            rows.append((f"grid, {args.validate} cross-validated "
+                         f"({cv.wall_s / res.wall_s:.2f}x the plain grid); value held out",
+                         cv.n_evaluated, cv.wall_s, cv.n_evaluated / cv.wall_s,
+                         cv.argbest("joint_reg", held_out=True),
+                         float(cv.held_out["joint_reg"][idx])))
         pairs = threshold_pairs(space).tolist()
         rng = random.Random(0)
         t = time.perf_counter()

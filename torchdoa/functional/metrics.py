@@ -130,7 +130,7 @@ def weighted_objectives(f1: Tensor, mse: Tensor, failed: Tensor, weights: Tensor
 
     Args:
         f1, mse, failed: ``(..., recordings)``.
-        weights: ``(recordings,)`` sigma.
+        weights: ``(recordings,)`` sigma, or ``(..., recordings)`` (one set per fold).
         frame_s: frame size in seconds, a float or ``(...)``.
         lam: the frame-size regularisation lambda.
 
@@ -139,7 +139,7 @@ def weighted_objectives(f1: Tensor, mse: Tensor, failed: Tensor, weights: Tensor
         ``joint_reg``, each ``(...)``; ``+inf`` where any recording fails.
     """
     w = weights.to(torch.float64)
-    total = w.sum()
+    total = w.sum(-1)  # (..., recordings) weights: one set per fold
     f1 = f1.to(torch.float64)
     mse = mse.to(torch.float64)
     fail = failed.any(-1)
@@ -189,7 +189,8 @@ def objectives_from_counts(n_good: Tensor, n_speech: Tensor, tp: Tensor, sse: Te
     Args:
         n_good, n_speech, tp, sse: ``(..., recordings)`` counts (:func:`frame_counts`,
             or :mod:`torchdoa.functional.counts` for many threshold pairs at once).
-        weights: ``(recordings,)`` sigma; frame_s, lam: as :func:`weighted_objectives`.
+        weights: ``(recordings,)`` sigma (or broadcastable ``(..., recordings)``); frame_s, lam:
+            as :func:`weighted_objectives`.
 
     Returns:
         the four objectives ``(...)`` of :data:`OBJECTIVES`, and the per-recording

@@ -24,6 +24,7 @@ from ..functional.metrics import OBJECTIVES, objectives_from_counts
 from ..io.config import Params, SearchSpace
 from ..io.dataset import Recording
 from .lattice import lattice_cache, lattice_step, step_lattice, step_ratio
+from .validation import cross_validate
 
 
 @dataclass
@@ -43,15 +44,34 @@ class GridResult:
     wall_s: float = 0.0
     all_values: Optional[torch.Tensor] = None  # (V, T, F, S, P) of ``keep_all``
     base: Params = Params()
+    # With ``folds``: objective -> (V, T, F, S) held-out value (thresholds fitted for
+    # that objective on the training folds), and the (V, T, F, S, folds) pairs fitted.
+    folds: Optional[List[List[int]]] = None
+    held_out: Optional[Dict[str, torch.Tensor]] = None
+    held_out_pair: Optional[Dict[str, torch.Tensor]] = None
 
-    def argbest(self, objective: str) -> Params:
-        arr = self.best[objective]
+    def best_index(self, objective: str, held_out: bool = False) -> tuple:
+        """``(v, t, f, s)`` of the best configuration: by the in-sample value, or by
+        the cross-validated one (``held_out``)."""
+        arr = self.held_out[objective] if held_out else self.best[objective]
         flat = int(torch.argmin(arr.flatten()))
-        v, t, f, s = (int(i) for i in torch.unravel_index(torch.tensor(flat), arr.shape))
-        low, high = self.pairs[int(self.best_pair[objective][v, t, f, s])].tolist()
+        return tuple(int(i) for i in torch.unravel_index(torch.tensor(flat), arr.shape))
+
+    def params_at(self, objective: str, index: tuple, pair: Optional[int] = None) -> Params:
+        """The configuration at ``index`` with its in-sample best pair for ``objective``
+        (all recordings; or the pair index ``pair``)."""
+        v, t, f, s = index
+        j = int(self.best_pair[objective][v, t, f, s]) if pair is None else int(pair)
+        low, high = self.pairs[j].tolist()
         return self.base.replace(voice=self.voices[v], timing=self.timings[t],
                                  frame_s=self.frames[f], step=self.steps[s],
                                  low=round(low, 10), high=round(high, 10))
+
+    def argbest(self, objective: str, held_out: bool = False) -> Params:
+        """The best configuration for ``objective`` and its thresholds fitted on every
+        recording; ``held_out`` ranks the configurations by their cross-validated
+        value (the thresholds of the winner are then refitted on all recordings)."""
+        return self.params_at(objective, self.best_index(objective, held_out))
 
 
 def threshold_pairs(space: SearchSpace, dtype=torch.float64) -> torch.Tensor:
@@ -121,7 +141,8 @@ class GridTable:
     (low, high) pairs, its pair, the mean over finite pairs, and optionally every
     pair's value of ``keep_all`` (``(V, T, F, S, P)``)."""
 
-    def __init__(self, shape, n_pairs: int, keep_all: Optional[str] = None):
+    def __init__(self, shape, n_pairs: int, keep_all: Optional[str] = None,
+                 folds: Optional[List[List[int]]] = None):
         self.best = {o: torch.full(shape, math.inf, dtype=torch.float64) for o in OBJECTIVES}
         self.best_pair = {o: torch.zeros(shape, dtype=torch.long) for o in OBJECTIVES}
         self.mean_finite = {o: torch.full(shape, math.nan, dtype=torch.float64)
@@ -129,6 +150,11 @@ class GridTable:
         self.keep_all = keep_all
         self.all_values = (torch.full(tuple(shape) + (n_pairs,), math.inf, dtype=torch.float64)
                            if keep_all else None)
+        self.folds = folds
+        self.held_out = ({o: torch.full(shape, math.inf, dtype=torch.float64) for o in OBJECTIVES}
+                         if folds else None)
+        self.held_out_pair = ({o: torch.zeros(tuple(shape) + (len(folds),), dtype=torch.long)
+                               for o in OBJECTIVES} if folds else None)
 
     def add(self, fi: int, per_rec: List[Dict[str, torch.Tensor]], weights: torch.Tensor,
             frame_s: float, lam: float) -> int:
@@ -157,13 +183,21 @@ class GridTable:
                         fin = torch.isfinite(v)
                         if bool(fin.any()):
                             self.mean_finite[o][at] = v[fin].mean()
+                    if self.folds:
+                        counts = {"n_good": n_good[vi, :, si].T, "n_speech": n_speech[:, si],
+                                  "tp": tp[vi, :, si].T, "sse": sse[vi, ti, :, si].T}
+                        cv = cross_validate(counts, weights, frame_s, lam, self.folds)
+                        for o in OBJECTIVES:
+                            self.held_out[o][at] = cv[o][o]
+                            self.held_out_pair[o][at] = cv[o]["picks"]
         return V * T * S * P
 
 
 def grid_search(recordings: Sequence[Recording], space: SearchSpace = SearchSpace(),
                 base: Params = Params(), lam: float = 0.5, dtype: torch.dtype = torch.float32,
                 progress: bool = True, keep_all: Optional[str] = None,
-                workers: Optional[int] = None) -> GridResult:
+                workers: Optional[int] = None,
+                folds: Optional[List[List[int]]] = None) -> GridResult:
     """Every combination of the grid, none sampled or skipped.
 
     ``base`` gives everything the space does not vary: the ear distance, speed of
@@ -177,6 +211,10 @@ def grid_search(recordings: Sequence[Recording], space: SearchSpace = SearchSpac
     small grids and tests). Long runs should flush denormals first
     (``torch.set_flush_denormal(True)``, as the command line does): near-silent frames
     otherwise slow the FFT work several-fold.
+
+    ``folds`` (the held-out recording indices of each fold, e.g. from
+    :func:`~torchdoa.tuning.validation.parse_validate`): every configuration is also
+    cross-validated from the same counts (``held_out``, ``held_out_pair``).
     """
     if not recordings:
         raise ValueError("no recordings to search on (is the split empty?)")
@@ -189,7 +227,7 @@ def grid_search(recordings: Sequence[Recording], space: SearchSpace = SearchSpac
     weights = torch.tensor([r.weight for r in recordings], dtype=torch.float64)
     K = max_lag(base.ear_distance_m, fs, base.c)
     table = GridTable((len(voices), len(timings), len(frames_s), len(steps)), len(pairs),
-                      keep_all)
+                      keep_all, folds)
     audio = [r.audio.to(dtype) for r in recordings]
     bar = tqdm(total=len(frames_s) * len(recordings), desc="grid: features", unit="rec",
                disable=not progress)
@@ -220,4 +258,4 @@ def grid_search(recordings: Sequence[Recording], space: SearchSpace = SearchSpac
         bar.close()
     return GridResult(space, voices, timings, frames_s, steps, pairs, table.best,
                       table.best_pair, table.mean_finite, n_eval, time.perf_counter() - t0,
-                      table.all_values, base)
+                      table.all_values, base, folds, table.held_out, table.held_out_pair)

@@ -1,5 +1,6 @@
 """``torchdoa optimize``: the grid or TPE search over Table 2, or gradient tuning."""
 import json
+import math
 import sys
 import time
 from pathlib import Path
@@ -36,15 +37,27 @@ def add_arguments(p) -> None:
                    help="gradient: hold D fixed as the other methods do")
     p.add_argument("--write-config", type=Path, help="store the best parameters as TOML")
     p.add_argument("--plots", type=Path, help="folder for PNG figures like the paper's Fig. 7-13")
+    p.add_argument("--validate", default=None,
+                   help="grid: rank configurations by their cross-validated objective, the "
+                        "thresholds fitted on the training folds: loo, kfold:K, split (train "
+                        "on split train, score split test; with --split all), auto (loo up to "
+                        "20 recordings, else kfold:5; the grid's default) or none (the paper's "
+                        "in-sample protocol; the default of tpe and gradient)")
 
 
 def _grid(args, recs, space, base):
-    """The grid's best per objective: ``(best, n_evaluated, [(objective, params)])``."""
+    """The grid's best per objective: ``(best, n_evaluated, [(objective, params)])``;
+    with folds, ranked by the held-out objective (``args.validation`` gets the report)."""
     from ...tuning.grid import grid_search
+    from ...tuning.validation import parse_validate
 
-    res = grid_search(recs, space, base, args.lam, progress=not args.no_progress)
-    head = {"ear_distance_m": base.ear_distance_m, "c": base.c, "head": base.head}
-    bests = [(name, res.argbest(name).replace(**head)) for name in OBJECTIVE_NAMES]
+    folds = parse_validate(args.validate or "auto", len(recs), [r.split for r in recs])
+    res = grid_search(recs, space, base, args.lam, progress=not args.no_progress,
+                      folds=folds or None)
+    held = bool(folds)
+    bests = [(name, res.argbest(name, held)) for name in OBJECTIVE_NAMES]
+    if held:
+        args.validation = _validation_report(args, res, recs, folds)
     if args.plots:
         from ...io.plots import plot_grid
 
@@ -53,9 +66,49 @@ def _grid(args, recs, space, base):
     return dict(bests)[args.objective], res.n_evaluated, bests
 
 
+def _validation_report(args, res, recs, folds) -> dict:
+    """In-sample and held-out scores of the configuration the cross-validation picked,
+    per recording, each held-out recording scored by the pipeline with the thresholds
+    its fold fitted on the other recordings."""
+    from ...core.pipeline import Pipeline, objectives_of
+
+    o = args.objective
+    index = res.best_index(o, held_out=True)
+    rate = recs[0].sample_rate
+    in_sample = Pipeline(res.params_at(o, index), rate).evaluate(recs, args.lam)
+    held = {}
+    thresholds = {}
+    for f, members in enumerate(folds):
+        p = res.params_at(o, index, int(res.held_out_pair[o][index + (f,)]))
+        for i, r in zip(members, Pipeline(p, rate).evaluate([recs[i] for i in members],
+                                                               args.lam).recordings, strict=True):
+            held[i] = r
+            thresholds[recs[i].id] = [p.low, p.high]
+    held_rows = [held[i] for i in sorted(held)]
+    scheme = args.validate or "auto"
+
+    def part(results, objectives):
+        return {"objectives": objectives,
+                "recordings": {r.id: {"f1": r.f1, "mse": r.mse,
+                                      "rmse_deg": math.degrees(math.sqrt(r.mse)),
+                                      "mae_deg": r.mae_deg} for r in results}}
+
+    return {"scheme": scheme, "folds": [[recs[i].id for i in m] for m in folds],
+            "thresholds": thresholds,
+            "held_out": part(held_rows, objectives_of(held_rows, res.frames[index[2]], args.lam)),
+            "in_sample": part(in_sample.recordings, in_sample.objectives)}
+
+
+def _no_validation(args) -> None:
+    if args.validate not in (None, "none"):
+        raise ValueError(f"--validate {args.validate} works with --method grid so far; "
+                         f"--method {args.method} is in-sample (--validate none)")
+
+
 def _gradient(args, recs, space, base):
     from ...tuning.gradient import gradient_tune
 
+    _no_validation(args)
     res = gradient_tune(recs, base, args.objective, args.steps, args.lr, args.bands, args.lam,
                         args.eval_every, not args.fixed_ear_distance,
                         progress=not args.no_progress)
@@ -67,6 +120,7 @@ def _gradient(args, recs, space, base):
 def _tpe(args, recs, space, base):
     from ...tuning.tpe import tpe_search
 
+    _no_validation(args)
     res = tpe_search(recs, args.objective, space, base, args.lam, args.trials, args.seed,
                      args.storage, args.study, args.batch, progress=not args.no_progress,
                      on_grid=not args.continuous)
@@ -87,6 +141,7 @@ def run(args) -> int:
     recs = ds.split(args.split)
     space = load_space(args.space) if args.space else SearchSpace()
     t0 = time.perf_counter()
+    args.validation = None
     search = {"grid": _grid, "gradient": _gradient, "tpe": _tpe}[args.method]
     best, n_eval, bests = search(args, recs, space, base)
     summary = [(name, p, Pipeline(p, ds.sample_rate).evaluate(recs, args.lam))
@@ -97,11 +152,43 @@ def run(args) -> int:
                                              f"--objective {args.objective}")
         print(f"wrote {args.write_config}", file=sys.stderr)
     if args.json:
-        print(json.dumps(_json(args, best, summary, n_eval, wall)))
+        out = _json(args, best, summary, n_eval, wall)
+        if args.validation is not None:
+            out["validation"] = _jsonable_tree(args.validation)
+        print(json.dumps(out))
     else:
         print(f"{args.method} search, {n_eval} evaluated in {wall:.1f} s\n")
         print(_table(summary))
+        if args.validation is not None:
+            print(_validation_table(args.validation, args.objective))
     return 0
+
+
+def _jsonable_tree(value):
+    from ...io.reports import json_number
+
+    if isinstance(value, dict):
+        return {k: _jsonable_tree(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable_tree(v) for v in value]
+    return json_number(value)
+
+
+def _validation_table(v: dict, objective: str) -> str:
+    ins, out = v["in_sample"], v["held_out"]
+    lines = [f"\nvalidation {v['scheme']} ({len(v['folds'])} folds): the configuration "
+             f"ranked best by held-out {objective}, its thresholds fitted on each fold's "
+             f"training recordings (held out) or on all (in-sample)",
+             "| recording | F1 in-sample | F1 held-out | RMSE in-sample (deg) | "
+             "RMSE held-out (deg) | held-out thresholds |", "|---|---|---|---|---|---|"]
+    for rid, h in out["recordings"].items():
+        i = ins["recordings"][rid]
+        lo, hi = v["thresholds"][rid]
+        lines.append(f"| {rid} | {i['f1']:.3f} | {h['f1']:.3f} | {i['rmse_deg']:.2f} | "
+                     f"{h['rmse_deg']:.2f} | {lo:.2f} < r < {hi:.2f} |")
+    lines.append(f"| {objective} | {ins['objectives'][objective]:.4f} | "
+                 f"{out['objectives'][objective]:.4f} | | | |")
+    return "\n".join(lines)
 
 
 def _json(args, best, summary, n_eval: int, wall: float) -> dict:

@@ -1,0 +1,129 @@
+"""Cross-validated grid search: thresholds fitted on the training folds, scored on the
+held-out fold, against a brute-force loop over folds with the pipeline."""
+import math
+
+import pytest
+import torch
+
+from torchdoa import Params, Pipeline, SearchSpace, load_dataset
+from torchdoa.core.pipeline import objectives_of
+from torchdoa.dataset import example_path
+from torchdoa.tuning.grid import grid_search, threshold_pairs
+from torchdoa.tuning.validation import parse_validate
+
+
+@pytest.fixture(scope="module")
+def example():
+    return load_dataset(example_path())
+
+
+def test_parse_validate():
+    assert parse_validate("loo", 3) == [[0], [1], [2]]
+    assert parse_validate("kfold:2", 5) == [[0, 2, 4], [1, 3]]
+    assert parse_validate("auto", 20) == parse_validate("loo", 20)
+    assert parse_validate("auto", 21) == parse_validate("kfold:5", 21)
+    assert parse_validate("none", 4) == []
+    assert parse_validate("split", 3, ["train", "test", "train"]) == [[1]]
+    for bad, n in (("kfold:9", 4), ("kfold:x", 4), ("holdout", 4), ("loo", 1)):
+        with pytest.raises(ValueError):
+            parse_validate(bad, n)
+    with pytest.raises(ValueError, match="both splits"):
+        parse_validate("split", 2, ["train", "train"])
+
+
+def test_grid_cross_validation_equals_a_loop_over_folds(example):
+    recs = example.split("all")
+    assert len(recs) >= 3
+    space = SearchSpace(voice=("srmr", "po"), timing=("phat",), frame_s=(0.2, 0.3, 0.1),
+                        step=(0.5, 1.0, 0.5), low=(1.0, 2.0, 0.5), high=(2.0, 5.0, 1.5))
+    base = Params(ear_distance_m=example.ear_distance_m)
+    folds = parse_validate("loo", len(recs))
+    res = grid_search(recs, space, base, dtype=torch.float64, progress=False, folds=folds)
+    pairs = threshold_pairs(space).tolist()
+    held = {}
+    for vi, v in enumerate(res.voices):
+        for fi, f in enumerate(res.frames):
+            for si, s in enumerate(res.steps):
+                # every recording's result at every pair, by the pipeline
+                per_pair = [Pipeline(base.replace(voice=v, frame_s=f, step=s, low=lo, high=hi),
+                                     example.sample_rate, torch.float64).evaluate(recs).recordings
+                            for lo, hi in pairs]
+                chosen = []
+                for k in range(len(recs)):
+                    train = [[r for j, r in enumerate(rows) if j != k] for rows in per_pair]
+                    values = [objectives_of(t, f)["joint"] for t in train]
+                    best = min(range(len(pairs)), key=lambda i: (values[i], i))
+                    assert int(res.held_out_pair["joint"][vi, 0, fi, si, k]) == best
+                    chosen.append(per_pair[best][k])
+                ref = objectives_of(chosen, f)["joint"]
+                got = float(res.held_out["joint"][vi, 0, fi, si])
+                assert math.isinf(got) if math.isinf(ref) else got == pytest.approx(ref, rel=1e-9)
+                held[(vi, fi, si)] = ref
+    finite = [k for k, v in held.items() if math.isfinite(v)]
+    assert len(finite) >= 2
+    v, t, f, s = res.best_index("joint", held_out=True)
+    assert held[(v, f, s)] == min(held.values())
+    # The recommended configuration's thresholds are refitted on every recording.
+    p = res.argbest("joint", held_out=True)
+    assert (p.voice, p.frame_s, p.step) == (res.voices[v], res.frames[f], res.steps[s])
+    j = int(res.best_pair["joint"][v, t, f, s])
+    assert (p.low, p.high) == tuple(round(x, 10) for x in pairs[j])
+
+
+SMALL_SPACE = """[grid]
+voice = ["srmr", "po"]
+timing = ["phat", "scot"]
+frame_s = {min = 0.2, max = 0.3, step = 0.1}
+step = {min = 0.5, max = 1.0, step = 0.5}
+low = {min = 1.0, max = 2.0, step = 0.5}
+high = {min = 2.0, max = 5.0, step = 1.5}
+"""
+
+
+def run_optimize(tmp_path, capsys, *flags):
+    import json
+
+    from torchdoa.cli import main
+
+    space = tmp_path / "space.toml"
+    space.write_text(SMALL_SPACE)
+    assert main(["optimize", "--split", "all", "--method", "grid", "--space", str(space),
+                 "--objective", "joint", "--json", "--no-progress", *flags]) == 0
+    return json.loads(capsys.readouterr().out)
+
+
+def test_optimize_validate_reports_held_out_beside_in_sample(example, tmp_path, capsys):
+    out = run_optimize(tmp_path, capsys, "--validate", "loo")
+    v = out["validation"]
+    assert v["scheme"] == "loo" and v["folds"] == [[r.id] for r in example.recordings]
+    # Each held-out recording, scored by the pipeline with its fold's thresholds.
+    best = out["best"]["params"]
+    base = Params(ear_distance_m=example.ear_distance_m)
+    results = []
+    for rec in example.recordings:
+        lo, hi = v["thresholds"][rec.id]
+        p = base.replace(voice=best["voice"], timing=best["timing"], frame_s=best["frame_s"],
+                         step=best["step"], low=lo, high=hi)
+        r = Pipeline(p, example.sample_rate).evaluate([rec]).recordings[0]
+        assert v["held_out"]["recordings"][rec.id]["f1"] == pytest.approx(r.f1)
+        results.append(r)
+    assert v["held_out"]["objectives"]["joint"] == pytest.approx(
+        objectives_of(results, best["frame_s"])["joint"])
+    assert v["in_sample"]["objectives"]["joint"] == pytest.approx(out["best"]["objective"])
+
+
+def test_optimize_validate_none_is_the_in_sample_search(tmp_path, capsys):
+    none = run_optimize(tmp_path, capsys, "--validate", "none")
+    assert "validation" not in none
+    res = grid_search(load_dataset(example_path()).split("all"),
+                      load_space_text(tmp_path), Params(ear_distance_m=load_dataset(
+                          example_path()).ear_distance_m), progress=False)
+    p = res.argbest("joint")
+    assert none["best"]["params"] == {k: getattr(p, k) for k in
+                                      ("voice", "timing", "frame_s", "step", "low", "high")}
+
+
+def load_space_text(tmp_path):
+    from torchdoa.config import load_space
+
+    return load_space(tmp_path / "space.toml")

@@ -1,0 +1,105 @@
+"""Cross-validation over the grid's counts: thresholds chosen on the training folds,
+scored on the held-out fold.
+
+The grid holds every recording's counts at every (low, high) pair, so a fold is
+another reduction over recordings, not new feature work: for each fold the pair
+with the best training objective is taken, and the held-out recordings' counts at
+that pair are scored together (each recording with the pair of the fold that held it
+out), with :func:`~torchdoa.functional.metrics.objectives_from_counts` as everywhere.
+"""
+from typing import Dict, List, Optional, Sequence
+
+import torch
+
+from ..functional.metrics import OBJECTIVES, objectives_from_counts
+
+SCHEMES = ("loo", "kfold", "split", "none")
+
+
+def parse_validate(text: str, n_recordings: int, splits: Optional[Sequence[str]] = None
+                   ) -> List[List[int]]:
+    """The held-out recordings of each fold for ``--validate`` ``loo``, ``kfold:K``,
+    ``split`` (train on split ``train``, hold out ``test``; ``splits`` per recording)
+    or ``auto`` (``loo`` up to 20 recordings, ``kfold:5`` above); ``none`` gives no
+    folds."""
+    if text == "auto":
+        text = "loo" if n_recordings <= 20 else "kfold:5"
+    if text == "none":
+        return []
+    if text == "loo":
+        folds = [[i] for i in range(n_recordings)]
+    elif text.startswith("kfold:"):
+        try:
+            k = int(text.split(":", 1)[1])
+        except ValueError:
+            raise ValueError(f"--validate kfold:K takes an integer K, got {text!r}") from None
+        if not 2 <= k <= n_recordings:
+            raise ValueError(f"kfold:{k} needs 2 <= K <= {n_recordings} (the recordings)")
+        # Recording i goes to fold i mod K: deterministic, and balanced in count.
+        folds = [list(range(f, n_recordings, k)) for f in range(k)]
+    elif text == "split":
+        if splits is None:
+            raise ValueError("--validate split needs the recordings' splits")
+        folds = [[i for i, s in enumerate(splits) if s == "test"]]
+        if not folds[0] or len(folds[0]) == n_recordings:
+            raise ValueError("--validate split needs recordings in both splits train and "
+                             "test: run with --split all")
+    else:
+        raise ValueError(f"--validate must be loo, kfold:K, split, auto or none, got {text!r}")
+    if n_recordings < 2:
+        raise ValueError("cross-validation needs at least 2 recordings")
+    return folds
+
+
+def fold_pairs(n_good: torch.Tensor, n_speech: torch.Tensor, tp: torch.Tensor,
+               sse: torch.Tensor, weights: torch.Tensor, frame_s: float, lam: float,
+               folds: Sequence[Sequence[int]]) -> Dict[str, torch.Tensor]:
+    """Each fold's best pair on its training recordings, for every objective: counts
+    ``(..., P, R)`` (``n_speech`` ``(R,)``) -> per objective ``(..., folds)`` pair
+    indices (the first of equal values, as the grid's ``argmin``)."""
+    n = n_good.size(-1)
+    picks: Dict[str, List[torch.Tensor]] = {o: [] for o in OBJECTIVES}
+    for held in folds:
+        train = torch.tensor([i for i in range(n) if i not in held])
+        obj = objectives_from_counts(n_good[..., train], n_speech[train], tp[..., train],
+                                     sse[..., train], weights[train], frame_s, lam)
+        for o in OBJECTIVES:
+            picks[o].append(torch.argmin(obj[o], -1))
+    return {o: torch.stack(p, -1) for o, p in picks.items()}
+
+
+def held_out_counts(counts: Dict[str, torch.Tensor], picks: torch.Tensor,
+                    folds: Sequence[Sequence[int]]) -> Dict[str, torch.Tensor]:
+    """The held-out recordings' counts at their fold's pair: ``(P, R)`` counts and
+    ``(folds,)`` picks -> ``(R',)`` counts of the recordings some fold holds out, in
+    recording order, with ``"recordings"`` their indices."""
+    owner = {i: f for f, held in enumerate(folds) for i in held}
+    recs = sorted(owner)
+    pair = torch.tensor([int(picks[owner[i]]) for i in recs])
+    idx = torch.tensor(recs)
+    out = {k: counts[k][pair, idx] for k in ("n_good", "tp", "sse")}
+    out["n_speech"] = counts["n_speech"][idx]
+    out["recordings"] = idx
+    return out
+
+
+def cross_validate(counts: Dict[str, torch.Tensor], weights: torch.Tensor, frame_s: float,
+                   lam: float, folds: Sequence[Sequence[int]]) -> Dict[str, Dict[str, torch.Tensor]]:
+    """One configuration's cross-validated scores from its counts at every pair
+    (``n_good``, ``tp``, ``sse`` ``(P, R)``, ``n_speech`` ``(R,)``).
+
+    Returns, per objective fitted on the training folds, its held-out objectives (the
+    four of ``OBJECTIVES``, and the held-out recordings' ``f1``, ``mse``...), the
+    ``picks`` ``(folds,)`` and the held-out ``recordings``.
+    """
+    picks = fold_pairs(counts["n_good"], counts["n_speech"], counts["tp"], counts["sse"],
+                       weights, frame_s, lam, folds)
+    out = {}
+    for o in OBJECTIVES:
+        held = held_out_counts(counts, picks[o], folds)
+        res = objectives_from_counts(held["n_good"], held["n_speech"], held["tp"], held["sse"],
+                                     weights[held["recordings"]], frame_s, lam)
+        res["picks"] = picks[o]
+        res["recordings"] = held["recordings"]
+        out[o] = res
+    return out
