@@ -127,3 +127,42 @@ def load_space_text(tmp_path):
     from torchdoa.config import load_space
 
     return load_space(tmp_path / "space.toml")
+
+
+def test_nested_cross_validation_equals_a_search_per_outer_fold(example):
+    recs = example.split("all")
+    space = SearchSpace(voice=("srmr", "po"), timing=("phat", "xcorr"), frame_s=(0.2, 0.3, 0.1),
+                        step=(0.5, 1.0, 0.5), low=(1.0, 2.0, 0.5), high=(2.0, 5.0, 1.5))
+    base = Params(ear_distance_m=example.ear_distance_m)
+    res = grid_search(recs, space, base, dtype=torch.float64, progress=False,
+                      folds=parse_validate("loo", len(recs)), nested=True)
+    nested = res.nested("joint")
+    chosen = []
+    for o, rec in enumerate(recs):
+        # The search that picks the outer fold's configuration never sees recording o.
+        train = [r for j, r in enumerate(recs) if j != o]
+        inner = grid_search(train, space, base, dtype=torch.float64, progress=False,
+                            folds=parse_validate("loo", len(train)))
+        p = inner.argbest("joint", held_out=True)
+        assert tuple(nested["choice"][o].tolist()) == inner.best_index("joint", held_out=True)
+        low, high = res.pairs[int(nested["pairs"][o])].tolist()
+        assert (round(low, 10), round(high, 10)) == (p.low, p.high)
+        chosen.append(Pipeline(p, example.sample_rate, torch.float64).evaluate([rec]).recordings[0])
+    ref = objectives_of(chosen, 0.2)
+    for key in ("joint", "classification", "doa"):
+        assert float(nested[key]) == pytest.approx(ref[key], rel=1e-9) or (
+            math.isinf(ref[key]) and math.isinf(float(nested[key])))
+
+
+def test_optimize_nested_scores_each_recording_without_it(example, tmp_path, capsys):
+    out = run_optimize(tmp_path, capsys, "--validate", "loo", "--nested")
+    n = out["validation"]["nested"]
+    base = Params(ear_distance_m=example.ear_distance_m)
+    results = []
+    for rec in example.recordings:
+        c = n["chosen"][rec.id]
+        r = Pipeline(base.replace(**c), example.sample_rate).evaluate([rec]).recordings[0]
+        assert n["recordings"][rec.id]["f1"] == pytest.approx(r.f1)
+        results.append(r)
+    ref = objectives_of(results, 0.2)["joint"]
+    assert n["objectives"]["joint"] == pytest.approx(ref, rel=1e-4) or math.isinf(ref)

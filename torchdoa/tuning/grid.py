@@ -24,7 +24,7 @@ from ..functional.metrics import OBJECTIVES, objectives_from_counts
 from ..io.config import Params, SearchSpace
 from ..io.dataset import Recording
 from .lattice import lattice_cache, lattice_step, step_lattice, step_ratio
-from .validation import cross_validate
+from .validation import cross_validate, nested_values
 
 
 @dataclass
@@ -49,6 +49,41 @@ class GridResult:
     folds: Optional[List[List[int]]] = None
     held_out: Optional[Dict[str, torch.Tensor]] = None
     held_out_pair: Optional[Dict[str, torch.Tensor]] = None
+    # With ``nested``: objective -> (V, T, F, S, folds) inner values, and -> the
+    # (V, T, F, S, R) counts of each recording at its outer fold's thresholds.
+    inner: Optional[Dict[str, torch.Tensor]] = None
+    outer_counts: Optional[Dict[str, Dict[str, torch.Tensor]]] = None
+    weights: Optional[torch.Tensor] = None  # (R,) sigma of the recordings
+
+    def nested(self, objective: str, lam: float = 0.5) -> Dict[str, torch.Tensor]:
+        """Nested cross-validation of the whole search for ``objective``: each outer
+        fold's configuration is the one its inner cross-validation (on that fold's
+        training recordings) ranks first, its thresholds fitted on those recordings;
+        the fold's held-out recordings are scored with both.
+
+        Returns the objectives over the held-out recordings (``joint_reg`` with the
+        sigma-weighted mean of the chosen frame sizes), their ``counts``, ``choice``
+        ``(folds, 4)`` (each fold's ``v, t, f, s``), ``pairs`` ``(folds,)`` and
+        ``recordings``.
+        """
+        from .validation import nested_choice
+
+        shape = self.inner[objective].shape[:-1]
+        inner = self.inner[objective].reshape(-1, len(self.folds))
+        outer = {k: v.reshape(-1, v.size(-1)) for k, v in self.outer_counts[objective].items()}
+        held = nested_choice(inner, outer, self.folds)
+        choice = torch.stack(torch.unravel_index(held["choice"], shape), -1)
+        owner = {i: f for f, members in enumerate(self.folds) for i in members}
+        recs = held["recordings"].tolist()
+        w = self.weights[held["recordings"]]
+        frame = torch.tensor([self.frames[int(choice[owner[i], 2])] for i in recs],
+                             dtype=torch.float64)
+        res = objectives_from_counts(held["n_good"], held["n_speech"], held["tp"], held["sse"],
+                                     w, float((w * frame).sum() / w.sum()), lam)
+        pairs = torch.stack([self.held_out_pair[objective][tuple(c.tolist()) + (f,)]
+                             for f, c in enumerate(choice)])
+        res.update(counts=held, choice=choice, pairs=pairs, recordings=held["recordings"])
+        return res
 
     def best_index(self, objective: str, held_out: bool = False) -> tuple:
         """``(v, t, f, s)`` of the best configuration: by the in-sample value, or by
@@ -142,7 +177,8 @@ class GridTable:
     pair's value of ``keep_all`` (``(V, T, F, S, P)``)."""
 
     def __init__(self, shape, n_pairs: int, keep_all: Optional[str] = None,
-                 folds: Optional[List[List[int]]] = None):
+                 folds: Optional[List[List[int]]] = None, nested: bool = False,
+                 n_recordings: int = 0):
         self.best = {o: torch.full(shape, math.inf, dtype=torch.float64) for o in OBJECTIVES}
         self.best_pair = {o: torch.zeros(shape, dtype=torch.long) for o in OBJECTIVES}
         self.mean_finite = {o: torch.full(shape, math.nan, dtype=torch.float64)
@@ -155,6 +191,16 @@ class GridTable:
                          if folds else None)
         self.held_out_pair = ({o: torch.zeros(tuple(shape) + (len(folds),), dtype=torch.long)
                                for o in OBJECTIVES} if folds else None)
+        self.inner = self.outer_counts = None
+        if nested:
+            if not folds:
+                raise ValueError("nested cross-validation needs folds (--validate)")
+            self.inner = {o: torch.full(tuple(shape) + (len(folds),), math.inf,
+                                        dtype=torch.float64) for o in OBJECTIVES}
+            self.outer_counts = {o: {k: torch.zeros(tuple(shape) + (n_recordings,),
+                                                    dtype=torch.float64)
+                                     for k in ("n_good", "tp", "sse", "n_speech")}
+                                 for o in OBJECTIVES}
 
     def add(self, fi: int, per_rec: List[Dict[str, torch.Tensor]], weights: torch.Tensor,
             frame_s: float, lam: float) -> int:
@@ -184,20 +230,34 @@ class GridTable:
                         if bool(fin.any()):
                             self.mean_finite[o][at] = v[fin].mean()
                     if self.folds:
-                        counts = {"n_good": n_good[vi, :, si].T, "n_speech": n_speech[:, si],
-                                  "tp": tp[vi, :, si].T, "sse": sse[vi, ti, :, si].T}
-                        cv = cross_validate(counts, weights, frame_s, lam, self.folds)
-                        for o in OBJECTIVES:
-                            self.held_out[o][at] = cv[o][o]
-                            self.held_out_pair[o][at] = cv[o]["picks"]
+                        self._validate(at, {"n_good": n_good[vi, :, si].T,
+                                            "n_speech": n_speech[:, si], "tp": tp[vi, :, si].T,
+                                            "sse": sse[vi, ti, :, si].T}, weights, frame_s, lam)
         return V * T * S * P
+
+    def _validate(self, at: tuple, counts: Dict[str, torch.Tensor], weights: torch.Tensor,
+                  frame_s: float, lam: float) -> None:
+        """Cross-validate one configuration from its ``(P, R)`` counts (and the inner
+        loop of nested cross-validation)."""
+        cv = cross_validate(counts, weights, frame_s, lam, self.folds)
+        for o in OBJECTIVES:
+            self.held_out[o][at] = cv[o][o]
+            self.held_out_pair[o][at] = cv[o]["picks"]
+        if self.inner is None:
+            return
+        inner = nested_values(counts, weights, frame_s, lam, self.folds)
+        for o in OBJECTIVES:
+            self.inner[o][at] = inner[o]
+            held = cv[o]["counts"]
+            for k in ("n_good", "tp", "sse", "n_speech"):
+                self.outer_counts[o][k][at + (held["recordings"],)] = held[k].double()
 
 
 def grid_search(recordings: Sequence[Recording], space: SearchSpace = SearchSpace(),
                 base: Params = Params(), lam: float = 0.5, dtype: torch.dtype = torch.float32,
                 progress: bool = True, keep_all: Optional[str] = None,
                 workers: Optional[int] = None,
-                folds: Optional[List[List[int]]] = None) -> GridResult:
+                folds: Optional[List[List[int]]] = None, nested: bool = False) -> GridResult:
     """Every combination of the grid, none sampled or skipped.
 
     ``base`` gives everything the space does not vary: the ear distance, speed of
@@ -214,7 +274,8 @@ def grid_search(recordings: Sequence[Recording], space: SearchSpace = SearchSpac
 
     ``folds`` (the held-out recording indices of each fold, e.g. from
     :func:`~torchdoa.tuning.validation.parse_validate`): every configuration is also
-    cross-validated from the same counts (``held_out``, ``held_out_pair``).
+    cross-validated from the same counts (``held_out``, ``held_out_pair``); ``nested``
+    adds the inner loop of nested cross-validation (:meth:`GridResult.nested`).
     """
     if not recordings:
         raise ValueError("no recordings to search on (is the split empty?)")
@@ -227,7 +288,7 @@ def grid_search(recordings: Sequence[Recording], space: SearchSpace = SearchSpac
     weights = torch.tensor([r.weight for r in recordings], dtype=torch.float64)
     K = max_lag(base.ear_distance_m, fs, base.c)
     table = GridTable((len(voices), len(timings), len(frames_s), len(steps)), len(pairs),
-                      keep_all, folds)
+                      keep_all, folds, nested, len(recordings))
     audio = [r.audio.to(dtype) for r in recordings]
     bar = tqdm(total=len(frames_s) * len(recordings), desc="grid: features", unit="rec",
                disable=not progress)
@@ -258,4 +319,5 @@ def grid_search(recordings: Sequence[Recording], space: SearchSpace = SearchSpac
         bar.close()
     return GridResult(space, voices, timings, frames_s, steps, pairs, table.best,
                       table.best_pair, table.mean_finite, n_eval, time.perf_counter() - t0,
-                      table.all_values, base, folds, table.held_out, table.held_out_pair)
+                      table.all_values, base, folds, table.held_out, table.held_out_pair,
+                      table.inner, table.outer_counts, weights)

@@ -90,7 +90,7 @@ def cross_validate(counts: Dict[str, torch.Tensor], weights: torch.Tensor, frame
 
     Returns, per objective fitted on the training folds, its held-out objectives (the
     four of ``OBJECTIVES``, and the held-out recordings' ``f1``, ``mse``...), the
-    ``picks`` ``(folds,)`` and the held-out ``recordings``.
+    ``picks`` ``(folds,)``, the held-out ``recordings`` and their ``counts``.
     """
     picks = fold_pairs(counts["n_good"], counts["n_speech"], counts["tp"], counts["sse"],
                        weights, frame_s, lam, folds)
@@ -101,5 +101,50 @@ def cross_validate(counts: Dict[str, torch.Tensor], weights: torch.Tensor, frame
                                      weights[held["recordings"]], frame_s, lam)
         res["picks"] = picks[o]
         res["recordings"] = held["recordings"]
+        res["counts"] = held
         out[o] = res
+    return out
+
+
+def nested_values(counts: Dict[str, torch.Tensor], weights: torch.Tensor, frame_s: float,
+                  lam: float, folds: Sequence[Sequence[int]]) -> Dict[str, torch.Tensor]:
+    """The inner loop of nested cross-validation for one configuration: for each outer
+    fold, the configuration's leave-one-recording-out objective on that fold's
+    training recordings alone (the held-out recordings take no part).
+
+    Returns per objective ``(folds,)`` inner values; the outer fold's search ranks the
+    configurations by them (:func:`nested_choice`).
+    """
+    n = counts["n_good"].size(-1)
+    out: Dict[str, List[torch.Tensor]] = {o: [] for o in OBJECTIVES}
+    for held in folds:
+        train = torch.tensor([i for i in range(n) if i not in held])
+        sub = {k: counts[k][..., train] for k in ("n_good", "tp", "sse")}
+        sub["n_speech"] = counts["n_speech"][train]
+        inner = cross_validate(sub, weights[train], frame_s, lam, [[j] for j in range(len(train))])
+        for o in OBJECTIVES:
+            out[o].append(inner[o][o])
+    return {o: torch.stack(v) for o, v in out.items()}
+
+
+def nested_choice(inner: torch.Tensor, outer: Dict[str, torch.Tensor],
+                  folds: Sequence[Sequence[int]]) -> Dict[str, torch.Tensor]:
+    """Each outer fold's pick and the counts of its held-out recordings under it.
+
+    Args:
+        inner: ``(configurations, folds)`` inner values (:func:`nested_values`).
+        outer: ``n_good``, ``tp``, ``sse``, ``n_speech`` ``(configurations, R)``: each
+            recording's counts at the thresholds its (outer) fold fitted on the others.
+
+    Returns ``choice`` ``(folds,)`` configuration indices and the ``(R,)`` counts of the
+    recordings the folds hold out, each under its fold's choice (``recordings``).
+    """
+    choice = torch.argmin(inner, 0)
+    owner = {i: f for f, held in enumerate(folds) for i in held}
+    recs = sorted(owner)
+    pick = torch.tensor([int(choice[owner[i]]) for i in recs])
+    idx = torch.tensor(recs)
+    out = {k: outer[k][pick, idx] for k in ("n_good", "tp", "sse", "n_speech")}
+    out["choice"] = choice
+    out["recordings"] = idx
     return out

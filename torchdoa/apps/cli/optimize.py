@@ -43,6 +43,10 @@ def add_arguments(p) -> None:
                         "on split train, score split test; with --split all), auto (loo up to "
                         "20 recordings, else kfold:5; the grid's default) or none (the paper's "
                         "in-sample protocol; the default of tpe and gradient)")
+    p.add_argument("--nested", action="store_true",
+                   help="grid: also nested cross-validation, an honest estimate of the whole "
+                        "procedure: each outer fold's configuration is ranked first by a "
+                        "leave-one-out search on the other recordings alone")
 
 
 def _grid(args, recs, space, base):
@@ -53,7 +57,7 @@ def _grid(args, recs, space, base):
 
     folds = parse_validate(args.validate or "auto", len(recs), [r.split for r in recs])
     res = grid_search(recs, space, base, args.lam, progress=not args.no_progress,
-                      folds=folds or None)
+                      folds=folds or None, nested=args.nested)
     held = bool(folds)
     bests = [(name, res.argbest(name, held)) for name in OBJECTIVE_NAMES]
     if held:
@@ -93,10 +97,34 @@ def _validation_report(args, res, recs, folds) -> dict:
                                       "rmse_deg": math.degrees(math.sqrt(r.mse)),
                                       "mae_deg": r.mae_deg} for r in results}}
 
-    return {"scheme": scheme, "folds": [[recs[i].id for i in m] for m in folds],
-            "thresholds": thresholds,
-            "held_out": part(held_rows, objectives_of(held_rows, res.frames[index[2]], args.lam)),
-            "in_sample": part(in_sample.recordings, in_sample.objectives)}
+    out = {"scheme": scheme, "folds": [[recs[i].id for i in m] for m in folds],
+           "thresholds": thresholds,
+           "held_out": part(held_rows, objectives_of(held_rows, res.frames[index[2]], args.lam)),
+           "in_sample": part(in_sample.recordings, in_sample.objectives)}
+    if args.nested:
+        out["nested"] = _nested_report(args, res, recs, folds, part)
+    return out
+
+
+def _nested_report(args, res, recs, folds, part) -> dict:
+    """Each recording scored by the pipeline with the configuration and thresholds its
+    outer fold's search chose without it."""
+    from ...core.pipeline import Pipeline
+
+    nested = res.nested(args.objective, args.lam)
+    rate = recs[0].sample_rate
+    rows, chosen = {}, {}
+    for f, members in enumerate(folds):
+        p = res.params_at(args.objective, tuple(nested["choice"][f].tolist()),
+                          int(nested["pairs"][f]))
+        for i, r in zip(members, Pipeline(p, rate).evaluate([recs[i] for i in members],
+                                                               args.lam).recordings, strict=True):
+            rows[i] = r
+            chosen[recs[i].id] = {k: getattr(p, k) for k in KEYS}
+    report = part([rows[i] for i in sorted(rows)],
+                  {k: float(nested[k]) for k in ("classification", "doa", "joint", "joint_reg")})
+    report["chosen"] = chosen
+    return report
 
 
 def _no_validation(args) -> None:
@@ -188,6 +216,18 @@ def _validation_table(v: dict, objective: str) -> str:
                      f"{h['rmse_deg']:.2f} | {lo:.2f} < r < {hi:.2f} |")
     lines.append(f"| {objective} | {ins['objectives'][objective]:.4f} | "
                  f"{out['objectives'][objective]:.4f} | | | |")
+    if "nested" in v:
+        n = v["nested"]
+        lines += [f"\nnested: each recording scored with the configuration and thresholds the "
+                  f"search chose without it (nested {objective} "
+                  f"{n['objectives'][objective]:.4f})",
+                  "| recording | F1 | RMSE (deg) | MAE (deg) | chosen without it |",
+                  "|---|---|---|---|---|"]
+        for rid, r in n["recordings"].items():
+            c = n["chosen"][rid]
+            lines.append(f"| {rid} | {r['f1']:.3f} | {r['rmse_deg']:.2f} | {r['mae_deg']:.2f} | "
+                         f"{c['voice']} {c['timing']} {c['frame_s']:.2f} s step {c['step']:.2f}, "
+                         f"{c['low']:.2f} < r < {c['high']:.2f} |")
     return "\n".join(lines)
 
 
