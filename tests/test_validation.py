@@ -17,6 +17,11 @@ def example():
     return load_dataset(example_path())
 
 
+def floor(objectives, min_f1):
+    """The joint objective, +inf where the weighted F1 is below ``min_f1`` (by hand)."""
+    return math.inf if -objectives["classification"] < min_f1 else objectives["joint"]
+
+
 def test_parse_validate():
     assert parse_validate("loo", 3) == [[0], [1], [2]]
     assert parse_validate("kfold:2", 5) == [[0, 2, 4], [1, 3]]
@@ -31,14 +36,16 @@ def test_parse_validate():
         parse_validate("split", 2, ["train", "train"])
 
 
-def test_grid_cross_validation_equals_a_loop_over_folds(example):
+@pytest.mark.parametrize("min_f1", [0.0, 0.5])
+def test_grid_cross_validation_equals_a_loop_over_folds(example, min_f1):
     recs = example.split("all")
     assert len(recs) >= 3
     space = SearchSpace(voice=("srmr", "po"), timing=("phat",), frame_s=(0.2, 0.3, 0.1),
                         step=(0.5, 1.0, 0.5), low=(1.0, 2.0, 0.5), high=(2.0, 5.0, 1.5))
     base = Params(ear_distance_m=example.ear_distance_m)
     folds = parse_validate("loo", len(recs))
-    res = grid_search(recs, space, base, dtype=torch.float64, progress=False, folds=folds)
+    res = grid_search(recs, space, base, dtype=torch.float64, progress=False, folds=folds,
+                      min_f1=min_f1)
     pairs = threshold_pairs(space).tolist()
     held = {}
     for vi, v in enumerate(res.voices):
@@ -51,7 +58,7 @@ def test_grid_cross_validation_equals_a_loop_over_folds(example):
                 chosen = []
                 for k in range(len(recs)):
                     train = [[r for j, r in enumerate(rows) if j != k] for rows in per_pair]
-                    values = [objectives_of(t, f)["joint"] for t in train]
+                    values = [floor(objectives_of(t, f), min_f1) for t in train]
                     best = min(range(len(pairs)), key=lambda i: (values[i], i))
                     assert int(res.held_out_pair["joint"][vi, 0, fi, si, k]) == best
                     chosen.append(per_pair[best][k])
@@ -59,6 +66,10 @@ def test_grid_cross_validation_equals_a_loop_over_folds(example):
                 got = float(res.held_out["joint"][vi, 0, fi, si])
                 assert math.isinf(got) if math.isinf(ref) else got == pytest.approx(ref, rel=1e-9)
                 held[(vi, fi, si)] = ref
+                # in-sample, under the same floor
+                values = [floor(objectives_of(rows, f), min_f1) for rows in per_pair]
+                assert float(res.best["joint"][vi, 0, fi, si]) == pytest.approx(min(values),
+                                                                                rel=1e-9)
     finite = [k for k, v in held.items() if math.isfinite(v)]
     assert len(finite) >= 2
     v, t, f, s = res.best_index("joint", held_out=True)

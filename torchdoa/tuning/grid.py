@@ -24,7 +24,7 @@ from ..functional.metrics import OBJECTIVES, objectives_from_counts
 from ..io.config import Params, SearchSpace
 from ..io.dataset import Recording
 from .lattice import lattice_cache, lattice_step, step_lattice, step_ratio
-from .validation import cross_validate, nested_values
+from .validation import cross_validate, floor_f1, nested_values
 
 
 @dataclass
@@ -178,7 +178,7 @@ class GridTable:
 
     def __init__(self, shape, n_pairs: int, keep_all: Optional[str] = None,
                  folds: Optional[List[List[int]]] = None, nested: bool = False,
-                 n_recordings: int = 0):
+                 n_recordings: int = 0, min_f1: float = 0.0):
         self.best = {o: torch.full(shape, math.inf, dtype=torch.float64) for o in OBJECTIVES}
         self.best_pair = {o: torch.zeros(shape, dtype=torch.long) for o in OBJECTIVES}
         self.mean_finite = {o: torch.full(shape, math.nan, dtype=torch.float64)
@@ -187,6 +187,7 @@ class GridTable:
         self.all_values = (torch.full(tuple(shape) + (n_pairs,), math.inf, dtype=torch.float64)
                            if keep_all else None)
         self.folds = folds
+        self.min_f1 = float(min_f1)
         self.held_out = ({o: torch.full(shape, math.inf, dtype=torch.float64) for o in OBJECTIVES}
                          if folds else None)
         self.held_out_pair = ({o: torch.zeros(tuple(shape) + (len(folds),), dtype=torch.long)
@@ -215,9 +216,9 @@ class GridTable:
         for si in range(S):
             for vi in range(V):
                 for ti in range(T):
-                    obj = objectives_from_counts(  # (P, R) counts -> (P,)
+                    obj = floor_f1(objectives_from_counts(  # (P, R) counts -> (P,)
                         n_good[vi, :, si].T, n_speech[:, si], tp[vi, :, si].T,
-                        sse[vi, ti, :, si].T, weights, frame_s, lam)
+                        sse[vi, ti, :, si].T, weights, frame_s, lam), self.min_f1)
                     at = (vi, ti, fi, si)
                     if self.all_values is not None:
                         self.all_values[at] = obj[self.keep_all]
@@ -239,13 +240,13 @@ class GridTable:
                   frame_s: float, lam: float) -> None:
         """Cross-validate one configuration from its ``(P, R)`` counts (and the inner
         loop of nested cross-validation)."""
-        cv = cross_validate(counts, weights, frame_s, lam, self.folds)
+        cv = cross_validate(counts, weights, frame_s, lam, self.folds, self.min_f1)
         for o in OBJECTIVES:
             self.held_out[o][at] = cv[o][o]
             self.held_out_pair[o][at] = cv[o]["picks"]
         if self.inner is None:
             return
-        inner = nested_values(counts, weights, frame_s, lam, self.folds)
+        inner = nested_values(counts, weights, frame_s, lam, self.folds, self.min_f1)
         for o in OBJECTIVES:
             self.inner[o][at] = inner[o]
             held = cv[o]["counts"]
@@ -257,7 +258,8 @@ def grid_search(recordings: Sequence[Recording], space: SearchSpace = SearchSpac
                 base: Params = Params(), lam: float = 0.5, dtype: torch.dtype = torch.float32,
                 progress: bool = True, keep_all: Optional[str] = None,
                 workers: Optional[int] = None,
-                folds: Optional[List[List[int]]] = None, nested: bool = False) -> GridResult:
+                folds: Optional[List[List[int]]] = None, nested: bool = False,
+                min_f1: float = 0.0) -> GridResult:
     """Every combination of the grid, none sampled or skipped.
 
     ``base`` gives everything the space does not vary: the ear distance, speed of
@@ -276,6 +278,8 @@ def grid_search(recordings: Sequence[Recording], space: SearchSpace = SearchSpac
     :func:`~torchdoa.tuning.validation.parse_validate`): every configuration is also
     cross-validated from the same counts (``held_out``, ``held_out_pair``); ``nested``
     adds the inner loop of nested cross-validation (:meth:`GridResult.nested`).
+    ``min_f1``: no threshold pair whose (training) sigma-weighted F1 is below it can be
+    chosen, in-sample or in a fold (:func:`~torchdoa.tuning.validation.floor_f1`).
     """
     if not recordings:
         raise ValueError("no recordings to search on (is the split empty?)")
@@ -288,7 +292,7 @@ def grid_search(recordings: Sequence[Recording], space: SearchSpace = SearchSpac
     weights = torch.tensor([r.weight for r in recordings], dtype=torch.float64)
     K = max_lag(base.ear_distance_m, fs, base.c)
     table = GridTable((len(voices), len(timings), len(frames_s), len(steps)), len(pairs),
-                      keep_all, folds, nested, len(recordings))
+                      keep_all, folds, nested, len(recordings), min_f1)
     audio = [r.audio.to(dtype) for r in recordings]
     bar = tqdm(total=len(frames_s) * len(recordings), desc="grid: features", unit="rec",
                disable=not progress)

@@ -7,6 +7,7 @@ with the best training objective is taken, and the held-out recordings' counts a
 that pair are scored together (each recording with the pair of the fold that held it
 out), with :func:`~torchdoa.functional.metrics.objectives_from_counts` as everywhere.
 """
+import math
 from typing import Dict, List, Optional, Sequence
 
 import torch
@@ -51,18 +52,43 @@ def parse_validate(text: str, n_recordings: int, splits: Optional[Sequence[str]]
     return folds
 
 
+def floor_f1(objectives: Dict[str, torch.Tensor], min_f1: float) -> Dict[str, torch.Tensor]:
+    """The objectives with ``+inf`` wherever the sigma-weighted F1 is below ``min_f1``
+    (``--min-f1``): a threshold pair that keeps too few frames cannot win, however
+    accurate they were. ``min_f1 = 0`` leaves the paper's objectives unchanged."""
+    if min_f1 <= 0:
+        return objectives
+    low = -objectives["classification"] < min_f1
+    out = dict(objectives)
+    for o in OBJECTIVES:
+        out[o] = torch.where(low, torch.full_like(objectives[o], math.inf), objectives[o])
+    return out
+
+
 def fold_pairs(n_good: torch.Tensor, n_speech: torch.Tensor, tp: torch.Tensor,
                sse: torch.Tensor, weights: torch.Tensor, frame_s: float, lam: float,
-               folds: Sequence[Sequence[int]]) -> Dict[str, torch.Tensor]:
+               folds: Sequence[Sequence[int]], min_f1: float = 0.0) -> Dict[str, torch.Tensor]:
     """Each fold's best pair on its training recordings, for every objective: counts
-    ``(..., P, R)`` (``n_speech`` ``(R,)``) -> per objective ``(..., folds)`` pair
-    indices (the first of equal values, as the grid's ``argmin``)."""
+    ``(P, R)`` (``n_speech`` ``(R,)``) -> per objective ``(folds,)`` pair indices (the
+    first of equal values, as the grid's ``argmin``).
+
+    The folds' training sets are gathered into one ``(folds, P, R - k)`` batch where
+    they are of one size (leave-one-out), so the fits are one call."""
     n = n_good.size(-1)
+    trains = [[i for i in range(n) if i not in held] for held in folds]
+    if len({len(t) for t in trains}) == 1:
+        idx = torch.tensor(trains)  # (F, R - k)
+        obj = objectives_from_counts(n_good[:, idx].transpose(0, 1),
+                                     n_speech[idx].unsqueeze(1), tp[:, idx].transpose(0, 1),
+                                     sse[:, idx].transpose(0, 1), weights[idx].unsqueeze(1),
+                                     frame_s, lam)
+        obj = floor_f1(obj, min_f1)
+        return {o: torch.argmin(obj[o], -1) for o in OBJECTIVES}
     picks: Dict[str, List[torch.Tensor]] = {o: [] for o in OBJECTIVES}
-    for held in folds:
-        train = torch.tensor([i for i in range(n) if i not in held])
-        obj = objectives_from_counts(n_good[..., train], n_speech[train], tp[..., train],
-                                     sse[..., train], weights[train], frame_s, lam)
+    for train in trains:
+        t = torch.tensor(train)
+        obj = floor_f1(objectives_from_counts(n_good[:, t], n_speech[t], tp[:, t], sse[:, t],
+                                              weights[t], frame_s, lam), min_f1)
         for o in OBJECTIVES:
             picks[o].append(torch.argmin(obj[o], -1))
     return {o: torch.stack(p, -1) for o, p in picks.items()}
@@ -84,16 +110,18 @@ def held_out_counts(counts: Dict[str, torch.Tensor], picks: torch.Tensor,
 
 
 def cross_validate(counts: Dict[str, torch.Tensor], weights: torch.Tensor, frame_s: float,
-                   lam: float, folds: Sequence[Sequence[int]]) -> Dict[str, Dict[str, torch.Tensor]]:
+                   lam: float, folds: Sequence[Sequence[int]], min_f1: float = 0.0
+                   ) -> Dict[str, Dict[str, torch.Tensor]]:
     """One configuration's cross-validated scores from its counts at every pair
     (``n_good``, ``tp``, ``sse`` ``(P, R)``, ``n_speech`` ``(R,)``).
 
     Returns, per objective fitted on the training folds, its held-out objectives (the
     four of ``OBJECTIVES``, and the held-out recordings' ``f1``, ``mse``...), the
-    ``picks`` ``(folds,)``, the held-out ``recordings`` and their ``counts``.
+    ``picks`` ``(folds,)``, the held-out ``recordings`` and their ``counts``. The
+    training fits obey ``min_f1`` (:func:`floor_f1`); the held-out scores do not.
     """
     picks = fold_pairs(counts["n_good"], counts["n_speech"], counts["tp"], counts["sse"],
-                       weights, frame_s, lam, folds)
+                       weights, frame_s, lam, folds, min_f1)
     out = {}
     for o in OBJECTIVES:
         held = held_out_counts(counts, picks[o], folds)
@@ -107,7 +135,8 @@ def cross_validate(counts: Dict[str, torch.Tensor], weights: torch.Tensor, frame
 
 
 def nested_values(counts: Dict[str, torch.Tensor], weights: torch.Tensor, frame_s: float,
-                  lam: float, folds: Sequence[Sequence[int]]) -> Dict[str, torch.Tensor]:
+                  lam: float, folds: Sequence[Sequence[int]], min_f1: float = 0.0
+                  ) -> Dict[str, torch.Tensor]:
     """The inner loop of nested cross-validation for one configuration: for each outer
     fold, the configuration's leave-one-recording-out objective on that fold's
     training recordings alone (the held-out recordings take no part).
@@ -121,7 +150,8 @@ def nested_values(counts: Dict[str, torch.Tensor], weights: torch.Tensor, frame_
         train = torch.tensor([i for i in range(n) if i not in held])
         sub = {k: counts[k][..., train] for k in ("n_good", "tp", "sse")}
         sub["n_speech"] = counts["n_speech"][train]
-        inner = cross_validate(sub, weights[train], frame_s, lam, [[j] for j in range(len(train))])
+        inner = cross_validate(sub, weights[train], frame_s, lam,
+                               [[j] for j in range(len(train))], min_f1)
         for o in OBJECTIVES:
             out[o].append(inner[o][o])
     return {o: torch.stack(v) for o, v in out.items()}

@@ -43,6 +43,10 @@ def add_arguments(p) -> None:
                         "on split train, score split test; with --split all), auto (loo up to "
                         "20 recordings, else kfold:5; the grid's default) or none (the paper's "
                         "in-sample protocol; the default of tpe and gradient)")
+    p.add_argument("--min-f1", type=float, default=0.0,
+                   help="grid: no threshold pair whose sigma-weighted F1 (on the recordings it "
+                        "is fitted on) is below this can be chosen (default 0: the paper's "
+                        "objective as it is)")
     p.add_argument("--nested", action="store_true",
                    help="grid: also nested cross-validation, an honest estimate of the whole "
                         "procedure: each outer fold's configuration is ranked first by a "
@@ -57,7 +61,7 @@ def _grid(args, recs, space, base):
 
     folds = parse_validate(args.validate or "auto", len(recs), [r.split for r in recs])
     res = grid_search(recs, space, base, args.lam, progress=not args.no_progress,
-                      folds=folds or None, nested=args.nested)
+                      folds=folds or None, nested=args.nested, min_f1=args.min_f1)
     held = bool(folds)
     bests = [(name, res.argbest(name, held)) for name in OBJECTIVE_NAMES]
     if held:
