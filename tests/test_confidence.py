@@ -127,3 +127,67 @@ def test_confidence_cli(tmp_path, capsys):
     assert len(out["deciles"]) == 10 and [g["label"] for g in out["gates"]][0] == "keep 100%"
     assert sum(d["n_frames"] for d in out["deciles"]) == out["gates"][0]["n_frames"] > 100
     assert (tmp_path / "c.png").stat().st_size > 10_000
+
+
+@pytest.mark.parametrize("inner", ["srmr", "learned"])
+def test_gated_selector_is_its_selector_where_the_confidence_is_clear(example, inner):
+    rec = example.recordings[0]
+    p = Params(voice=inner, min_confidence=2.5, **({"low": 0.5, "high": 2.0} if inner == "learned"
+                                                   else {}))
+    plain = Pipeline(p, rec.sample_rate, torch.float64).estimate(rec.audio)
+    gated = Pipeline(p.replace(voice=f"{inner}+confidence"), rec.sample_rate,
+                     torch.float64).estimate(rec.audio)
+    ref = torch.where(plain.confidence > 2.5, plain.ratio, torch.zeros_like(plain.ratio))
+    torch.testing.assert_close(gated.ratio, ref, rtol=1e-12, atol=0)
+    assert 0 < int(gated.good.sum()) < int(plain.good.sum())
+    with pytest.raises(ValueError, match="min_confidence"):
+        Params(min_confidence=0.5)
+
+
+def test_grid_with_a_gated_selector(example):
+    space = SearchSpace(voice=("srmr+confidence",), timing=("phat", "scot"),
+                        frame_s=(0.2, 0.3, 0.1), step=(0.5, 1.0, 0.5),
+                        low=(1.0, 2.0, 0.5), high=(4.0, 7.0, 3.0))
+    base = Params(ear_distance_m=example.ear_distance_m, min_confidence=1.5)
+    assert assert_grid_equals_pipeline(example.split("train"), space, base) > 10
+
+
+@pytest.mark.parametrize("voice", ["srmr+confidence", "learned+confidence"])
+def test_stream_rows_of_a_gated_selector(example, voice):
+    rec = example.recordings[2]
+    p = Params(voice=voice, frame_s=0.2, step=0.5, low=0.5 if "learned" in voice else 1.5,
+               high=2.0 if "learned" in voice else 7.0)
+    audio = rec.audio.float()
+    track = Pipeline(p, rec.sample_rate).estimate(audio)
+    ref = torch.stack([track.times.float(), track.itd, track.azimuth, track.ratio,
+                       track.good.float(), track.confidence], 1)
+    module = script(StreamingDOA(p, rec.sample_rate))
+    rows = torch.cat([module(c) for c in torch.split(audio, 160, -1)])
+    torch.testing.assert_close(rows, ref, rtol=1e-5, atol=1e-6)
+    stream = StreamingDOA(p, rec.sample_rate)
+    step = export_program(stream).module()
+    state = initial_state(stream.frame_length, stream.buffer_length, stream.previous_width)
+    got = []
+    for c in torch.split(audio, 1000, -1):
+        out, valid, *state = step(c, *state)
+        got.append(out[valid])
+    torch.testing.assert_close(torch.cat(got), ref, rtol=1e-5, atol=1e-6)
+
+
+def test_compare_gates_each_folds_own_model(example):
+    """compare's learned+confidence uses the fold's model, never the packaged one: its
+    ratios equal the pipeline's with that model."""
+    from torchdoa.experiments.compare import _fold_ratios
+    from torchdoa.selector import FrameSelector
+    from torchdoa.tuning.selector_training import recording_selector_frames
+
+    recs = example.recordings
+    p = Params(voice="learned+confidence", frame_s=0.2, step=0.5, low=0.5, high=2.0)
+    torch.manual_seed(0)
+    models = {(i, i): FrameSelector() for i in range(len(recs))}
+    base = [recording_selector_frames(r, p) for r in recs]
+    got = _fold_ratios("learned+confidence", p, recs, base, models, nested=False)
+    for i in range(len(recs)):
+        for j, rec in enumerate(recs):
+            ref = Pipeline(p, rec.sample_rate, selector=models[(i, i)]).estimate(rec.audio).ratio
+            torch.testing.assert_close(got[i][j].float(), ref, rtol=1e-5, atol=1e-6)

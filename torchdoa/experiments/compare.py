@@ -28,6 +28,7 @@ from ..io.columns import AZIMUTH, GOOD, ROW_COLUMNS, TIME
 from ..io.config import Params
 from ..io.dataset import Recording
 from ..selectors import get_selector
+from ..selectors.gated import ConfidenceGated
 from ..tuning.selector_training import recording_selector_frames, selector_dataset, train_selector
 from ..tuning.thresholds import fit_without, track_frames
 from .latency import CHUNK_S, StreamRun, onset_latencies
@@ -94,7 +95,9 @@ def compare_selectors(recordings: Sequence[Recording], params: Params = Params()
     # the thresholds of fold i are fitted on predictions for recordings the model never saw.
     models = {}
     nested = fit_probability_thresholds
-    if "learned" in selectors:
+    # Every selector with a model (learned, learned+confidence) gets the fold's model,
+    # never the packaged one, which was trained on recordings that may be held out here.
+    if any(get_selector(s).needs_model for s in selectors):
         data = selector_dataset(recordings, params, frames, selector_tolerance_deg)
         for i in range(n_rec):
             for j in range(i, n_rec) if nested else [i]:
@@ -120,14 +123,7 @@ def compare_selectors(recordings: Sequence[Recording], params: Params = Params()
         speech = [b["speech"] for b in base]
         sq_err = [b["error"].square() for b in base]
         for sel in selectors:
-            if sel == "learned":
-                with torch.no_grad():
-                    fold_ratios = [[models[(i, j if nested else i)](b["features"]).double()
-                                    for j, b in enumerate(base)] for i in range(n_rec)]
-            else:
-                pipe = Pipeline(p.replace(voice=sel), fs)
-                shared = [pipe.features(rec.audio)[1].double() for rec in recordings]
-                fold_ratios = [shared] * n_rec
+            fold_ratios = _fold_ratios(sel, p, recordings, base, models, nested)
             goods = []
             for i in range(n_rec):
                 ratios = fold_ratios[i]
@@ -142,6 +138,26 @@ def compare_selectors(recordings: Sequence[Recording], params: Params = Params()
             if progress is not None:
                 progress(f"{sel} at {frame_s:.2f} s: F1 {rows[-1].f1:.3f}, MSE {rows[-1].mse:.4f}")
     return rows
+
+
+def _fold_ratios(sel: str, p: Params, recordings: Sequence[Recording], base: List[Dict],
+                 models: Dict, nested: bool) -> List[List[torch.Tensor]]:
+    """``[fold][recording]`` ratios of ``sel``: the fold's own model's for a selector with
+    a model (gated by the confidence for ``learned+confidence``), else one shared set."""
+    n_rec = len(recordings)
+    fs = recordings[0].sample_rate
+    if not get_selector(sel).needs_model:
+        pipe = Pipeline(p.replace(voice=sel), fs)
+        return [[pipe.features(rec.audio)[1].double() for rec in recordings]] * n_rec
+    with torch.no_grad():
+        out = [[models[(i, j if nested else i)](b["features"]).double()
+                for j, b in enumerate(base)] for i in range(n_rec)]
+    if issubclass(get_selector(sel), ConfidenceGated):
+        gate = Pipeline(p.replace(voice="confidence"), fs)
+        conf = [gate.features(rec.audio)[1].double() for rec in recordings]
+        out = [[torch.where(conf[j] > p.min_confidence, r, torch.zeros_like(r))
+                for j, r in enumerate(rows)] for rows in out]
+    return out
 
 
 def score_decisions(name: str, frame_s: float, frame_length: int,

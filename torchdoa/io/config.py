@@ -10,6 +10,7 @@ import tomllib
 from ..functional.head import MODELS
 from ..selectors import SELECTORS
 from ..selectors.confidence import CONFIDENCE_TIMINGS
+from ..selectors.gated import MIN_CONFIDENCE
 from ..weightings import WEIGHTINGS
 
 
@@ -35,6 +36,8 @@ class Params:
     phat_beta: tuple = ()
     # confidence: the correlation whose peak ratio the selector reads (xcorr, cc, phat, scot).
     confidence_timing: str = "phat"
+    # srmr+confidence, learned+confidence: the confidence a kept frame must exceed.
+    min_confidence: float = MIN_CONFIDENCE
 
     def __post_init__(self):
         object.__setattr__(self, "phat_beta", tuple(float(b) for b in self.phat_beta))
@@ -59,6 +62,9 @@ class Params:
             raise ValueError(f"history_s must be a positive number, got {self.history_s!r}")
         if self.timing == "phat_beta" and not self.phat_beta:
             raise ValueError("timing phat_beta needs its band exponents phat_beta (a list)")
+        if not (math.isfinite(self.min_confidence) and self.min_confidence >= 1.0):
+            raise ValueError(f"min_confidence must be a number >= 1 (the peak ratio's floor), "
+                             f"got {self.min_confidence!r}")
         if self.confidence_timing not in CONFIDENCE_TIMINGS:
             raise ValueError(f"confidence_timing must be one of {CONFIDENCE_TIMINGS}, got "
                              f"{self.confidence_timing!r}")

@@ -2,7 +2,7 @@
 pyroomacoustics keeps its ``doa.algorithms``.
 
 >>> sorted(SELECTORS)[:3]
-['confidence', 'learned', 'po']
+['confidence', 'learned', 'learned+confidence']
 
 A new selector is a :class:`Selector` subclass and one :func:`register_selector`
 call; the pipeline, the grid and TPE searches, ``compare`` and the streaming module
@@ -12,6 +12,7 @@ from typing import Dict, Type
 
 from .base import Selector, onset_with_previous
 from .confidence import ConfidenceSelector
+from .gated import confidence_gated
 from .learned import LearnedSelector
 from .power_onset import PowerOnset
 from .power_onset_literal import LiteralPowerOnset
@@ -40,7 +41,7 @@ def get_selector(name: str) -> Type[Selector]:
 
 
 for _cls in (SRMR, PowerOnset, LiteralPowerOnset, CausalSRMR, LearnedSelector, SileroSelector,
-             ConfidenceSelector):
+             ConfidenceSelector, confidence_gated(SRMR), confidence_gated(LearnedSelector)):
     register_selector(_cls)
 
 __all__ = ["Selector", "SELECTORS", "register_selector", "get_selector", "onset_with_previous"]

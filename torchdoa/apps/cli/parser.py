@@ -22,7 +22,7 @@ OBJECTIVE_NAMES = ("classification", "doa", "joint", "joint_reg")
 PARAM_FLAGS = {
     # flag: (field, type, help)
     "--voice": ("voice", str, "frame selection: srmr, po, po_literal, srmr_causal, learned, "
-                "silero or confidence"),
+                "silero, confidence, srmr+confidence or learned+confidence"),
     "--timing": ("timing", str, "ITD method: xcorr, cc, phat, scot or phat_beta"),
     "--frame": ("frame_s", float, "frame size in seconds"),
     "--step": ("step", float, "hop as a fraction of the frame"),
@@ -34,6 +34,8 @@ PARAM_FLAGS = {
     "--scot-width": ("scot_width", int, "SCOT smoothing half-width in bins"),
     "--history": ("history_s", float, "window of srmr_causal and learned in seconds"),
     "--selector-model": ("selector_model", str, "learned selector file (default: packaged)"),
+    "--min-confidence": ("min_confidence", float,
+                         "srmr+confidence, learned+confidence: the confidence a frame must exceed"),
     "--confidence-timing": ("confidence_timing", str,
                             "correlation the confidence selector reads: xcorr, cc, phat or scot"),
 }

@@ -1,0 +1,67 @@
+"""Selectors gated by the confidence: ``srmr+confidence`` and ``learned+confidence``.
+
+A frame passes when its selector keeps it and its correlation's confidence
+(:func:`~torchdoa.functional.itd.peak_ratio`, as the ``confidence`` selector reads it)
+exceeds ``min_confidence``: the selector says "speech", the confidence says "one clear
+direction". The ratio is the inner selector's where the confidence is above
+``min_confidence`` and 0 elsewhere, so the thresholds that the grid, TPE and
+``compare`` fit are the inner selector's own (any ``low >= 0`` rejects a gated frame;
+a probability selector's ``p > 0.5`` does too). The default ``min_confidence = 2``
+(the peak at least twice its strongest rival) is a definition, not a fitted value.
+"""
+from typing import Optional, Tuple, Type
+
+import torch
+from torch import Tensor, nn
+
+from ..functional.framing import FrameGeometry
+from ..functional.itd import SCOT_WIDTH
+from .base import Selector
+from .confidence import ConfidenceSelector
+
+MIN_CONFIDENCE = 2.0
+
+
+class ConfidenceGated(Selector):
+    """Base of the gated selectors; :func:`confidence_gated` makes one per selector."""
+
+    inner_class: Type[Selector] = Selector
+    needs_spectra = True
+    gate_options: Tuple[str, ...] = ("min_confidence", "confidence_timing", "scot_width")
+
+    def __init__(self, geometry: FrameGeometry, min_confidence: float = MIN_CONFIDENCE,
+                 confidence_timing: str = "phat", scot_width: int = SCOT_WIDTH,
+                 model: Optional[nn.Module] = None, **inner_options):
+        super().__init__(geometry)
+        if model is not None:
+            inner_options["model"] = model
+        self.inner = self.inner_class(geometry, **inner_options)
+        self.gate = ConfidenceSelector(geometry, confidence_timing, scot_width)
+        self.min_confidence = float(min_confidence)
+        self.inner_width = int(self.inner.width())
+
+    def width(self) -> int:
+        return self.inner_width + 1
+
+    def scores(self, frames: Tensor, spectra: Tensor, basis: Tensor, history: Tensor) -> Tensor:
+        return torch.cat([self.inner.scores(frames, spectra, basis, history),
+                          self.gate.scores(frames, spectra, basis, history)], -1)
+
+    def ratio(self, scores: Tensor, previous: Tensor, has_previous: Tensor,
+              starts: Tensor) -> Tensor:
+        n = self.inner_width
+        r = self.inner.ratio(scores[..., :n], previous[..., :n], has_previous, starts)
+        return torch.where(scores[..., n] > self.min_confidence, r, torch.zeros_like(r))
+
+
+def confidence_gated(inner: Type[Selector]) -> Type[Selector]:
+    """The selector ``<inner.name>+confidence``: ``inner`` gated by the confidence."""
+    if inner.stream_level:
+        raise ValueError(f"the {inner.name} selector decides from the whole stream and "
+                         "cannot be gated frame by frame")
+    attrs = {"name": f"{inner.name}+confidence", "inner_class": inner,
+             "needs_history": inner.needs_history, "needs_previous": inner.needs_previous,
+             "probability": inner.probability, "needs_model": inner.needs_model,
+             "options": tuple(dict.fromkeys(inner.options + ConfidenceGated.gate_options)),
+             "__doc__": f"``{inner.name}`` gated by the confidence (module docstring)."}
+    return type(f"{inner.__name__}ConfidenceGated", (ConfidenceGated,), attrs)
