@@ -177,3 +177,9 @@ def test_optimize_nested_scores_each_recording_without_it(example, tmp_path, cap
         results.append(r)
     ref = objectives_of(results, 0.2)["joint"]
     assert n["objectives"]["joint"] == pytest.approx(ref, rel=1e-4) or math.isinf(ref)
+
+
+def test_optimize_validate_plots_the_gap(tmp_path, capsys):
+    run_optimize(tmp_path, capsys, "--validate", "loo", "--plots", str(tmp_path / "plots"))
+    gap = tmp_path / "plots" / "grid_joint_in_sample_vs_held_out.png"
+    assert gap.stat().st_size > 10_000

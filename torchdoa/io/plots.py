@@ -22,7 +22,8 @@ def _save(fig, path: Union[str, Path], dpi: int = 100) -> Path:
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.tight_layout()
+    if fig.get_layout_engine() is None:  # constrained figures lay themselves out
+        fig.tight_layout()
     fig.savefig(path, dpi=dpi)
     plt.close(fig)
     return path
@@ -109,7 +110,8 @@ def _plot_held_out_gap(plt, res, objective: str, path: Path) -> Path:
     both = np.concatenate([ins[np.isfinite(ins)], held[np.isfinite(held)]])
     levels = np.linspace(both.min(), both.max(), 21) if both.size and both.max() > both.min() \
         else 20
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4.5), sharey=True)
+    # constrained layout: one colour bar shared by both panels
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.5), sharey=True, layout="constrained")
     for ax, arr, title in ((axes[0], ins, "in-sample"), (axes[1], held, "held out")):
         cs = ax.contourf(res.steps, res.frames, arr, levels=levels, cmap="viridis")
         ax.set_xlabel("step size (fraction of frame)")
