@@ -1,5 +1,7 @@
 """The confidence of each estimate (the track's and the stream's last column) and the
 ``confidence`` selector that gates on it, through estimate, grid, TPE and streaming."""
+import math
+
 import numpy as np
 import pytest
 import torch
@@ -191,3 +193,42 @@ def test_compare_gates_each_folds_own_model(example):
         for j, rec in enumerate(recs):
             ref = Pipeline(p, rec.sample_rate, selector=models[(i, i)]).estimate(rec.audio).ratio
             torch.testing.assert_close(got[i][j].float(), ref, rtol=1e-5, atol=1e-6)
+
+
+def test_compare_weightings_scores_each_recording_held_out(example):
+    from torchdoa.experiments.compare import compare_selectors, compare_weightings
+    from torchdoa.tuning.thresholds import held_out_thresholds
+
+    recs = example.recordings
+    base = Params(ear_distance_m=example.ear_distance_m, step=0.5)
+    rows = compare_weightings(recs, base, ["phat", "scot"], [0.2])
+    # The phat row is compare_selectors' srmr row at the same framing.
+    ref = [r for r in compare_selectors(recs, base.replace(timing="phat"), ["srmr"], [0.2],
+                                        reference=False) if r.selector == "srmr"][0]
+    assert (rows[0].f1, rows[0].mse) == pytest.approx((ref.f1, ref.mse), rel=1e-9)
+    # Each recording's MAE: its good speech frames under the thresholds fitted without it.
+    for row in rows:
+        p = base.replace(timing=row.weighting, frame_s=0.2)
+        for rec, (low, high) in zip(recs, held_out_thresholds(recs, p), strict=True):
+            track = Pipeline(p.replace(low=low, high=high), rec.sample_rate).estimate(rec.audio)
+            speech, truth = rec.labels.frames(track.times)
+            kept = track.good & speech
+            err = np.degrees(np.abs(track.azimuth.double()[kept] - truth[kept]).numpy())
+            expected = float(err.mean()) if err.size else math.inf  # no frame kept: no MAE
+            assert row.mae_by_recording[rec.id] == pytest.approx(expected, rel=1e-4)
+        assert sum(math.isfinite(v) for v in row.mae_by_recording.values()) >= 2
+        assert 0 < row.compute_median_ms <= row.compute_p99_ms
+    with pytest.raises(ValueError, match="model"):
+        compare_weightings(recs, base.replace(voice="learned"), ["phat"], [0.2])
+
+
+def test_compare_weightings_cli(capsys):
+    import json
+
+    from torchdoa.cli import main
+
+    assert main(["compare", "--weightings", "phat,cc", "--frames", "0.2", "--step", "0.5",
+                 "--json", "--no-progress"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["selector"] == "srmr" and [r["weighting"] for r in out["rows"]] == ["phat", "cc"]
+    assert set(out["rows"][0]["mae_by_recording"]) == {"r01", "r03", "r05"}

@@ -198,3 +198,96 @@ def rows_to_json(rows: Sequence[CompareRow]) -> List[Dict]:
                 d[k] = str(v)
         out.append(d)
     return out
+
+
+@dataclass
+class WeightingRow:
+    """One timing method at one frame size, held out (:func:`compare_weightings`)."""
+
+    weighting: str
+    frame_s: float
+    f1: float
+    mse: float
+    mae_deg: float
+    latency_mean_s: float
+    n_onsets: int
+    n_detected: int
+    mae_by_recording: Dict[str, float]  # held-out good speech frames of each recording
+    compute_median_ms: float  # TorchScript, per 10 ms chunk, one thread
+    compute_p99_ms: float
+
+    def markdown(self, focus: Sequence[str]) -> str:
+        each = " | ".join(f"{self.mae_by_recording.get(r, math.nan):.2f}" for r in focus)
+        return (f"| {self.weighting} | {self.frame_s:.2f} | {self.f1:.3f} | {self.mse:.4f} | "
+                f"{self.mae_deg:.2f} | {each} | {self.latency_mean_s:.3f} | "
+                f"{self.n_detected}/{self.n_onsets} | {self.compute_median_ms:.3f} / "
+                f"{self.compute_p99_ms:.3f} |")
+
+
+def weightings_header(focus: Sequence[str]) -> str:
+    cols = "".join(f" MAE {r} (deg) |" for r in focus)
+    return ("| weighting | frame (s) | F1 | MSE (rad^2) | MAE (deg) |" + cols +
+            " latency mean (s) | onsets detected | compute median / p99 (ms/chunk) |\n" +
+            "|---" * (8 + len(focus)) + "|")
+
+
+def compare_weightings(recordings: Sequence[Recording], params: Params, weightings: Sequence[str],
+                       frames: Sequence[float] = (0.34,), objective: str = "joint",
+                       lam: float = 0.5, tolerance_deg: float = 20.0, chunk_s: float = CHUNK_S,
+                       progress: Optional[Callable[[str], None]] = None) -> List[WeightingRow]:
+    """Timing methods side by side with ``params``' selector, leave-one-recording-out:
+    the selector's thresholds fitted on the other recordings for each held-out one (a
+    probability selector decides ``p > 0.5``), F1, MSE and MAE as in
+    :func:`compare_selectors`, each recording's own held-out MAE, the onset latency, and
+    the TorchScript module's compute per ``chunk_s`` chunk (one thread, the first
+    recording streamed)."""
+    from ..core.streaming import StreamingDOA, script
+    from .latency import stream_recording
+
+    for w in weightings:
+        Params(timing=w)  # a clear error for an unknown name
+    if get_selector(params.voice).needs_model:
+        raise ValueError(f"compare --weightings fits thresholds per fold; the {params.voice} "
+                         "selector's model would need training per fold: pick a selector "
+                         "without a model (srmr, po, srmr_causal, confidence...)")
+    if len(recordings) < 2:
+        raise ValueError("leave-one-recording-out needs at least 2 recordings")
+    fs = recordings[0].sample_rate
+    weights = torch.tensor([r.weight for r in recordings], dtype=torch.float64)
+    rows = []
+    for frame_s in frames:
+        for w in weightings:
+            p = params.replace(timing=w, frame_s=frame_s)
+            base = [recording_selector_frames(rec, p) for rec in recordings]
+            speech = [b["speech"] for b in base]
+            sq_err = [b["error"].square() for b in base]
+            ratios = _fold_ratios(p.voice, p, recordings, base, {}, False)[0]
+            goods = []
+            for i in range(len(recordings)):
+                if get_selector(p.voice).probability:
+                    low, high = DECISION
+                else:
+                    low, high = fit_without(i, ratios, speech, sq_err, weights, frame_s,
+                                            objective, lam)
+                goods.append((ratios[i] > low) & (ratios[i] < high))
+            length, _ = frame_geometry(frame_s, p.step, fs)
+            r = score_decisions(w, frame_s, length, recordings, base, goods, weights, lam,
+                                tolerance_deg, chunk_s)
+            mae = {}
+            for rec, b, g in zip(recordings, base, goods, strict=True):
+                kept = g & b["speech"]
+                mae[rec.id] = (math.degrees(float(b["error"][kept].abs().mean()))
+                               if bool(kept.any()) else math.inf)
+            threads = torch.get_num_threads()
+            torch.set_num_threads(1)
+            try:
+                compute = stream_recording(script(StreamingDOA(p, fs)), recordings[0].audio, fs,
+                                           chunk_s).chunk_compute_s * 1e3
+            finally:
+                torch.set_num_threads(threads)
+            rows.append(WeightingRow(w, frame_s, r.f1, r.mse, r.mae_deg, r.latency_mean_s,
+                                     r.n_onsets, r.n_detected, mae,
+                                     float(np.median(compute)), float(np.percentile(compute, 99))))
+            if progress is not None:
+                progress(f"{w} at {frame_s:.2f} s: F1 {r.f1:.3f}, MSE {r.mse:.4f}")
+    return rows

@@ -28,6 +28,13 @@ def add_arguments(p) -> None:
     p.add_argument("--fit-probability-thresholds", action="store_true",
                    help="fit silero's and the learned selector's thresholds too (nested)")
     p.add_argument("--plot", type=Path, help="PNG of F1, MSE and latency per frame size")
+    p.add_argument("--weightings",
+                   help="compare these timing methods instead (comma-separated, e.g. "
+                        "phat,scot,cc,xcorr) with the --voice selector, thresholds fitted "
+                        "per fold; prints each recording of --focus on its own and the "
+                        "TorchScript compute per chunk")
+    p.add_argument("--focus", help="recordings whose held-out MAE --weightings prints on "
+                                   "their own (default: those of the highest weight)")
 
 
 def run(args) -> int:
@@ -35,6 +42,8 @@ def run(args) -> int:
 
     ds = load_dataset_arg(args)
     base = resolve_params(args, ds)
+    if args.weightings:
+        return _weightings(args, ds, base)
     reference = None
     if args.reference:
         table = params_table(args.reference)
@@ -59,4 +68,27 @@ def run(args) -> int:
         from ...io.plots import plot_compare
 
         print(f"wrote {plot_compare(rows, args.plot)}", file=sys.stderr)
+    return 0
+
+
+def _weightings(args, ds, base) -> int:
+    from ...experiments.compare import compare_weightings, weightings_header
+    from ...io.reports import jsonable
+
+    recs = ds.split(args.split)
+    top = max(r.weight for r in recs)
+    focus = ([f.strip() for f in args.focus.split(",")] if args.focus
+             else [r.id for r in recs if r.weight == top])
+    rows = compare_weightings(recs, base, [w.strip() for w in args.weightings.split(",")],
+                              number_list(args.frames, "--frames"), args.objective, args.lam,
+                              args.tolerance, progress=say(args))
+    if args.json:
+        print(json.dumps({"selector": base.voice, "rows": [
+            {**jsonable({k: v for k, v in vars(r).items() if k != "mae_by_recording"}),
+             "mae_by_recording": jsonable(r.mae_by_recording)} for r in rows]}))
+    else:
+        print(f"selector {base.voice}, leave-one-recording-out (thresholds fitted per fold for "
+              f"{args.objective})")
+        print(weightings_header(focus))
+        print("\n".join(r.markdown(focus) for r in rows))
     return 0
