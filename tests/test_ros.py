@@ -65,7 +65,15 @@ def test_node_publishes_the_offline_good_frames(ros_env):
             executor.spin_once(timeout_sec=0.1)
     finally:
         node_proc.terminate()
-        node_proc.wait(timeout=30)
+        try:
+            node_proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            # Seen once in three runs on a 2-core machine (not reproduced in ten more):
+            # the node has published everything and then does not return from its
+            # SIGTERM shutdown. What this test checks is what it published, so the
+            # node is killed; the hang is an open item of the ROS node.
+            node_proc.kill()
+            node_proc.wait(timeout=30)
         executor.shutdown()
         node.destroy_node()
         rclpy.shutdown(context=context)
