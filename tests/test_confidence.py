@@ -213,7 +213,7 @@ def test_compare_weightings_scores_each_recording_held_out(example):
             track = Pipeline(p.replace(low=low, high=high), rec.sample_rate).estimate(rec.audio)
             speech, truth = rec.labels.frames(track.times)
             kept = track.good & speech
-            err = np.degrees(np.abs(track.azimuth.double()[kept] - truth[kept]).numpy())
+            err = np.degrees((track.azimuth.double()[kept] - truth[kept]).abs().numpy())
             expected = float(err.mean()) if err.size else math.inf  # no frame kept: no MAE
             assert row.mae_by_recording[rec.id] == pytest.approx(expected, rel=1e-4)
         assert sum(math.isfinite(v) for v in row.mae_by_recording.values()) >= 2
