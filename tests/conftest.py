@@ -96,3 +96,25 @@ def assert_trials_equal_pipeline(recordings, trials, base, objective="joint", re
             n_finite += 1
             assert t.value == pytest.approx(ref, rel=rel), p
     return n_finite
+
+
+def assert_stream_rows_equal_estimate(params, audio, sample_rate: int) -> None:
+    """TorchScript (160-sample chunks) and pt2 (1000-sample chunks) rows equal
+    ``estimate``'s, every column."""
+    from torchdoa import Pipeline, StreamingDOA
+    from torchdoa.core.streaming import export_program, initial_state, script
+
+    track = Pipeline(params, sample_rate).estimate(audio)
+    ref = torch.stack([track.times.float(), track.itd, track.azimuth, track.ratio,
+                       track.good.float(), track.confidence], 1)
+    module = script(StreamingDOA(params, sample_rate))
+    rows = torch.cat([module(c) for c in torch.split(audio, 160, -1)])
+    torch.testing.assert_close(rows, ref, rtol=1e-5, atol=1e-6)
+    stream = StreamingDOA(params, sample_rate)
+    step = export_program(stream).module()
+    state = initial_state(stream.frame_length, stream.buffer_length, stream.previous_width)
+    got = []
+    for c in torch.split(audio, 1000, -1):
+        out, valid, *state = step(c, *state)
+        got.append(out[valid])
+    torch.testing.assert_close(torch.cat(got), ref, rtol=1e-5, atol=1e-6)

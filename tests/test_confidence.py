@@ -5,11 +5,14 @@ import math
 import numpy as np
 import pytest
 import torch
-from conftest import assert_grid_equals_pipeline, assert_trials_equal_pipeline
+from conftest import (
+    assert_grid_equals_pipeline,
+    assert_stream_rows_equal_estimate,
+    assert_trials_equal_pipeline,
+)
 from test_itd import numpy_peak_ratio
 
-from torchdoa import Params, Pipeline, SearchSpace, StreamingDOA, load_dataset
-from torchdoa.core.streaming import export_program, initial_state, script
+from torchdoa import Params, Pipeline, SearchSpace, load_dataset
 from torchdoa.dataset import example_path
 from torchdoa.framing import frame_signal
 from torchdoa.itd import gcc
@@ -72,21 +75,7 @@ def test_grid_and_tpe_with_the_confidence_selector(example, tmp_path):
 def test_stream_rows_carry_the_confidence(example):
     rec = example.recordings[2]
     p = Params(voice="confidence", frame_s=0.2, step=0.5, low=2.0, high=100.0)
-    audio = rec.audio.float()
-    track = Pipeline(p, rec.sample_rate).estimate(audio)
-    ref = torch.stack([track.times.float(), track.itd, track.azimuth, track.ratio,
-                       track.good.float(), track.confidence], 1)
-    module = script(StreamingDOA(p, rec.sample_rate))
-    rows = torch.cat([module(c) for c in torch.split(audio, 160, -1)])
-    torch.testing.assert_close(rows, ref, rtol=1e-5, atol=1e-6)
-    stream = StreamingDOA(p, rec.sample_rate)
-    step = export_program(stream).module()
-    state = initial_state(stream.frame_length, stream.buffer_length, stream.previous_width)
-    got = []
-    for c in torch.split(audio, 1000, -1):
-        out, valid, *state = step(c, *state)
-        got.append(out[valid])
-    torch.testing.assert_close(torch.cat(got), ref, rtol=1e-5, atol=1e-6)
+    assert_stream_rows_equal_estimate(p, rec.audio.float(), rec.sample_rate)
 
 
 def test_confidence_report_bins_each_fold_by_the_other_recordings(example):
@@ -159,21 +148,7 @@ def test_stream_rows_of_a_gated_selector(example, voice):
     rec = example.recordings[2]
     p = Params(voice=voice, frame_s=0.2, step=0.5, low=0.5 if "learned" in voice else 1.5,
                high=2.0 if "learned" in voice else 7.0)
-    audio = rec.audio.float()
-    track = Pipeline(p, rec.sample_rate).estimate(audio)
-    ref = torch.stack([track.times.float(), track.itd, track.azimuth, track.ratio,
-                       track.good.float(), track.confidence], 1)
-    module = script(StreamingDOA(p, rec.sample_rate))
-    rows = torch.cat([module(c) for c in torch.split(audio, 160, -1)])
-    torch.testing.assert_close(rows, ref, rtol=1e-5, atol=1e-6)
-    stream = StreamingDOA(p, rec.sample_rate)
-    step = export_program(stream).module()
-    state = initial_state(stream.frame_length, stream.buffer_length, stream.previous_width)
-    got = []
-    for c in torch.split(audio, 1000, -1):
-        out, valid, *state = step(c, *state)
-        got.append(out[valid])
-    torch.testing.assert_close(torch.cat(got), ref, rtol=1e-5, atol=1e-6)
+    assert_stream_rows_equal_estimate(p, rec.audio.float(), rec.sample_rate)
 
 
 def test_compare_gates_each_folds_own_model(example):

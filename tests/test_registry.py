@@ -8,19 +8,21 @@ from typing import Tuple
 import numpy as np
 import pytest
 import torch
-from conftest import assert_grid_equals_pipeline, assert_trials_equal_pipeline
+from conftest import (
+    assert_grid_equals_pipeline,
+    assert_stream_rows_equal_estimate,
+    assert_trials_equal_pipeline,
+)
 from torch import Tensor
 
 from torchdoa import (
     Params,
     Pipeline,
-    StreamingDOA,
     load_dataset,
     register_selector,
     register_weighting,
 )
 from torchdoa.config import SearchSpace
-from torchdoa.core.streaming import export_program, initial_state, script
 from torchdoa.dataset import example_path
 from torchdoa.functional import cross_spectrum, lags_from_cross_spectrum
 from torchdoa.selectors import SELECTORS, Selector
@@ -137,27 +139,9 @@ def test_grid_and_tpe_with_a_registered_selector(example, tmp_path):
     assert_trials_equal_pipeline(recs, tpe.trials, base, rel=1e-4)
 
 
-def stream_rows_equal_estimate(params: Params, audio: Tensor, sample_rate: int) -> None:
-    """TorchScript (160-sample chunks) and pt2 (1000-sample chunks) rows equal estimate's."""
-    track = Pipeline(params, sample_rate).estimate(audio)
-    ref = torch.stack([track.times.float(), track.itd, track.azimuth, track.ratio,
-                       track.good.float(), track.confidence], 1)
-    module = script(StreamingDOA(params, sample_rate))
-    rows = torch.cat([module(c) for c in torch.split(audio, 160, -1)])
-    torch.testing.assert_close(rows, ref, rtol=1e-5, atol=1e-6)
-    step = export_program(StreamingDOA(params, sample_rate)).module()
-    stream = StreamingDOA(params, sample_rate)
-    state = initial_state(stream.frame_length, stream.buffer_length, stream.previous_width)
-    got = []
-    for c in torch.split(audio, 1000, -1):
-        out, valid, *state = step(c, *state)
-        got.append(out[valid])
-    torch.testing.assert_close(torch.cat(got), ref, rtol=1e-5, atol=1e-6)
-
-
 def test_streaming_with_a_registered_selector(example):
     rec = example.recordings[1]
-    stream_rows_equal_estimate(TOY, rec.audio.float(), rec.sample_rate)
+    assert_stream_rows_equal_estimate(TOY, rec.audio.float(), rec.sample_rate)
 
 
 def test_registered_weighting_is_a_valid_timing():
@@ -200,4 +184,4 @@ def test_grid_and_tpe_with_a_stateful_weighting(example, tmp_path):
 def test_streaming_with_a_stateful_weighting(example):
     rec = example.recordings[1]
     audio = rec.audio.float()
-    stream_rows_equal_estimate(STATEFUL, audio, rec.sample_rate)
+    assert_stream_rows_equal_estimate(STATEFUL, audio, rec.sample_rate)

@@ -124,20 +124,29 @@ def compare_selectors(recordings: Sequence[Recording], params: Params = Params()
         sq_err = [b["error"].square() for b in base]
         for sel in selectors:
             fold_ratios = _fold_ratios(sel, p, recordings, base, models, nested)
-            goods = []
-            for i in range(n_rec):
-                ratios = fold_ratios[i]
-                if get_selector(sel).probability and not fit_probability_thresholds:
-                    low, high = DECISION
-                else:
-                    low, high = fit_without(i, ratios, speech, sq_err, weights, frame_s,
-                                            objective, lam)
-                goods.append((ratios[i] > low) & (ratios[i] < high))
+            goods = held_out_goods(sel, fold_ratios, speech, sq_err, weights, frame_s, objective,
+                                   lam, fit_probability_thresholds)
             rows.append(score_decisions(sel, frame_s, length, recordings, base, goods, weights,
                                         lam, tolerance_deg, chunk_s))
             if progress is not None:
                 progress(f"{sel} at {frame_s:.2f} s: F1 {rows[-1].f1:.3f}, MSE {rows[-1].mse:.4f}")
     return rows
+
+
+def held_out_goods(sel: str, fold_ratios: List[List[torch.Tensor]], speech, sq_err,
+                   weights: torch.Tensor, frame_s: float, objective: str, lam: float,
+                   fit_probability_thresholds: bool = False) -> List[torch.Tensor]:
+    """Each recording's good flags under its fold's thresholds: fitted on the other
+    recordings' ``fold_ratios[i]`` (``[fold][recording]``), or ``p > 0.5`` for a
+    probability selector unless ``fit_probability_thresholds``."""
+    goods = []
+    for i, ratios in enumerate(fold_ratios):
+        if get_selector(sel).probability and not fit_probability_thresholds:
+            low, high = DECISION
+        else:
+            low, high = fit_without(i, ratios, speech, sq_err, weights, frame_s, objective, lam)
+        goods.append((ratios[i] > low) & (ratios[i] < high))
+    return goods
 
 
 def _fold_ratios(sel: str, p: Params, recordings: Sequence[Recording], base: List[Dict],
@@ -261,15 +270,8 @@ def compare_weightings(recordings: Sequence[Recording], params: Params, weightin
             base = [recording_selector_frames(rec, p) for rec in recordings]
             speech = [b["speech"] for b in base]
             sq_err = [b["error"].square() for b in base]
-            ratios = _fold_ratios(p.voice, p, recordings, base, {}, False)[0]
-            goods = []
-            for i in range(len(recordings)):
-                if get_selector(p.voice).probability:
-                    low, high = DECISION
-                else:
-                    low, high = fit_without(i, ratios, speech, sq_err, weights, frame_s,
-                                            objective, lam)
-                goods.append((ratios[i] > low) & (ratios[i] < high))
+            goods = held_out_goods(p.voice, _fold_ratios(p.voice, p, recordings, base, {}, False),
+                                   speech, sq_err, weights, frame_s, objective, lam)
             length, _ = frame_geometry(frame_s, p.step, fs)
             r = score_decisions(w, frame_s, length, recordings, base, goods, weights, lam,
                                 tolerance_deg, chunk_s)

@@ -16,9 +16,14 @@ def json_number(v):
         return "nan"
     return v
 
-def jsonable(d: Dict) -> Dict:
-    """``d`` with every float made JSON-safe by :func:`json_number`."""
-    return {k: json_number(v) for k, v in d.items()}
+def jsonable(value):
+    """``value`` (a dict, list or tuple, nested to any depth) with every float made
+    JSON-safe by :func:`json_number`."""
+    if isinstance(value, dict):
+        return {k: jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [jsonable(v) for v in value]
+    return json_number(value)
 
 
 def load_track_csv(path: Union[str, Path]) -> Dict[str, np.ndarray]:

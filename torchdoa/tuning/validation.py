@@ -96,15 +96,16 @@ def fold_pairs(n_good: torch.Tensor, n_speech: torch.Tensor, tp: torch.Tensor,
 
 def held_out_counts(counts: Dict[str, torch.Tensor], picks: torch.Tensor,
                     folds: Sequence[Sequence[int]]) -> Dict[str, torch.Tensor]:
-    """The held-out recordings' counts at their fold's pair: ``(P, R)`` counts and
-    ``(folds,)`` picks -> ``(R',)`` counts of the recordings some fold holds out, in
-    recording order, with ``"recordings"`` their indices."""
+    """The held-out recordings' counts at their fold's pick: ``(C, R)`` counts (``C``
+    threshold pairs, or configurations; ``n_speech`` may be ``(R,)``) and ``(folds,)``
+    picks -> ``(R',)`` counts of the recordings some fold holds out, in recording
+    order, with ``"recordings"`` their indices."""
     owner = {i: f for f, held in enumerate(folds) for i in held}
     recs = sorted(owner)
-    pair = torch.tensor([int(picks[owner[i]]) for i in recs])
+    pick = torch.tensor([int(picks[owner[i]]) for i in recs])
     idx = torch.tensor(recs)
-    out = {k: counts[k][pair, idx] for k in ("n_good", "tp", "sse")}
-    out["n_speech"] = counts["n_speech"][idx]
+    out = {k: counts[k][pick, idx] if counts[k].dim() == 2 else counts[k][idx]
+           for k in ("n_good", "tp", "sse", "n_speech")}
     out["recordings"] = idx
     return out
 
@@ -170,11 +171,6 @@ def nested_choice(inner: torch.Tensor, outer: Dict[str, torch.Tensor],
     recordings the folds hold out, each under its fold's choice (``recordings``).
     """
     choice = torch.argmin(inner, 0)
-    owner = {i: f for f, held in enumerate(folds) for i in held}
-    recs = sorted(owner)
-    pick = torch.tensor([int(choice[owner[i]]) for i in recs])
-    idx = torch.tensor(recs)
-    out = {k: outer[k][pick, idx] for k in ("n_good", "tp", "sse", "n_speech")}
+    out = held_out_counts(outer, choice, folds)
     out["choice"] = choice
-    out["recordings"] = idx
     return out

@@ -83,9 +83,7 @@ def _weightings(args, ds, base) -> int:
                               number_list(args.frames, "--frames"), args.objective, args.lam,
                               args.tolerance, progress=say(args))
     if args.json:
-        print(json.dumps({"selector": base.voice, "rows": [
-            {**jsonable({k: v for k, v in vars(r).items() if k != "mae_by_recording"}),
-             "mae_by_recording": jsonable(r.mae_by_recording)} for r in rows]}))
+        print(json.dumps({"selector": base.voice, "rows": [jsonable(vars(r)) for r in rows]}))
     else:
         print(f"selector {base.voice}, leave-one-recording-out (thresholds fitted per fold for "
               f"{args.objective})")

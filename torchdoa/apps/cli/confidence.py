@@ -19,7 +19,7 @@ def add_arguments(p) -> None:
 
 def run(args) -> int:
     from ...experiments.confidence import ERROR_HEADER, GATE_KEEP, confidence_report
-    from ...io.reports import json_number, jsonable
+    from ...io.reports import jsonable
 
     ds = load_dataset_arg(args)
     params = resolve_params(args, ds)
@@ -29,8 +29,7 @@ def run(args) -> int:
         print(json.dumps({"deciles": [jsonable(asdict(r)) for r in report.deciles],
                           "gates": [jsonable(asdict(r)) for r in report.gates],
                           "keep": list(GATE_KEEP),
-                          "per_recording_rmse_deg": {k: [json_number(v) for v in vs]
-                                                     for k, vs in report.per_recording.items()}}))
+                          "per_recording_rmse_deg": jsonable(report.per_recording)}))
     else:
         print(f"dataset {ds.name}, split {args.split}, timing {params.timing}, "
               f"{params.frame_s:g} s frames: every labelled speech frame, leave-one-recording-out "

@@ -6,6 +6,7 @@ import time
 from pathlib import Path
 
 from ...io.config import save_params
+from ...io.reports import jsonable
 from .parser import OBJECTIVE_NAMES, load_dataset_arg, resolve_params
 
 NAME = "optimize"
@@ -74,6 +75,29 @@ def _grid(args, recs, space, base):
     return dict(bests)[args.objective], res.n_evaluated, bests
 
 
+def _score_folds(recs, folds, params_of, lam: float):
+    """Each fold's held-out recordings scored by the pipeline with ``params_of(fold)``:
+    the results and the parameters, each in recording order."""
+    from ...core.pipeline import Pipeline
+
+    results, params = {}, {}
+    for f, members in enumerate(folds):
+        p = params_of(f)
+        ev = Pipeline(p, recs[0].sample_rate).evaluate([recs[i] for i in members], lam)
+        for i, r in zip(members, ev.recordings, strict=True):
+            results[i], params[i] = r, p
+    order = sorted(results)
+    return [results[i] for i in order], [params[i] for i in order]
+
+
+def _part(results, objectives) -> dict:
+    """Objectives and per-recording scores of one column of the validation report."""
+    return {"objectives": objectives,
+            "recordings": {r.id: {"f1": r.f1, "mse": r.mse,
+                                  "rmse_deg": math.degrees(math.sqrt(r.mse)),
+                                  "mae_deg": r.mae_deg} for r in results}}
+
+
 def _validation_report(args, res, recs, folds) -> dict:
     """In-sample and held-out scores of the configuration the cross-validation picked,
     per recording, each held-out recording scored by the pipeline with the thresholds
@@ -82,52 +106,30 @@ def _validation_report(args, res, recs, folds) -> dict:
 
     o = args.objective
     index = res.best_index(o, held_out=True)
-    rate = recs[0].sample_rate
-    in_sample = Pipeline(res.params_at(o, index), rate).evaluate(recs, args.lam)
-    held = {}
-    thresholds = {}
-    for f, members in enumerate(folds):
-        p = res.params_at(o, index, int(res.held_out_pair[o][index + (f,)]))
-        for i, r in zip(members, Pipeline(p, rate).evaluate([recs[i] for i in members],
-                                                               args.lam).recordings, strict=True):
-            held[i] = r
-            thresholds[recs[i].id] = [p.low, p.high]
-    held_rows = [held[i] for i in sorted(held)]
-    scheme = args.validate or "auto"
-
-    def part(results, objectives):
-        return {"objectives": objectives,
-                "recordings": {r.id: {"f1": r.f1, "mse": r.mse,
-                                      "rmse_deg": math.degrees(math.sqrt(r.mse)),
-                                      "mae_deg": r.mae_deg} for r in results}}
-
-    out = {"scheme": scheme, "folds": [[recs[i].id for i in m] for m in folds],
-           "thresholds": thresholds,
-           "held_out": part(held_rows, objectives_of(held_rows, res.frames[index[2]], args.lam)),
-           "in_sample": part(in_sample.recordings, in_sample.objectives)}
+    in_sample = Pipeline(res.params_at(o, index), recs[0].sample_rate).evaluate(recs, args.lam)
+    held, params = _score_folds(
+        recs, folds, lambda f: res.params_at(o, index, int(res.held_out_pair[o][index + (f,)])),
+        args.lam)
+    out = {"scheme": args.validate or "auto", "folds": [[recs[i].id for i in m] for m in folds],
+           "thresholds": {r.id: [p.low, p.high] for r, p in zip(held, params, strict=True)},
+           "held_out": _part(held, objectives_of(held, res.frames[index[2]], args.lam)),
+           "in_sample": _part(in_sample.recordings, in_sample.objectives)}
     if args.nested:
-        out["nested"] = _nested_report(args, res, recs, folds, part)
+        out["nested"] = _nested_report(args, res, recs, folds)
     return out
 
 
-def _nested_report(args, res, recs, folds, part) -> dict:
+def _nested_report(args, res, recs, folds) -> dict:
     """Each recording scored by the pipeline with the configuration and thresholds its
     outer fold's search chose without it."""
-    from ...core.pipeline import Pipeline
-
     nested = res.nested(args.objective, args.lam)
-    rate = recs[0].sample_rate
-    rows, chosen = {}, {}
-    for f, members in enumerate(folds):
-        p = res.params_at(args.objective, tuple(nested["choice"][f].tolist()),
-                          int(nested["pairs"][f]))
-        for i, r in zip(members, Pipeline(p, rate).evaluate([recs[i] for i in members],
-                                                               args.lam).recordings, strict=True):
-            rows[i] = r
-            chosen[recs[i].id] = {k: getattr(p, k) for k in KEYS}
-    report = part([rows[i] for i in sorted(rows)],
-                  {k: float(nested[k]) for k in ("classification", "doa", "joint", "joint_reg")})
-    report["chosen"] = chosen
+    rows, params = _score_folds(
+        recs, folds, lambda f: res.params_at(args.objective, tuple(nested["choice"][f].tolist()),
+                                             int(nested["pairs"][f])), args.lam)
+    report = _part(rows, {k: float(nested[k]) for k in ("classification", "doa", "joint",
+                                                          "joint_reg")})
+    report["chosen"] = {r.id: {k: getattr(p, k) for k in KEYS}
+                        for r, p in zip(rows, params, strict=True)}
     return report
 
 
@@ -186,7 +188,7 @@ def run(args) -> int:
     if args.json:
         out = _json(args, best, summary, n_eval, wall)
         if args.validation is not None:
-            out["validation"] = _jsonable_tree(args.validation)
+            out["validation"] = jsonable(args.validation)
         print(json.dumps(out))
     else:
         print(f"{args.method} search, {n_eval} evaluated in {wall:.1f} s\n")
@@ -194,16 +196,6 @@ def run(args) -> int:
         if args.validation is not None:
             print(_validation_table(args.validation, args.objective))
     return 0
-
-
-def _jsonable_tree(value):
-    from ...io.reports import json_number
-
-    if isinstance(value, dict):
-        return {k: _jsonable_tree(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_jsonable_tree(v) for v in value]
-    return json_number(value)
 
 
 def _validation_table(v: dict, objective: str) -> str:
