@@ -86,9 +86,11 @@ def assert_trials_equal_pipeline(recordings, trials, base, objective="joint", re
         if not 0 < low < high:
             assert math.isinf(t.value)
             continue
+        options = {k: v for k, v in t.params.items()
+                   if k not in ("voice", "timing", "frame_s", "step", "low_q", "high_q")}
         p = base.replace(voice=t.params["voice"], timing=t.params["timing"],
                          frame_s=round(t.params["frame_s"], 10), step=round(t.params["step"], 10),
-                         low=low, high=high)
+                         low=low, high=high, **options)
         ref = Pipeline(p, recordings[0].sample_rate).evaluate(recordings).objectives[objective]
         if math.isinf(ref):
             assert math.isinf(t.value), p
@@ -98,9 +100,11 @@ def assert_trials_equal_pipeline(recordings, trials, base, objective="joint", re
     return n_finite
 
 
-def assert_stream_rows_equal_estimate(params, audio, sample_rate: int) -> None:
+def assert_stream_rows_equal_estimate(params, audio, sample_rate: int, rtol: float = 1e-5
+                                      ) -> None:
     """TorchScript (160-sample chunks) and pt2 (1000-sample chunks) rows equal
-    ``estimate``'s, every column."""
+    ``estimate``'s, every column (``rtol`` of float32 arithmetic, summed in another
+    order in blocks of frames than frame by frame)."""
     from torchdoa import Pipeline, StreamingDOA
     from torchdoa.core.streaming import export_program, initial_state, script
 
@@ -109,7 +113,7 @@ def assert_stream_rows_equal_estimate(params, audio, sample_rate: int) -> None:
                        track.good.float(), track.confidence], 1)
     module = script(StreamingDOA(params, sample_rate))
     rows = torch.cat([module(c) for c in torch.split(audio, 160, -1)])
-    torch.testing.assert_close(rows, ref, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(rows, ref, rtol=rtol, atol=1e-6)
     stream = StreamingDOA(params, sample_rate)
     step = export_program(stream).module()
     state = initial_state(stream.frame_length, stream.buffer_length, stream.previous_width)
@@ -117,4 +121,4 @@ def assert_stream_rows_equal_estimate(params, audio, sample_rate: int) -> None:
     for c in torch.split(audio, 1000, -1):
         out, valid, *state = step(c, *state)
         got.append(out[valid])
-    torch.testing.assert_close(torch.cat(got), ref, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(torch.cat(got), ref, rtol=rtol, atol=1e-6)

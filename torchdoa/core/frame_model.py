@@ -89,6 +89,11 @@ class FrameModel(nn.Module):
         self.state_widths: List[int] = [int(w.state_width()) for w in self.weightings]
         self.register_buffer("basis", lag_basis(2 * geometry.frame_length, geometry.max_lag,
                                                 torch.float64), persistent=False)
+        # What at_hop rebuilds from; the weightings' options, for the lattice's cache keys.
+        self.params = params
+        self.options = repr(sorted({k: v for cls in w_classes
+                                    for k, v in _options(cls, params).items()}.items()))
+        self._at_hop: Dict[Tuple[int, str], FrameModel] = {}
         # The fixed matrices are computed in float64 and cast once, as the functions do.
         self.to(dtype)
 
@@ -100,6 +105,19 @@ class FrameModel(nn.Module):
         models = {params.voice: model} if model is not None else None
         return cls(geometry_of(params, sample_rate), [params.timing], [params.voice], params,
                    models, dtype)
+
+    @torch.jit.unused
+    def at_hop(self, hop: int, timing: str) -> "FrameModel":
+        """The model of the stateful weighting ``timing`` alone for frames ``hop``
+        samples apart (its time constants are in seconds, so its state depends on the
+        hop): the lattice runs each step's stateful ITDs with it."""
+        key = (hop, timing)
+        if key not in self._at_hop:
+            geometry = FrameGeometry(self.sample_rate, self.frame_length, hop, self.max_lag,
+                                     self.history_length)
+            self._at_hop[key] = FrameModel(geometry, [timing], [], self.params,
+                                           dtype=self.basis.dtype)
+        return self._at_hop[key]
 
     def widths(self) -> List[int]:
         """Each selector's row length ``S``."""

@@ -38,6 +38,18 @@ class Params:
     confidence_timing: str = "phat"
     # srmr+confidence, learned+confidence: the confidence a kept frame must exceed.
     min_confidence: float = MIN_CONFIDENCE
+    # noise_subtracted_phat, snr_weighted_phat, whitened_gcc: the causal noise estimate
+    # (functional/noise.py): its time constant in seconds of noise frames, the
+    # minimum-statistics window in seconds, and how far above the window's lowest frame
+    # power a frame still counts as noise.
+    noise_tc_s: float = 1.0
+    noise_window_s: float = 2.0
+    noise_margin: float = 1.5
+    # snr_weighted_phat: the lowest gain of a bin and the over-subtraction beta of
+    # max(1 - beta / SNR, floor); whitened_gcc: the diagonal loading.
+    snr_floor: float = 0.0
+    snr_oversubtraction: float = 3.0
+    whiten_loading: float = 0.01
 
     def __post_init__(self):
         object.__setattr__(self, "phat_beta", tuple(float(b) for b in self.phat_beta))
@@ -68,6 +80,14 @@ class Params:
         if self.confidence_timing not in CONFIDENCE_TIMINGS:
             raise ValueError(f"confidence_timing must be one of {CONFIDENCE_TIMINGS}, got "
                              f"{self.confidence_timing!r}")
+        for name in ("noise_tc_s", "noise_window_s", "whiten_loading", "snr_oversubtraction"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be a positive number, got {v!r}")
+        if not (math.isfinite(self.noise_margin) and self.noise_margin >= 1.0):
+            raise ValueError(f"noise_margin must be a number >= 1, got {self.noise_margin!r}")
+        if not (math.isfinite(self.snr_floor) and 0.0 <= self.snr_floor <= 1.0):
+            raise ValueError(f"snr_floor must be in [0, 1], got {self.snr_floor!r}")
         if not all(math.isfinite(b) for b in self.phat_beta):
             raise ValueError(f"phat_beta must be finite, got {self.phat_beta}")
 
@@ -142,6 +162,27 @@ class SearchSpace:
     high: tuple = (3.0, 14.0, 0.1)
     low_prior: tuple = (3.0, 3.0)
     high_prior: tuple = (10.0, 3.0)
+    # TPE: the options of the methods (fields of Params), each (name, min, max, log):
+    # drawn uniform (log-uniform with log) on [min, max] in the trials whose timing or
+    # voice declares it, e.g. the noise estimate's time constant.
+    options: tuple = ()
+
+    def __post_init__(self):
+        known = {f.name for f in fields(Params)}
+        opts = []
+        for opt in self.options:
+            name, lo, hi, log = opt
+            if name not in known or name in ("frame_s", "step", "low", "high"):
+                raise ValueError(f"search option {name!r} is not a method's parameter; "
+                                 f"known: {sorted(known)}")
+            if not (isinstance(getattr(Params(), name), float) and 0 <= lo < hi
+                    and math.isfinite(hi)):
+                raise ValueError(f"search option {name}: a float parameter with "
+                                 f"0 <= min < max, got {name} {lo}..{hi}")
+            if log and lo <= 0:
+                raise ValueError(f"search option {name}: a log range needs min > 0")
+            opts.append((str(name), float(lo), float(hi), bool(log)))
+        object.__setattr__(self, "options", tuple(opts))
 
     def grid(self, name: str) -> List[float]:
         return _grid(*getattr(self, name))
@@ -170,4 +211,9 @@ def load_space(path: Union[str, Path]) -> SearchSpace:
         kw["low_prior"] = (float(prior["low"]["mean"]), float(prior["low"]["std"]))
     if "high" in prior:
         kw["high_prior"] = (float(prior["high"]["mean"]), float(prior["high"]["std"]))
-    return SearchSpace(**kw)
+    try:
+        kw["options"] = tuple((name, r["min"], r["max"], bool(r.get("log", False)))
+                              for name, r in prior.get("options", {}).items())
+        return SearchSpace(**kw)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ValueError(f"{path}: [tpe.options]: {exc}") from exc

@@ -104,7 +104,8 @@ def lattice_step(cache: LatticeCache, m: int, n: int, model: FrameModel,
     step's own frames.
 
     The stateless methods come from :func:`lattice_take`; a stateful weighting runs
-    over the step's frames in order, once per step.
+    over the step's frames in order, once per step and option set, built for the
+    step's hop (:meth:`FrameModel.at_hop`).
     """
     plain = [t for t in timings if not model.stateful[model.timing_names.index(t)]]
     tau_plain, rows = lattice_take(cache, torch.arange(n) * m, model, plain, voices)
@@ -112,10 +113,10 @@ def lattice_step(cache: LatticeCache, m: int, n: int, model: FrameModel,
     for t in timings:
         if t in taus:
             continue
-        key = f"tau:{t}@{m}"
+        key = f"tau:{t}@{m}:{model.options}"
         if key not in cache.values:
             frames = cache.frames[::m][:n]
-            tau, _, _ = model.features(frames, timings=[model.timing_names.index(t)], voices=[])
+            tau, _, _ = model.at_hop(cache.lattice * m, t).features(frames, voices=[])
             cache.values[key] = tau[0]
         taus[t] = cache.values[key]
     tau = (torch.stack([taus[t] for t in timings]) if timings

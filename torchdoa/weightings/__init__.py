@@ -1,7 +1,8 @@
 """Timing methods (correlation weightings) by name: one file per method and a registry.
 
->>> sorted(WEIGHTINGS)
-['cc', 'phat', 'phat_beta', 'scot', 'xcorr']
+>>> sorted(WEIGHTINGS)  # doctest: +NORMALIZE_WHITESPACE
+['cc', 'noise_subtracted_phat', 'phat', 'phat_beta', 'scot', 'snr_weighted_phat', 'whitened_gcc',
+ 'xcorr']
 
 A new weighting is a :class:`Weighting` subclass and one :func:`register_weighting`
 call; the pipeline, the searches and the streaming module then take it by name.
@@ -10,9 +11,13 @@ from typing import Dict, Type
 
 from .base import Weighting
 from .cc import PlainGCC
+from .noise import NoiseAware
+from .noise_subtracted_phat import NoiseSubtractedPHAT
 from .phat import PHAT
 from .phat_beta import PHATBeta
 from .scot import SCOT
+from .snr_weighted_phat import SNRWeightedPHAT
+from .whitened_gcc import WhitenedGCC
 from .xcorr import CrossCorrelation
 
 WEIGHTINGS: Dict[str, Type[Weighting]] = {}
@@ -35,7 +40,8 @@ def get_weighting(name: str) -> Type[Weighting]:
                          f"{', '.join(WEIGHTINGS)}") from None
 
 
-for _cls in (CrossCorrelation, PlainGCC, PHAT, SCOT, PHATBeta):
+for _cls in (CrossCorrelation, PlainGCC, PHAT, SCOT, PHATBeta, NoiseSubtractedPHAT,
+             SNRWeightedPHAT, WhitenedGCC):
     register_weighting(_cls)
 
-__all__ = ["Weighting", "WEIGHTINGS", "register_weighting", "get_weighting"]
+__all__ = ["Weighting", "NoiseAware", "WEIGHTINGS", "register_weighting", "get_weighting"]

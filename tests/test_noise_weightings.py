@@ -1,0 +1,207 @@
+"""The noise-aware weightings (torchdoa/functional/noise.py): the causal noise
+estimate against a numpy loop, synthetic scenes of a talker beside a louder coherent
+noise source, stream rows equal to estimate's, and gradients."""
+import math
+
+import numpy as np
+import pytest
+import torch
+from conftest import assert_stream_rows_equal_estimate, fractional_delay
+
+from torchdoa.core.pipeline import Pipeline
+from torchdoa.functional.itd import frame_spectra, lag_basis
+from torchdoa.functional.noise import (
+    decayed_sums,
+    noise_frames,
+    noise_state_width,
+    noise_subtracted_phat,
+    snr_weighted_phat,
+    track_noise,
+    whitened_gcc,
+)
+from torchdoa.io.config import Params
+
+FS = 16000
+TALKER, NOISE = 3.4, -6.0  # delays in samples
+AWARE = ("noise_subtracted_phat", "snr_weighted_phat", "whitened_gcc")
+
+
+def scene(snr_db: float, seed: int = 0, quiet_s: float = 1.0, talk_s: float = 1.5):
+    """A fan (pink-ish noise and two blade tones) at ``NOISE`` samples throughout, and
+    from ``quiet_s`` on a voiced talker (20 harmonics of a wavering 150 Hz, in
+    syllables) at ``TALKER`` samples, ``snr_db`` below or above the fan."""
+    rng = np.random.default_rng(seed)
+    n = int((quiet_s + talk_s) * FS)
+    t = np.arange(n) / FS
+    white = rng.standard_normal(n + FS)
+    fan = np.zeros_like(white)
+    for i in range(1, len(white)):
+        fan[i] = 0.95 * fan[i - 1] + white[i]
+    fan = fan[FS:] / np.std(fan[FS:])
+    fan += 0.5 * np.sin(2 * np.pi * 230 * t) + 0.3 * np.sin(2 * np.pi * 460 * t + 1.0)
+    phase = 2 * np.pi * np.cumsum(150 * (1 + 0.03 * np.sin(2 * np.pi * 3 * t))) / FS
+    talk = sum(np.sin(k * phase + rng.uniform(0, 2 * np.pi)) / k for k in range(1, 21))
+    talk *= 0.3 + np.abs(np.sin(2 * np.pi * 2 * t))
+    talk[t < quiet_s] = 0.0
+    talk *= np.sqrt(np.mean(fan ** 2) / np.mean(talk[t >= quiet_s] ** 2) * 10 ** (snr_db / 10))
+    left = talk + fan
+    right = fractional_delay(talk, TALKER) + fractional_delay(fan, NOISE)
+    return torch.from_numpy(np.stack([left, right]))
+
+
+def talk_lags(timing: str, audio: torch.Tensor, **options) -> np.ndarray:
+    """The ITDs in samples of the frames wholly inside the talk (after 1 s)."""
+    params = Params(timing=timing, frame_s=0.2, step=0.5, **options)
+    track = Pipeline(params, FS, torch.float64).estimate(audio)
+    inside = track.times.numpy() - 0.1 >= 1.0
+    return track.itd.numpy()[inside] * FS
+
+
+@pytest.mark.parametrize("snr_db", [0.0, -5.0])
+def test_plain_phat_locks_onto_the_louder_noise(snr_db):
+    lags = talk_lags("phat", scene(snr_db))
+    assert np.all(np.abs(lags - NOISE) < 0.5)
+
+
+@pytest.mark.parametrize("snr_db", [0.0, -5.0])
+@pytest.mark.parametrize("timing", ["noise_subtracted_phat", "whitened_gcc"])
+def test_noise_aware_weightings_find_the_talker(timing, snr_db):
+    lags = talk_lags(timing, scene(snr_db))
+    assert len(lags) >= 10
+    assert np.all(np.abs(lags - TALKER) < 0.5), lags
+
+
+def test_snr_weighted_phat_finds_the_talker_at_0_db():
+    # At -5 dB its gains do not hold: see the module docstring and benchmarks/README.md.
+    lags = talk_lags("snr_weighted_phat", scene(0.0))
+    assert np.all(np.abs(lags - TALKER) < 0.5), lags
+
+
+def test_noise_frames_follow_the_window_minimum():
+    power = torch.tensor([1.0, 1.2, 5.0, 1.1, 4.0, 0.5, 0.7])
+    history = torch.zeros(2)  # a new stream: no frames before
+    noise, carried = noise_frames(power, history, 1.5, 3)
+    # Window of 3 frames (itself and 2 before): min 1, 1, 1, 1.1, 1.1, 0.5, 0.5.
+    assert noise.tolist() == [1.0, 1.0, 0.0, 1.0, 0.0, 1.0, 1.0]
+    torch.testing.assert_close(carried[-1], 1.0 / (power[-2:] + 1e-20))
+
+
+def test_decayed_sums_equal_a_loop():
+    g = torch.Generator().manual_seed(1)
+    values = torch.randn(3, 9, 5, generator=g, dtype=torch.float64)
+    weights = (torch.rand(3, 9, generator=g) > 0.4).double()
+    state = torch.randn(3, 5, generator=g, dtype=torch.float64)
+    decay = torch.tensor(0.8, dtype=torch.float64)
+    got = decayed_sums(values, weights, decay, state)
+    s = state.clone()
+    for t in range(9):
+        c = (1 - (1 - decay) * weights[:, t]).unsqueeze(-1)
+        s = c * s + (1 - c) * values[:, t]
+        torch.testing.assert_close(got[:, t], s, rtol=1e-12, atol=1e-12)
+
+
+def test_noise_estimate_is_the_mean_of_the_noise_frames_before():
+    """With decay -> 1 the estimate is the plain mean of the noise frames' spectral
+    matrices before each frame (numpy), and blocks continue from the carried state."""
+    audio = scene(0.0)
+    frames = audio.unfold(-1, 3200, 1600).transpose(0, 1).contiguous()  # (frames, 2, L)
+    spectra = frame_spectra(frames)
+    bins = spectra.size(-1)
+    state = torch.zeros(noise_state_width(bins, 20), dtype=torch.float64)
+    decay = torch.tensor(1.0 - 1e-9, dtype=torch.float64)
+    est, carried = track_noise(frames, spectra, state, decay, 1.5, bins, 20)
+    x = np.fft.rfft(frames.numpy(), 6400)
+    power = (frames.numpy() ** 2).mean((-1, -2))
+    kept = []
+    for t in range(frames.size(0)):
+        if kept:
+            m = np.mean([x[s, 0] * np.conj(x[s, 1]) for s in kept], 0)
+            np.testing.assert_allclose(est[t, 2 * bins:3 * bins].numpy(), m.real, rtol=1e-6, atol=1e-6)
+            np.testing.assert_allclose(est[t, 3 * bins:].numpy(), m.imag, rtol=1e-6, atol=1e-6)
+        else:
+            assert est[t].abs().max() == 0
+        if power[t] <= 1.5 * power[max(0, t - 19):t + 1].min():
+            kept.append(t)
+    assert 8 <= len(kept) < frames.size(0)  # the quiet second and the talk's dips
+    est2, _ = track_noise(frames[7:], spectra[7:], carried[6], decay, 1.5, bins, 20)
+    torch.testing.assert_close(est2, est[7:], rtol=1e-12, atol=1e-9)
+
+
+def test_whitened_gcc_with_white_noise_is_gcc_over_the_noise_power():
+    """N = s^2 I: the lag-dependent part is Re(G exp(-i w j)) / s^2 (loading -> 0)."""
+    g = torch.Generator().manual_seed(2)
+    frames = torch.randn(4, 2, 64, generator=g, dtype=torch.float64)
+    spectra = frame_spectra(frames)
+    bins = spectra.size(-1)
+    s2 = torch.rand(bins, generator=g, dtype=torch.float64) + 0.5
+    noise = torch.cat([s2, s2, torch.zeros(2 * bins, dtype=torch.float64)]).expand(4, -1)
+    basis = lag_basis(128, 5, torch.float64)
+    got = whitened_gcc(spectra, noise, basis, torch.tensor(1e-12, dtype=torch.float64))
+    x = np.fft.rfft(frames.numpy(), 128)
+    p = (np.abs(x) ** 2).sum(1)
+    w = np.full(bins, 2.0)
+    w[[0, -1]] = 1.0
+    lags = np.arange(-5, 6)
+    ph = np.exp(-2j * np.pi * np.arange(bins)[:, None] * lags[None, :] / 128)
+    ref = ((w / 128) * (p / (2 * s2.numpy())))[:, :, None] \
+        + ((w / 128) * (x[:, 0] * np.conj(x[:, 1]) / s2.numpy()))[:, :, None] * ph
+    ref = ref.real.sum(1)
+    np.testing.assert_allclose(got.numpy(), ref, rtol=1e-6)
+
+
+@pytest.mark.parametrize("timing", AWARE)
+def test_stream_rows_equal_estimate(timing, kemar):
+    rec = kemar.recordings[4]  # r05: robot motion noise
+    params = Params(timing=timing, frame_s=0.2, step=0.5, ear_distance_m=kemar.ear_distance_m)
+    # G - N cancels where a bin holds noise alone: float32 rounding of the noise sums
+    # (a block's matrix product against frame-by-frame) grows there to ~1e-5 of the
+    # peak ratio, so the subtraction is held to 1e-4.
+    rtol = 1e-4 if timing == "noise_subtracted_phat" else 1e-5
+    assert_stream_rows_equal_estimate(params, rec.audio[:, :8 * FS].float(), FS, rtol)
+
+
+def test_gradients_reach_the_parameters():
+    g = torch.Generator().manual_seed(3)
+    frames = torch.randn(5, 2, 24, generator=g, dtype=torch.float64)
+    spectra = frame_spectra(frames)
+    bins = spectra.size(-1)
+    basis = lag_basis(48, 3, torch.float64)
+    state = torch.rand(noise_state_width(bins, 3), generator=g, dtype=torch.float64)
+    state[4 * bins] = 2.0  # a count of earlier noise frames
+    state[4 * bins + 1:] = 0.0
+
+    def noise(decay):
+        return track_noise(frames, spectra, state, decay, 10.0, bins, 3)[0]
+
+    decay = torch.tensor(0.7, dtype=torch.float64, requires_grad=True)
+    floor = torch.tensor(0.2, dtype=torch.float64, requires_grad=True)
+    beta = torch.tensor(0.5, dtype=torch.float64, requires_grad=True)
+    loading = torch.tensor(0.3, dtype=torch.float64, requires_grad=True)
+    x = spectra.clone().requires_grad_(True)
+    assert torch.autograd.gradcheck(lambda d: noise_subtracted_phat(spectra, noise(d), basis),
+                                    (decay,))
+    assert torch.autograd.gradcheck(
+        lambda d, b: snr_weighted_phat(spectra, noise(d), basis, torch.tensor(0.0,
+                                       dtype=torch.float64), b), (decay, beta))
+    assert torch.autograd.gradcheck(
+        lambda f: snr_weighted_phat(spectra, noise(decay.detach()), basis, f,
+                                    torch.tensor(3.0, dtype=torch.float64)), (floor,))
+    assert torch.autograd.gradcheck(lambda d, lo, s: whitened_gcc(s, noise(d), basis, lo),
+                                    (decay, loading, x))
+    assert math.isfinite(float(decay.detach()))
+
+
+def test_grid_equals_the_pipeline_at_every_step():
+    """The noise estimate's time constants are in seconds: the lattice runs each step
+    with its own hop (a model built for one hop would give other steps wrong ITDs)."""
+    from conftest import assert_grid_equals_pipeline
+
+    from torchdoa.io.config import SearchSpace
+    from torchdoa.io.dataset import example_path, load_dataset
+
+    ds = load_dataset(example_path())
+    space = SearchSpace(voice=("po",), timing=("whitened_gcc", "noise_subtracted_phat"),
+                        frame_s=(0.3, 0.3, 0.1), step=(0.5, 1.0, 0.5), low=(1.0, 2.0, 0.5),
+                        high=(2.0, 5.0, 1.5))
+    base = Params(ear_distance_m=ds.ear_distance_m, noise_tc_s=2.0)
+    assert assert_grid_equals_pipeline(ds.split("train"), space, base) > 3

@@ -1,0 +1,26 @@
+"""``snr_weighted_phat``: PHAT times a Wiener-like gain ``max(1 - beta / gamma, floor)`` of
+each bin's a-posteriori SNR (:func:`torchdoa.functional.noise.snr_weighted_phat`)."""
+import torch
+from torch import Tensor
+
+from ..functional.framing import FrameGeometry
+from ..functional.noise import snr_weighted_phat
+from .noise import NOISE_OPTIONS, NoiseAware
+
+
+class SNRWeightedPHAT(NoiseAware):
+    name = "snr_weighted_phat"
+    options = NOISE_OPTIONS + ("snr_floor", "snr_oversubtraction")
+
+    def __init__(self, geometry: FrameGeometry, noise_tc_s: float = 1.0,
+                 noise_window_s: float = 2.0, noise_margin: float = 1.5,
+                 snr_floor: float = 0.0, snr_oversubtraction: float = 3.0):
+        super().__init__(geometry, noise_tc_s, noise_window_s, noise_margin)
+        self.register_buffer("floor", torch.tensor(float(snr_floor), dtype=torch.float64),
+                             persistent=False)
+        self.register_buffer("oversubtraction", torch.tensor(float(snr_oversubtraction),
+                                                             dtype=torch.float64),
+                             persistent=False)
+
+    def weigh(self, spectra: Tensor, noise: Tensor, basis: Tensor) -> Tensor:
+        return snr_weighted_phat(spectra, noise, basis, self.floor, self.oversubtraction)
