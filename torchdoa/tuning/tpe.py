@@ -1,10 +1,15 @@
 """TPE over the paper's Table 2 (optuna's ask/tell), in storage that resumes and is
 shared by processes.
 
-On the grid's frame and step values, each (framing, voice, timing) a trial lands on
-is computed once on its frame size's lattice (:mod:`torchdoa.tuning.lattice`) and
-sorted into the tables of :mod:`torchdoa.functional.counts`, so a trial that lands
-on a framing seen before costs two ``searchsorted`` per recording.
+On the grid's frame and step values, each (framing, voice, timing, options) a trial
+lands on is computed once on its frame size's lattice (:mod:`torchdoa.tuning.lattice`)
+and sorted into the tables of :mod:`torchdoa.functional.counts`, so a trial that
+lands on a framing seen before costs two ``searchsorted`` per recording.
+
+With folds (``--validate``) a trial draws no thresholds: they are fitted on each
+fold's training recordings over the space's threshold grid, and the trial's value is
+its held-out objective (:func:`torchdoa.tuning.validation.cross_validate`), as the
+grid ranks its configurations.
 """
 import math
 import time
@@ -12,7 +17,7 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from statistics import NormalDist
-from typing import Dict, List, Optional, Sequence
+from typing import Dict, List, Optional, Sequence, Tuple
 
 import torch
 from tqdm.auto import tqdm
@@ -25,8 +30,11 @@ from ..functional.itd import max_lag
 from ..functional.metrics import objectives_from_counts
 from ..io.config import Params, SearchSpace
 from ..io.dataset import Recording
-from .grid import step_errors
+from ..selectors import get_selector
+from ..weightings import get_weighting
+from .grid import step_errors, threshold_pairs
 from .lattice import lattice_cache, lattice_step, step_lattice, step_ratio
+from .validation import cross_validate, fold_pairs
 
 
 def normal_quantile(q: float, mean: float, std: float) -> float:
@@ -56,15 +64,35 @@ class TPEResult:
     wall_s: float
     trials: list
     n_framings: int = 0  # (frame, step) pairs the trials landed on (on the grid)
+    # With folds: the best trial's thresholds fitted on each fold's training recordings.
+    fold_thresholds: Optional[List[Tuple[float, float]]] = None
 
 
-def suggest_params(trial, space: SearchSpace, on_grid: bool = True) -> dict:
+def suggest_options(trial, space: SearchSpace, voice: str, timing: str) -> dict:
+    """The space's ``options`` that the trial's timing or voice declares, each drawn
+    uniform (or log-uniform) on its range; the others are not drawn (optuna's
+    define-by-run), so they do not split the trials of methods that ignore them."""
+    declared = set(get_weighting(timing).options) | set(get_selector(voice).options)
+    return {name: trial.suggest_float(name, lo, hi, log=log)
+            for name, lo, hi, log in space.options if name in declared}
+
+
+def option_key(kw: dict, space: SearchSpace) -> tuple:
+    """The trial's option values, sorted by name: with the framing, voice and timing,
+    what its features depend on."""
+    names = {o[0] for o in space.options}
+    return tuple(sorted((k, v) for k, v in kw.items() if k in names))
+
+
+def suggest_params(trial, space: SearchSpace, on_grid: bool = True,
+                   thresholds: bool = True) -> dict:
     """Table 2's TPE priors. frame_s and step are uniform over their range: on the
     grid's values (``on_grid``, every 0.05, so trials share their framings' features)
     or continuous. optuna has no normal prior, so low and high are drawn as normal
     quantiles: TPE models ``q`` uniform on (0, 1) and ``low = mean + std Phi^-1(q)`` is
     distributed exactly normal(3, 3) under the prior (as hyperopt's ``hp.normal``);
-    ``0 < low < high`` is a constraint (violations score ``+inf``)."""
+    ``0 < low < high`` is a constraint (violations score ``+inf``). Without
+    ``thresholds`` (cross-validated trials) low and high are not drawn."""
     voice = trial.suggest_categorical("voice", list(space.voice))
     timing = trial.suggest_categorical("timing", list(space.timing))
     if on_grid:
@@ -75,6 +103,10 @@ def suggest_params(trial, space: SearchSpace, on_grid: bool = True) -> dict:
     else:
         frame_s = trial.suggest_float("frame_s", space.frame_s[0], space.frame_s[1])
         step = trial.suggest_float("step", space.step[0], space.step[1])
+    kw = dict(voice=voice, timing=timing, frame_s=frame_s, step=step)
+    kw.update(suggest_options(trial, space, voice, timing))
+    if not thresholds:
+        return kw
     eps = 1e-9
     q_low = trial.suggest_float("low_q", eps, 1 - eps)
     q_high = trial.suggest_float("high_q", eps, 1 - eps)
@@ -82,23 +114,38 @@ def suggest_params(trial, space: SearchSpace, on_grid: bool = True) -> dict:
     high = normal_quantile(q_high, *space.high_prior)
     trial.set_user_attr("low", low)
     trial.set_user_attr("high", high)
-    return dict(voice=voice, timing=timing, frame_s=frame_s, step=step, low=low, high=high)
+    return dict(kw, low=low, high=high)
 
 
 class GridTables:
-    """The sorted tables of every (framing, voice, timing) the trials have landed on,
-    each computed once from its frame size's lattice caches (one per recording)."""
+    """The sorted tables of every (framing, voice, timing, options) the trials have
+    landed on, each computed once from its frame size's lattice caches (one per
+    recording).
 
-    def __init__(self, recordings: Sequence[Recording], space: SearchSpace, base: Params):
+    With ``folds`` a trial's value is its held-out objective, the thresholds fitted on
+    each fold's training recordings over the space's threshold grid (``min_f1`` as
+    the grid's); :attr:`fits` keeps, per trial key, the pair fitted on all recordings
+    and each fold's pick.
+    """
+
+    def __init__(self, recordings: Sequence[Recording], space: SearchSpace, base: Params,
+                 folds: Optional[Sequence[Sequence[int]]] = None, min_f1: float = 0.0):
         self.recordings = list(recordings)
         self.space = space
         self.base = base
         self.fs = recordings[0].sample_rate
         self.max_lag = max_lag(base.ear_distance_m, self.fs, base.c)
         self.weights = torch.tensor([r.weight for r in recordings], dtype=torch.float64)
+        self.folds = [list(f) for f in folds] if folds else None
+        self.min_f1 = min_f1
+        self.pairs = threshold_pairs(space) if self.folds else None
         self.caches: Dict[float, list] = {}  # frame size -> a LatticeCache per recording
-        self.models: Dict[float, FrameModel] = {}  # frame size -> every method of the space
-        self.tables: Dict[tuple, list] = {}  # (frame, step, voice, timing) -> per recording
+        self.models: Dict[tuple, FrameModel] = {}  # (frame size, options) -> its methods
+        self.tables: Dict[tuple, list] = {}  # (frame, step, voice, timing, options) -> per rec
+        self.fits: Dict[tuple, dict] = {}
+
+    def key(self, kw: dict) -> tuple:
+        return (kw["frame_s"], kw["step"], kw["voice"], kw["timing"], option_key(kw, self.space))
 
     def n_framings(self) -> int:
         return len({key[:2] for key in self.tables})
@@ -106,30 +153,31 @@ class GridTables:
     def fill(self, kws: List[dict], pool) -> None:
         """Compute the tables of the framings of ``kws`` not seen before."""
         for kw in kws:
-            key = (kw["frame_s"], kw["step"], kw["voice"], kw["timing"])
+            key = self.key(kw)
             if key in self.tables:
                 continue
             length, hop = frame_geometry(kw["frame_s"], kw["step"], self.fs)
             if length <= self.max_lag:
                 self.tables[key] = []
                 continue
-            self._model(kw["frame_s"], kw["step"])  # before the threads share it
+            self._model(kw["frame_s"], kw["step"], key[-1])  # before the threads share it
             self.tables[key] = list(pool.map(lambda i, kw=kw, n=length, h=hop: self._one(i, kw, n, h),
                                              range(len(self.recordings))))
 
-    def _model(self, frame_s: float, step: float) -> FrameModel:
-        if frame_s not in self.models:
+    def _model(self, frame_s: float, step: float, options: tuple) -> FrameModel:
+        geometry = FrameGeometry.of(frame_s, step, self.fs, self.max_lag, self.base.history_s)
+        if frame_s not in self.caches:
             lattice = step_lattice(frame_s, list(self.space.grid("step")) + [step], self.fs)[2]
-            geometry = FrameGeometry.of(frame_s, step, self.fs, self.max_lag,
-                                        self.base.history_s)
-            self.models[frame_s] = FrameModel(geometry, list(self.space.timing),
-                                              list(self.space.voice), self.base)
             self.caches[frame_s] = [lattice_cache(r, r.audio.float(), geometry.frame_length,
                                                   lattice) for r in self.recordings]
-        return self.models[frame_s]
+        if (frame_s, options) not in self.models:
+            self.models[(frame_s, options)] = FrameModel(
+                geometry, list(self.space.timing), list(self.space.voice),
+                self.base.replace(**dict(options)))
+        return self.models[(frame_s, options)]
 
     def _one(self, i: int, kw: dict, length: int, hop: int) -> Dict[str, torch.Tensor]:
-        model = self._model(kw["frame_s"], kw["step"])
+        model = self._model(kw["frame_s"], kw["step"], option_key(kw, self.space))
         rec, cache = self.recordings[i], self.caches[kw["frame_s"]][i]
         if hop % cache.lattice:
             raise ValueError(f"step {kw['step']} is off the lattice of {cache.lattice} samples")
@@ -141,8 +189,10 @@ class GridTables:
         return sorted_tables(ratio, speech, sq)
 
     def value(self, kw: dict, objective: str, lam: float) -> float:
-        """The objective of one trial from its framing's tables."""
-        per_rec = self.tables[(kw["frame_s"], kw["step"], kw["voice"], kw["timing"])]
+        """The objective of one trial from its framing's tables (held out with folds)."""
+        per_rec = self.tables[self.key(kw)]
+        if self.folds is not None:
+            return self._held_out(kw, per_rec, objective, lam)
         if not per_rec or not 0 < kw["low"] < kw["high"]:
             return math.inf
         low, high = torch.tensor([kw["low"]]), torch.tensor([kw["high"]])
@@ -153,6 +203,30 @@ class GridTables:
                                      torch.cat([c["sse"][0] for c in counts]),
                                      self.weights, kw["frame_s"], lam)
         return float(obj[objective])
+
+    def _held_out(self, kw: dict, per_rec: list, objective: str, lam: float) -> float:
+        if not per_rec:
+            return math.inf
+        low, high = self.pairs[:, 0], self.pairs[:, 1]
+        counts = [counts_from_tables(tabs, low, high) for tabs in per_rec]
+        stacked = {"n_good": torch.stack([c["n_good"] for c in counts], -1),
+                   "tp": torch.stack([c["tp"] for c in counts], -1),
+                   "sse": torch.stack([c["sse"][0] for c in counts], -1),
+                   "n_speech": torch.stack([c["n_speech"] for c in counts])}
+        cv = cross_validate(stacked, self.weights, kw["frame_s"], lam, self.folds,
+                            self.min_f1)[objective]
+        # The pair a user would deploy: fitted on every recording, by the same rule.
+        full = fold_pairs(stacked["n_good"], stacked["n_speech"], stacked["tp"], stacked["sse"],
+                          self.weights, kw["frame_s"], lam, [[]], self.min_f1)
+        self.fits[self.key(kw)] = {"pair": int(full[objective][0]),
+                                   "picks": cv["picks"].tolist()}
+        return float(cv[objective])
+
+    def thresholds(self, kw: dict) -> Tuple[Tuple[float, float], List[Tuple[float, float]]]:
+        """With folds: the trial's pair fitted on all recordings, and each fold's."""
+        fit = self.fits[self.key(kw)]
+        pair = tuple(float(v) for v in self.pairs[fit["pair"]])
+        return pair, [tuple(float(v) for v in self.pairs[p]) for p in fit["picks"]]
 
 
 def evaluate_trial(recordings: Sequence[Recording], base: Params, kw: dict, objective: str,
@@ -171,8 +245,10 @@ def tpe_search(recordings: Sequence[Recording], objective: str = "joint_reg",
                space: SearchSpace = SearchSpace(), base: Params = Params(), lam: float = 0.5,
                n_trials: int = 1000, seed: int = 0, storage: Optional[str] = None,
                study_name: str = "torchdoa", batch: int = 4, progress: bool = True,
-               on_grid: bool = True) -> TPEResult:
-    """TPE over Table 2 with optuna's ask/tell, ``batch`` trials asked together.
+               on_grid: bool = True, folds: Optional[Sequence[Sequence[int]]] = None,
+               min_f1: float = 0.0) -> TPEResult:
+    """TPE over Table 2 (and the space's ``options``) with optuna's ask/tell, ``batch``
+    trials asked together.
 
     ``on_grid``: frame and step on the grid's values; each framing's features (every
     voice and timing of the space) are computed once, by threads over the recordings,
@@ -181,16 +257,23 @@ def tpe_search(recordings: Sequence[Recording], objective: str = "joint_reg",
     :class:`~torchdoa.pipeline.Pipeline` gives). Continuous frame and step evaluate
     each trial with the pipeline, the batch's trials side by side.
 
+    ``folds`` (on the grid only): each trial's value is its cross-validated objective,
+    its thresholds fitted per fold (:class:`GridTables`); the best trial's parameters
+    carry the pair fitted on all recordings, and ``fold_thresholds`` each fold's.
+
     The study lives in ``storage`` so it resumes after a crash and can be shared by
     several workers; ``n_trials`` counts the trials this call evaluates."""
     import optuna
 
+    if folds and not on_grid:
+        raise ValueError("cross-validated TPE fits thresholds from the grid's tables: use "
+                         "frame and step on the grid (no --continuous)")
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     t0 = time.perf_counter()
     sampler = optuna.samplers.TPESampler(seed=seed)
     study = optuna.create_study(study_name=study_name, storage=open_storage(storage, study_name),
                                 sampler=sampler, direction="minimize", load_if_exists=True)
-    grid = GridTables(recordings, space, base) if on_grid else None
+    grid = GridTables(recordings, space, base, folds, min_f1) if on_grid else None
     done = 0
     bar = tqdm(total=n_trials, desc=f"tpe: {objective}", unit="trial", disable=not progress)
     threads = torch.get_num_threads()
@@ -200,10 +283,17 @@ def tpe_search(recordings: Sequence[Recording], objective: str = "joint_reg",
         with ThreadPoolExecutor(threads) as pool:
             while done < n_trials:
                 trials = [study.ask() for _ in range(min(batch, n_trials - done))]
-                suggested = [suggest_params(trial, space, on_grid) for trial in trials]
+                suggested = [suggest_params(trial, space, on_grid, thresholds=not folds)
+                             for trial in trials]
                 if grid is not None:
                     grid.fill(suggested, pool)
                     values = [grid.value(kw, objective, lam) for kw in suggested]
+                    if folds:
+                        for trial, kw, v in zip(trials, suggested, values, strict=True):
+                            if math.isfinite(v):
+                                (low, high), _ = grid.thresholds(kw)
+                                trial.set_user_attr("low", low)
+                                trial.set_user_attr("high", high)
                 else:
                     values = list(pool.map(lambda kw: evaluate_trial(
                         recordings, base, kw, objective, lam), suggested))
@@ -218,9 +308,49 @@ def tpe_search(recordings: Sequence[Recording], objective: str = "joint_reg",
         bar.close()
     finished = [t for t in study.trials if t.value is not None]
     best = min(finished, key=lambda t: t.value)
+    if folds and not math.isfinite(best.value):
+        raise ValueError(f"no trial of {len(finished)} gave a finite {objective}: every one "
+                         "left a recording without a good speech frame")
     p = best.params
+    options = {o[0]: p[o[0]] for o in space.options if o[0] in p}
     best_params = base.replace(voice=p["voice"], timing=p["timing"],
                                frame_s=round(p["frame_s"], 10), step=round(p["step"], 10),
-                               low=best.user_attrs["low"], high=best.user_attrs["high"])
+                               low=best.user_attrs["low"], high=best.user_attrs["high"],
+                               **options)
+    fold_thresholds = None
+    if folds and grid is not None:
+        kw = dict(voice=best_params.voice, timing=best_params.timing,
+                  frame_s=best_params.frame_s, step=best_params.step, **options)
+        if grid.key(kw) not in grid.fits:  # a trial of an earlier run of the study
+            with ThreadPoolExecutor(1) as pool:
+                grid.fill([kw], pool)
+            grid.value(kw, objective, lam)
+        fold_thresholds = grid.thresholds(kw)[1]
     return TPEResult(best_params, best.value, done, time.perf_counter() - t0, finished,
-                     grid.n_framings() if grid is not None else 0)
+                     grid.n_framings() if grid is not None else 0, fold_thresholds)
+
+
+def nested_tpe(recordings: Sequence[Recording], objective: str, space: SearchSpace,
+               base: Params, folds: Sequence[Sequence[int]], lam: float = 0.5,
+               n_trials: int = 200, seed: int = 0, min_f1: float = 0.0,
+               progress: bool = True) -> List[Params]:
+    """Nested cross-validation of the cross-validated TPE: for each outer fold, the
+    parameters (thresholds included) that a leave-one-recording-out TPE of
+    ``n_trials`` on the other recordings alone chooses. Scoring each fold's held-out
+    recordings with its choice is an honest estimate of the whole procedure: neither
+    the trials' proposals nor the choice saw them.
+
+    Returns one :class:`Params` per outer fold. Costs ``len(folds)`` searches.
+    """
+    import tempfile
+
+    chosen = []
+    for f, held in enumerate(folds):
+        train = [r for i, r in enumerate(recordings) if i not in held]
+        with tempfile.TemporaryDirectory() as tmp:
+            res = tpe_search(train, objective, space, base, lam, n_trials, seed,
+                             str(Path(tmp) / "nested.journal"), f"nested-{f}",
+                             progress=progress, folds=[[j] for j in range(len(train))],
+                             min_f1=min_f1)
+        chosen.append(res.best_params)
+    return chosen

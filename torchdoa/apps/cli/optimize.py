@@ -7,6 +7,8 @@ from pathlib import Path
 
 from ...io.config import save_params
 from ...io.reports import jsonable
+from ...selectors import get_selector
+from ...weightings import get_weighting
 from .parser import OBJECTIVE_NAMES, load_dataset_arg, resolve_params
 
 NAME = "optimize"
@@ -39,15 +41,16 @@ def add_arguments(p) -> None:
     p.add_argument("--write-config", type=Path, help="store the best parameters as TOML")
     p.add_argument("--plots", type=Path, help="folder for PNG figures like the paper's Fig. 7-13")
     p.add_argument("--validate", default=None,
-                   help="grid: rank configurations by their cross-validated objective, the "
-                        "thresholds fitted on the training folds: loo, kfold:K, split (train "
-                        "on split train, score split test; with --split all), auto (loo up to "
-                        "20 recordings, else kfold:5; the grid's default) or none (the paper's "
-                        "in-sample protocol; the default of tpe and gradient)")
+                   help="grid and tpe: rank configurations (trials) by their cross-validated "
+                        "objective, the thresholds fitted on the training folds: loo, kfold:K, "
+                        "split (train on split train, score split test; with --split all), "
+                        "auto (loo up to 20 recordings, else kfold:5; the grid's default) or "
+                        "none (the paper's in-sample protocol; the default of tpe and "
+                        "gradient)")
     p.add_argument("--min-f1", type=float, default=0.0,
-                   help="grid: no threshold pair whose sigma-weighted F1 (on the recordings it "
-                        "is fitted on) is below this can be chosen (default 0: the paper's "
-                        "objective as it is)")
+                   help="grid and cross-validated tpe: no threshold pair whose "
+                        "sigma-weighted F1 (on the recordings it is fitted on) is below this "
+                        "can be chosen (default 0: the paper's objective as it is)")
     p.add_argument("--nested", action="store_true",
                    help="grid: also nested cross-validation, an honest estimate of the whole "
                         "procedure: each outer fold's configuration is ranked first by a "
@@ -133,6 +136,45 @@ def _nested_report(args, res, recs, folds) -> dict:
     return report
 
 
+def _tpe_validation_report(args, res, recs, folds, space, base) -> dict:
+    """The best trial's in-sample and held-out scores, each held-out recording scored
+    by the pipeline with the thresholds its fold fitted on the other recordings."""
+    from ...core.pipeline import Pipeline, objectives_of
+
+    best = res.best_params
+    in_sample = Pipeline(best, recs[0].sample_rate).evaluate(recs, args.lam)
+    held, params = _score_folds(
+        recs, folds, lambda f: best.replace(low=res.fold_thresholds[f][0],
+                                            high=res.fold_thresholds[f][1]), args.lam)
+    out = {"scheme": args.validate, "folds": [[recs[i].id for i in m] for m in folds],
+           "thresholds": {r.id: [p.low, p.high] for r, p in zip(held, params, strict=True)},
+           "held_out": _part(held, objectives_of(held, best.frame_s, args.lam)),
+           "in_sample": _part(in_sample.recordings, in_sample.objectives),
+           "selection": f"the best of {len(res.trials)} trials by this held-out objective: "
+                         f"optimistic by that choice" + ("" if args.nested else
+                                                         " (--nested gives the honest estimate)")}
+    if args.nested:
+        out["nested"] = _tpe_nested_report(args, recs, folds, space, base)
+    return out
+
+
+def _tpe_nested_report(args, recs, folds, space, base) -> dict:
+    """Each recording scored with the parameters a cross-validated TPE on the other
+    recordings chose (:func:`torchdoa.tuning.tpe.nested_tpe`)."""
+    from ...core.pipeline import objectives_of
+    from ...tuning.tpe import nested_tpe
+
+    chosen = nested_tpe(recs, args.objective, space, base, folds, args.lam, args.trials,
+                        args.seed, args.min_f1, progress=not args.no_progress)
+    rows, params = _score_folds(recs, folds, lambda f: chosen[f], args.lam)
+    # joint_reg's frame term: the sigma-weighted mean of the frames the folds chose.
+    frame = sum(r.weight * p.frame_s for r, p in zip(rows, params, strict=True)) / sum(
+        r.weight for r in rows)
+    report = _part(rows, objectives_of(rows, frame, args.lam))
+    report["chosen"] = {r.id: params_record(p) for r, p in zip(rows, params, strict=True)}
+    return report
+
+
 def _no_validation(args) -> None:
     if args.validate not in (None, "none"):
         raise ValueError(f"--validate {args.validate} works with --method grid so far; "
@@ -153,11 +195,16 @@ def _gradient(args, recs, space, base):
 
 def _tpe(args, recs, space, base):
     from ...tuning.tpe import tpe_search
+    from ...tuning.validation import parse_validate
 
-    _no_validation(args)
+    folds = parse_validate(args.validate or "none", len(recs), [r.split for r in recs])
+    if args.nested and not folds:
+        raise ValueError("--nested needs --validate (loo, kfold:K or split)")
     res = tpe_search(recs, args.objective, space, base, args.lam, args.trials, args.seed,
                      args.storage, args.study, args.batch, progress=not args.no_progress,
-                     on_grid=not args.continuous)
+                     on_grid=not args.continuous, folds=folds or None, min_f1=args.min_f1)
+    if folds:
+        args.validation = _tpe_validation_report(args, res, recs, folds, space, base)
     if args.plots:
         from ...io.plots import plot_trials
 
@@ -212,6 +259,8 @@ def _validation_table(v: dict, objective: str) -> str:
                      f"{h['rmse_deg']:.2f} | {lo:.2f} < r < {hi:.2f} |")
     lines.append(f"| {objective} | {ins['objectives'][objective]:.4f} | "
                  f"{out['objectives'][objective]:.4f} | | | |")
+    if "selection" in v:
+        lines.append(f"\nheld out: {v['selection']}")
     if "nested" in v:
         n = v["nested"]
         lines += [f"\nnested: each recording scored with the configuration and thresholds the "
@@ -227,11 +276,21 @@ def _validation_table(v: dict, objective: str) -> str:
     return "\n".join(lines)
 
 
+def params_record(p) -> dict:
+    """Table 2's parameters of ``p`` and the options its timing and voice take (e.g. the
+    noise estimate's), whatever searched them."""
+    out = {k: getattr(p, k) for k in KEYS}
+    for name in get_weighting(p.timing).options + get_selector(p.voice).options:
+        value = getattr(p, name)
+        out[name] = list(value) if isinstance(value, tuple) else value
+    return out
+
+
 def _json(args, best, summary, n_eval: int, wall: float) -> dict:
     from ...io.reports import json_number
 
     ev = next(e for n, _, e in summary if n == args.objective)
-    params = {k: getattr(best, k) for k in KEYS}
+    params = params_record(best)
     if args.method == "gradient":
         params.update(ear_distance_m=best.ear_distance_m, phat_beta=list(best.phat_beta))
     return {"method": args.method, "objective_name": args.objective,
