@@ -90,15 +90,18 @@ def test_cross_validated_trials_are_held_out(example, tmp_path):
         def fit(train, table=table):
             values = [_joint(table[train, k, 0], table[train, k, 1], [w[i] for i in train])
                       for k in range(len(pairs))]
-            return int(np.argmin(values))  # the first of equal values, as the search
+            return int(np.argmin(values)), min(values)  # the first of equal values
 
-        picks = [fit([i for i in range(3) if i != h]) for h in range(3)]
+        fits = [fit([i for i in range(3) if i != h]) for h in range(3)]
+        picks = [k for k, _ in fits]
         held = _joint([table[h, picks[h], 0] for h in range(3)],
                       [table[h, picks[h], 1] for h in range(3)], w)
+        if not all(math.isfinite(v) for _, v in fits) or not math.isfinite(fit([0, 1, 2])[1]):
+            held = math.inf  # a fold (or the whole set) with no admissible pair
         assert t.value == pytest.approx(held, rel=1e-6), t.params
         if math.isfinite(held):
             n_checked += 1
-            assert (t.user_attrs["low"], t.user_attrs["high"]) == pytest.approx(pairs[fit([0, 1, 2])])
+            assert (t.user_attrs["low"], t.user_attrs["high"]) == pytest.approx(pairs[fit([0, 1, 2])[0]])
         if t.value == res.best_value and math.isfinite(held):
             assert res.fold_thresholds == [pytest.approx(pairs[k]) for k in picks]
     assert n_checked >= 2

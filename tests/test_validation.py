@@ -55,14 +55,16 @@ def test_grid_cross_validation_equals_a_loop_over_folds(example, min_f1):
                 per_pair = [Pipeline(base.replace(voice=v, frame_s=f, step=s, low=lo, high=hi),
                                      example.sample_rate, torch.float64).evaluate(recs).recordings
                             for lo, hi in pairs]
-                chosen = []
+                chosen, admissible = [], True
                 for k in range(len(recs)):
                     train = [[r for j, r in enumerate(rows) if j != k] for rows in per_pair]
                     values = [floor(objectives_of(t, f), min_f1) for t in train]
                     best = min(range(len(pairs)), key=lambda i: (values[i], i))
                     assert int(res.held_out_pair["joint"][vi, 0, fi, si, k]) == best
                     chosen.append(per_pair[best][k])
-                ref = objectives_of(chosen, f)["joint"]
+                    # A fold with no admissible pair fails the configuration.
+                    admissible &= math.isfinite(values[best])
+                ref = objectives_of(chosen, f)["joint"] if admissible else math.inf
                 got = float(res.held_out["joint"][vi, 0, fi, si])
                 assert math.isinf(got) if math.isinf(ref) else got == pytest.approx(ref, rel=1e-9)
                 held[(vi, fi, si)] = ref

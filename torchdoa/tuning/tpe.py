@@ -34,7 +34,7 @@ from ..selectors import get_selector
 from ..weightings import get_weighting
 from .grid import step_errors, threshold_pairs
 from .lattice import lattice_cache, lattice_step, step_lattice, step_ratio
-from .validation import cross_validate, fold_pairs
+from .validation import cross_validate, fold_fits
 
 
 def normal_quantile(q: float, mean: float, std: float) -> float:
@@ -216,11 +216,12 @@ class GridTables:
         cv = cross_validate(stacked, self.weights, kw["frame_s"], lam, self.folds,
                             self.min_f1)[objective]
         # The pair a user would deploy: fitted on every recording, by the same rule.
-        full = fold_pairs(stacked["n_good"], stacked["n_speech"], stacked["tp"], stacked["sse"],
-                          self.weights, kw["frame_s"], lam, [[]], self.min_f1)
+        full, value = fold_fits(stacked["n_good"], stacked["n_speech"], stacked["tp"],
+                                stacked["sse"], self.weights, kw["frame_s"], lam, [[]],
+                                self.min_f1)
         self.fits[self.key(kw)] = {"pair": int(full[objective][0]),
                                    "picks": cv["picks"].tolist()}
-        return float(cv[objective])
+        return float(cv[objective]) if bool(torch.isfinite(value[objective]).all()) else math.inf
 
     def thresholds(self, kw: dict) -> Tuple[Tuple[float, float], List[Tuple[float, float]]]:
         """With folds: the trial's pair fitted on all recordings, and each fold's."""

@@ -8,7 +8,7 @@ that pair are scored together (each recording with the pair of the fold that hel
 out), with :func:`~torchdoa.functional.metrics.objectives_from_counts` as everywhere.
 """
 import math
-from typing import Dict, List, Optional, Sequence
+from typing import Dict, List, Optional, Sequence, Tuple
 
 import torch
 
@@ -70,7 +70,16 @@ def fold_pairs(n_good: torch.Tensor, n_speech: torch.Tensor, tp: torch.Tensor,
                folds: Sequence[Sequence[int]], min_f1: float = 0.0) -> Dict[str, torch.Tensor]:
     """Each fold's best pair on its training recordings, for every objective: counts
     ``(P, R)`` (``n_speech`` ``(R,)``) -> per objective ``(folds,)`` pair indices (the
-    first of equal values, as the grid's ``argmin``).
+    first of equal values, as the grid's ``argmin``)."""
+    return fold_fits(n_good, n_speech, tp, sse, weights, frame_s, lam, folds, min_f1)[0]
+
+
+def fold_fits(n_good: torch.Tensor, n_speech: torch.Tensor, tp: torch.Tensor,
+              sse: torch.Tensor, weights: torch.Tensor, frame_s: float, lam: float,
+              folds: Sequence[Sequence[int]], min_f1: float = 0.0
+              ) -> Tuple[Dict[str, torch.Tensor], Dict[str, torch.Tensor]]:
+    """:func:`fold_pairs` and, per objective, each fold's ``(folds,)`` training value at
+    its pick (``+inf`` where no pair is admissible on its training recordings).
 
     The folds' training sets are gathered into one ``(folds, P, R - k)`` batch where
     they are of one size (leave-one-out), so the fits are one call."""
@@ -83,15 +92,20 @@ def fold_pairs(n_good: torch.Tensor, n_speech: torch.Tensor, tp: torch.Tensor,
                                      sse[:, idx].transpose(0, 1), weights[idx].unsqueeze(1),
                                      frame_s, lam)
         obj = floor_f1(obj, min_f1)
-        return {o: torch.argmin(obj[o], -1) for o in OBJECTIVES}
+        best = {o: torch.min(obj[o], -1) for o in OBJECTIVES}
+        return ({o: b.indices for o, b in best.items()}, {o: b.values for o, b in best.items()})
     picks: Dict[str, List[torch.Tensor]] = {o: [] for o in OBJECTIVES}
+    values: Dict[str, List[torch.Tensor]] = {o: [] for o in OBJECTIVES}
     for train in trains:
         t = torch.tensor(train)
         obj = floor_f1(objectives_from_counts(n_good[:, t], n_speech[t], tp[:, t], sse[:, t],
                                               weights[t], frame_s, lam), min_f1)
         for o in OBJECTIVES:
-            picks[o].append(torch.argmin(obj[o], -1))
-    return {o: torch.stack(p, -1) for o, p in picks.items()}
+            b = torch.min(obj[o], -1)
+            picks[o].append(b.indices)
+            values[o].append(b.values)
+    return ({o: torch.stack(p, -1) for o, p in picks.items()},
+            {o: torch.stack(v, -1) for o, v in values.items()})
 
 
 def held_out_counts(counts: Dict[str, torch.Tensor], picks: torch.Tensor,
@@ -119,15 +133,23 @@ def cross_validate(counts: Dict[str, torch.Tensor], weights: torch.Tensor, frame
     Returns, per objective fitted on the training folds, its held-out objectives (the
     four of ``OBJECTIVES``, and the held-out recordings' ``f1``, ``mse``...), the
     ``picks`` ``(folds,)``, the held-out ``recordings`` and their ``counts``. The
-    training fits obey ``min_f1`` (:func:`floor_f1`); the held-out scores do not.
+    training fits obey ``min_f1`` (:func:`floor_f1`); the held-out scores do not. A
+    fold whose training recordings admit no pair (every one ``+inf``: a recording
+    without a good speech frame, or the F1 floor out of reach) makes the objectives
+    ``+inf``.
     """
-    picks = fold_pairs(counts["n_good"], counts["n_speech"], counts["tp"], counts["sse"],
-                       weights, frame_s, lam, folds, min_f1)
+    picks, fitted = fold_fits(counts["n_good"], counts["n_speech"], counts["tp"], counts["sse"],
+                              weights, frame_s, lam, folds, min_f1)
     out = {}
     for o in OBJECTIVES:
         held = held_out_counts(counts, picks[o], folds)
         res = objectives_from_counts(held["n_good"], held["n_speech"], held["tp"], held["sse"],
                                      weights[held["recordings"]], frame_s, lam)
+        if not bool(torch.isfinite(fitted[o]).all()):
+            # A fold with no admissible pair on its training recordings has no pick: the
+            # configuration fails there, as a trial the paper ends.
+            for k in OBJECTIVES:
+                res[k] = torch.full_like(res[k], math.inf)
         res["picks"] = picks[o]
         res["recordings"] = held["recordings"]
         res["counts"] = held
