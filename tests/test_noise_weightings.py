@@ -205,3 +205,35 @@ def test_grid_equals_the_pipeline_at_every_step():
                         high=(2.0, 5.0, 1.5))
     base = Params(ear_distance_m=ds.ear_distance_m, noise_tc_s=2.0)
     assert assert_grid_equals_pipeline(ds.split("train"), space, base) > 3
+
+
+@pytest.mark.parametrize("timing", ["phat+integrated", "whitened_gcc+integrated"])
+def test_integrated_stream_rows_equal_estimate(timing, kemar):
+    rec = kemar.recordings[4]
+    params = Params(timing=timing, frame_s=0.2, step=0.5, ear_distance_m=kemar.ear_distance_m)
+    # The sum carries the whitening's float32 rounding from frame to frame.
+    rtol = 1e-4 if timing.startswith("whitened") else 1e-5
+    assert_stream_rows_equal_estimate(params, rec.audio[:, :8 * FS].float(), FS, rtol)
+
+
+def test_integration_sums_the_confident_correlations_before_the_peak():
+    """numpy: S_t = a S_(t-1) + (1 - a) w_t c_t / max|c_t|, w = 1 - 1 / peak ratio."""
+    from torchdoa.functional.itd import gcc_phat, peak_lag
+
+    audio = scene(0.0)
+    frames = audio.unfold(-1, 3200, 1600).transpose(0, 1).contiguous()
+    params = Params(timing="phat+integrated", frame_s=0.2, step=0.5, integrate_tc_s=0.5)
+    track = Pipeline(params, FS, torch.float64).estimate(audio)
+    a = math.exp(-0.1 / 0.5)
+    max_lag = Pipeline(params, FS).max_lag
+    corr = gcc_phat(frames, max_lag).numpy()
+    s = np.zeros(corr.shape[1])
+    ref = []
+    for c in corr:
+        peak = c.max()
+        rivals = [c[i] for i in range(len(c)) if i != c.argmax() and (
+            i in (0, len(c) - 1) or (c[i] > c[i - 1] and c[i] >= c[i + 1]))]
+        ratio = np.clip(peak / max(max(rivals), peak / 100), 1, 100) if peak > 0 else 1.0
+        s = a * s + (1 - a) * (1 - 1 / ratio) * c / (np.abs(c).max() + 1e-12)
+        ref.append(float(peak_lag(torch.from_numpy(s))) / FS)
+    np.testing.assert_allclose(track.itd.numpy(), ref, rtol=0, atol=1e-9)

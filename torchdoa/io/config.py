@@ -50,6 +50,8 @@ class Params:
     snr_floor: float = 0.0
     snr_oversubtraction: float = 3.0
     whiten_loading: float = 0.01
+    # <timing>+integrated: the time constant of the sum of confident frames' correlations.
+    integrate_tc_s: float = 1.0
 
     def __post_init__(self):
         object.__setattr__(self, "phat_beta", tuple(float(b) for b in self.phat_beta))
@@ -80,7 +82,8 @@ class Params:
         if self.confidence_timing not in CONFIDENCE_TIMINGS:
             raise ValueError(f"confidence_timing must be one of {CONFIDENCE_TIMINGS}, got "
                              f"{self.confidence_timing!r}")
-        for name in ("noise_tc_s", "noise_window_s", "whiten_loading", "snr_oversubtraction"):
+        for name in ("noise_tc_s", "noise_window_s", "whiten_loading", "snr_oversubtraction",
+                     "integrate_tc_s"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be a positive number, got {v!r}")

@@ -1,8 +1,9 @@
 """Timing methods (correlation weightings) by name: one file per method and a registry.
 
 >>> sorted(WEIGHTINGS)  # doctest: +NORMALIZE_WHITESPACE
-['cc', 'noise_subtracted_phat', 'phat', 'phat_beta', 'scot', 'snr_weighted_phat', 'whitened_gcc',
- 'xcorr']
+['cc', 'noise_subtracted_phat', 'noise_subtracted_phat+integrated', 'phat', 'phat+integrated',
+ 'phat_beta', 'scot', 'snr_weighted_phat', 'snr_weighted_phat+integrated', 'whitened_gcc',
+ 'whitened_gcc+integrated', 'xcorr']
 
 A new weighting is a :class:`Weighting` subclass and one :func:`register_weighting`
 call; the pipeline, the searches and the streaming module then take it by name.
@@ -11,6 +12,7 @@ from typing import Dict, Type
 
 from .base import Weighting
 from .cc import PlainGCC
+from .integrated import integrated
 from .noise import NoiseAware
 from .noise_subtracted_phat import NoiseSubtractedPHAT
 from .phat import PHAT
@@ -41,7 +43,8 @@ def get_weighting(name: str) -> Type[Weighting]:
 
 
 for _cls in (CrossCorrelation, PlainGCC, PHAT, SCOT, PHATBeta, NoiseSubtractedPHAT,
-             SNRWeightedPHAT, WhitenedGCC):
+             SNRWeightedPHAT, WhitenedGCC, integrated(PHAT), integrated(WhitenedGCC),
+             integrated(SNRWeightedPHAT), integrated(NoiseSubtractedPHAT)):
     register_weighting(_cls)
 
 __all__ = ["Weighting", "NoiseAware", "WEIGHTINGS", "register_weighting", "get_weighting"]
