@@ -12,7 +12,9 @@ its held-out objective (:func:`torchdoa.tuning.validation.cross_validate`), as t
 grid ranks its configurations.
 """
 import math
+import threading
 import time
+import warnings
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -42,9 +44,16 @@ def normal_quantile(q: float, mean: float, std: float) -> float:
     return NormalDist(mean, std).inv_cdf(q)
 
 
-def open_storage(storage: Optional[str], study: str):
+# Seconds between the heartbeats of a worker's running trials on a database; a trial
+# whose worker died is failed after three missed beats (optuna's fail_stale_trials).
+HEARTBEAT_S = 10
+
+
+def open_storage(storage: Optional[str], study: str, heartbeat_s: int = HEARTBEAT_S):
     """An optuna storage: a journal file by default (resumable, shared by processes on
-    one file system), or any optuna storage URL (``sqlite:///``, ``postgresql://``...)."""
+    one file system), or a database URL (``sqlite:///``, ``postgresql+psycopg://``...)
+    with heartbeats every ``heartbeat_s`` seconds, so the trials of a killed worker are
+    marked failed instead of staying RUNNING (a journal file has no heartbeat)."""
     import optuna
     from optuna.storages import JournalStorage
     from optuna.storages.journal import JournalFileBackend
@@ -53,7 +62,47 @@ def open_storage(storage: Optional[str], study: str):
         storage = f"{study}.journal"
     if "://" not in storage:
         return JournalStorage(JournalFileBackend(str(Path(storage))))
+    if storage.split(":", 1)[0].split("+")[0] in ("sqlite", "postgresql", "mysql"):
+        with warnings.catch_warnings():  # optuna calls the heartbeat experimental
+            warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+            return optuna.storages.RDBStorage(storage, heartbeat_interval=heartbeat_s,
+                                              grace_period=3 * heartbeat_s)
     return optuna.storages.get_storage(storage)
+
+
+class Heartbeat:
+    """Beats for the trials being evaluated from a thread, on a storage that has
+    heartbeats (``with Heartbeat(storage) as beat: beat.trials = [...]``)."""
+
+    def __init__(self, storage):
+        from optuna.storages._heartbeat import BaseHeartbeat
+
+        self.storage = storage
+        self.enabled = (isinstance(storage, BaseHeartbeat)
+                        and storage.get_heartbeat_interval() is not None)
+        self.trials: list = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        interval = self.storage.get_heartbeat_interval()
+        while not self._stop.wait(interval):
+            self.beat()
+
+    def beat(self) -> None:
+        if self.enabled:
+            for t in list(self.trials):
+                self.storage.record_heartbeat(t._trial_id)
+
+    def __enter__(self) -> "Heartbeat":
+        if self.enabled:
+            self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        if self.enabled:
+            self._thread.join()
 
 
 @dataclass
@@ -230,6 +279,24 @@ class GridTables:
         return pair, [tuple(float(v) for v in self.pairs[p]) for p in fit["picks"]]
 
 
+def _batch_values(trials, space, grid, pool, recordings, base, objective, lam, on_grid,
+                  folds) -> List[float]:
+    """The values of a batch of asked trials (their thresholds' user attributes set)."""
+    suggested = [suggest_params(trial, space, on_grid, thresholds=not folds) for trial in trials]
+    if grid is None:
+        return list(pool.map(lambda kw: evaluate_trial(recordings, base, kw, objective, lam),
+                             suggested))
+    grid.fill(suggested, pool)
+    values = [grid.value(kw, objective, lam) for kw in suggested]
+    if folds:
+        for trial, kw, v in zip(trials, suggested, values, strict=True):
+            if math.isfinite(v):
+                (low, high), _ = grid.thresholds(kw)
+                trial.set_user_attr("low", low)
+                trial.set_user_attr("high", high)
+    return values
+
+
 def evaluate_trial(recordings: Sequence[Recording], base: Params, kw: dict, objective: str,
                    lam: float) -> float:
     """A trial's objective by the pipeline (continuous frame and step)."""
@@ -247,7 +314,8 @@ def tpe_search(recordings: Sequence[Recording], objective: str = "joint_reg",
                n_trials: int = 1000, seed: int = 0, storage: Optional[str] = None,
                study_name: str = "torchdoa", batch: int = 4, progress: bool = True,
                on_grid: bool = True, folds: Optional[Sequence[Sequence[int]]] = None,
-               min_f1: float = 0.0) -> TPEResult:
+               min_f1: float = 0.0, until: Optional[int] = None,
+               heartbeat_s: int = HEARTBEAT_S) -> TPEResult:
     """TPE over Table 2 (and the space's ``options``) with optuna's ask/tell, ``batch``
     trials asked together.
 
@@ -263,7 +331,11 @@ def tpe_search(recordings: Sequence[Recording], objective: str = "joint_reg",
     carry the pair fitted on all recordings, and ``fold_thresholds`` each fold's.
 
     The study lives in ``storage`` so it resumes after a crash and can be shared by
-    several workers; ``n_trials`` counts the trials this call evaluates."""
+    several workers; ``n_trials`` counts the trials this call adds, ``until`` instead
+    runs until the study holds that many completed trials (every worker's and every
+    earlier run's). On a database the running trials beat every ``heartbeat_s``
+    seconds, and trials of a dead worker are marked failed at the start and after each
+    batch."""
     import optuna
 
     if folds and not on_grid:
@@ -272,34 +344,38 @@ def tpe_search(recordings: Sequence[Recording], objective: str = "joint_reg",
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     t0 = time.perf_counter()
     sampler = optuna.samplers.TPESampler(seed=seed)
-    study = optuna.create_study(study_name=study_name, storage=open_storage(storage, study_name),
-                                sampler=sampler, direction="minimize", load_if_exists=True)
+    store = open_storage(storage, study_name, heartbeat_s)
+    study = optuna.create_study(study_name=study_name, storage=store, sampler=sampler,
+                                direction="minimize", load_if_exists=True)
     grid = GridTables(recordings, space, base, folds, min_f1) if on_grid else None
+
+    def remaining() -> int:
+        if until is None:
+            return n_trials - done
+        complete = study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,))
+        return until - len(complete)
+
     done = 0
-    bar = tqdm(total=n_trials, desc=f"tpe: {objective}", unit="trial", disable=not progress)
+    bar = tqdm(total=n_trials if until is None else max(remaining(), 0),
+               desc=f"tpe: {objective}", unit="trial", disable=not progress)
     threads = torch.get_num_threads()
     # Recordings (grid) or trials (continuous) run side by side, one intra-op thread each.
     torch.set_num_threads(1)
     try:
-        with ThreadPoolExecutor(threads) as pool:
-            while done < n_trials:
-                trials = [study.ask() for _ in range(min(batch, n_trials - done))]
-                suggested = [suggest_params(trial, space, on_grid, thresholds=not folds)
-                             for trial in trials]
-                if grid is not None:
-                    grid.fill(suggested, pool)
-                    values = [grid.value(kw, objective, lam) for kw in suggested]
-                    if folds:
-                        for trial, kw, v in zip(trials, suggested, values, strict=True):
-                            if math.isfinite(v):
-                                (low, high), _ = grid.thresholds(kw)
-                                trial.set_user_attr("low", low)
-                                trial.set_user_attr("high", high)
-                else:
-                    values = list(pool.map(lambda kw: evaluate_trial(
-                        recordings, base, kw, objective, lam), suggested))
+        with ThreadPoolExecutor(threads) as pool, Heartbeat(store) as heart:
+            if heart.enabled:
+                optuna.storages.fail_stale_trials(study)  # a dead worker's RUNNING trials
+            while remaining() > 0:
+                trials = [study.ask() for _ in range(min(batch, remaining()))]
+                heart.trials = trials
+                heart.beat()
+                values = _batch_values(trials, space, grid, pool, recordings, base, objective,
+                                       lam, on_grid, folds)
                 for trial, value in zip(trials, values, strict=True):
                     study.tell(trial, value)
+                heart.trials = []
+                if heart.enabled:
+                    optuna.storages.fail_stale_trials(study)
                 done += len(trials)
                 bar.update(len(trials))
                 if grid is not None:

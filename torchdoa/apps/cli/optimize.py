@@ -23,7 +23,16 @@ def add_arguments(p) -> None:
     p.add_argument("--objective", choices=list(OBJECTIVE_NAMES), default="joint_reg")
     p.add_argument("--lambda", dest="lam", type=float, default=0.5)
     p.add_argument("--space", type=Path, help="search space TOML (default configs/table2.toml's)")
-    p.add_argument("--trials", type=int, default=1000)
+    p.add_argument("--trials", type=int, default=1000,
+                   help="tpe: the trials this run adds (a resumed study keeps its earlier "
+                        "ones and gains N more)")
+    p.add_argument("--until", type=int,
+                   help="tpe, instead of --trials: run until the study holds this many "
+                        "completed trials, every worker's and every earlier run's counted")
+    p.add_argument("--heartbeat", type=int, default=10,
+                   help="tpe on a database (sqlite://, postgresql+psycopg://): seconds between "
+                        "the running trials' heartbeats; a killed worker's trials are marked "
+                        "failed after three missed beats")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--storage", help="optuna storage URL or journal file (default STUDY.journal)")
     p.add_argument("--study", default="torchdoa", help="study name")
@@ -202,7 +211,8 @@ def _tpe(args, recs, space, base):
         raise ValueError("--nested needs --validate (loo, kfold:K or split)")
     res = tpe_search(recs, args.objective, space, base, args.lam, args.trials, args.seed,
                      args.storage, args.study, args.batch, progress=not args.no_progress,
-                     on_grid=not args.continuous, folds=folds or None, min_f1=args.min_f1)
+                     on_grid=not args.continuous, folds=folds or None, min_f1=args.min_f1,
+                     until=args.until, heartbeat_s=args.heartbeat)
     if folds:
         args.validation = _tpe_validation_report(args, res, recs, folds, space, base)
     if args.plots:

@@ -23,7 +23,9 @@ PARAM_FLAGS = {
     # flag: (field, type, help)
     "--voice": ("voice", str, "frame selection: srmr, po, po_literal, srmr_causal, learned, "
                 "silero, confidence, srmr+confidence or learned+confidence"),
-    "--timing": ("timing", str, "ITD method: xcorr, cc, phat, scot or phat_beta"),
+    "--timing": ("timing", str, "ITD method: xcorr, cc, phat, scot, phat_beta, "
+                 "noise_subtracted_phat, snr_weighted_phat, whitened_gcc, or phat, "
+                 "whitened_gcc... +integrated"),
     "--frame": ("frame_s", float, "frame size in seconds"),
     "--step": ("step", float, "hop as a fraction of the frame"),
     "--low": ("low", float, "low threshold of the ratio"),
@@ -38,6 +40,19 @@ PARAM_FLAGS = {
                          "srmr+confidence, learned+confidence: the confidence a frame must exceed"),
     "--confidence-timing": ("confidence_timing", str,
                             "correlation the confidence selector reads: xcorr, cc, phat or scot"),
+    "--noise-tc": ("noise_tc_s", float, "noise-aware timings: time constant of the noise "
+                   "estimate in seconds of noise frames"),
+    "--noise-window": ("noise_window_s", float, "noise-aware timings: minimum-statistics "
+                       "window in seconds"),
+    "--noise-margin": ("noise_margin", float, "noise-aware timings: a frame is noise up to "
+                       "this factor above the window's lowest power"),
+    "--snr-floor": ("snr_floor", float, "snr_weighted_phat: the lowest gain of a bin"),
+    "--snr-oversubtraction": ("snr_oversubtraction", float,
+                              "snr_weighted_phat: beta of max(1 - beta / SNR, floor)"),
+    "--whiten-loading": ("whiten_loading", float, "whitened_gcc: diagonal loading, a "
+                         "fraction of the frame's power"),
+    "--integrate-tc": ("integrate_tc_s", float, "<timing>+integrated: time constant of "
+                       "the sum over frames in seconds"),
 }
 
 

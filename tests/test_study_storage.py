@@ -1,0 +1,136 @@
+"""TPE studies on a real database: two workers on one PostgreSQL study, one killed
+with ``kill -9`` mid-run, and the study resumed. The test starts a throwaway cluster
+from the Debian ``postgresql`` package (``.ci/run`` installs it)."""
+import glob
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import pytest
+
+from torchdoa.io.dataset import example_path
+
+SPACE = """[grid]
+voice = ["srmr", "po"]
+timing = ["phat", "scot"]
+frame_s = {min = 0.2, max = 0.4, step = 0.1}
+step = {min = 0.5, max = 1.0, step = 0.5}
+"""
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def postgres():
+    """A PostgreSQL cluster on a unix socket, and its optuna URL."""
+    pytest.importorskip("psycopg")
+    found = sorted(glob.glob("/usr/lib/postgresql/*/bin/initdb")) or [shutil.which("initdb")]
+    if not found[-1]:
+        pytest.skip("no PostgreSQL server: apt-get install postgresql (.ci/run does)")
+    bindir = os.path.dirname(found[-1])
+    # Not under pytest's tmp_path: the postgres user must reach it.
+    root = Path(tempfile.mkdtemp(prefix="torchdoa-pg-"))
+    as_user = []
+    if os.geteuid() == 0:  # initdb refuses root
+        shutil.chown(root, "postgres")
+        as_user = ["runuser", "-u", "postgres", "--"]
+    data, port = root / "data", _free_port()
+    subprocess.run(as_user + [f"{bindir}/initdb", "-D", str(data), "-A", "trust", "-U",
+                              "postgres"], check=True, capture_output=True)
+    subprocess.run(as_user + [f"{bindir}/pg_ctl", "-D", str(data), "-w", "-l",
+                              str(root / "log"), "-o",
+                              f"-k {root} -p {port} -c listen_addresses=''", "start"],
+                   check=True, capture_output=True)
+    try:
+        subprocess.run(as_user + [f"{bindir}/createdb", "-h", str(root), "-p", str(port),
+                                  "-U", "postgres", "optuna"], check=True, capture_output=True)
+        yield f"postgresql+psycopg://postgres@/optuna?host={root}&port={port}"
+    finally:
+        subprocess.run(as_user + [f"{bindir}/pg_ctl", "-D", str(data), "-m", "immediate",
+                                  "stop"], capture_output=True)
+        shutil.rmtree(root, ignore_errors=True)
+
+
+def _worker(url, space, trials, *extra):
+    return subprocess.Popen(
+        [sys.executable, "-m", "torchdoa", "optimize", str(example_path()), "--method", "tpe",
+         "--space", str(space), "--objective", "joint", "--storage", url, "--study", "shared",
+         "--trials", str(trials), "--heartbeat", "1", "--json", "--no-progress", *extra],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def test_a_killed_worker_loses_no_trial_and_its_running_ones_fail(postgres, tmp_path):
+    import optuna
+    from optuna.trial import TrialState
+
+    space = tmp_path / "space.toml"
+    space.write_text(SPACE)
+    # Created once before the workers start (two creating it at once can race).
+    optuna.create_study(study_name="shared", storage=postgres, direction="minimize")
+
+    def trials():
+        return optuna.load_study(study_name="shared", storage=postgres).get_trials(deepcopy=False)
+
+    doomed = _worker(postgres, space, 400, "--batch", "4")
+    survivor = _worker(postgres, space, 12)
+    deadline = time.time() + 120
+    while True:
+        ts = trials()
+        done = [t for t in ts if t.state == TrialState.COMPLETE]
+        if len(done) >= 8 and any(t.state == TrialState.RUNNING for t in ts):
+            break
+        assert time.time() < deadline and doomed.poll() is None, doomed.communicate()[1][-2000:]
+        time.sleep(0.05)
+    os.kill(doomed.pid, signal.SIGKILL)
+    doomed.wait()
+    before = {t.number: t.value for t in trials() if t.state == TrialState.COMPLETE}
+    running = {t.number for t in trials() if t.state == TrialState.RUNNING}
+    out, err = survivor.communicate(timeout=300)
+    assert survivor.returncode == 0, err
+    orphans = {t.number for t in trials() if t.state == TrialState.RUNNING}
+    assert orphans and orphans <= running  # the killed worker's, left RUNNING
+    time.sleep(3.5)  # past the grace period of three missed 1 s heartbeats
+    resumed = _worker(postgres, space, 4)
+    out, err = resumed.communicate(timeout=300)
+    assert resumed.returncode == 0, err
+    final = {t.number: t for t in trials()}
+    assert all(final[n].state == TrialState.FAIL for n in orphans)
+    assert not any(t.state == TrialState.RUNNING for t in final.values())
+    # No finished trial lost: every one completed before the kill is there, unchanged.
+    assert all(final[n].state == TrialState.COMPLETE and final[n].value == v
+               for n, v in before.items())
+    complete = [t for t in final.values() if t.state == TrialState.COMPLETE]
+    assert len(complete) >= len(before) + 4  # the resumed run's trials were added
+    study = optuna.load_study(study_name="shared", storage=postgres)
+    assert study.best_value == min(t.value for t in complete)
+    best = json.loads(out)["best"]
+    assert best["objective"] == pytest.approx(study.best_value, rel=1e-4)
+
+
+def test_until_counts_the_studys_completed_trials(postgres, tmp_path):
+    import optuna
+    from optuna.trial import TrialState
+
+    space = tmp_path / "space.toml"
+    space.write_text(SPACE)
+    optuna.create_study(study_name="until", storage=postgres, direction="minimize")
+    for _ in range(2):  # the second run finds 10 completed and adds none
+        p = subprocess.run([sys.executable, "-m", "torchdoa", "optimize", str(example_path()),
+                            "--method", "tpe", "--space", str(space), "--storage", postgres,
+                            "--study", "until", "--until", "10", "--json", "--no-progress"],
+                           capture_output=True, text=True, timeout=300)
+        assert p.returncode == 0, p.stderr
+        done = optuna.load_study(study_name="until", storage=postgres).get_trials(
+            states=(TrialState.COMPLETE,))
+        assert len(done) == 10  # one worker asks no more than the study lacks
