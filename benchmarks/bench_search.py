@@ -1,12 +1,17 @@
 """The full Table 2 grid (joint_reg) and TPE on kemar-dev's train split.
 
     python benchmarks/bench_search.py [--dataset ...] [--tpe-trials 1000 5000] [--sample 200]
-        [--validate loo]
+        [--validate loo] [--storages 300]
 
 With ``--validate`` the grid runs a second time with that cross-validation (the same
 features, thresholds fitted per fold from the counts): the row gives its time and
 its ratio to the plain grid's, and the held-out joint_reg of the configuration it
-ranks first.
+ranks first; TPE likewise (each trial's value held out).
+
+``--storages N``: TPE's own cost per trial on a journal file, SQLite and PostgreSQL
+(a throwaway local server), side by side: N trials of a one-framing space, so after
+the first batch a trial's value costs two ``searchsorted`` per recording and the rest
+is optuna's sampler and the storage.
 """
 import argparse
 import math
@@ -33,6 +38,8 @@ def main():
     ap.add_argument("--skip-grid", action="store_true")
     ap.add_argument("--validate", default="",
                     help="also the cross-validated grid (loo, kfold:K)")
+    ap.add_argument("--storages", type=int, default=0,
+                    help="TPE's overhead per trial on journal, SQLite and PostgreSQL, N trials")
     ap.add_argument("--continuous", type=int, default=0,
                     help="also this many TPE trials with continuous frame and step")
     args = ap.parse_args()
@@ -75,16 +82,24 @@ def main():
         print(f"grid per combination {res.wall_s / res.n_evaluated * 1e6:.2f} us, single {per * 1e3:.0f} ms:"
               f" {per / (res.wall_s / res.n_evaluated):.0f}x; single extrapolated to the grid: "
               f"{per * res.n_evaluated / 86400:.0f} days")
-    runs = [(n, True) for n in args.tpe_trials] + ([(args.continuous, False)]
-                                                   if args.continuous else [])
-    for n, on_grid in runs:
+    runs = [(n, True, None) for n in args.tpe_trials] + ([(args.continuous, False, None)]
+                                                         if args.continuous else [])
+    if args.validate and args.tpe_trials:
+        from torchdoa.tuning.validation import parse_validate
+
+        runs.append((args.tpe_trials[0], True, parse_validate(args.validate, len(recs))))
+    for n, on_grid, folds in runs:
         with tempfile.TemporaryDirectory() as tmp:
             r = tpe_search(recs, "joint_reg", space, Params(ear_distance_m=D), n_trials=n,
                            storage=str(Path(tmp) / "s.journal"), study_name=f"bench{n}",
-                           on_grid=on_grid)
+                           on_grid=on_grid, folds=folds)
         kind = f"on the grid, {r.n_framings} framings tried" if on_grid else "continuous"
+        if folds:
+            kind += f", {args.validate} cross-validated; value held out"
         rows.append((f"TPE ({kind}), {n} trials", r.n_evaluated, r.wall_s,
                      r.n_evaluated / r.wall_s, r.best_params, r.best_value))
+    if args.storages:
+        storage_rows(recs, D, args.storages)
     print("\n| run | evaluated | wall (s) | per second | best joint_reg | best params |")
     print("|---|---|---|---|---|---|")
     for name, n, wall, rate, p, v in rows:
@@ -92,6 +107,37 @@ def main():
                                      f"low {p.low:.2f}, high {p.high:.2f}")
         value = "" if math.isnan(v) else f"{v:.4f}"
         print(f"| {name} | {n} | {wall:.1f} | {rate:.3g} | {value} | {desc} |")
+
+
+def storage_rows(recs, D: float, n: int) -> None:
+    """TPE's cost per trial on each storage, the one framing's features subtracted."""
+    from torchdoa.tuning.storage import local_postgres
+
+    space = SearchSpace(voice=("srmr",), timing=("phat",), frame_s=(0.35, 0.35, 0.05),
+                        step=(0.9, 0.9, 0.05))
+    base = Params(ear_distance_m=D)
+
+    def run(url: str, trials: int, name: str) -> float:
+        return tpe_search(recs, "joint_reg", space, base, n_trials=trials, storage=url,
+                          study_name=name, progress=False).wall_s
+
+    with tempfile.TemporaryDirectory() as tmp:
+        # One batch: the framing's features and the study's creation, the fixed cost.
+        first = run(str(Path(tmp) / "first.journal"), 4, "first")
+        walls = {"journal file": run(str(Path(tmp) / "s.journal"), n, "s"),
+                 "SQLite": run(f"sqlite:///{tmp}/s.db", n, "s")}
+        try:
+            with local_postgres() as url:
+                walls["PostgreSQL (local, unix socket)"] = run(url, n, "s")
+        except FileNotFoundError as exc:
+            print(f"PostgreSQL skipped: {exc}")
+    base_ms = (walls["journal file"] - first) / (n - 4) * 1e3
+    print(f"\nTPE's own cost per trial, {n} trials, one framing ({first:.1f} s for its "
+          f"features and the first batch, subtracted)")
+    print("| storage | wall (s) | per trial (ms) | vs journal |\n|---|---|---|---|")
+    for name, wall in walls.items():
+        per = (wall - first) / (n - 4) * 1e3
+        print(f"| {name} | {wall:.1f} | {per:.1f} | {per / base_ms:.2f}x |")
 
 
 if __name__ == "__main__":

@@ -237,3 +237,29 @@ def test_integration_sums_the_confident_correlations_before_the_peak():
         s = a * s + (1 - a) * (1 - 1 / ratio) * c / (np.abs(c).max() + 1e-12)
         ref.append(float(peak_lag(torch.from_numpy(s))) / FS)
     np.testing.assert_allclose(track.itd.numpy(), ref, rtol=0, atol=1e-9)
+
+
+def test_evaluate_robot_noise_config_on_the_example():
+    """configs/robot_noise.toml runs on the packaged example, the ear distance from the
+    dataset or --ear-distance, and gives what the pipeline gives."""
+    import json
+    import subprocess
+    import sys
+
+    from conftest import CONFIGS
+
+    from torchdoa.io.config import load_params
+    from torchdoa.io.dataset import example_path, load_dataset
+
+    ds = load_dataset(example_path())
+    for extra, d in (([], ds.ear_distance_m), (["--ear-distance", "0.16"], 0.16)):
+        out = subprocess.run([sys.executable, "-m", "torchdoa", "evaluate", "--config",
+                              str(CONFIGS / "robot_noise.toml"), "--json", *extra],
+                             capture_output=True, text=True, timeout=300)
+        assert out.returncode == 0, out.stderr
+        got = json.loads(out.stdout)
+        params = load_params(CONFIGS / "robot_noise.toml").replace(ear_distance_m=d)
+        assert params.timing == "whitened_gcc"
+        ref = Pipeline(params, ds.sample_rate).evaluate(ds.split("train"))
+        assert [r["f1"] for r in got["recordings"]] == pytest.approx(
+            [r.f1 for r in ref.recordings])

@@ -1,21 +1,17 @@
 """TPE studies on a real database: two workers on one PostgreSQL study, one killed
 with ``kill -9`` mid-run, and the study resumed. The test starts a throwaway cluster
 from the Debian ``postgresql`` package (``.ci/run`` installs it)."""
-import glob
 import json
 import os
-import shutil
 import signal
-import socket
 import subprocess
 import sys
-import tempfile
 import time
-from pathlib import Path
 
 import pytest
 
 from torchdoa.io.dataset import example_path
+from torchdoa.tuning.storage import local_postgres
 
 SPACE = """[grid]
 voice = ["srmr", "po"]
@@ -25,41 +21,15 @@ step = {min = 0.5, max = 1.0, step = 0.5}
 """
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture(scope="module")
 def postgres():
-    """A PostgreSQL cluster on a unix socket, and its optuna URL."""
+    """A throwaway PostgreSQL cluster and its optuna URL."""
     pytest.importorskip("psycopg")
-    found = sorted(glob.glob("/usr/lib/postgresql/*/bin/initdb")) or [shutil.which("initdb")]
-    if not found[-1]:
-        pytest.skip("no PostgreSQL server: apt-get install postgresql (.ci/run does)")
-    bindir = os.path.dirname(found[-1])
-    # Not under pytest's tmp_path: the postgres user must reach it.
-    root = Path(tempfile.mkdtemp(prefix="torchdoa-pg-"))
-    as_user = []
-    if os.geteuid() == 0:  # initdb refuses root
-        shutil.chown(root, "postgres")
-        as_user = ["runuser", "-u", "postgres", "--"]
-    data, port = root / "data", _free_port()
-    subprocess.run(as_user + [f"{bindir}/initdb", "-D", str(data), "-A", "trust", "-U",
-                              "postgres"], check=True, capture_output=True)
-    subprocess.run(as_user + [f"{bindir}/pg_ctl", "-D", str(data), "-w", "-l",
-                              str(root / "log"), "-o",
-                              f"-k {root} -p {port} -c listen_addresses=''", "start"],
-                   check=True, capture_output=True)
     try:
-        subprocess.run(as_user + [f"{bindir}/createdb", "-h", str(root), "-p", str(port),
-                                  "-U", "postgres", "optuna"], check=True, capture_output=True)
-        yield f"postgresql+psycopg://postgres@/optuna?host={root}&port={port}"
-    finally:
-        subprocess.run(as_user + [f"{bindir}/pg_ctl", "-D", str(data), "-m", "immediate",
-                                  "stop"], capture_output=True)
-        shutil.rmtree(root, ignore_errors=True)
+        with local_postgres() as url:
+            yield url
+    except FileNotFoundError as exc:
+        pytest.skip(f"{exc} (.ci/run installs it)")
 
 
 def _worker(url, space, trials, *extra):

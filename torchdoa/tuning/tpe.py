@@ -12,9 +12,7 @@ its held-out objective (:func:`torchdoa.tuning.validation.cross_validate`), as t
 grid ranks its configurations.
 """
 import math
-import threading
 import time
-import warnings
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -36,73 +34,13 @@ from ..selectors import get_selector
 from ..weightings import get_weighting
 from .grid import step_errors, threshold_pairs
 from .lattice import lattice_cache, lattice_step, step_lattice, step_ratio
+from .storage import HEARTBEAT_S, Heartbeat, open_storage
 from .validation import cross_validate, fold_fits
 
 
 def normal_quantile(q: float, mean: float, std: float) -> float:
     """The ``q``-quantile of ``normal(mean, std)``: TPE samples ``q`` on (0, 1)."""
     return NormalDist(mean, std).inv_cdf(q)
-
-
-# Seconds between the heartbeats of a worker's running trials on a database; a trial
-# whose worker died is failed after three missed beats (optuna's fail_stale_trials).
-HEARTBEAT_S = 10
-
-
-def open_storage(storage: Optional[str], study: str, heartbeat_s: int = HEARTBEAT_S):
-    """An optuna storage: a journal file by default (resumable, shared by processes on
-    one file system), or a database URL (``sqlite:///``, ``postgresql+psycopg://``...)
-    with heartbeats every ``heartbeat_s`` seconds, so the trials of a killed worker are
-    marked failed instead of staying RUNNING (a journal file has no heartbeat)."""
-    import optuna
-    from optuna.storages import JournalStorage
-    from optuna.storages.journal import JournalFileBackend
-
-    if storage is None:
-        storage = f"{study}.journal"
-    if "://" not in storage:
-        return JournalStorage(JournalFileBackend(str(Path(storage))))
-    if storage.split(":", 1)[0].split("+")[0] in ("sqlite", "postgresql", "mysql"):
-        with warnings.catch_warnings():  # optuna calls the heartbeat experimental
-            warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
-            return optuna.storages.RDBStorage(storage, heartbeat_interval=heartbeat_s,
-                                              grace_period=3 * heartbeat_s)
-    return optuna.storages.get_storage(storage)
-
-
-class Heartbeat:
-    """Beats for the trials being evaluated from a thread, on a storage that has
-    heartbeats (``with Heartbeat(storage) as beat: beat.trials = [...]``)."""
-
-    def __init__(self, storage):
-        from optuna.storages._heartbeat import BaseHeartbeat
-
-        self.storage = storage
-        self.enabled = (isinstance(storage, BaseHeartbeat)
-                        and storage.get_heartbeat_interval() is not None)
-        self.trials: list = []
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True)
-
-    def _run(self) -> None:
-        interval = self.storage.get_heartbeat_interval()
-        while not self._stop.wait(interval):
-            self.beat()
-
-    def beat(self) -> None:
-        if self.enabled:
-            for t in list(self.trials):
-                self.storage.record_heartbeat(t._trial_id)
-
-    def __enter__(self) -> "Heartbeat":
-        if self.enabled:
-            self._thread.start()
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self._stop.set()
-        if self.enabled:
-            self._thread.join()
 
 
 @dataclass
