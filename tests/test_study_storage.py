@@ -9,6 +9,7 @@ import sys
 import time
 
 import pytest
+import sqlalchemy
 
 from torchdoa.io.dataset import example_path
 from torchdoa.tuning.storage import local_postgres
@@ -54,29 +55,42 @@ def test_a_killed_worker_loses_no_trial_and_its_running_ones_fail(postgres, tmp_
 
     doomed = _worker(postgres, space, 400, "--batch", "4")
     survivor = _worker(postgres, space, 12)
+    engine = sqlalchemy.create_engine(postgres)
+
+    def beating():
+        """Running trials with a heartbeat: optuna never fails one without (the instant
+        between a trial's creation and its first beat, which tpe_search keeps short)."""
+        with engine.connect() as conn:
+            return {n for (n,) in conn.execute(sqlalchemy.text(
+                "SELECT t.number FROM trials t JOIN trial_heartbeats h "
+                "ON h.trial_id = t.trial_id WHERE t.state = 'RUNNING'"))}
+
     deadline = time.time() + 120
     while True:
         ts = trials()
         done = [t for t in ts if t.state == TrialState.COMPLETE]
-        if len(done) >= 8 and any(t.state == TrialState.RUNNING for t in ts):
+        if len(done) >= 8 and beating():
             break
         assert time.time() < deadline and doomed.poll() is None, doomed.communicate()[1][-2000:]
         time.sleep(0.05)
     os.kill(doomed.pid, signal.SIGKILL)
     doomed.wait()
     before = {t.number: t.value for t in trials() if t.state == TrialState.COMPLETE}
-    running = {t.number for t in trials() if t.state == TrialState.RUNNING}
+    running = beating()
     out, err = survivor.communicate(timeout=300)
     assert survivor.returncode == 0, err
-    orphans = {t.number for t in trials() if t.state == TrialState.RUNNING}
-    assert orphans and orphans <= running  # the killed worker's, left RUNNING
+    # The killed worker's: beating at the kill and never completed (the survivor's own
+    # stale check may already have failed them).
+    states = {t.number: t.state for t in trials()}
+    orphans = {n for n in running if states[n] != TrialState.COMPLETE}
+    assert orphans
     time.sleep(3.5)  # past the grace period of three missed 1 s heartbeats
     resumed = _worker(postgres, space, 4)
     out, err = resumed.communicate(timeout=300)
     assert resumed.returncode == 0, err
     final = {t.number: t for t in trials()}
     assert all(final[n].state == TrialState.FAIL for n in orphans)
-    assert not any(t.state == TrialState.RUNNING for t in final.values())
+    assert not beating()  # no trial with a heartbeat is left RUNNING
     # No finished trial lost: every one completed before the kill is there, unchanged.
     assert all(final[n].state == TrialState.COMPLETE and final[n].value == v
                for n, v in before.items())

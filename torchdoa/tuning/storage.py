@@ -45,6 +45,16 @@ def open_storage(storage: Optional[str], study: str, heartbeat_s: int = HEARTBEA
     return optuna.storages.get_storage(storage)
 
 
+def fail_stale(study) -> None:
+    """Mark failed the running trials whose worker stopped beating (optuna calls it
+    experimental; it has been stable since 2.9)."""
+    import optuna
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+        optuna.storages.fail_stale_trials(study)
+
+
 class Heartbeat:
     """Beats for the trials being evaluated from a thread, on a storage that has
     heartbeats (``with Heartbeat(storage) as beat: beat.trials = [...]``)."""
@@ -64,9 +74,10 @@ class Heartbeat:
         while not self._stop.wait(interval):
             self.beat()
 
-    def beat(self) -> None:
+    def beat(self, trials: Optional[list] = None) -> None:
+        """Record a heartbeat for ``trials`` (default: the current ones)."""
         if self.enabled:
-            for t in list(self.trials):
+            for t in list(self.trials if trials is None else trials):
                 self.storage.record_heartbeat(t._trial_id)
 
     def __enter__(self) -> "Heartbeat":

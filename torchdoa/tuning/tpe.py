@@ -13,6 +13,7 @@ grid ranks its configurations.
 """
 import math
 import time
+import warnings
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -34,7 +35,7 @@ from ..selectors import get_selector
 from ..weightings import get_weighting
 from .grid import step_errors, threshold_pairs
 from .lattice import lattice_cache, lattice_step, step_lattice, step_ratio
-from .storage import HEARTBEAT_S, Heartbeat, open_storage
+from .storage import HEARTBEAT_S, Heartbeat, fail_stale, open_storage
 from .validation import cross_validate, fold_fits
 
 
@@ -217,6 +218,21 @@ class GridTables:
         return pair, [tuple(float(v) for v in self.pairs[p]) for p in fit["picks"]]
 
 
+def _ask(study, n: int, heart: Heartbeat) -> list:
+    """``n`` asked trials, each beating as soon as it exists: optuna never fails a
+    RUNNING trial that has no heartbeat, so the window between a trial's creation and
+    its first beat is kept to one call. (optuna warns that heartbeats are meant for
+    Study.optimize; the :class:`Heartbeat` thread keeps them beating here.)"""
+    trials = []
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", "Heartbeat of storage")
+        for _ in range(n):
+            trials.append(study.ask())
+            heart.trials = trials
+            heart.beat([trials[-1]])
+    return trials
+
+
 def _batch_values(trials, space, grid, pool, recordings, base, objective, lam, on_grid,
                   folds) -> List[float]:
     """The values of a batch of asked trials (their thresholds' user attributes set)."""
@@ -302,18 +318,16 @@ def tpe_search(recordings: Sequence[Recording], objective: str = "joint_reg",
     try:
         with ThreadPoolExecutor(threads) as pool, Heartbeat(store) as heart:
             if heart.enabled:
-                optuna.storages.fail_stale_trials(study)  # a dead worker's RUNNING trials
+                fail_stale(study)  # a dead worker's RUNNING trials
             while remaining() > 0:
-                trials = [study.ask() for _ in range(min(batch, remaining()))]
-                heart.trials = trials
-                heart.beat()
+                trials = _ask(study, min(batch, remaining()), heart)
                 values = _batch_values(trials, space, grid, pool, recordings, base, objective,
                                        lam, on_grid, folds)
                 for trial, value in zip(trials, values, strict=True):
                     study.tell(trial, value)
                 heart.trials = []
                 if heart.enabled:
-                    optuna.storages.fail_stale_trials(study)
+                    fail_stale(study)
                 done += len(trials)
                 bar.update(len(trials))
                 if grid is not None:
@@ -322,6 +336,16 @@ def tpe_search(recordings: Sequence[Recording], objective: str = "joint_reg",
         torch.set_num_threads(threads)
         bar.close()
     finished = [t for t in study.trials if t.value is not None]
+    best_params, best_value, fold_thresholds = _best(finished, space, base, grid, folds,
+                                                     objective, lam)
+    return TPEResult(best_params, best_value, done, time.perf_counter() - t0, finished,
+                     grid.n_framings() if grid is not None else 0, fold_thresholds)
+
+
+def _best(finished, space: SearchSpace, base: Params, grid: Optional[GridTables], folds,
+          objective: str, lam: float):
+    """The best trial's parameters (options and thresholds included), its value and,
+    with folds, each fold's thresholds."""
     best = min(finished, key=lambda t: t.value)
     if folds and not math.isfinite(best.value):
         raise ValueError(f"no trial of {len(finished)} gave a finite {objective}: every one "
@@ -341,8 +365,7 @@ def tpe_search(recordings: Sequence[Recording], objective: str = "joint_reg",
                 grid.fill([kw], pool)
             grid.value(kw, objective, lam)
         fold_thresholds = grid.thresholds(kw)[1]
-    return TPEResult(best_params, best.value, done, time.perf_counter() - t0, finished,
-                     grid.n_framings() if grid is not None else 0, fold_thresholds)
+    return best_params, best.value, fold_thresholds
 
 
 def nested_tpe(recordings: Sequence[Recording], objective: str, space: SearchSpace,
