@@ -159,12 +159,13 @@ def snr_weighted_phat(spectra: Tensor, noise: Tensor, basis: Tensor, floor: Tens
     ``beta = 1`` is the Wiener gain of the a-posteriori SNR. A bin of noise alone has
     ``gamma`` about exponentially distributed, above 2 in one bin of seven, and there
     are many more such bins than bins a talker dominates: ``beta`` of a few keeps their
-    summed weight from outvoting the talker."""
+    summed weight from outvoting the talker. Both powers are smoothed across
+    ``2 width + 1`` bins first, as SCOT's spectra: a frame's periodogram and a noise
+    estimate from a few frames vary by tens of percent per bin, and their chance
+    ratios would pass as high SNR."""
     bins = spectra.size(-1)
     entries = spectral_entries(spectra)
     power = smooth_spectrum(entries[..., :bins] + entries[..., bins:2 * bins], width)
-    # Smoothed across frequency as SCOT's spectra: an estimate from a few frames varies
-    # by tens of percent per bin, and its low bins would pass as high SNR.
     noise_power = smooth_spectrum(noise[..., :bins] + noise[..., bins:2 * bins], width)
     gain = torch.maximum(1.0 - oversubtraction * noise_power / (power + eps), floor)
     gr, gi = entries[..., 2 * bins:3 * bins], entries[..., 3 * bins:]
