@@ -53,7 +53,7 @@ def test_a_killed_worker_loses_no_trial_and_its_running_ones_fail(postgres, tmp_
     def trials():
         return optuna.load_study(study_name="shared", storage=postgres).get_trials(deepcopy=False)
 
-    doomed = _worker(postgres, space, 400, "--batch", "4")
+    doomed = _worker(postgres, space, 5000, "--batch", "4")
     survivor = _worker(postgres, space, 12)
     engine = sqlalchemy.create_engine(postgres)
 
@@ -65,25 +65,23 @@ def test_a_killed_worker_loses_no_trial_and_its_running_ones_fail(postgres, tmp_
                 "SELECT t.number FROM trials t JOIN trial_heartbeats h "
                 "ON h.trial_id = t.trial_id WHERE t.state = 'RUNNING'"))}
 
+    # Both work on the study until the survivor's 12 trials are done; then every running
+    # trial is the doomed worker's, and it is killed holding one.
+    out, err = survivor.communicate(timeout=300)
+    assert survivor.returncode == 0, err
     deadline = time.time() + 120
     while True:
-        ts = trials()
-        done = [t for t in ts if t.state == TrialState.COMPLETE]
-        if len(done) >= 8 and beating():
-            break
         assert time.time() < deadline and doomed.poll() is None, doomed.communicate()[1][-2000:]
-        time.sleep(0.05)
+        os.kill(doomed.pid, signal.SIGSTOP)  # frozen, so what it holds cannot change
+        orphans = beating()
+        if orphans:
+            break
+        os.kill(doomed.pid, signal.SIGCONT)
+        time.sleep(0.02)
     os.kill(doomed.pid, signal.SIGKILL)
     doomed.wait()
     before = {t.number: t.value for t in trials() if t.state == TrialState.COMPLETE}
-    running = beating()
-    out, err = survivor.communicate(timeout=300)
-    assert survivor.returncode == 0, err
-    # The killed worker's: beating at the kill and never completed (the survivor's own
-    # stale check may already have failed them).
-    states = {t.number: t.state for t in trials()}
-    orphans = {n for n in running if states[n] != TrialState.COMPLETE}
-    assert orphans
+    assert len(before) >= 12
     time.sleep(3.5)  # past the grace period of three missed 1 s heartbeats
     resumed = _worker(postgres, space, 4)
     out, err = resumed.communicate(timeout=300)
