@@ -61,9 +61,10 @@ def add_arguments(p) -> None:
                         "sigma-weighted F1 (on the recordings it is fitted on) is below this "
                         "can be chosen (default 0: the paper's objective as it is)")
     p.add_argument("--nested", action="store_true",
-                   help="grid: also nested cross-validation, an honest estimate of the whole "
-                        "procedure: each outer fold's configuration is ranked first by a "
-                        "leave-one-out search on the other recordings alone")
+                   help="grid and tpe: also nested cross-validation, an honest estimate of "
+                        "the whole procedure: each outer fold's configuration is chosen by a "
+                        "leave-one-out search on the other recordings alone (tpe: one "
+                        "search of --trials per outer fold)")
 
 
 def _grid(args, recs, space, base):
