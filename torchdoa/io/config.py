@@ -62,7 +62,8 @@ class Params:
             raise ValueError(f"timing must be one of {tuple(WEIGHTINGS)}, got {self.timing!r}")
         if self.head not in MODELS:
             raise ValueError(f"head must be one of {MODELS}, got {self.head!r}")
-        for name in ("frame_s", "step", "ear_distance_m", "c"):
+        for name in ("frame_s", "step", "ear_distance_m", "c", "noise_tc_s", "noise_window_s",
+                     "whiten_loading", "snr_oversubtraction", "integrate_tc_s"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be a positive number, got {v!r}")
@@ -82,11 +83,6 @@ class Params:
         if self.confidence_timing not in CONFIDENCE_TIMINGS:
             raise ValueError(f"confidence_timing must be one of {CONFIDENCE_TIMINGS}, got "
                              f"{self.confidence_timing!r}")
-        for name in ("noise_tc_s", "noise_window_s", "whiten_loading", "snr_oversubtraction",
-                     "integrate_tc_s"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise ValueError(f"{name} must be a positive number, got {v!r}")
         if not (math.isfinite(self.noise_margin) and self.noise_margin >= 1.0):
             raise ValueError(f"noise_margin must be a number >= 1, got {self.noise_margin!r}")
         if not (math.isfinite(self.snr_floor) and 0.0 <= self.snr_floor <= 1.0):

@@ -12,10 +12,9 @@ class SNRWeightedPHAT(NoiseAware):
     name = "snr_weighted_phat"
     options = NOISE_OPTIONS + ("snr_floor", "snr_oversubtraction")
 
-    def __init__(self, geometry: FrameGeometry, noise_tc_s: float = 1.0,
-                 noise_window_s: float = 2.0, noise_margin: float = 1.5,
-                 snr_floor: float = 0.0, snr_oversubtraction: float = 3.0):
-        super().__init__(geometry, noise_tc_s, noise_window_s, noise_margin)
+    def __init__(self, geometry: FrameGeometry, snr_floor: float = 0.0,
+                 snr_oversubtraction: float = 3.0, **noise_options):
+        super().__init__(geometry, **noise_options)
         self.register_buffer("floor", torch.tensor(float(snr_floor), dtype=torch.float64),
                              persistent=False)
         self.register_buffer("oversubtraction", torch.tensor(float(snr_oversubtraction),

@@ -13,10 +13,9 @@ class WhitenedGCC(NoiseAware):
     name = "whitened_gcc"
     options = NOISE_OPTIONS + ("whiten_loading",)
 
-    def __init__(self, geometry: FrameGeometry, noise_tc_s: float = 1.0,
-                 noise_window_s: float = 2.0, noise_margin: float = 1.5,
-                 whiten_loading: float = 0.01):
-        super().__init__(geometry, noise_tc_s, noise_window_s, noise_margin)
+    def __init__(self, geometry: FrameGeometry, whiten_loading: float = 0.01,
+                 **noise_options):
+        super().__init__(geometry, **noise_options)
         self.register_buffer("loading", torch.tensor(float(whiten_loading), dtype=torch.float64),
                              persistent=False)
 

@@ -112,24 +112,30 @@ def _part(results, objectives) -> dict:
 
 
 def _validation_report(args, res, recs, folds) -> dict:
-    """In-sample and held-out scores of the configuration the cross-validation picked,
-    per recording, each held-out recording scored by the pipeline with the thresholds
-    its fold fitted on the other recordings."""
-    from ...core.pipeline import Pipeline, objectives_of
-
+    """In-sample and held-out scores of the configuration the cross-validation picked
+    (:func:`_held_out_report`), and the nested estimate with ``--nested``."""
     o = args.objective
     index = res.best_index(o, held_out=True)
-    in_sample = Pipeline(res.params_at(o, index), recs[0].sample_rate).evaluate(recs, args.lam)
-    held, params = _score_folds(
-        recs, folds, lambda f: res.params_at(o, index, int(res.held_out_pair[o][index + (f,)])),
-        args.lam)
-    out = {"scheme": args.validate or "auto", "folds": [[recs[i].id for i in m] for m in folds],
-           "thresholds": {r.id: [p.low, p.high] for r, p in zip(held, params, strict=True)},
-           "held_out": _part(held, objectives_of(held, res.frames[index[2]], args.lam)),
-           "in_sample": _part(in_sample.recordings, in_sample.objectives)}
+    out = _held_out_report(
+        args, recs, folds, res.params_at(o, index),
+        lambda f: res.params_at(o, index, int(res.held_out_pair[o][index + (f,)])))
     if args.nested:
         out["nested"] = _nested_report(args, res, recs, folds)
     return out
+
+
+def _held_out_report(args, recs, folds, chosen, params_of) -> dict:
+    """The chosen configuration's scores in-sample (its thresholds fitted on every
+    recording) and held out (each recording scored by the pipeline with
+    ``params_of(fold)``, the thresholds its fold fitted on the other recordings)."""
+    from ...core.pipeline import Pipeline, objectives_of
+
+    in_sample = Pipeline(chosen, recs[0].sample_rate).evaluate(recs, args.lam)
+    held, params = _score_folds(recs, folds, params_of, args.lam)
+    return {"scheme": args.validate or "auto", "folds": [[recs[i].id for i in m] for m in folds],
+            "thresholds": {r.id: [p.low, p.high] for r, p in zip(held, params, strict=True)},
+            "held_out": _part(held, objectives_of(held, chosen.frame_s, args.lam)),
+            "in_sample": _part(in_sample.recordings, in_sample.objectives)}
 
 
 def _nested_report(args, res, recs, folds) -> dict:
@@ -149,20 +155,13 @@ def _nested_report(args, res, recs, folds) -> dict:
 def _tpe_validation_report(args, res, recs, folds, space, base) -> dict:
     """The best trial's in-sample and held-out scores, each held-out recording scored
     by the pipeline with the thresholds its fold fitted on the other recordings."""
-    from ...core.pipeline import Pipeline, objectives_of
-
     best = res.best_params
-    in_sample = Pipeline(best, recs[0].sample_rate).evaluate(recs, args.lam)
-    held, params = _score_folds(
-        recs, folds, lambda f: best.replace(low=res.fold_thresholds[f][0],
-                                            high=res.fold_thresholds[f][1]), args.lam)
-    out = {"scheme": args.validate, "folds": [[recs[i].id for i in m] for m in folds],
-           "thresholds": {r.id: [p.low, p.high] for r, p in zip(held, params, strict=True)},
-           "held_out": _part(held, objectives_of(held, best.frame_s, args.lam)),
-           "in_sample": _part(in_sample.recordings, in_sample.objectives),
-           "selection": f"the best of {len(res.trials)} trials by this held-out objective: "
-                         f"optimistic by that choice" + ("" if args.nested else
-                                                         " (--nested gives the honest estimate)")}
+    out = _held_out_report(args, recs, folds, best,
+                           lambda f: best.replace(low=res.fold_thresholds[f][0],
+                                                  high=res.fold_thresholds[f][1]))
+    out["selection"] = (f"the best of {len(res.trials)} trials by this held-out objective: "
+                        f"optimistic by that choice" + ("" if args.nested else
+                                                        " (--nested gives the honest estimate)"))
     if args.nested:
         out["nested"] = _tpe_nested_report(args, recs, folds, space, base)
     return out
