@@ -161,3 +161,21 @@ def test_full_circle_labels_and_yaw_round_trip(tmp_path):
     (tmp_path / "bad.yaw.csv").write_text("time_s,yaw_deg\n1,0\n1,5\n")
     with pytest.raises(DatasetError, match="not after the previous knot"):
         read_yaw(tmp_path / "bad.yaw.csv")
+
+
+def test_motion_track_round_trip_and_checks(tmp_path):
+    """``REC.motion.csv``: the motors' activity, written, read back and checked."""
+    from torchdoa.io.dataset import MotionTrack, read_motion
+
+    motion = MotionTrack(torch.tensor([0.0, 1.0, 1.2, 2.0], dtype=torch.float64),
+                         torch.tensor([0.0, 0.0, 1.0, 1.0], dtype=torch.float64))
+    rec = Recording("r0", torch.zeros(2, 48000), 16000, Labels.from_rows([[0.2, 2.8, 10.0, 10.0]]),
+                    motion=motion)
+    write_dataset(Dataset("robot", 16000, [rec]), tmp_path)
+    assert (tmp_path / "r0.motion.csv").read_text().splitlines()[:3] == ["time_s,activity", "0,0", "1,0"]
+    got = load_dataset(tmp_path).recordings[0]
+    assert got.yaw is None
+    assert got.motion.at(torch.tensor([0.5, 1.1, 1.5, 9.0])).tolist() == pytest.approx([0, 0.5, 1, 1])
+    (tmp_path / "bad.motion.csv").write_text("time_s,activity\n0,0\n1,1.5\n")
+    with pytest.raises(DatasetError, match=r"activity outside \[0, 1\]"):
+        read_motion(tmp_path / "bad.motion.csv")

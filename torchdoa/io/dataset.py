@@ -22,6 +22,7 @@ from ..functional.metrics import label_frames
 FORMAT = "torchdoa-dataset/1"
 LABEL_HEADER = ["start_s", "end_s", "azimuth_start_deg", "azimuth_end_deg"]
 YAW_HEADER = ["time_s", "yaw_deg"]
+MOTION_HEADER = ["time_s", "activity"]
 SPLITS = ("train", "test")
 
 
@@ -58,6 +59,16 @@ class Labels:
                             self.azimuth_end_deg)
 
 
+def _piecewise_linear(knot_t: Tensor, knot_v: Tensor, times: Tensor) -> Tensor:
+    """Linear between knots, constant before the first and after the last: ``(n,)``."""
+    t = times.to(torch.float64)
+    if knot_t.numel() == 1:
+        return knot_v.expand(t.shape).clone()
+    i = (torch.searchsorted(knot_t.contiguous(), t, right=True) - 1).clamp(0, knot_t.numel() - 2)
+    frac = ((t - knot_t[i]) / (knot_t[i + 1] - knot_t[i])).clamp(0.0, 1.0)
+    return knot_v[i] + frac * (knot_v[i + 1] - knot_v[i])
+
+
 @dataclass
 class YawTrack:
     """The head's yaw in the world frame (``REC.yaw.csv``): knots ``(knots,)`` float64,
@@ -68,13 +79,20 @@ class YawTrack:
 
     def at(self, times: Tensor) -> Tensor:
         """Yaw in degrees at ``times`` ``(n,)``: ``(n,)`` float64."""
-        t = times.to(torch.float64)
-        k = self.time_s
-        if k.numel() == 1:
-            return self.yaw_deg.expand(t.shape).clone()
-        i = (torch.searchsorted(k.contiguous(), t, right=True) - 1).clamp(0, k.numel() - 2)
-        frac = ((t - k[i]) / (k[i + 1] - k[i])).clamp(0.0, 1.0)
-        return self.yaw_deg[i] + frac * (self.yaw_deg[i + 1] - self.yaw_deg[i])
+        return _piecewise_linear(self.time_s, self.yaw_deg, times)
+
+
+@dataclass
+class MotionTrack:
+    """The robot's motor activity (``REC.motion.csv``, what its joint states would
+    give): knots ``(knots,)`` float64, 0 still to 1 moving, linear between knots."""
+
+    time_s: Tensor
+    activity: Tensor
+
+    def at(self, times: Tensor) -> Tensor:
+        """Activity at ``times`` ``(n,)``: ``(n,)`` float64."""
+        return _piecewise_linear(self.time_s, self.activity, times)
 
 
 @dataclass
@@ -89,6 +107,7 @@ class Recording:
     weight: float = 1.0
     notes: str = ""
     yaw: Optional[YawTrack] = None
+    motion: Optional[MotionTrack] = None
 
     @property
     def duration_s(self) -> float:
@@ -163,39 +182,67 @@ def read_labels(path: Union[str, Path]) -> Labels:
     return Labels.from_rows(rows)
 
 
-def read_yaw(path: Union[str, Path]) -> YawTrack:
-    """Read and check a head-yaw CSV (``time_s,yaw_deg``, knots in time order)."""
+def _read_knots(path: Union[str, Path], header: List[str], what: str) -> Tensor:
+    """The knots ``(knots, 2)`` of a ``time_s,value`` CSV, checked (numbers, finite,
+    strictly increasing times)."""
     path = Path(path)
-    body = _csv_body(path, YAW_HEADER, "yaw")
+    body = _csv_body(path, header, what)
     knots = []
     for line, row in body:
         try:
-            t, yaw = (float(v) for v in row)
+            t, v = (float(x) for x in row)
         except ValueError as exc:
             raise DatasetError(f"{path}, row {line}: expected two numbers ({exc})") from exc
-        if not (math.isfinite(t) and math.isfinite(yaw)):
+        if not (math.isfinite(t) and math.isfinite(v)):
             raise DatasetError(f"{path}, row {line}: values must be finite")
         if knots and t <= knots[-1][0]:
             raise DatasetError(f"{path}, row {line}: time_s {t} not after the previous knot")
-        knots.append((t, yaw))
+        knots.append((t, v))
     if not knots:
-        raise DatasetError(f"{path}: no yaw knots")
-    arr = torch.tensor(knots, dtype=torch.float64)
+        raise DatasetError(f"{path}: no {what} knots")
+    return torch.tensor(knots, dtype=torch.float64)
+
+
+def read_yaw(path: Union[str, Path]) -> YawTrack:
+    """Read and check a head-yaw CSV (``time_s,yaw_deg``, knots in time order)."""
+    arr = _read_knots(path, YAW_HEADER, "yaw")
     return YawTrack(arr[:, 0], arr[:, 1])
 
 
-def write_yaw(yaw: YawTrack, path: Union[str, Path]) -> None:
+def read_motion(path: Union[str, Path]) -> MotionTrack:
+    """Read and check a motor-activity CSV (``time_s,activity``, activity in [0, 1])."""
+    arr = _read_knots(path, MOTION_HEADER, "motion")
+    if bool(((arr[:, 1] < 0) | (arr[:, 1] > 1)).any()):
+        raise DatasetError(f"{path}: activity outside [0, 1]")
+    return MotionTrack(arr[:, 0], arr[:, 1])
+
+
+def _write_knots(header: List[str], t: Tensor, v: Tensor, path: Union[str, Path]) -> None:
     with open(path, "w", newline="") as fh:
         writer = csv.writer(fh)
-        writer.writerow(YAW_HEADER)
-        for t, a in zip(yaw.time_s.tolist(), yaw.yaw_deg.tolist(), strict=True):
-            writer.writerow([f"{t:.6g}", f"{a:.6g}"])
+        writer.writerow(header)
+        for a, b in zip(t.tolist(), v.tolist(), strict=True):
+            writer.writerow([f"{a:.6f}".rstrip("0").rstrip("."), f"{b:.6g}"])
+
+
+def write_yaw(yaw: YawTrack, path: Union[str, Path]) -> None:
+    _write_knots(YAW_HEADER, yaw.time_s, yaw.yaw_deg, path)
+
+
+def write_motion(motion: MotionTrack, path: Union[str, Path]) -> None:
+    _write_knots(MOTION_HEADER, motion.time_s, motion.activity, path)
 
 
 def yaw_path(audio_path: Union[str, Path]) -> Path:
     """``REC.yaw.csv`` beside ``REC.flac`` (same stem)."""
     p = Path(audio_path)
     return p.with_name(p.stem + ".yaw.csv")
+
+
+def motion_path(audio_path: Union[str, Path]) -> Path:
+    """``REC.motion.csv`` beside ``REC.flac`` (same stem)."""
+    p = Path(audio_path)
+    return p.with_name(p.stem + ".motion.csv")
 
 
 def write_labels(labels: Labels, path: Union[str, Path]) -> None:
@@ -284,8 +331,10 @@ def load_dataset(root: Union[str, Path], resample_to: Optional[int] = None) -> D
         labels = read_labels(root / entry["labels"])
         yaw_file = yaw_path(root / entry["audio"])
         yaw = read_yaw(yaw_file) if yaw_file.is_file() else None
+        motion_file = motion_path(root / entry["audio"])
+        motion = read_motion(motion_file) if motion_file.is_file() else None
         recordings.append(Recording(entry["id"], audio, file_rate, labels, split, float(weight),
-                                    entry.get("notes", ""), yaw))
+                                    entry.get("notes", ""), yaw, motion))
     return Dataset(meta.get("name", root.name), resample_to or rate, recordings,
                    float(ear) if ear is not None else None, root)
 
@@ -305,6 +354,8 @@ def write_dataset(dataset: Dataset, root: Union[str, Path], audio_format: str = 
         write_labels(rec.labels, root / f"{rec.id}.csv")
         if rec.yaw is not None:
             write_yaw(rec.yaw, yaw_path(root / audio_name))
+        if rec.motion is not None:
+            write_motion(rec.motion, motion_path(root / audio_name))
         entries.append({"id": rec.id, "audio": audio_name, "labels": f"{rec.id}.csv",
                         "split": rec.split, "weight": rec.weight, "notes": rec.notes})
     manifest = {"format": FORMAT, "name": dataset.name, "sample_rate": dataset.sample_rate,

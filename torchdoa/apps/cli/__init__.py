@@ -15,11 +15,12 @@ from . import (
     latency,
     listen,
     optimize,
+    simulate,
     train_selector,
 )
 
 COMMANDS = (estimate, evaluate, calibrate, optimize, train_selector, compare, confidence, export,
-            listen, latency)
+            listen, latency, simulate)
 EXAMPLES = {c.NAME: c.EXAMPLE for c in COMMANDS}
 
 from .parser import build_parser, main, resolve_params  # noqa: E402

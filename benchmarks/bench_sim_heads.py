@@ -1,0 +1,100 @@
+"""What head variety in simulated training data adds, on heads and recordings the tuning
+never saw.
+
+For each training mix of head variants (the measured KEMAR only; + its ITD scaled to a
+drawn ear distance; + spherical heads; + perturbed magnitudes), simulate 8 scenes of the
+Table 1 conditions (seed 1), calibrate D on them and tune the pipeline with the
+project's own cross-validated TPE (``optimize --method tpe --validate loo``), then
+evaluate the chosen configuration, untouched, on
+
+- a held-out simulated set (8 scenes, seed 100, other rooms and talker paths) whose heads
+  are spherical heads and ITD-scaled KEMARs with ear distances of 0.14-0.22 m, and
+- kemar-dev (real recordings of KEMAR, when ``../shared`` is there).
+
+    python benchmarks/bench_sim_heads.py [--trials 300] [--work /tmp/sim_heads]
+"""
+import argparse
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+TABLE1 = ROOT / "configs" / "simulate" / "table1.toml"
+PAPER = ROOT / "configs" / "paper_best.toml"
+KEMAR_DEV = ROOT.parent / "shared" / "data" / "kemar-dev"
+MIXES = {
+    "measured": {"measured": 1.0},
+    "+ itd_jitter": {"measured": 1.0, "itd_jitter": 1.0},
+    "+ spherical": {"measured": 1.0, "itd_jitter": 1.0, "spherical": 1.0},
+    "+ perturbed": {"measured": 1.0, "itd_jitter": 1.0, "spherical": 1.0, "perturbed": 1.0},
+}
+HELD_OUT = {"spherical": 1.0, "itd_jitter": 1.0}
+
+
+def torchdoa(*args) -> str:
+    done = subprocess.run([sys.executable, "-m", "torchdoa", *map(str, args)], capture_output=True,
+                          text=True)
+    if done.returncode != 0:
+        raise SystemExit(f"torchdoa {' '.join(map(str, args))} failed:\n{done.stderr}")
+    return done.stdout
+
+
+def config_with_variants(variants: dict, path: Path) -> Path:
+    text = TABLE1.read_text()
+    line = "variants = { " + ", ".join(f"{k} = {v}" for k, v in variants.items()) + " }"
+    start = text.index("variants = {")
+    end = text.index("\n", start)
+    path.write_text(text[:start] + line + text[end:])
+    return path
+
+
+def simulate(variants: dict, seed: int, out: Path) -> Path:
+    if not (out / "dataset.json").is_file():
+        cfg = config_with_variants(variants, out.with_suffix(".toml"))
+        torchdoa("simulate", "--config", cfg, "--scenes", 8, "--seed", seed, "-o", out, "--no-progress")
+    return out
+
+
+def scores(dataset: Path, config: Path) -> dict:
+    report = json.loads(torchdoa("evaluate", dataset, "--config", config, "--json"))
+    recs = report["recordings"]
+    mae = sum(r["mae_deg"] for r in recs) / len(recs)
+    return {**report["objectives"], "mean_mae_deg": mae}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--trials", type=int, default=300)
+    ap.add_argument("--work", type=Path, default=Path("/tmp/sim_heads"))
+    args = ap.parse_args()
+    args.work.mkdir(parents=True, exist_ok=True)
+    held = simulate(HELD_OUT, 100, args.work / "held_out")
+    sets = {"held-out heads (sim)": held}
+    if (KEMAR_DEV / "dataset.json").is_file():
+        sets["kemar-dev"] = KEMAR_DEV
+    rows = []
+    for name, variants in MIXES.items():
+        train = simulate(variants, 1, args.work / f"train_{'_'.join(variants)}")
+        cal = args.work / f"cal_{'_'.join(variants)}.toml"
+        torchdoa("calibrate", train, "--config", PAPER, "--write-config", cal)
+        tuned = args.work / f"tuned_{'_'.join(variants)}.toml"
+        torchdoa("optimize", train, "--method", "tpe", "--trials", args.trials, "--seed", 0,
+                 "--validate", "loo", "--config", cal, "--write-config", tuned, "--no-progress")
+        d = [ln for ln in tuned.read_text().splitlines() if ln.startswith("ear_distance_m")]
+        rows.append((name, d[0].split("=")[1].strip() if d else "?",
+                     {k: scores(v, tuned) for k, v in sets.items()}))
+    print(f"\nTPE {args.trials} trials, validate loo, on 8 simulated scenes per training mix; "
+          "scored on sets the tuning never saw")
+    head = "| training heads | D (m) | " + " | ".join(
+        f"{s} joint | {s} F1-free MSE | {s} mean MAE deg" for s in sets) + " |"
+    print(head)
+    print("|" + "---|" * (2 + 3 * len(sets)))
+    for name, d, res in rows:
+        cells = " | ".join(f"{r['joint']:.3f} | {r['doa']:.3f} | {r['mean_mae_deg']:.1f}"
+                           for r in res.values())
+        print(f"| {name} | {d} | {cells} |")
+
+
+if __name__ == "__main__":
+    main()
