@@ -1,5 +1,8 @@
 """``torchdoa simulate`` speed and the accuracy of its block-wise rendering.
 
+0. Physics: the ITD of an anechoic talker at 24 azimuths around the full circle against
+   the SOFA file's own interaural phase (200-1500 Hz); the RT60 of generated room
+   responses (Schroeder T20 by pyroomacoustics, 1 kHz octave) against the requested one.
 1. Throughput: seconds of audio simulated per second of wall time, for scenes of 60 s
    with reverberation, a moving talker in every scene and head turns in every scene
    (``configs/simulate/table1.toml`` with every talker mobile and every head turning),
@@ -65,6 +68,61 @@ def throughput(scenes: int, seconds: float) -> None:
           f"{100 * 60 / (audio / total) / 60:19.1f} min")
 
 
+def phase_itd(left, right, fs, band=(200.0, 1500.0)) -> float:
+    """ITD (s) from the interaural phase slope over ``band``."""
+    n = 8 * max(len(left), 4096)
+    f = np.fft.rfftfreq(n, 1.0 / fs)
+    p = np.fft.rfft(left, n) * np.conj(np.fft.rfft(right, n))
+    lo, hi = np.nonzero((f >= band[0]) & (f <= band[1]))[0][[0, -1]]
+    phase = np.unwrap(np.angle(p[1: hi + 1]))[lo - 1:]
+    w = 2 * math.pi * f[lo: hi + 1]
+    return float(phase @ w / (w @ w))
+
+
+def physics() -> None:
+    import pyroomacoustics.experimental as pre
+    import sofar
+    from scipy.signal import butter, sosfiltfilt
+
+    from torchdoa.simulation.scene import material_dir
+
+    fs = 16000
+    sofa = sofar.read_sofa(str(material_dir() / "MIT_KEMAR_normal_pinna.sofa"), verify=False, verbose=False)
+    fs0 = float(np.asarray(sofa.Data_SamplingRate).ravel()[0])
+    material = load_material()
+    head = np.array([3.0, 2.5, 1.5])
+
+    def static(pos):
+        return render.Geometry(lambda t: np.repeat(pos[None], len(t), 0), head, lambda t: np.zeros(len(t)))
+
+    r = render.Renderer(material.hrirs, None, fs, np.random.default_rng(0))
+    impulse = np.zeros(fs // 2)
+    impulse[0] = 1.0
+    errors = []
+    for az in np.arange(-180.0, 180.0, 15.0):
+        pos = head + 1.4 * np.array([math.cos(math.radians(az)), math.sin(math.radians(az)), 0.0])
+        y = r.render(impulse, static(pos))
+        i = int(np.argmin(np.abs(((sofa.SourcePosition[:, 0] - az) + 180) % 360 - 180)
+                          + 1e3 * np.abs(sofa.SourcePosition[:, 1])))
+        ref = phase_itd(sofa.Data_IR[i, 0], sofa.Data_IR[i, 1], fs0)
+        errors.append((phase_itd(y[0], y[1], fs) - ref) * fs)
+    print(f"\nanechoic ITD at 24 azimuths vs the SOFA file's own (44.1 kHz) interaural phase: "
+          f"max |error| {np.max(np.abs(errors)):.4f} samples at 16 kHz, mean {np.mean(np.abs(errors)):.4f}")
+    sos = butter(4, [707.0, 1414.0], btype="bandpass", fs=fs, output="sos")
+    print(f"\n{'room':>16} {'requested RT60 s':>17} {'measured left':>14} {'measured right':>15}")
+    for size, rt60 in (((4.5, 3.8, 2.7), 0.25), ((6.3, 5.1, 3.0), 0.45), ((8.8, 6.9, 3.3), 0.7)):
+        room = RoomSpec(size, rt60)
+        h = np.array([s_ / 2 for s_ in size[:2]] + [1.5])
+        rr = render.Renderer(material.hrirs, room, fs, np.random.default_rng(1))
+        imp = np.zeros(int(1.5 * rt60 * fs) + fs // 4)
+        imp[0] = 1.0
+        geo = render.Geometry(lambda t, p=h + [1.5, 0.8, 0.2]: np.repeat(p[None], len(t), 0), h,
+                              lambda t: np.zeros(len(t)))
+        brir = rr.render(imp, geo)
+        got = [pre.measure_rt60(sosfiltfilt(sos, e), fs, decay_db=20) for e in brir]
+        print(f"{'x'.join(f'{v:g}' for v in size):>16} {rt60:17.2f} {got[0]:14.3f} {got[1]:15.3f}")
+
+
 def block_error() -> None:
     material = load_material()
     fs = 16000
@@ -118,8 +176,10 @@ def main() -> None:
     args = ap.parse_args()
     print(f"machine: {fft_rate():,.0f} real FFTs of 10880 points per second (1 thread); "
           f"torch threads {torch.get_num_threads()}")
+    physics()
     block_error()
-    throughput(args.scenes, args.seconds)
+    if args.scenes > 0:
+        throughput(args.scenes, args.seconds)
 
 
 if __name__ == "__main__":

@@ -243,3 +243,33 @@ def test_example_simulates_and_evaluates(tmp_path):
     again = subprocess.run([sys.executable, "-m", "torchdoa", "simulate", "--example", "-o", str(out)],
                            capture_output=True, text=True, timeout=60)
     assert again.returncode == 2 and "not empty" in again.stderr
+
+
+def test_hrtf_interpolation_is_exact_on_the_grid_and_between_neighbours(kemar):
+    from torchdoa.simulation.hrir import HrtfTable
+
+    table = HrtfTable(kemar, 1024)
+    i = kemar.nearest(30.0, 0.0)
+    ir = np.fft.irfft(table.spectra(np.array([30.0]), np.array([0.0])), 1024)[0, :, : kemar.taps]
+    assert np.allclose(ir, kemar.ir[i], atol=1e-6)
+    # halfway between two measured azimuths: the onsets (and so the ITD) are the mean
+    a, b = kemar.nearest(30.0, 0.0), kemar.nearest(35.0, 0.0)
+    mid = np.fft.irfft(table.spectra(np.array([32.5]), np.array([0.0])), 1024)[0]
+    itd = [phase_slope_itd(h[0], h[1], FS) for h in (kemar.ir[a], mid, kemar.ir[b])]
+    assert itd[0] < itd[1] < itd[2] and itd[1] == pytest.approx((itd[0] + itd[2]) / 2, abs=0.1)
+
+
+def test_noise_clips_from_a_labelled_dataset_drive_the_motors():
+    from torchdoa.io.dataset import example_path, load_dataset
+    from torchdoa.simulation.sources import dataset_gaps
+
+    ds = load_dataset(example_path())
+    clips = dataset_gaps(example_path(), FS)
+    total = sum(len(c) for c in clips) / FS
+    speech = sum(float((r.labels.end_s - r.labels.start_s).sum()) for r in ds.recordings)
+    assert clips and total < sum(r.duration_s for r in ds.recordings) - speech
+    material = load_material(noise=example_path())
+    cfg = SceneConfig.from_dict({"dataset": {"duration_s": 8.0},
+                                 "conditions": [{"robot": "throughout", "head_turn": False}]})
+    sim = simulate_recording(cfg, material, 0, 2)
+    assert "noise clips" in sim.recording.notes and np.any(sim.components["motors"] != 0)
