@@ -9,6 +9,7 @@ import torch
 from ..core.pipeline import Pipeline
 from ..functional.framing import frame_times
 from ..functional.head import fit_ear_distance
+from ..functional.metrics import frontal_azimuth
 from ..io.config import Params
 from ..io.dataset import Recording
 
@@ -46,7 +47,8 @@ def calibrate_ear_distance(recordings: Sequence[Recording], params: Params = Par
         speech, truth = lab.frames(times)
         row = torch.searchsorted(lab.start_s.contiguous(), times.double(), right=True) - 1
         taus.append(tau[speech].double())
-        azs.append(truth[speech])
+        # ITDs of a talker behind the head are those of its frontal mirror
+        azs.append(frontal_azimuth(truth[speech]))
         groups.append(row[speech] + offset)
         offset += len(lab)
     tau = torch.cat(taus)

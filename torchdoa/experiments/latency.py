@@ -20,6 +20,7 @@ import numpy as np
 import torch
 
 from ..core.streaming import StreamingDOA, script
+from ..functional.metrics import frontal_azimuth
 from ..functional.voice import OPEN_HIGH
 from ..io.columns import AZIMUTH, GOOD, ROW_COLUMNS, TIME
 from ..io.config import Params
@@ -80,6 +81,7 @@ def onset_latencies(run: StreamRun, labels: Labels, frame_s: float,
         # Truth at the frame's centre, held at the row's ends outside it.
         frac = np.clip((t - start[i]) / max(end[i] - start[i], 1e-12), 0.0, 1.0)
         truth = az0[i] + frac * (az1[i] - az0[i])
+        truth = np.degrees(frontal_azimuth(torch.from_numpy(np.radians(truth))).numpy())
         hit = (good & (run.available_s >= start[i]) & (run.available_s < stop)
                & (np.abs(az - truth) <= tolerance_deg))
         if hit.any():

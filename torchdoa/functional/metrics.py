@@ -55,6 +55,13 @@ def mirror_azimuth(azimuth: Tensor) -> Tensor:
     return torch.where(azimuth >= 0, math.pi - azimuth, -math.pi - azimuth)
 
 
+def frontal_azimuth(azimuth: Tensor) -> Tensor:
+    """The frontal direction with the same ITD, rad: ``a`` in the frontal half-plane,
+    its mirror behind it. A frontal-only estimate (ITD to azimuth) is scored against
+    this; ``(...)`` to ``(...)``."""
+    return torch.where(azimuth.abs() > math.pi / 2, mirror_azimuth(azimuth), azimuth)
+
+
 def angular_error(estimate: Tensor, truth: Tensor) -> Tuple[Tensor, Tensor]:
     """Error of a frontal-only estimate and whether it is a front-back confusion.
 
@@ -66,8 +73,7 @@ def angular_error(estimate: Tensor, truth: Tensor) -> Tuple[Tensor, Tensor]:
     ``(...)`` rad -> ``(...)`` error in rad, wrapped, and bool.
     """
     mirror = mirror_azimuth(truth)
-    behind = truth.abs() > math.pi / 2
-    err = wrap_angle(estimate - torch.where(behind, mirror, truth))
+    err = wrap_angle(estimate - frontal_azimuth(truth))
     lo, hi = (math.radians(a) for a in CONFUSION_BAND_DEG)
     outside = (truth.abs() < lo) | (truth.abs() > hi)
     nearer_mirror = wrap_angle(estimate - mirror).abs() < wrap_angle(estimate - truth).abs()

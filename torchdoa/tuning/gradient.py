@@ -22,7 +22,7 @@ from ..core.pipeline import Pipeline
 from ..functional.framing import frame_signal, frame_times
 from ..functional.head import azimuth_from_itd
 from ..functional.itd import frame_spectra, gcc_from_spectra, lag_basis, max_lag, soft_peak_lag
-from ..functional.metrics import soft_scores, weighted_objectives
+from ..functional.metrics import frontal_azimuth, soft_scores, weighted_objectives
 from ..functional.voice import soft_select_frames
 from ..io.config import Params
 from ..io.dataset import Recording
@@ -51,7 +51,8 @@ def tuning_frames(recordings: Sequence[Recording], params: Params,
         frames = frame_signal(rec.audio.to(dtype), pipe.frame_length, pipe.hop)
         times = frame_times(frames.size(0), pipe.frame_length, pipe.hop, rec.sample_rate)
         speech, truth = rec.labels.frames(times)
-        out.append(TuningFrames(frame_spectra(frames), ratio, speech, truth.to(dtype),
+        # frontal-only estimates: a talker behind the head is scored at its mirror
+        out.append(TuningFrames(frame_spectra(frames), ratio, speech, frontal_azimuth(truth).to(dtype),
                                 float(rec.weight)))
     return out
 

@@ -20,7 +20,7 @@ from ..functional.counts import counts_from_tables, sorted_tables
 from ..functional.framing import FrameGeometry, frame_times, num_frames
 from ..functional.head import azimuth_from_itd
 from ..functional.itd import max_lag
-from ..functional.metrics import OBJECTIVES, objectives_from_counts
+from ..functional.metrics import OBJECTIVES, frontal_azimuth, objectives_from_counts
 from ..io.config import Params, SearchSpace
 from ..io.dataset import Recording
 from .lattice import lattice_cache, lattice_step, step_lattice, step_ratio
@@ -124,7 +124,9 @@ def step_errors(rec: Recording, tau: torch.Tensor, length: int, hop: int, base: 
     """
     times = frame_times(tau.shape[-1], length, hop, rec.sample_rate)
     speech, truth = rec.labels.frames(times)
-    sq = (azimuth_from_itd(tau, base.ear_distance_m, base.c, base.head).double() - truth).square()
+    # a talker behind the head is scored at its frontal mirror, as evaluate scores it
+    sq = (azimuth_from_itd(tau, base.ear_distance_m, base.c, base.head).double()
+          - frontal_azimuth(truth)).square()
     return speech, sq
 
 

@@ -13,6 +13,7 @@ from tqdm.auto import tqdm
 from ..core.frame_model import FrameModel, geometry_of
 from ..functional.framing import frame_signal, frame_times
 from ..functional.head import azimuth_from_itd
+from ..functional.metrics import frontal_azimuth
 from ..functional.voice import onset_ratio
 from ..io.config import Params
 from ..io.dataset import Recording
@@ -46,7 +47,7 @@ def recording_selector_frames(rec: Recording, params: Params) -> Dict[str, Tenso
     times = frame_times(frames.size(0), model.frame_length, model.hop, fs)
     speech, truth = rec.labels.frames(times)
     az = azimuth_from_itd(tau[0], params.ear_distance_m, params.c, params.head)
-    return {"features": feats, "error": (az.double() - truth), "speech": speech,
+    return {"features": feats, "error": (az.double() - frontal_azimuth(truth)), "speech": speech,
             "times": times, "azimuth": az}
 
 
