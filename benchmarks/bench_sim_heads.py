@@ -3,9 +3,10 @@ never saw.
 
 For each training mix of head variants (the measured KEMAR only; + its ITD scaled to a
 drawn ear distance; + spherical heads; + perturbed magnitudes), simulate 8 scenes of the
-Table 1 conditions (seed 1), calibrate D on them and tune the pipeline with the
-project's own cross-validated TPE (``optimize --method tpe --validate loo``), then
-evaluate the chosen configuration, untouched, on
+Table 1 conditions (seed 1) and tune the pipeline with the project's own
+cross-validated TPE (``optimize --method tpe --validate loo --min-f1 0.5``, D held at the
+nominal 0.18 m: calibrating D on recordings with the robot's fan gives D near 0, see
+benchmarks/README.md), then evaluate the chosen configuration, untouched, on
 
 - a held-out simulated set (8 scenes, seed 100, other rooms and talker paths) whose heads
   are spherical heads and ITD-scaled KEMARs with ear distances of 0.14-0.22 m, and
@@ -58,9 +59,12 @@ def simulate(variants: dict, seed: int, out: Path) -> Path:
 
 def scores(dataset: Path, config: Path) -> dict:
     report = json.loads(torchdoa("evaluate", dataset, "--config", config, "--json"))
-    recs = report["recordings"]
-    mae = sum(r["mae_deg"] for r in recs) / len(recs)
-    return {**report["objectives"], "mean_mae_deg": mae}
+    # a recording with no correct good frame has an infinite MAE ("inf" in the JSON)
+    mae = [float(r["mae_deg"]) for r in report["recordings"]]
+    finite = [m for m in mae if m != float("inf")]
+    objectives = {k: float(v) for k, v in report["objectives"].items()}
+    return {**objectives, "mean_mae_deg": sum(finite) / max(len(finite), 1),
+            "n_inf": len(mae) - len(finite)}
 
 
 def main() -> None:
@@ -77,21 +81,23 @@ def main() -> None:
     for name, variants in MIXES.items():
         train = simulate(variants, 1, args.work / f"train_{'_'.join(variants)}")
         cal = args.work / f"cal_{'_'.join(variants)}.toml"
-        torchdoa("calibrate", train, "--config", PAPER, "--write-config", cal)
         tuned = args.work / f"tuned_{'_'.join(variants)}.toml"
-        torchdoa("optimize", train, "--method", "tpe", "--trials", args.trials, "--seed", 0,
-                 "--validate", "loo", "--config", cal, "--write-config", tuned, "--no-progress")
-        d = [ln for ln in tuned.read_text().splitlines() if ln.startswith("ear_distance_m")]
+        if not tuned.is_file():
+            torchdoa("calibrate", train, "--config", PAPER, "--write-config", cal)
+            torchdoa("optimize", train, "--method", "tpe", "--trials", args.trials, "--seed", 0,
+                     "--validate", "loo", "--min-f1", 0.5, "--config", PAPER, "--ear-distance", 0.18,
+                     "--write-config", tuned, "--no-progress")
+        d = [ln for ln in cal.read_text().splitlines() if ln.startswith("ear_distance_m")]
         rows.append((name, d[0].split("=")[1].strip() if d else "?",
                      {k: scores(v, tuned) for k, v in sets.items()}))
     print(f"\nTPE {args.trials} trials, validate loo, on 8 simulated scenes per training mix; "
           "scored on sets the tuning never saw")
-    head = "| training heads | D (m) | " + " | ".join(
+    head = "| training heads | D calibrated on them (m), not used | " + " | ".join(
         f"{s} joint | {s} F1-free MSE | {s} mean MAE deg" for s in sets) + " |"
     print(head)
     print("|" + "---|" * (2 + 3 * len(sets)))
     for name, d, res in rows:
-        cells = " | ".join(f"{r['joint']:.3f} | {r['doa']:.3f} | {r['mean_mae_deg']:.1f}"
+        cells = " | ".join(f"{r['joint']:.3f} | {r['doa']:.3f} | {r['mean_mae_deg']:.1f} ({r['n_inf']})"
                            for r in res.values())
         print(f"| {name} | {d} | {cells} |")
 

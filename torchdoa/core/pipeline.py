@@ -29,13 +29,15 @@ class Track:
     ratio: Tensor
     good: Tensor
     confidence: Optional[Tensor] = None  # the ITD's peak_ratio; None where not computed
+    # more columns, each (frames,), written after the others (estimate --track's)
+    extra: Dict[str, Tensor] = field(default_factory=dict)
 
     def __len__(self) -> int:
         return int(self.times.numel())
 
     def write_csv(self, path_or_file) -> None:
-        """CSV with header ``time_s,itd_s,azimuth_deg,ratio,good,confidence`` (a path or a
-        text file)."""
+        """CSV with header ``time_s,itd_s,azimuth_deg,ratio,good,confidence`` and the
+        ``extra`` columns (a path or a text file)."""
         if hasattr(path_or_file, "write"):
             self._write(path_or_file)
         else:
@@ -44,14 +46,17 @@ class Track:
 
     def _write(self, fh) -> None:
         writer = csv.writer(fh, lineterminator="\n")
-        writer.writerow(TRACK_HEADER)
+        writer.writerow(list(TRACK_HEADER) + list(self.extra))
         deg = torch.rad2deg(self.azimuth.double())
         conf = (self.confidence if self.confidence is not None
                 else torch.full_like(self.ratio, math.nan))
-        for t, i, a, r, g, c in zip(self.times.tolist(), self.itd.tolist(), deg.tolist(),
-                                    self.ratio.tolist(), self.good.tolist(), conf.tolist(),
-                                    strict=True):
-            writer.writerow([f"{t:.6f}", f"{i:.9g}", f"{a:.6f}", f"{r:.9g}", int(g), f"{c:.6g}"])
+        extra = list(zip(*(v.tolist() for v in self.extra.values()), strict=True)) if self.extra \
+            else [()] * len(self)
+        for t, i, a, r, g, c, x in zip(self.times.tolist(), self.itd.tolist(), deg.tolist(),
+                                       self.ratio.tolist(), self.good.tolist(), conf.tolist(), extra,
+                                       strict=True):
+            writer.writerow([f"{t:.6f}", f"{i:.9g}", f"{a:.6f}", f"{r:.9g}", int(g), f"{c:.6g}"]
+                            + [f"{v:.6g}" for v in x])
 
 
 @dataclass

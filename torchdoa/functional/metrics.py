@@ -206,3 +206,57 @@ def objectives_from_counts(n_good: Tensor, n_speech: Tensor, tp: Tensor, sse: Te
     out = weighted_objectives(s["f1"], s["mse"], s["failed"], weights, frame_s, lam)
     out.update(s)
     return out
+
+
+#: The per-recording metrics of a talker track (``evaluate --track``).
+TRACK_METRICS = ("rmse_deg", "coverage", "false_track_frac", "onset_to_track_s", "front_back_confusion")
+
+
+def track_metrics(times: Tensor, track_azimuth_deg: Tensor, active: Tensor, speech: Tensor,
+                  truth: Tensor, row: Tensor, row_start_s: Tensor, row_end_az: Tensor,
+                  hit_deg: float = 10.0, false_deg: float = 20.0) -> Dict[str, float]:
+    """Metrics of a track against full-circle labels, over frame times ``(frames,)``.
+
+    ``track_azimuth_deg`` and ``active``: the tracker's output; ``speech`` and ``truth``
+    (rad): the labels at the frames; ``row``: each frame's label row (the last row
+    starting at or before it, -1 before the first); ``row_start_s`` and ``row_end_az``
+    ``(rows,)``: each row's start and its azimuth at its end (rad).
+
+    - ``rmse_deg``: over speech frames with an active track (full-circle error, so a
+      front-back confusion counts at its size);
+    - ``coverage``: the share of speech frames with a track within ``hit_deg``;
+    - ``false_track_frac``: the share of non-speech frames with an active track more
+      than ``false_deg`` from where the talker last was (held at the talker is not
+      false; before the first row every active track is);
+    - ``onset_to_track_s``: mean over rows of the time from the row's start to its
+      first frame with a track within ``hit_deg`` (rows never reached are left out;
+      NaN when none is reached);
+    - ``front_back_confusion``: the share of speech frames, truth outside
+      :data:`CONFUSION_BAND_DEG`, whose active track is nearer the truth's mirror.
+    """
+    est = torch.deg2rad(track_azimuth_deg.double())
+    on = active.bool() & torch.isfinite(est)
+    err = wrap_angle(est - truth).abs()
+    sp = speech.bool()
+    on_sp = on & sp
+    rmse = math.degrees(float(err[on_sp].square().mean().sqrt())) if bool(on_sp.any()) else math.nan
+    hit = on_sp & (err <= math.radians(hit_deg))
+    coverage = float(hit.sum()) / max(int(sp.sum()), 1)
+    quiet = ~sp
+    last = torch.where(row >= 0, row_end_az[row.clamp(min=0)], torch.full_like(truth, math.nan))
+    away = torch.where(torch.isfinite(last), wrap_angle(est - last).abs() > math.radians(false_deg),
+                       torch.ones_like(on))
+    false_frac = float((quiet & on & away).sum()) / max(int(quiet.sum()), 1)
+    delays = []
+    for r in range(row_start_s.numel()):
+        reach = hit & (row == r)
+        if bool(reach.any()):
+            delays.append(float(times[reach].min() - row_start_s[r]))
+    onset = sum(delays) / len(delays) if delays else math.nan
+    lo, hi = (math.radians(a) for a in CONFUSION_BAND_DEG)
+    counted = on_sp & ((truth.abs() < lo) | (truth.abs() > hi))
+    mirror = mirror_azimuth(truth)
+    confused = counted & (wrap_angle(est - mirror).abs() < err)
+    fb = float(confused.sum()) / max(int((sp & ((truth.abs() < lo) | (truth.abs() > hi))).sum()), 1)
+    return {"rmse_deg": rmse, "coverage": coverage, "false_track_frac": false_frac,
+            "onset_to_track_s": onset, "front_back_confusion": fb}

@@ -52,6 +52,17 @@ class Params:
     whiten_loading: float = 0.01
     # <timing>+integrated: the time constant of the sum of confident frames' correlations.
     integrate_tc_s: float = 1.0
+    # The talker tracker (functional/tracking.py): hold through pauses, random walk of a
+    # walking talker, measurement spread, gate (predicted likelihood over the uniform's),
+    # and birth (this many confident candidates within the window and the gate).
+    track_hold_s: float = 5.0
+    track_walk_deg_s: float = 12.0
+    track_meas_std_deg: float = 8.0
+    track_gate: float = 3.0
+    track_birth_count: int = 3
+    track_birth_window_s: float = 1.5
+    track_birth_gate_deg: float = 15.0
+    track_min_weight: float = 0.3
 
     def __post_init__(self):
         object.__setattr__(self, "phat_beta", tuple(float(b) for b in self.phat_beta))
@@ -63,7 +74,9 @@ class Params:
         if self.head not in MODELS:
             raise ValueError(f"head must be one of {MODELS}, got {self.head!r}")
         for name in ("frame_s", "step", "ear_distance_m", "c", "noise_tc_s", "noise_window_s",
-                     "whiten_loading", "snr_oversubtraction", "integrate_tc_s"):
+                     "whiten_loading", "snr_oversubtraction", "integrate_tc_s", "track_hold_s",
+                     "track_walk_deg_s", "track_meas_std_deg", "track_gate", "track_birth_window_s",
+                     "track_birth_gate_deg"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be a positive number, got {v!r}")
@@ -71,6 +84,10 @@ class Params:
             raise ValueError(f"low and high must be finite, got {self.low}, {self.high}")
         if not self.low < self.high:
             raise ValueError(f"low ({self.low}) must be below high ({self.high})")
+        if not (isinstance(self.track_birth_count, int) and self.track_birth_count >= 1):
+            raise ValueError(f"track_birth_count must be a positive integer, got {self.track_birth_count!r}")
+        if not 0.0 <= self.track_min_weight <= 1.0:
+            raise ValueError(f"track_min_weight must be in [0, 1], got {self.track_min_weight!r}")
         if self.scot_width < 0:
             raise ValueError(f"scot_width must be >= 0, got {self.scot_width}")
         if not (math.isfinite(self.history_s) and self.history_s > 0):

@@ -41,9 +41,11 @@ def _frame_step_figure(plt, contour, label: str, title: str):
 
 
 def plot_track(track, path: Union[str, Path], labels: Optional[Labels] = None,
-               title: str = "") -> Path:
+               title: str = "", talker=None) -> Path:
     """Estimated azimuth over time: good frames as dots, the other frames faint,
-    labelled speech periods shaded, the ground truth as a dotted line."""
+    labelled speech periods shaded, the ground truth as a dotted line; with ``talker``
+    (the tracker's ``(frames, 5)`` columns) its track and +-2 std band too, over the
+    full circle."""
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(10, 3.6))
     t = track.times.double().numpy()
@@ -57,9 +59,19 @@ def plot_track(track, path: Union[str, Path], labels: Optional[Labels] = None,
                     label="ground truth" if i == 0 else None)
     ax.plot(t[~good], az[~good], ".", color="0.75", ms=3, label="rejected frames")
     ax.plot(t[good], az[good], "o", color="tab:blue", ms=4, label="good frames (DOA)")
+    full = talker is not None or (labels is not None and len(labels)
+                                  and float(labels.azimuth_start_deg.abs().max()) > 90)
+    if talker is not None and len(talker):
+        tc = talker.double().numpy()
+        # break the line where the track wraps around +-180 or is inactive
+        a = tc[:, 0].copy()
+        a[1:][abs(a[1:] - a[:-1]) > 180] = float("nan")
+        ax.plot(t, a, "-", color="tab:red", lw=1.6, label="talker track")
+        ax.fill_between(t, tc[:, 0] - 2 * tc[:, 1], tc[:, 0] + 2 * tc[:, 1], color="tab:red", alpha=0.15,
+                        lw=0, label="track +-2 std")
     ax.set_xlabel("time (s)")
     ax.set_ylabel("azimuth (deg, + = left)")
-    ax.set_ylim(-95, 95)
+    ax.set_ylim(*((-185, 185) if full else (-95, 95)))
     ax.set_xlim(0, max(float(t[-1]) if len(t) else 1.0, 1.0))
     ax.grid(alpha=0.3)
     ax.legend(loc="upper right", fontsize=7, ncol=4)

@@ -56,7 +56,7 @@ DEFAULTS: Dict[str, dict] = {
                "level_sd_db": 2.0, "move_prob": 0.3},
     "head_turn": {"prob": 0.5, "count": [1, 3], "angle_deg": [20.0, 60.0],
                   "speed_deg_s": [30.0, 90.0], "toward_talker": 0.7, "max_yaw_deg": 90.0},
-    "noise": {"room_snr_db": [20.0, 30.0], "fan_snr_db": [12.0, 25.0], "fan_prob": 0.3,
+    "noise": {"room_snr_db": [20.0, 30.0], "fan_snr_db": [18.0, 30.0], "fan_prob": 0.3,
               "motor_snr_db": [0.0, 12.0], "motors": [1, 3], "burst_s": [0.8, 3.0],
               "burst_gap_s": [1.0, 6.0], "event_snr_db": [-5.0, 5.0],
               "events_per_min": [6.0, 20.0]},

@@ -16,16 +16,32 @@ def add_arguments(p) -> None:
     p.add_argument("--out", type=Path, help="track CSV (default: standard output)")
     p.add_argument("--plot", type=Path, help="PNG like the paper's Fig. 14")
     p.add_argument("--resample", type=int, help="resample the recording to this rate")
+    p.add_argument("--track", action="store_true",
+                   help="add the talker tracker's columns (track_azimuth_deg, track_std_deg, "
+                        "track_id, p_front, active); the yaw from REC.yaw.csv beside the audio")
+    p.add_argument("--yaw", type=Path, help="--track: the head's yaw CSV (time_s,yaw_deg)")
 
 
 def run(args) -> int:
     from ...core.pipeline import Pipeline, score_track
-    from ...io.dataset import Recording, read_audio, read_labels
+    from ...io.dataset import Recording, read_audio, read_labels, read_yaw, yaw_path
 
     audio, rate = read_audio(args.recording, resample_to=args.resample)
     params = resolve_params(args)
     track = Pipeline(params, rate).estimate(audio)
     labels = read_labels(args.labels) if args.labels else None
+    talker = None
+    if args.track:
+        from ...core.tracking import TRACK_COLUMNS, recording_track
+
+        yaw_file = args.yaw or yaw_path(args.recording)
+        if args.yaw is not None and not args.yaw.is_file():
+            raise ValueError(f"no yaw file {args.yaw}")
+        yaw = read_yaw(yaw_file).at(track.times) if Path(yaw_file).is_file() else None
+        talker = recording_track(track, None, params, yaw)
+        track.extra = dict(zip(TRACK_COLUMNS, talker.unbind(1), strict=True))
+    elif args.yaw is not None:
+        raise ValueError("--yaw is for --track")
     if args.out is None:
         track.write_csv(sys.stdout)
     else:
@@ -38,6 +54,6 @@ def run(args) -> int:
     if args.plot:
         from ...io.plots import plot_track
 
-        plot_track(track, args.plot, labels, title=Path(args.recording).name)
+        plot_track(track, args.plot, labels, title=Path(args.recording).name, talker=talker)
         print(f"wrote {args.plot}", file=sys.stderr)
     return 0

@@ -16,6 +16,9 @@ def add_arguments(p) -> None:
     p.add_argument("--calibrate", action="store_true",
                    help="calibrate the ear distance on split train first")
     p.add_argument("--plot-dir", type=Path, help="write a track plot per recording")
+    p.add_argument("--track", action="store_true",
+                   help="also run the talker tracker (yaw from REC.yaw.csv) and score its track: "
+                        "RMSE over speech, coverage, false tracks, onset to track, front-back")
 
 
 def run(args) -> int:
@@ -31,16 +34,50 @@ def run(args) -> int:
               f"(+- {cal.std_m:.4f})", file=sys.stderr)
     recs = ds.split(args.split)
     ev = Pipeline(params, ds.sample_rate).evaluate(recs, args.lam)
+    tracked = None
+    if args.track:
+        from ...core.tracking import recording_track, score_recording_track, weighted_track_metrics
+
+        columns = [recording_track(tr, rec, params) for rec, tr in zip(recs, ev.tracks, strict=True)]
+        per = [score_recording_track(c, tr.times, rec)
+               for c, tr, rec in zip(columns, ev.tracks, recs, strict=True)]
+        tracked = (columns, per, weighted_track_metrics(per, [r.weight for r in recs]))
     if args.json:
-        print(json.dumps(ev.to_json()))
+        from ...io.reports import jsonable
+
+        report = ev.to_json()
+        if tracked is not None:
+            for entry, m in zip(report["recordings"], tracked[1], strict=True):
+                entry["track"] = m
+            report["track"] = tracked[2]
+        print(json.dumps(jsonable(report)))
     else:
         print(f"dataset {ds.name}, split {args.split}, parameters: {params.to_dict()}")
         print(ev.table())
+        if tracked is not None:
+            print(track_table(recs, tracked[1], tracked[2]))
     if args.plot_dir:
         from ...io.plots import plot_track
 
-        for rec, track in zip(recs, ev.tracks, strict=True):
+        for i, (rec, track) in enumerate(zip(recs, ev.tracks, strict=True)):
             path = plot_track(track, Path(args.plot_dir) / f"{rec.id}.png", rec.labels,
-                              title=f"{ds.name} {rec.id}")
+                              title=f"{ds.name} {rec.id}",
+                              talker=None if tracked is None else tracked[0][i])
             print(f"wrote {path}", file=sys.stderr)
     return 0
+
+
+def track_table(recs, per, weighted) -> str:
+    """The track metrics per recording and their sigma-weighted means, as text."""
+    head = (f"{'id':8} {'weight':>6} {'rmse_deg':>9} {'coverage':>9} {'false':>7} {'onset_s':>8} "
+            f"{'front_back':>10}")
+    lines = ["", "talker track", head]
+
+    def row(name, w, m):
+        return (f"{name:8} {w:>6} {m['rmse_deg']:9.2f} {m['coverage']:9.3f} {m['false_track_frac']:7.3f} "
+                f"{m['onset_to_track_s']:8.2f} {m['front_back_confusion']:10.3f}")
+
+    for rec, m in zip(recs, per, strict=True):
+        lines.append(row(rec.id, f"{rec.weight:g}", m))
+    lines.append(row("weighted", "", weighted))
+    return "\n".join(lines)

@@ -53,6 +53,14 @@ PARAM_FLAGS = {
                          "fraction of the frame's power"),
     "--integrate-tc": ("integrate_tc_s", float, "<timing>+integrated: time constant of "
                        "the sum over frames in seconds"),
+    "--track-hold": ("track_hold_s", float, "--track: seconds a track is held without a measurement"),
+    "--track-walk": ("track_walk_deg_s", float, "--track: random walk of the talker, deg per sqrt(s)"),
+    "--track-meas-std": ("track_meas_std_deg", float, "--track: spread of one measurement, deg"),
+    "--track-gate": ("track_gate", float, "--track: a measurement joins the track when the track "
+                     "predicts it this many times better than chance"),
+    "--track-birth": ("track_birth_count", int, "--track: agreeing measurements that start a track"),
+    "--track-min-weight": ("track_min_weight", float, "--track: the least weight (1 - 1 / "
+                           "confidence) of a measurement that may start a track"),
 }
 
 

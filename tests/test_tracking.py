@@ -1,0 +1,135 @@
+"""The talker tracker: synthetic measurement streams with known truth, front-back from a
+head turn, the metrics against hand counts, and the TorchScript module offline, streamed
+and loaded in a process that never imports torchdoa."""
+import math
+import subprocess
+import sys
+
+import pytest
+import torch
+
+from torchdoa.functional.metrics import track_metrics
+from torchdoa.functional.tracking import run_tracker
+
+DT = 0.1
+
+
+def frontal(rel_deg: torch.Tensor) -> torch.Tensor:
+    """What a two-microphone ITD reports for a head-frame azimuth: the frontal one, rad."""
+    a = torch.remainder(torch.deg2rad(rel_deg.double()) + math.pi, 2 * math.pi) - math.pi
+    return torch.where(a.abs() > math.pi / 2, torch.sign(a) * math.pi - a, a)
+
+
+def stream(truth_deg, yaw_deg=None, noise_deg=3.0, valid=None, weight=0.8, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    n = truth_deg.numel()
+    t = torch.arange(n, dtype=torch.float64) * DT
+    yaw = torch.zeros(n, dtype=torch.float64) if yaw_deg is None else yaw_deg.double()
+    meas = frontal(truth_deg - yaw + noise_deg * torch.randn(n, generator=g, dtype=torch.float64))
+    ok = torch.ones(n, dtype=torch.bool) if valid is None else valid
+    return run_tracker(t, meas, torch.full((n,), weight, dtype=torch.float64), ok, torch.deg2rad(yaw)), t
+
+
+def err_deg(a, b):
+    return (a - b + 180) % 360 - 180
+
+
+def test_constant_velocity_talker_is_followed_with_bounded_error():
+    truth = -40.0 + 8.0 * torch.arange(100, dtype=torch.float64) * DT  # -40 .. +39 deg
+    out, _ = stream(truth)
+    born = int(out[:, 4].argmax())
+    assert born <= 3 and bool((out[born:, 4] == 1).all())
+    assert err_deg(out[born:, 0], truth[born:]).abs().max() < 6.0
+    assert out[born:, 2].unique().tolist() == [1.0]
+
+
+def test_a_pause_shorter_than_the_hold_keeps_the_id_and_a_longer_one_does_not():
+    truth = torch.full((150,), 30.0, dtype=torch.float64)
+    valid = torch.ones(150, dtype=torch.bool)
+    valid[30:60] = False  # 3 s without a measurement: shorter than the 5 s hold
+    out, _ = stream(truth, valid=valid)
+    assert bool((out[3:, 4] == 1).all()) and out[3:, 2].unique().tolist() == [1.0]
+    valid[30:110] = False  # 8 s: the track dies 5 s after its last measurement
+    out, t = stream(truth, valid=valid)
+    last = float(t[29])
+    assert bool((out[(t > last + 5.05) & (t < 11.0), 4] == 0).all())
+    assert out[-1, 4] == 1 and out[-1, 2] == 2
+
+
+def test_unconfident_or_unselected_measurements_start_no_track():
+    # a fan behind the head: always the same head-frame direction, never a good frame
+    # (the selector rejects it) or, when one slips through, with little confidence
+    noise = torch.full((60,), 180.0, dtype=torch.float64)
+    out, _ = stream(noise, valid=torch.zeros(60, dtype=torch.bool))
+    assert bool((out[:, 4] == 0).all())
+    out, _ = stream(noise, weight=0.1)
+    assert bool((out[:, 4] == 0).all())
+
+
+@pytest.mark.parametrize("world, front", [(150.0, False), (30.0, True), (-160.0, False), (-20.0, True)])
+def test_a_30_degree_head_turn_resolves_front_and_back(world, front):
+    n = 80
+    t = torch.arange(n, dtype=torch.float64) * DT
+    yaw = torch.clamp(30.0 * (t - 3.0), 0.0, 30.0) * (1 if world > 0 else -1)  # toward the talker
+    out, _ = stream(torch.full((n,), world, dtype=torch.float64), yaw_deg=yaw, noise_deg=2.0)
+    before, after = out[25, 3], out[-1, 3]
+    assert before == pytest.approx(0.5, abs=1e-6)  # no turn yet: nothing to tell them apart
+    if front:
+        assert after > 0.95
+    else:
+        assert after < 0.05
+    assert abs(err_deg(out[-1, 0], world - yaw[-1])) < 5.0  # the head-frame azimuth, full circle
+
+
+def test_track_metrics_against_hand_counts():
+    # 10 frames: speech in 2..6 (truth 30 deg) and 8..9 (truth -150 deg), track as given
+    times = torch.arange(10, dtype=torch.float64)
+    speech = torch.tensor([0, 0, 1, 1, 1, 1, 1, 0, 1, 1], dtype=torch.bool)
+    truth = torch.deg2rad(torch.tensor([0, 0, 30, 30, 30, 30, 30, 0, -150, -150], dtype=torch.float64))
+    row = torch.tensor([-1, -1, 0, 0, 0, 0, 0, 0, 1, 1])
+    track = torch.tensor([50, 0, 0, 28, 33, 45, 31, 31, -30, -148], dtype=torch.float64)
+    active = torch.tensor([1, 0, 0, 1, 1, 1, 1, 1, 1, 1], dtype=torch.bool)
+    m = track_metrics(times, track, active, speech, truth, row, torch.tensor([2.0, 8.0]),
+                      torch.deg2rad(torch.tensor([30.0, -150.0])))
+    errs = [2, 3, 15, 1, 120, 2]  # active speech frames 3, 4, 5, 6, 8, 9
+    assert m["rmse_deg"] == pytest.approx(math.sqrt(sum(e * e for e in errs) / 6))
+    assert m["coverage"] == pytest.approx(4 / 7)  # within 10 deg: frames 3, 4, 6, 9
+    # non-speech frames 0, 1, 7: frame 0 active before any row (false), 7 held at 31 (not)
+    assert m["false_track_frac"] == pytest.approx(1 / 3)
+    assert m["onset_to_track_s"] == pytest.approx((1.0 + 1.0) / 2)  # rows reached at 3 and 9
+    # frame 8: truth -150, track -30 is its mirror: 1 of the 7 speech frames
+    assert m["front_back_confusion"] == pytest.approx(1 / 7)
+
+
+def test_scripted_tracker_streams_the_offline_columns_and_loads_without_torchdoa(tmp_path):
+    from torchdoa.core.pipeline import Pipeline
+    from torchdoa.core.tracking import TalkerTracker, measurement_weight, recording_track
+    from torchdoa.io.config import Params
+    from torchdoa.io.dataset import example_path, load_dataset
+
+    rec = load_dataset(example_path()).recordings[0]
+    params = Params(ear_distance_m=0.18)
+    track = Pipeline(params).estimate(rec.audio)
+    offline = recording_track(track, rec, params)
+    assert offline[:, 4].sum() > 0
+    path = tmp_path / "tracker.ts"
+    torch.jit.save(torch.jit.script(TalkerTracker(params)), str(path))
+    torch.save({"t": track.times.double(), "az": track.azimuth.double(), "good": track.good.bool(),
+                "w": measurement_weight(track.confidence)}, tmp_path / "frames.pt")
+    code = f"""
+import sys, torch
+m = torch.jit.load({str(path)!r})
+d = torch.load({str(tmp_path / 'frames.pt')!r})
+state = m.initial_state()
+yaw = torch.zeros((), dtype=torch.float64)
+rows = []
+for i in range(d["t"].numel()):
+    out, state = m(d["t"][i], d["az"][i], d["w"][i], d["good"][i], yaw, state)
+    rows.append(out)
+torch.save(torch.stack(rows), {str(tmp_path / 'streamed.pt')!r})
+assert "torchdoa" not in sys.modules
+"""
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    streamed = torch.load(tmp_path / "streamed.pt")
+    assert torch.allclose(streamed, offline, equal_nan=True)

@@ -1,0 +1,103 @@
+"""The talker tracker on top of the frame estimates: offline over a whole track, and as a
+stateful module for the stream (TorchScript). Both run
+:func:`torchdoa.functional.tracking.track_step` frame by frame, so they agree exactly."""
+from typing import List, Optional, Tuple
+
+import torch
+from torch import Tensor, nn
+
+from ..functional.tracking import TRACK_COLUMNS, bin_centres, initial_state, track_step
+from ..io.config import Params
+
+__all__ = ["TalkerTracker", "track_columns", "measurement_weight", "TRACK_COLUMNS"]
+
+
+def measurement_weight(confidence: Tensor) -> Tensor:
+    """A frame's weight in the tracker from its confidence (peak over the strongest
+    rival, >= 1): ``1 - 1 / confidence``, 0 for two equal peaks, towards 1 for one."""
+    return (1.0 - 1.0 / confidence.clamp(min=1.0)).to(torch.float64)
+
+
+class TalkerTracker(nn.Module):
+    """One talker's track, a frame at a time: ``forward(time_s, head_az, weight, valid,
+    yaw, state) -> (out (..., 5), state)``, inputs ``(...)`` (s, rad, [0, 1], bool, rad),
+    ``out`` in :data:`TRACK_COLUMNS` order. The options are ``params``' ``track_*``."""
+
+    def __init__(self, params: Params = Params(), bins: int = 360):
+        super().__init__()
+        self.bins = bins
+        self.walk_deg_s = float(params.track_walk_deg_s)
+        self.meas_std_deg = float(params.track_meas_std_deg)
+        self.gate = float(params.track_gate)
+        self.birth_count = int(params.track_birth_count)
+        self.birth_window_s = float(params.track_birth_window_s)
+        self.birth_gate_deg = float(params.track_birth_gate_deg)
+        self.birth_min_weight = float(params.track_min_weight)
+        self.hold_s = float(params.track_hold_s)
+        self.register_buffer("grid", bin_centres(bins), persistent=False)
+
+    @torch.jit.export
+    def initial_state(self) -> List[Tensor]:
+        return initial_state([], self.bins, self.birth_count)
+
+    def forward(self, time_s: Tensor, head_az: Tensor, weight: Tensor, valid: Tensor, yaw: Tensor,
+                state: List[Tensor]) -> Tuple[Tensor, List[Tensor]]:
+        state, out = track_step(state, time_s, head_az, weight, valid, yaw, self.grid,
+                                self.walk_deg_s, self.meas_std_deg, 0.02, self.gate,
+                                self.birth_count, self.birth_window_s, self.birth_gate_deg,
+                                self.birth_min_weight, self.hold_s)
+        return out, state
+
+
+def track_columns(times: Tensor, azimuth: Tensor, good: Tensor, confidence: Tensor,
+                  params: Params = Params(), yaw_deg: Optional[Tensor] = None) -> Tensor:
+    """The tracker over one recording's frames (``(frames,)`` each: s, rad, bool, peak
+    ratio; the head's yaw in degrees at the frame times, 0 when not given):
+    ``(frames, 5)`` float64 in :data:`TRACK_COLUMNS` order."""
+    tracker = TalkerTracker(params)
+    yaw = torch.zeros_like(times, dtype=torch.float64) if yaw_deg is None else torch.deg2rad(yaw_deg.double())
+    weight = measurement_weight(confidence)
+    state = tracker.initial_state()
+    rows = []
+    for i in range(times.numel()):
+        out, state = tracker(times[i].double(), azimuth[i].double(), weight[i], good[i].bool(),
+                             yaw[i], state)
+        rows.append(out)
+    if not rows:
+        return torch.zeros(0, len(TRACK_COLUMNS), dtype=torch.float64)
+    return torch.stack(rows)
+
+
+def recording_track(track, rec, params: Params = Params(), yaw_deg: Optional[Tensor] = None) -> Tensor:
+    """The tracker over a pipeline :class:`~torchdoa.core.pipeline.Track` of a
+    recording, with the recording's yaw track (``REC.yaw.csv``) unless ``yaw_deg``
+    ``(frames,)`` is given: ``(frames, 5)``."""
+    if yaw_deg is None and rec is not None and rec.yaw is not None:
+        yaw_deg = rec.yaw.at(track.times)
+    conf = track.confidence if track.confidence is not None else torch.full_like(track.times, 100.0)
+    return track_columns(track.times, track.azimuth, track.good, conf, params, yaw_deg)
+
+
+def score_recording_track(columns: Tensor, times: Tensor, rec) -> dict:
+    """:func:`~torchdoa.functional.metrics.track_metrics` of tracker ``columns``
+    ``(frames, 5)`` at ``times`` against ``rec``'s labels."""
+    from ..functional.metrics import track_metrics
+
+    lab = rec.labels
+    speech, truth = lab.frames(times)
+    row = torch.searchsorted(lab.start_s.contiguous(), times.double(), right=True) - 1
+    return track_metrics(times, columns[:, 0], columns[:, 4] > 0, speech, truth, row, lab.start_s,
+                         torch.deg2rad(lab.azimuth_end_deg))
+
+
+def weighted_track_metrics(per_recording: List[dict], weights: List[float]) -> dict:
+    """The sigma-weighted mean of each track metric over the recordings where it is
+    finite (NaN where it is finite in none)."""
+    import math
+
+    out = {}
+    for key in per_recording[0] if per_recording else []:
+        pairs = [(m[key], w) for m, w in zip(per_recording, weights, strict=True) if math.isfinite(m[key])]
+        total = sum(w for _, w in pairs)
+        out[key] = sum(v * w for v, w in pairs) / total if total else math.nan
+    return out

@@ -1,0 +1,207 @@
+"""One talker's track over the full circle: a Bayes filter on a grid of world azimuths.
+
+A two-microphone ITD gives a frontal azimuth ``a`` relative to the head, and so two
+world directions: ``a + yaw`` and its mirror ``180 - a + yaw``. The filter keeps a
+probability for each of ``bins`` world azimuths (1 degree at the default 360), so both
+hypotheses live in it side by side; while the head turns they predict different world
+directions for the next measurement, and the product of the likelihoods leaves the true
+one. Between measurements the belief diffuses (a random walk of ``walk_deg_s`` degrees
+per square-root second, a walking talker); a measurement multiplies it by the mixture
+``floor + w (vM(a + yaw) + vM(180 - a + yaw)) / 2`` of von Mises densities of
+concentration ``1 / meas_std^2``, weighted by the measurement's weight ``w`` (its
+confidence). A measurement that the track's belief does not expect (its predicted
+likelihood below ``gate`` times the uniform's) is a candidate for a new talker
+instead, when its weight is at least ``birth_min_weight``.
+
+Track management, per stream: a track is born when ``birth_count`` candidates within
+``birth_window_s`` agree within ``birth_gate_deg`` (either hypothesis), and takes a new
+id; it is held through pauses (no accepted measurement) up to ``hold_s`` seconds and dies
+after that. A track whose candidates for a new talker agree replaces it with a new id.
+
+State (all tensors, batched over ``(...)``): ``belief (..., bins)``, ``active``,
+``track_id``, ``last_s`` (time of the last accepted measurement), ``now_s`` (time of
+the last step), and the recent candidates' head-frame azimuths, yaws (rad) and times,
+each ``(..., birth_count)``. Pure functions; the module in
+:mod:`torchdoa.core.tracking` carries the state for a stream and for TorchScript.
+"""
+import math
+from typing import List, Tuple
+
+import torch
+from torch import Tensor
+
+#: Names of the per-frame outputs, in the order :func:`track_step` returns them.
+TRACK_COLUMNS = ["track_azimuth_deg", "track_std_deg", "track_id", "p_front", "active"]
+
+
+def bin_centres(bins: int, dtype: torch.dtype = torch.float64) -> Tensor:
+    """World azimuths of the grid, rad in ``[-pi, pi)``: ``(bins,)``."""
+    return -math.pi + (torch.arange(bins, dtype=dtype) + 0.5) * (2 * math.pi / bins)
+
+
+def wrap(a: Tensor) -> Tensor:
+    """Angles to ``[-pi, pi)``."""
+    return torch.remainder(a + math.pi, 2 * math.pi) - math.pi
+
+
+def mirror(a: Tensor) -> Tensor:
+    """The front-back mirror of a head-frame azimuth, rad (``pi - a``, wrapped)."""
+    return wrap(math.pi - a)
+
+
+def von_mises(grid: Tensor, mean: Tensor, kappa: float) -> Tensor:
+    """Von Mises density over the grid ``(bins,)`` about ``mean (...)``, normalised to
+    sum 1 over the bins: ``(..., bins)``."""
+    logp = kappa * torch.cos(grid - mean.unsqueeze(-1))
+    logp = logp - logp.amax(-1, keepdim=True)
+    p = logp.exp()
+    return p / p.sum(-1, keepdim=True)
+
+
+def both_hypotheses(grid: Tensor, head_az: Tensor, yaw: Tensor, kappa: float) -> Tensor:
+    """The measurement's two world directions, ``(vM(a + yaw) + vM(pi - a + yaw)) / 2``,
+    each summing to 1 over the bins: ``(..., bins)``."""
+    return 0.5 * (von_mises(grid, wrap(head_az + yaw), kappa)
+                  + von_mises(grid, wrap(mirror(head_az) + yaw), kappa))
+
+
+def diffuse(belief: Tensor, sigma: Tensor) -> Tensor:
+    """Circular convolution of ``belief (..., bins)`` with a wrapped Gaussian of
+    standard deviation ``sigma (...)`` rad (the random walk over ``dt``), by FFT."""
+    bins = belief.shape[-1]
+    k = torch.fft.rfftfreq(bins, 1.0 / bins, dtype=belief.dtype)
+    # characteristic function of the wrapped normal at integer frequencies
+    gain = torch.exp(-0.5 * (k * sigma.unsqueeze(-1)) ** 2)
+    out = torch.fft.irfft(torch.fft.rfft(belief, dim=-1) * gain, bins, dim=-1)
+    out = out.clamp(min=0.0)
+    return out / out.sum(-1, keepdim=True).clamp(min=1e-300)
+
+
+def track_summary(belief: Tensor, grid: Tensor, yaw: Tensor,
+                  window: float = math.pi / 9) -> Tuple[Tensor, Tensor, Tensor]:
+    """Head-frame azimuth (rad, full circle), its standard deviation (rad) and the front
+    probability of a belief ``(..., bins)`` at head yaw ``yaw (...)`` rad: the circular
+    mean and spread of the belief within ``window`` of its largest bin, on the side of
+    the head that holds more of the belief (the front when the two are equal, as a
+    frontal-only estimate would say) and only on that side, so that a talker near 90
+    degrees, whose two hypotheses touch, is not averaged with its mirror; and the
+    belief's mass in front of the head."""
+    rel = wrap(grid - yaw.unsqueeze(-1))
+    in_front = rel.abs() < math.pi / 2
+    p_front = (belief * in_front).sum(-1)
+    side = torch.where((p_front >= 0.5 - 1e-9).unsqueeze(-1), in_front, ~in_front)
+    peak = grid[(belief * side).argmax(-1)]
+    near = wrap(grid - peak.unsqueeze(-1)).abs() <= window
+    w = belief * near * side
+    mass = w.sum(-1).clamp(min=1e-300)
+    c = (w * torch.cos(grid)).sum(-1) / mass
+    s = (w * torch.sin(grid)).sum(-1) / mass
+    mean = torch.atan2(s, c)
+    r = torch.sqrt(c * c + s * s).clamp(min=1e-12, max=1.0)
+    std = torch.sqrt(-2.0 * torch.log(r))
+    return wrap(mean - yaw), std, p_front
+
+
+def initial_state(batch: List[int], bins: int = 360, birth_count: int = 3,
+                  dtype: torch.dtype = torch.float64) -> List[Tensor]:
+    """A stream with no track yet: ``[belief, active, track_id, last_s, now_s,
+    cand_head, cand_yaw, cand_s]``."""
+    shape = list(batch)
+    return [torch.full(shape + [bins], 1.0 / bins, dtype=dtype),
+            torch.zeros(shape, dtype=torch.bool),
+            torch.zeros(shape, dtype=torch.long),
+            torch.full(shape, -1e9, dtype=dtype),
+            torch.zeros(shape, dtype=dtype),
+            torch.zeros(shape + [birth_count], dtype=dtype),
+            torch.zeros(shape + [birth_count], dtype=dtype),
+            torch.full(shape + [birth_count], -1e9, dtype=dtype)]
+
+
+def _agree(head: Tensor, yaw: Tensor, times: Tensor, now_s: Tensor, window_s: float,
+           gate: float) -> Tensor:
+    """Whether all the candidates ``(..., n)`` are recent and each agrees with the newest
+    (last) in some world direction (either hypothesis of each): ``(...)`` bool."""
+    front = wrap(head + yaw)
+    back = wrap(mirror(head) + yaw)
+    d = torch.stack([wrap(front - front[..., -1:]), wrap(front - back[..., -1:]),
+                     wrap(back - front[..., -1:]), wrap(back - back[..., -1:])], -1).abs()
+    close = d.amin(-1) <= gate
+    recent = (now_s.unsqueeze(-1) - times) <= window_s
+    return (close & recent).all(-1)
+
+
+def track_step(state: List[Tensor], time_s: Tensor, head_az: Tensor, weight: Tensor, valid: Tensor,
+               yaw: Tensor, grid: Tensor, walk_deg_s: float = 12.0, meas_std_deg: float = 8.0,
+               floor: float = 0.02, gate: float = 3.0, birth_count: int = 3,
+               birth_window_s: float = 1.5, birth_gate_deg: float = 15.0,
+               birth_min_weight: float = 0.3, hold_s: float = 5.0) -> Tuple[List[Tensor], Tensor]:
+    """One frame of the tracker.
+
+    Args:
+        state: from :func:`initial_state` or the previous step.
+        time_s: the frame's time ``(...)``. head_az: the frame's frontal estimate relative
+            to the head, rad ``(...)``. weight: its weight in ``[0, 1]`` (confidence)
+            ``(...)``. valid: whether it is a measurement at all (a good frame) ``(...)``.
+        yaw: the head's yaw, rad ``(...)`` (0 when the head never turns).
+
+    Returns:
+        The new state, and ``(..., 5)`` outputs in :data:`TRACK_COLUMNS` order (degrees;
+        the azimuth and its std are NaN and ``p_front`` 0.5 while no track is active).
+    """
+    belief, active, track_id, last_s, now_s, cand_head, cand_yaw, cand_s = state
+    dtype = belief.dtype
+    t = time_s.to(dtype)
+    a = head_az.to(dtype)
+    y = yaw.to(dtype)
+    dt = (t - now_s).clamp(min=0.0)
+    belief = diffuse(belief, math.radians(walk_deg_s) * torch.sqrt(dt))
+    kappa = 1.0 / math.radians(meas_std_deg) ** 2
+    meas = both_hypotheses(grid, a, y, kappa)
+    bins = belief.shape[-1]
+    expected = (belief * meas).sum(-1) * bins  # predicted likelihood over the uniform's
+    w = weight.to(dtype).clamp(0.0, 1.0)
+    accept = valid & active & (expected >= gate)
+    updated = belief * (floor + w.unsqueeze(-1) * meas * bins)
+    updated = updated / updated.sum(-1, keepdim=True).clamp(min=1e-300)
+    belief = torch.where(accept.unsqueeze(-1), updated, belief)
+    last_s = torch.where(accept, t, last_s)
+    # anything confident the track does not explain is a candidate for a (new) talker
+    candidate = (valid & ~accept & (w >= birth_min_weight)).unsqueeze(-1)
+    cand_head = torch.where(candidate, torch.cat([cand_head[..., 1:], a.unsqueeze(-1)], -1), cand_head)
+    cand_yaw = torch.where(candidate, torch.cat([cand_yaw[..., 1:], y.unsqueeze(-1)], -1), cand_yaw)
+    cand_s = torch.where(candidate, torch.cat([cand_s[..., 1:], t.unsqueeze(-1)], -1), cand_s)
+    born = candidate.squeeze(-1) & _agree(cand_head, cand_yaw, cand_s, t, birth_window_s,
+                                          math.radians(birth_gate_deg))
+    # a new track: the product of its candidates' likelihoods, each at its own yaw
+    fresh = torch.full_like(belief, 1.0 / bins)
+    for j in range(cand_head.shape[-1]):
+        fresh = fresh * (floor + bins * both_hypotheses(grid, cand_head[..., j], cand_yaw[..., j], kappa))
+        fresh = fresh / fresh.sum(-1, keepdim=True)
+    belief = torch.where(born.unsqueeze(-1), fresh, belief)
+    track_id = torch.where(born, track_id + 1, track_id)
+    last_s = torch.where(born, t, last_s)
+    cand_s = torch.where(born.unsqueeze(-1), torch.full_like(cand_s, -1e9), cand_s)
+    active = (active | born) & ((t - last_s) <= hold_s)
+    az, std, p_front = track_summary(belief, grid, y)
+    nan = torch.full_like(az, math.nan)
+    out = torch.stack([torch.where(active, torch.rad2deg(az), nan),
+                       torch.where(active, torch.rad2deg(std), nan),
+                       torch.where(active, track_id, torch.zeros_like(track_id)).to(dtype),
+                       torch.where(active, p_front, torch.full_like(p_front, 0.5)),
+                       active.to(dtype)], -1)
+    return [belief, active, track_id, last_s, t, cand_head, cand_yaw, cand_s], out
+
+
+def run_tracker(times: Tensor, head_az: Tensor, weight: Tensor, valid: Tensor, yaw: Tensor,
+                bins: int = 360, birth_count: int = 3, **options) -> Tensor:
+    """The tracker over whole sequences: inputs ``(..., frames)`` (rad, s), outputs
+    ``(..., frames, 5)`` in :data:`TRACK_COLUMNS` order, frame by frame as a stream
+    would give them."""
+    grid = bin_centres(bins)
+    state = initial_state(list(times.shape[:-1]), bins, birth_count)
+    outs = []
+    for i in range(times.shape[-1]):
+        state, out = track_step(state, times[..., i], head_az[..., i], weight[..., i], valid[..., i],
+                                yaw[..., i], grid, birth_count=birth_count, **options)
+        outs.append(out)
+    return torch.stack(outs, -2)
