@@ -11,7 +11,7 @@ import pytest
 
 rclpy = pytest.importorskip("rclpy", reason="rclpy absent: pip install 'torchdoa[ros]'")
 
-from geometry_msgs.msg import Vector3Stamped  # noqa: E402
+from geometry_msgs.msg import PoseWithCovarianceStamped, Vector3Stamped  # noqa: E402
 from rclpy.qos import QoSProfile, ReliabilityPolicy  # noqa: E402
 from std_msgs.msg import Float32MultiArray  # noqa: E402
 
@@ -32,13 +32,20 @@ def ros_env(tmp_path, monkeypatch):
     return {**os.environ, **env}
 
 
-def test_node_publishes_the_offline_good_frames(ros_env):
+def test_node_publishes_the_offline_good_frames_and_track(ros_env):
+    from torchdoa.core.tracking import recording_track
+    from torchdoa.io.config import load_params
+
     rec = load_dataset(example_path()).recordings[0]
     track = Pipeline(Params()).estimate(rec.audio)
     expected = track.azimuth.numpy()[track.good.numpy()]
+    params = load_params(CONFIG)
+    talker = recording_track(Pipeline(params).estimate(rec.audio), rec, params).numpy()
+    talker = talker[talker[:, 4] > 0]
     node_proc = subprocess.Popen(
         [sys.executable, "-m", "torchdoa.apps.ros", "--ros-args", "-p", f"config:={CONFIG}",
-         "-p", "audio_topic:=/test/audio", "-p", "doa_topic:=/test/doa", "-p", "frame_id:=head"],
+         "-p", "audio_topic:=/test/audio", "-p", "doa_topic:=/test/doa", "-p", "frame_id:=head",
+         "-p", "track_topic:=/test/track"],
         env=ros_env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     context = rclpy.Context()
     rclpy.init(context=context)
@@ -48,8 +55,9 @@ def test_node_publishes_the_offline_good_frames(ros_env):
     try:
         qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
         pub = node.create_publisher(Float32MultiArray, "/test/audio", qos)
-        got = []
+        got, tracks = [], []
         node.create_subscription(Vector3Stamped, "/test/doa", got.append, qos)
+        node.create_subscription(PoseWithCovarianceStamped, "/test/track", tracks.append, qos)
         deadline = time.monotonic() + 60
         while (pub.get_subscription_count() == 0 or node.count_publishers("/test/doa") == 0):
             assert node_proc.poll() is None, node_proc.stdout.read()
@@ -61,7 +69,7 @@ def test_node_publishes_the_offline_good_frames(ros_env):
             pub.publish(audio_message(audio[:, i:i + block]))
             executor.spin_once(timeout_sec=0.005)
         deadline = time.monotonic() + 60
-        while len(got) < len(expected) and time.monotonic() < deadline:
+        while (len(got) < len(expected) or len(tracks) < len(talker)) and time.monotonic() < deadline:
             executor.spin_once(timeout_sec=0.1)
     finally:
         node_proc.terminate()
@@ -84,3 +92,10 @@ def test_node_publishes_the_offline_good_frames(ros_env):
     assert all(abs(math.hypot(m.vector.x, m.vector.y) - 1) < 1e-9 for m in got)
     stamps = [m.header.stamp.sec + m.header.stamp.nanosec * 1e-9 for m in got]
     assert np.all(np.diff(stamps) > 0)
+    # the track: a pose per frame with an active track, yaw = the tracker's azimuth
+    assert len(tracks) == len(talker) > 10
+    yaw = np.degrees([2 * math.atan2(m.pose.pose.orientation.z, m.pose.pose.orientation.w) for m in tracks])
+    np.testing.assert_allclose((yaw - talker[:, 0] + 180) % 360 - 180, 0, atol=1e-3)
+    var = np.array([m.pose.covariance[35] for m in tracks])
+    np.testing.assert_allclose(np.degrees(np.sqrt(var)), talker[:, 1], rtol=1e-4)
+    assert all(m.pose.covariance[0] == 1e6 and m.header.frame_id == "head" for m in tracks)

@@ -5,7 +5,8 @@ Install with ``pip install 'torchdoa[ros]'`` (ROS 2 wheels from PyPI), run with
 
 Parameters: ``config`` (parameter TOML, '' for the defaults), ``source`` (``topic``
 or ``device``), ``device`` (input device name, '' for the system's), ``audio_topic``,
-``doa_topic``, ``frame_id`` (the head's frame), ``sample_rate``.
+``doa_topic``, ``frame_id`` (the head's frame), ``sample_rate``, ``track_topic`` (''
+for no track) and ``yaw_topic`` (the head's yaw, '' when the head does not turn).
 
 Input on ``audio_topic`` is ``std_msgs/Float32MultiArray`` (PyPI has no audio message
 package): ``2 x n`` samples, channel-major (left ear row first), at ``sample_rate``.
@@ -14,6 +15,14 @@ talker in ``frame_id`` by REP 103 (x forward, y left, z up), so the azimuth is
 ``atan2(y, x)``, positive to the left as in the rest of torchdoa. The stamp is the
 frame centre: the receive time of the first chunk, less its length, plus the frame's
 time in the stream (so the stamps follow the audio's own clock).
+
+The talker track (:class:`torchdoa.core.tracking.TalkerTracker`, fed every frame row
+and the latest yaw from ``yaw_topic``, ``std_msgs/Float64`` in rad, REP 103: positive
+turned left) goes out on ``track_topic`` while a track is active, as
+``geometry_msgs/PoseWithCovarianceStamped`` in ``frame_id``: the orientation is the
+rotation about z by the track's azimuth (relative to the head, full circle), the
+covariance's yaw-yaw entry (index 35) its variance in rad^2, and the position and the
+other angles, which the track does not estimate, a variance of 1e6.
 """
 import math
 import sys
@@ -23,18 +32,18 @@ import numpy as np
 import torch
 
 from ..core.streaming import StreamingDOA
-from ..io.columns import AZIMUTH, GOOD, TIME
+from ..io.columns import AZIMUTH, CONFIDENCE, GOOD, TIME
 from ..io.config import Params, load_params
 from .live import BlockQueue, find_input_device
 
 try:
     import rclpy
-    from geometry_msgs.msg import Vector3Stamped
+    from geometry_msgs.msg import PoseWithCovarianceStamped, Vector3Stamped
     from rclpy.duration import Duration
     from rclpy.executors import ExternalShutdownException
     from rclpy.node import Node
     from rclpy.qos import QoSProfile, ReliabilityPolicy
-    from std_msgs.msg import Float32MultiArray
+    from std_msgs.msg import Float32MultiArray, Float64
 except ImportError as exc:  # pragma: no cover - exercised where rclpy is absent
     raise ImportError("the ROS 2 node needs rclpy and its messages: "
                       "pip install 'torchdoa[ros]'") from exc
@@ -48,6 +57,26 @@ def direction_message(azimuth_rad: float, stamp, frame_id: str) -> "Vector3Stamp
     msg.vector.x = math.cos(azimuth_rad)
     msg.vector.y = math.sin(azimuth_rad)
     msg.vector.z = 0.0
+    return msg
+
+
+#: Variance given to what the track does not estimate (position, roll, pitch).
+UNKNOWN_VARIANCE = 1e6
+
+
+def track_message(azimuth_rad: float, std_rad: float, stamp, frame_id: str) -> "PoseWithCovarianceStamped":
+    """A track as a pose: yaw = the azimuth (rotation about z), its variance at the
+    covariance's yaw-yaw entry, the rest unknown."""
+    msg = PoseWithCovarianceStamped()
+    msg.header.stamp = stamp
+    msg.header.frame_id = frame_id
+    msg.pose.pose.orientation.z = math.sin(azimuth_rad / 2)
+    msg.pose.pose.orientation.w = math.cos(azimuth_rad / 2)
+    cov = [0.0] * 36
+    for i in range(5):
+        cov[7 * i] = UNKNOWN_VARIANCE
+    cov[35] = std_rad ** 2
+    msg.pose.covariance = cov
     return msg
 
 
@@ -73,10 +102,22 @@ class DoaNode(Node):
         doa_topic = self.declare_parameter("doa_topic", "doa").value
         self.frame_id = self.declare_parameter("frame_id", "head").value
         rate = int(self.declare_parameter("sample_rate", 16000).value)
+        track_topic = self.declare_parameter("track_topic", "doa_track").value
+        yaw_topic = self.declare_parameter("yaw_topic", "").value
         params = load_params(config) if config else Params()
         self.module = StreamingDOA(params, rate)
         qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
         self.publisher = self.create_publisher(Vector3Stamped, doa_topic, qos)
+        self.tracker = None
+        if track_topic:
+            from ..core.tracking import TalkerTracker
+
+            self.tracker = TalkerTracker(params)
+            self.track_state = self.tracker.initial_state()
+            self.track_publisher = self.create_publisher(PoseWithCovarianceStamped, track_topic, qos)
+        self.yaw = 0.0
+        if yaw_topic:
+            self.create_subscription(Float64, yaw_topic, self.on_yaw, qos)
         self.stream = None
         self.start = None
         if self.source == "topic":
@@ -103,6 +144,9 @@ class DoaNode(Node):
         while not self.blocks.queue.empty():
             self.process(self.blocks.queue.get_nowait())
 
+    def on_yaw(self, msg: "Float64") -> None:
+        self.yaw = float(msg.data)
+
     def on_audio(self, msg: "Float32MultiArray") -> None:
         data = np.asarray(msg.data, dtype=np.float32)
         if data.size % 2:
@@ -118,9 +162,24 @@ class DoaNode(Node):
         rows = self.module(torch.from_numpy(block))
         for row in rows.tolist():
             t, az, good = row[TIME], row[AZIMUTH], row[GOOD]
+            stamp = self.start + Duration(nanoseconds=int(t * 1e9))
             if good:
-                stamp = self.start + Duration(nanoseconds=int(t * 1e9))
                 self.publisher.publish(direction_message(az, stamp.to_msg(), self.frame_id))
+            if self.tracker is not None:
+                self.publish_track(row, stamp)
+
+    def publish_track(self, row, stamp) -> None:
+        from ..core.tracking import measurement_weight
+
+        f64 = torch.float64
+        weight = measurement_weight(torch.tensor(row[CONFIDENCE], dtype=f64))
+        out, self.track_state = self.tracker(
+            torch.tensor(row[TIME], dtype=f64), torch.tensor(row[AZIMUTH], dtype=f64), weight,
+            torch.tensor(bool(row[GOOD])), torch.tensor(self.yaw, dtype=f64), self.track_state)
+        az, std, _, _, active = out.tolist()
+        if active:
+            self.track_publisher.publish(track_message(math.radians(az), math.radians(std),
+                                                       stamp.to_msg(), self.frame_id))
 
     def destroy_node(self):
         if self.stream is not None:
