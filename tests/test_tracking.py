@@ -74,6 +74,8 @@ def test_a_30_degree_head_turn_resolves_front_and_back(world, front):
     out, _ = stream(torch.full((n,), world, dtype=torch.float64), yaw_deg=yaw, noise_deg=2.0)
     before, after = out[25, 3], out[-1, 3]
     assert before == pytest.approx(0.5, abs=1e-6)  # no turn yet: nothing to tell them apart
+    # ... so the tracker asks for a turn toward the talker's side, and stops asking after it
+    assert out[25, 5] == pytest.approx(20.0 if world > 0 else -20.0) and out[-1, 5] == 0
     if front:
         assert after > 0.95
     else:

@@ -20,8 +20,8 @@ def measurement_weight(confidence: Tensor) -> Tensor:
 
 class TalkerTracker(nn.Module):
     """One talker's track, a frame at a time: ``forward(time_s, head_az, weight, valid,
-    yaw, state) -> (out (..., 5), state)``, inputs ``(...)`` (s, rad, [0, 1], bool, rad),
-    ``out`` in :data:`TRACK_COLUMNS` order. The options are ``params``' ``track_*``."""
+    yaw, state) -> (out, state)``, inputs ``(...)`` (s, rad, [0, 1], bool, rad),
+    ``out`` ``(..., 6)`` in :data:`TRACK_COLUMNS` order. The options are ``params``' ``track_*``."""
 
     def __init__(self, params: Params = Params(), bins: int = 360):
         super().__init__()
@@ -53,7 +53,7 @@ def track_columns(times: Tensor, azimuth: Tensor, good: Tensor, confidence: Tens
                   params: Params = Params(), yaw_deg: Optional[Tensor] = None) -> Tensor:
     """The tracker over one recording's frames (``(frames,)`` each: s, rad, bool, peak
     ratio; the head's yaw in degrees at the frame times, 0 when not given):
-    ``(frames, 5)`` float64 in :data:`TRACK_COLUMNS` order."""
+    ``(frames, 6)`` float64 in :data:`TRACK_COLUMNS` order."""
     tracker = TalkerTracker(params)
     yaw = torch.zeros_like(times, dtype=torch.float64) if yaw_deg is None else torch.deg2rad(yaw_deg.double())
     weight = measurement_weight(confidence)
@@ -71,7 +71,7 @@ def track_columns(times: Tensor, azimuth: Tensor, good: Tensor, confidence: Tens
 def recording_track(track, rec, params: Params = Params(), yaw_deg: Optional[Tensor] = None) -> Tensor:
     """The tracker over a pipeline :class:`~torchdoa.core.pipeline.Track` of a
     recording, with the recording's yaw track (``REC.yaw.csv``) unless ``yaw_deg``
-    ``(frames,)`` is given: ``(frames, 5)``."""
+    ``(frames,)`` is given: ``(frames, 6)``."""
     if yaw_deg is None and rec is not None and rec.yaw is not None:
         yaw_deg = rec.yaw.at(track.times)
     conf = track.confidence if track.confidence is not None else torch.full_like(track.times, 100.0)
@@ -80,7 +80,7 @@ def recording_track(track, rec, params: Params = Params(), yaw_deg: Optional[Ten
 
 def score_recording_track(columns: Tensor, times: Tensor, rec) -> dict:
     """:func:`~torchdoa.functional.metrics.track_metrics` of tracker ``columns``
-    ``(frames, 5)`` at ``times`` against ``rec``'s labels."""
+    ``(frames, 6)`` at ``times`` against ``rec``'s labels."""
     from ..functional.metrics import track_metrics
 
     lab = rec.labels

@@ -31,7 +31,8 @@ import torch
 from torch import Tensor
 
 #: Names of the per-frame outputs, in the order :func:`track_step` returns them.
-TRACK_COLUMNS = ["track_azimuth_deg", "track_std_deg", "track_id", "p_front", "active"]
+TRACK_COLUMNS = ["track_azimuth_deg", "track_std_deg", "track_id", "p_front", "active",
+                 "turn_request_deg"]
 
 
 def bin_centres(bins: int, dtype: torch.dtype = torch.float64) -> Tensor:
@@ -134,7 +135,8 @@ def track_step(state: List[Tensor], time_s: Tensor, head_az: Tensor, weight: Ten
                yaw: Tensor, grid: Tensor, walk_deg_s: float = 12.0, meas_std_deg: float = 8.0,
                floor: float = 0.02, gate: float = 3.0, birth_count: int = 3,
                birth_window_s: float = 1.5, birth_gate_deg: float = 15.0,
-               birth_min_weight: float = 0.3, hold_s: float = 5.0) -> Tuple[List[Tensor], Tensor]:
+               birth_min_weight: float = 0.3, hold_s: float = 5.0, ambiguous: float = 0.2,
+               turn_deg: float = 20.0) -> Tuple[List[Tensor], Tensor]:
     """One frame of the tracker.
 
     Args:
@@ -145,8 +147,12 @@ def track_step(state: List[Tensor], time_s: Tensor, head_az: Tensor, weight: Ten
         yaw: the head's yaw, rad ``(...)`` (0 when the head never turns).
 
     Returns:
-        The new state, and ``(..., 5)`` outputs in :data:`TRACK_COLUMNS` order (degrees;
+        The new state, and ``(..., 6)`` outputs in :data:`TRACK_COLUMNS` order (degrees;
         the azimuth and its std are NaN and ``p_front`` 0.5 while no track is active).
+        ``turn_request_deg``: while the track is active and front and back are both
+        still likely (``p_front`` between ``ambiguous`` and ``1 - ambiguous``), how far
+        to turn the head to tell them apart: ``turn_deg`` (Two!Ears turns about 20)
+        toward the talker's side, positive to the left, else 0.
     """
     belief, active, track_id, last_s, now_s, cand_head, cand_yaw, cand_s = state
     dtype = belief.dtype
@@ -184,18 +190,21 @@ def track_step(state: List[Tensor], time_s: Tensor, head_az: Tensor, weight: Ten
     active = (active | born) & ((t - last_s) <= hold_s)
     az, std, p_front = track_summary(belief, grid, y)
     nan = torch.full_like(az, math.nan)
+    unsure = active & (p_front > ambiguous) & (p_front < 1.0 - ambiguous)
+    side = torch.where(az >= 0, torch.ones_like(az), -torch.ones_like(az))
     out = torch.stack([torch.where(active, torch.rad2deg(az), nan),
                        torch.where(active, torch.rad2deg(std), nan),
                        torch.where(active, track_id, torch.zeros_like(track_id)).to(dtype),
                        torch.where(active, p_front, torch.full_like(p_front, 0.5)),
-                       active.to(dtype)], -1)
+                       active.to(dtype),
+                       torch.where(unsure, turn_deg * side, torch.zeros_like(az))], -1)
     return [belief, active, track_id, last_s, t, cand_head, cand_yaw, cand_s], out
 
 
 def run_tracker(times: Tensor, head_az: Tensor, weight: Tensor, valid: Tensor, yaw: Tensor,
                 bins: int = 360, birth_count: int = 3, **options) -> Tensor:
     """The tracker over whole sequences: inputs ``(..., frames)`` (rad, s), outputs
-    ``(..., frames, 5)`` in :data:`TRACK_COLUMNS` order, frame by frame as a stream
+    ``(..., frames, 6)`` in :data:`TRACK_COLUMNS` order, frame by frame as a stream
     would give them."""
     grid = bin_centres(bins)
     state = initial_state(list(times.shape[:-1]), bins, birth_count)
