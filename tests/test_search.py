@@ -146,3 +146,23 @@ def test_two_workers_share_a_study(tmp_path):
         _, err = p.communicate(timeout=300)
         assert p.returncode == 0, err
     assert len(_finished(path)) == 8
+
+
+def test_default_study_is_per_problem(example, tmp_path):
+    """One journal, two searches of other recordings: neither sees the other's trials
+    (a best trial of another dataset would be meaningless), and the same search again
+    resumes its own study."""
+    from torchdoa.tuning.tpe import study_name_for
+
+    path = str(tmp_path / "shared.journal")
+    recs = example.split("train")
+    a = tpe_search(recs[:1], "joint", n_trials=4, seed=0, storage=path, progress=False)
+    b = tpe_search(recs[1:2], "joint", n_trials=3, seed=0, storage=path, progress=False)
+    assert len(a.trials) == 4 and len(b.trials) == 3
+    again = tpe_search(recs[:1], "joint", n_trials=2, seed=0, storage=path, progress=False)
+    assert len(again.trials) == 6
+    name = study_name_for(recs[:1], "joint", SearchSpace(), Params(), 0.5, None, 0.0, True)
+    assert name != study_name_for(recs[1:2], "joint", SearchSpace(), Params(), 0.5, None, 0.0, True)
+    assert name != study_name_for(recs[:1], "doa", SearchSpace(), Params(), 0.5, None, 0.0, True)
+    assert {s.study_name for s in optuna.get_all_study_summaries(open_storage(path, "x"))} == {
+        name, study_name_for(recs[1:2], "joint", SearchSpace(), Params(), 0.5, None, 0.0, True)}

@@ -251,6 +251,25 @@ def _batch_values(trials, space, grid, pool, recordings, base, objective, lam, o
     return values
 
 
+def study_name_for(recordings: Sequence[Recording], objective: str, space: SearchSpace,
+                   base: Params, lam: float, folds, min_f1: float, on_grid: bool) -> str:
+    """``torchdoa-`` and 12 hex digits of a hash of the search problem: the recordings
+    (ids, lengths, weights, labels and the sum of their samples), the objective, lambda,
+    the space, the base parameters, the folds, ``min_f1`` and ``on_grid``. A trial's value
+    means something only within one problem, and every study in a storage file shares
+    its name space (a journal in the working directory by default)."""
+    import hashlib
+    import json
+
+    recs = [[r.id, int(r.audio.shape[-1]), r.sample_rate, float(r.weight), r.labels.rows(),
+             round(float(r.audio.double().sum()), 6)] for r in recordings]
+    problem = {"recordings": recs, "objective": objective, "lam": lam, "space": repr(space),
+               "base": base.to_dict(), "folds": [list(f) for f in folds] if folds else None,
+               "min_f1": min_f1, "on_grid": on_grid}
+    digest = hashlib.sha256(json.dumps(problem, sort_keys=True, default=str).encode()).hexdigest()
+    return f"torchdoa-{digest[:12]}"
+
+
 def evaluate_trial(recordings: Sequence[Recording], base: Params, kw: dict, objective: str,
                    lam: float) -> float:
     """A trial's objective by the pipeline (continuous frame and step)."""
@@ -266,7 +285,7 @@ def evaluate_trial(recordings: Sequence[Recording], base: Params, kw: dict, obje
 def tpe_search(recordings: Sequence[Recording], objective: str = "joint_reg",
                space: SearchSpace = SearchSpace(), base: Params = Params(), lam: float = 0.5,
                n_trials: int = 1000, seed: int = 0, storage: Optional[str] = None,
-               study_name: str = "torchdoa", batch: int = 4, progress: bool = True,
+               study_name: Optional[str] = None, batch: int = 4, progress: bool = True,
                on_grid: bool = True, folds: Optional[Sequence[Sequence[int]]] = None,
                min_f1: float = 0.0, until: Optional[int] = None,
                heartbeat_s: int = HEARTBEAT_S) -> TPEResult:
@@ -285,7 +304,10 @@ def tpe_search(recordings: Sequence[Recording], objective: str = "joint_reg",
     carry the pair fitted on all recordings, and ``fold_thresholds`` each fold's.
 
     The study lives in ``storage`` so it resumes after a crash and can be shared by
-    several workers; ``n_trials`` counts the trials this call adds, ``until`` instead
+    several workers; its name is ``study_name`` or, by default, :func:`study_name_for`
+    the problem (recordings, objective, space, base parameters, folds), so a rerun of the
+    same search resumes it and a search of other recordings never mixes its trials in;
+    ``n_trials`` counts the trials this call adds, ``until`` instead
     runs until the study holds that many completed trials (every worker's and every
     earlier run's). On a database the running trials beat every ``heartbeat_s``
     seconds, and trials of a dead worker are marked failed at the start and after each
@@ -298,6 +320,8 @@ def tpe_search(recordings: Sequence[Recording], objective: str = "joint_reg",
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     t0 = time.perf_counter()
     sampler = optuna.samplers.TPESampler(seed=seed)
+    if study_name is None:
+        study_name = study_name_for(recordings, objective, space, base, lam, folds, min_f1, on_grid)
     store = open_storage(storage, study_name, heartbeat_s)
     study = optuna.create_study(study_name=study_name, storage=store, sampler=sampler,
                                 direction="minimize", load_if_exists=True)

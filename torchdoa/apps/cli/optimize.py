@@ -35,7 +35,9 @@ def add_arguments(p) -> None:
                         "failed after three missed beats")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--storage", help="optuna storage URL or journal file (default STUDY.journal)")
-    p.add_argument("--study", default="torchdoa", help="study name")
+    p.add_argument("--study", help="study name (default: one derived from the recordings, "
+                                    "objective, space and parameters, so the same search "
+                                    "resumes and another one never shares its trials)")
     p.add_argument("--batch", type=int, default=4, help="TPE trials asked together")
     p.add_argument("--continuous", action="store_true",
                    help="TPE: frame and step continuous (default: on the grid's 0.05 values, "
