@@ -135,3 +135,45 @@ assert "torchdoa" not in sys.modules
     assert done.returncode == 0, done.stderr
     streamed = torch.load(tmp_path / "streamed.pt")
     assert torch.allclose(streamed, offline, equal_nan=True)
+
+
+def test_exported_tracking_stream_gives_the_offline_rows_and_track(tmp_path):
+    """``torchdoa export --track``: loaded in a process that never imports torchdoa and
+    fed 10 ms chunks, its rows are the offline estimate's and its track rows the offline
+    tracker's."""
+    from torchdoa.core.pipeline import Pipeline
+    from torchdoa.core.tracking import recording_track
+    from torchdoa.io.config import Params
+    from torchdoa.io.dataset import example_path, load_dataset
+
+    rec = load_dataset(example_path()).recordings[1]
+    path = tmp_path / "doa_track.ts"
+    done = subprocess.run([sys.executable, "-m", "torchdoa", "export", "--track", "-o", str(path)],
+                          capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    torch.save(rec.audio.float(), tmp_path / "audio.pt")
+    code = f"""
+import json, sys, torch
+extra = {{"torchdoa.json": ""}}
+m = torch.jit.load({str(path)!r}, _extra_files=extra)
+meta = json.loads(extra["torchdoa.json"])
+audio = torch.load({str(tmp_path / 'audio.pt')!r})
+rows, tracks = [], []
+yaw = torch.zeros((), dtype=torch.float64)
+for i in range(0, audio.shape[1], 160):
+    r, t = m(audio[:, i:i + 160].contiguous(), yaw)
+    rows.append(r)
+    tracks.append(t)
+torch.save((torch.cat(rows), torch.cat(tracks), meta["track_columns"]), {str(tmp_path / 'out.pt')!r})
+assert "torchdoa" not in sys.modules
+"""
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    rows, tracks, columns = torch.load(tmp_path / "out.pt")
+    assert columns[:5] == ["track_azimuth_deg", "track_std_deg", "track_id", "p_front", "active"]
+    track = Pipeline(Params()).estimate(rec.audio)
+    assert rows.shape[0] == len(track)
+    assert torch.allclose(rows[:, 2].double(), track.azimuth.double(), atol=1e-5)
+    offline = recording_track(track, rec, Params())
+    assert offline[:, 4].sum() > 0
+    assert torch.allclose(tracks, offline, atol=1e-4, equal_nan=True)

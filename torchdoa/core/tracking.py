@@ -7,6 +7,7 @@ import torch
 from torch import Tensor, nn
 
 from ..functional.tracking import TRACK_COLUMNS, bin_centres, initial_state, track_step
+from ..io.columns import AZIMUTH, CONFIDENCE, GOOD, TIME
 from ..io.config import Params
 
 __all__ = ["TalkerTracker", "track_columns", "measurement_weight", "TRACK_COLUMNS"]
@@ -101,3 +102,79 @@ def weighted_track_metrics(per_recording: List[dict], weights: List[float]) -> d
         total = sum(w for _, w in pairs)
         out[key] = sum(v * w for v, w in pairs) / total if total else math.nan
     return out
+
+
+class TrackingDOA(nn.Module):
+    """The streaming DOA with the talker tracker after it: ``forward(chunk, yaw)`` returns
+    the stream's ``(k, 6)`` rows (:class:`~torchdoa.core.streaming.StreamingDOA`, unchanged)
+    and, in a second output, the ``(k, 6)`` track rows of the same frames
+    (:data:`TRACK_COLUMNS`), ``yaw`` the head's yaw in rad (a 0-dim tensor) while the
+    chunk was recorded. The tracker's state lives in buffers beside the stream's."""
+
+    def __init__(self, params: Params = Params(), sample_rate: int = 16000):
+        super().__init__()
+        from .streaming import StreamingDOA
+
+        self.stream = StreamingDOA(params, sample_rate)
+        self.tracker = TalkerTracker(params)
+        # the row columns as attributes: TorchScript reads no module-level ints
+        self.i_time, self.i_azimuth, self.i_good, self.i_confidence = TIME, AZIMUTH, GOOD, CONFIDENCE
+        self.n_track_columns = len(TRACK_COLUMNS)
+        state = self.tracker.initial_state()
+        self.register_buffer("t_belief", state[0])
+        self.register_buffer("t_active", state[1])
+        self.register_buffer("t_id", state[2])
+        self.register_buffer("t_last", state[3])
+        self.register_buffer("t_now", state[4])
+        self.register_buffer("t_head", state[5])
+        self.register_buffer("t_yaw", state[6])
+        self.register_buffer("t_cand", state[7])
+
+    def _state(self) -> List[Tensor]:
+        return [self.t_belief, self.t_active, self.t_id, self.t_last, self.t_now, self.t_head,
+                self.t_yaw, self.t_cand]
+
+    def _keep(self, state: List[Tensor]) -> None:
+        bufs = self._state()
+        for j in range(len(bufs)):
+            bufs[j].copy_(state[j])
+
+    @torch.jit.export
+    def reset(self) -> None:
+        self.stream.reset()
+        self._keep(self.tracker.initial_state())
+
+    def forward(self, chunk: Tensor, yaw: Tensor) -> Tuple[Tensor, Tensor]:
+        rows = self.stream(chunk)
+        state = self._state()
+        out = []
+        y = yaw.to(torch.float64)
+        for i in range(rows.size(0)):
+            r = rows[i].to(torch.float64)
+            o, state = self.tracker(r[self.i_time], r[self.i_azimuth],
+                                    measurement_weight(r[self.i_confidence]), r[self.i_good] > 0, y, state)
+            out.append(o)
+        self._keep(state)
+        if len(out) == 0:
+            return rows, torch.zeros(0, self.n_track_columns, dtype=torch.float64)
+        return rows, torch.stack(out)
+
+
+def save_tracking_stream(params: Params, path, sample_rate: int = 16000):
+    """Write :class:`TrackingDOA` as TorchScript with the stream's metadata
+    (``torchdoa.json``) plus its ``track_columns`` and inputs."""
+    import json
+    import warnings
+    from pathlib import Path
+
+    from .streaming import METADATA_FILE, script, stream_metadata
+
+    module = TrackingDOA(params, sample_rate)
+    meta = stream_metadata(module.stream, params)
+    meta.update({"format": "torchdoa-track-stream/1", "track_columns": list(TRACK_COLUMNS),
+                 "inputs": {"chunk": "(2, n) float32", "yaw": "() float64, rad, + = turned left"}})
+    path = Path(path)
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=".*torch.jit.*deprecated")
+        torch.jit.save(script(module), str(path), _extra_files={METADATA_FILE: json.dumps(meta)})
+    return path

@@ -14,12 +14,23 @@ def add_arguments(p) -> None:
     p.add_argument("-o", "--output", type=Path, required=True, help="e.g. doa.ts or doa.pt2")
     p.add_argument("--format", choices=["torchscript", "pt2"], default="torchscript")
     p.add_argument("--sample-rate", type=int, default=16000)
+    p.add_argument("--track", action="store_true",
+                   help="the stream with the talker tracker after it: forward(chunk, yaw) -> "
+                        "(rows, track rows); TorchScript only")
 
 
 def run(args) -> int:
     from ...core.streaming import save_stream
 
     params = resolve_params(args)
+    if args.track:
+        from ...core.tracking import save_tracking_stream
+
+        if args.format != "torchscript":
+            raise ValueError("--track exports TorchScript only (the tracker loops over the chunk's frames)")
+        path = save_tracking_stream(params, args.output, args.sample_rate)
+        print(f"wrote torchscript streaming module with the talker tracker to {path}", file=sys.stderr)
+        return 0
     path = save_stream(params, args.output, args.sample_rate, args.format)
     print(f"wrote {args.format} streaming module to {path} ({params.to_dict()}, "
           f"{args.sample_rate} Hz)", file=sys.stderr)
