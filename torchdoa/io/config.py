@@ -55,6 +55,7 @@ class Params:
     # The talker tracker (functional/tracking.py): hold through pauses, random walk of a
     # walking talker, measurement spread, gate (predicted likelihood over the uniform's),
     # and birth (this many confident candidates within the window and the gate).
+    track: bool = False  # estimate and evaluate run the tracker as with --track
     track_hold_s: float = 5.0
     track_walk_deg_s: float = 12.0
     track_meas_std_deg: float = 8.0
@@ -84,6 +85,8 @@ class Params:
             raise ValueError(f"low and high must be finite, got {self.low}, {self.high}")
         if not self.low < self.high:
             raise ValueError(f"low ({self.low}) must be below high ({self.high})")
+        if not isinstance(self.track, bool):
+            raise ValueError(f"track must be true or false, got {self.track!r}")
         if not (isinstance(self.track_birth_count, int) and self.track_birth_count >= 1):
             raise ValueError(f"track_birth_count must be a positive integer, got {self.track_birth_count!r}")
         if not 0.0 <= self.track_min_weight <= 1.0:

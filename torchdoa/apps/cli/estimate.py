@@ -31,7 +31,7 @@ def run(args) -> int:
     track = Pipeline(params, rate).estimate(audio)
     labels = read_labels(args.labels) if args.labels else None
     talker = None
-    if args.track:
+    if args.track or params.track:
         from ...core.tracking import TRACK_COLUMNS, recording_track
 
         yaw_file = args.yaw or yaw_path(args.recording)

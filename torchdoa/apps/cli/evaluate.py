@@ -35,7 +35,7 @@ def run(args) -> int:
     recs = ds.split(args.split)
     ev = Pipeline(params, ds.sample_rate).evaluate(recs, args.lam)
     tracked = None
-    if args.track:
+    if args.track or params.track:
         from ...core.tracking import recording_track, score_recording_track, weighted_track_metrics
 
         columns = [recording_track(tr, rec, params) for rec, tr in zip(recs, ev.tracks, strict=True)]
