@@ -93,7 +93,7 @@ def main() -> None:
     print(f"\nTPE {args.trials} trials, validate loo, on 8 simulated scenes per training mix; "
           "scored on sets the tuning never saw")
     head = "| training heads | D calibrated on them (m), not used | " + " | ".join(
-        f"{s} joint | {s} F1-free MSE | {s} mean MAE deg" for s in sets) + " |"
+        f"{s} joint | {s} doa (Eq. 14) | {s} mean MAE deg (recordings with none right)" for s in sets) + " |"
     print(head)
     print("|" + "---|" * (2 + 3 * len(sets)))
     for name, d, res in rows:
