@@ -151,6 +151,31 @@ def diffuse_field(signals: np.ndarray, hrirs: HrirSet, rng: np.random.Generator)
     return y.numpy() / math.sqrt(count)
 
 
+def diffuse_noise(n: int, hrirs: HrirSet, rng: np.random.Generator, spectrum=None) -> np.ndarray:
+    """Stationary diffuse noise at the ears, ``(2, n)`` of unit power: per frequency, two
+    channels with the cross-spectral matrix of incoherent plane waves from every measured
+    direction of the head (``mean_j H_j H_j^H`` over the HRIRs, on a 512-point grid
+    interpolated to the ``n``-point one), drawn as its Cholesky factor times complex white
+    noise; ``spectrum (n // 2 + 1,)`` shapes the power. Every direction at once, so no few
+    directions stand out as a :func:`diffuse_field` of a few plane waves would."""
+    coarse = np.fft.rfft(hrirs.ir, 512, axis=-1)  # (J, 2, 257)
+    c = np.einsum("jaf,jbf->fab", coarse, coarse.conj()) / len(coarse)
+    fc = np.fft.rfftfreq(512, 1.0 / hrirs.sample_rate)
+    fn = np.fft.rfftfreq(n, 1.0 / hrirs.sample_rate)
+    cn = np.empty((len(fn), 2, 2), dtype=np.complex128)
+    for a in range(2):
+        for b in range(2):
+            cn[:, a, b] = np.interp(fn, fc, c[:, a, b].real) + 1j * np.interp(fn, fc, c[:, a, b].imag)
+    load = 1e-9 * np.trace(cn, axis1=1, axis2=2).real.max()
+    chol = np.linalg.cholesky(cn + load * np.eye(2)[None])
+    w = (rng.standard_normal((len(fn), 2)) + 1j * rng.standard_normal((len(fn), 2))) / math.sqrt(2)
+    spec = np.einsum("fab,fb->af", chol, w)
+    if spectrum is not None:
+        spec = spec * np.sqrt(spectrum)[None]
+    x = np.fft.irfft(spec, n, axis=-1)
+    return (x / np.sqrt(np.mean(x * x))).astype(np.float32)
+
+
 def decaying_noise(room: RoomSpec, count: int, start_s: float, direct_s: float, sample_rate: int,
                    rng: np.random.Generator) -> np.ndarray:
     """``count`` independent noises ``(count, length)`` (index 0 at time 0) that start at
@@ -185,8 +210,11 @@ def decaying_noise(room: RoomSpec, count: int, start_s: float, direct_s: float, 
 
 
 def diffuse_tail(room: RoomSpec, start_s: float, direct_s: float, hrirs: HrirSet,
-                 rng: np.random.Generator, directions: int = 128) -> np.ndarray:
+                 rng: np.random.Generator, directions: int = 1024) -> np.ndarray:
     """The late binaural response from ``start_s`` on, ``(2, length)`` (index 0 at time
-    0): :func:`decaying_noise` from ``directions`` directions as a :func:`diffuse_field`."""
+    0): :func:`decaying_noise` from ``directions`` directions as a :func:`diffuse_field`.
+    Each direction's noise reaches both ears, so it correlates them at that direction's
+    interaural delay; with too few directions (128) a frozen tail has a few that stand
+    out and pull GCC towards a consistent wrong delay, hence 1024."""
     noise = decaying_noise(room, directions, start_s, direct_s, hrirs.sample_rate, rng)
     return diffuse_field(noise, hrirs, rng)

@@ -25,14 +25,14 @@ import torch
 from ..io.dataset import Dataset, Labels, MotionTrack, Recording, YawTrack, write_dataset
 from .hrir import HrirSet, perturb_magnitude, scale_itd, spherical_head, unit_vectors, wrap_deg
 from .render import Geometry, Renderer
-from .room import RoomSpec, diffuse_field
+from .room import RoomSpec, diffuse_noise
 from .sources import (
     Corpus,
     fan_noise,
     impact_sound,
     loop_excerpt,
     motion_envelope,
-    pink_noise,
+    pink_spectrum,
     power,
     servo_noise,
 )
@@ -428,7 +428,7 @@ def simulate_recording(cfg: SceneConfig, material: Material, index: int, seed: i
     nc = cfg["noise"]
     notes_noise = []
     # diffuse room noise
-    room_noise = diffuse_field(pink_noise(16, n, fs, rng), hrirs, rng)
+    room_noise = diffuse_noise(n, hrirs, rng, pink_spectrum(n, fs))
     snr = _u(rng, nc["room_snr_db"])
     comps["room"] = _scale_to(room_noise, p_speech, snr)
     notes_noise.append(f"room noise {snr:.1f} dB")

@@ -199,13 +199,10 @@ def fan_noise(n: int, sample_rate: int, rng: np.random.Generator) -> np.ndarray:
     return (broad + 0.6 * tone).astype(np.float32)
 
 
-def pink_noise(count: int, n: int, sample_rate: int, rng: np.random.Generator) -> np.ndarray:
-    """``count`` independent noises ``(count, n)`` of unit power whose spectrum falls as
-    1/f above 50 Hz (room and ventilation noise)."""
-    f = np.fft.rfftfreq(n, 1.0 / sample_rate)
-    shape = (1.0 / np.sqrt(np.maximum(f, 50.0))).astype(np.float32)
-    x = np.fft.irfft(np.fft.rfft(rng.standard_normal((count, n)).astype(np.float32)) * shape, n)
-    return (x / np.sqrt(np.mean(x * x, axis=1, keepdims=True))).astype(np.float32)
+def pink_spectrum(n: int, sample_rate: int) -> np.ndarray:
+    """Power spectrum ``(n // 2 + 1,)`` falling as 1/f above 50 Hz (room and ventilation
+    noise)."""
+    return 1.0 / np.maximum(np.fft.rfftfreq(n, 1.0 / sample_rate), 50.0)
 
 
 def impact_sound(sample_rate: int, rng: np.random.Generator) -> np.ndarray:
