@@ -21,6 +21,7 @@ from typing import Callable, Optional
 
 import numpy as np
 import torch
+from torch import Tensor
 from torchaudio.functional import fftconvolve
 
 from .hrir import SPEED_OF_SOUND, HrirSet, HrtfTable, wrap_deg
@@ -77,6 +78,7 @@ class Renderer:
         self.fs = sample_rate
         self.rng = rng
         self._tables = {}
+        self._tail: Optional[Tensor] = None
 
     def table(self, nfft: int) -> HrtfTable:
         if nfft not in self._tables:
@@ -169,11 +171,24 @@ class Renderer:
         if tail and self.room is not None:
             times = centres / self.fs
             mix = direct_s + 0.005 if direct_only else float(np.median(self._mixing(shifted, times)))
-            late = diffuse_tail(self.room, mix, direct_s, self.hrirs, self.rng)
-            late_t = torch.from_numpy(late.astype(np.float32))
+            late_t = self.tail(mix, direct_s)
             src = torch.from_numpy(np.asarray(dry, dtype=np.float32))
             early = early + fftconvolve(src[None].expand(2, -1), late_t)[:, :n]
         return early.numpy()
+
+    def tail(self, start_s: float, direct_s: float) -> Tensor:
+        """The room's diffuse tail for a source whose direct sound arrives at
+        ``direct_s``, from ``start_s`` on, ``(2, length)``: one realisation per renderer
+        (1024 directions cost about a second), drawn from time 0 and shifted to
+        ``start_s``, scaled by the share of the late energy the decay leaves after it
+        (at the 500 Hz-1 kHz RT60, the band the ITD is read in)."""
+        if self._tail is None:
+            self._tail = torch.from_numpy(diffuse_tail(self.room, 0.0, 0.0, self.hrirs, self.rng)
+                                          .astype(np.float32))
+        decay = 6 * math.log(10) / self.room.rt60_s
+        gain = math.exp(-decay * max(start_s, 0.0) / 2) * math.exp(decay * min(direct_s, start_s) / 2)
+        shift = int(round(start_s * self.fs))
+        return torch.nn.functional.pad(self._tail, (shift, 0)) * gain
 
     def _mixing(self, geometry: Geometry, times: np.ndarray) -> np.ndarray:
         sel = times[:: max(len(times) // 16, 1)]
