@@ -76,8 +76,9 @@ def read_sofa(path: Union[str, Path], sample_rate: int = 16000) -> HrirSet:
         raise FileNotFoundError(f"no SOFA file {path}")
     sofa = sofar.read_sofa(str(path), verify=False, verbose=False)
     conv = str(sofa.GLOBAL_SOFAConventions)
-    if conv not in ("SimpleFreeFieldHRIR", "SingleRoomSRIR", "SimpleFreeFieldHRTF") or conv.endswith("HRTF"):
-        raise ValueError(f"{path}: SOFA convention {conv} is not a set of free-field HRIRs")
+    if conv not in ("SimpleFreeFieldHRIR", "GeneralFIR"):
+        raise ValueError(f"{path}: SOFA convention {conv} is not a set of impulse responses "
+                         "(SimpleFreeFieldHRIR or GeneralFIR)")
     ir = np.asarray(sofa.Data_IR, dtype=np.float64)
     if ir.ndim != 3 or ir.shape[1] != 2:
         raise ValueError(f"{path}: expected 2 receivers, got Data.IR of shape {ir.shape}")
