@@ -70,6 +70,7 @@ def scores(dataset: Path, config: Path) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--trials", type=int, default=300)
+    ap.add_argument("--seeds", default="1", help="training-set seeds, e.g. 1,2,3")
     ap.add_argument("--work", type=Path, default=Path("/tmp/sim_heads"))
     args = ap.parse_args()
     args.work.mkdir(parents=True, exist_ok=True)
@@ -77,29 +78,40 @@ def main() -> None:
     sets = {"held-out heads (sim)": held}
     if (KEMAR_DEV / "dataset.json").is_file():
         sets["kemar-dev"] = KEMAR_DEV
+    seeds = [int(v) for v in args.seeds.split(",")]
     rows = []
     for name, variants in MIXES.items():
-        train = simulate(variants, 1, args.work / f"train_{'_'.join(variants)}")
-        cal = args.work / f"cal_{'_'.join(variants)}.toml"
-        tuned = args.work / f"tuned_{'_'.join(variants)}.toml"
-        if not tuned.is_file():
-            torchdoa("calibrate", train, "--config", PAPER, "--write-config", cal)
-            torchdoa("optimize", train, "--method", "tpe", "--trials", args.trials, "--seed", 0,
-                     "--validate", "loo", "--min-f1", 0.5, "--config", PAPER, "--ear-distance", 0.18,
-                     "--write-config", tuned, "--no-progress")
-        d = [ln for ln in cal.read_text().splitlines() if ln.startswith("ear_distance_m")]
-        rows.append((name, d[0].split("=")[1].strip() if d else "?",
-                     {k: scores(v, tuned) for k, v in sets.items()}))
-    print(f"\nTPE {args.trials} trials, validate loo, on 8 simulated scenes per training mix; "
-          "scored on sets the tuning never saw")
-    head = "| training heads | D calibrated on them (m), not used | " + " | ".join(
+        per_seed = []
+        for seed in seeds:
+            tag = f"s{seed}_{'_'.join(variants)}"
+            train = simulate(variants, seed, args.work / f"train_{tag}")
+            cal = args.work / f"cal_{tag}.toml"
+            tuned = args.work / f"tuned_{tag}.toml"
+            if not tuned.is_file():
+                torchdoa("calibrate", train, "--config", PAPER, "--write-config", cal)
+                torchdoa("optimize", train, "--method", "tpe", "--trials", args.trials, "--seed", 0,
+                         "--validate", "loo", "--min-f1", 0.5, "--config", PAPER, "--ear-distance", 0.18,
+                         "--write-config", tuned, "--no-progress")
+            d = [ln for ln in cal.read_text().splitlines() if ln.startswith("ear_distance_m")]
+            per_seed.append((d[0].split("=")[1].strip() if d else "?",
+                             {k: scores(v, tuned) for k, v in sets.items()}))
+        rows.append((name, per_seed))
+    print(f"\nTPE {args.trials} trials, validate loo, on 8 simulated scenes per training mix and "
+          f"seed ({', '.join(map(str, seeds))}); scored on sets the tuning never saw")
+    head = "| training heads | seed | D calibrated on them (m), not used | " + " | ".join(
         f"{s} joint | {s} doa (Eq. 14) | {s} mean MAE deg (recordings with none right)" for s in sets) + " |"
     print(head)
-    print("|" + "---|" * (2 + 3 * len(sets)))
-    for name, d, res in rows:
-        cells = " | ".join(f"{r['joint']:.3f} | {r['doa']:.3f} | {r['mean_mae_deg']:.1f} ({r['n_inf']})"
-                           for r in res.values())
-        print(f"| {name} | {d} | {cells} |")
+    print("|" + "---|" * (3 + 3 * len(sets)))
+    for name, per_seed in rows:
+        for seed, (d, res) in zip(seeds, per_seed, strict=True):
+            cells = " | ".join(f"{r['joint']:.3f} | {r['doa']:.3f} | {r['mean_mae_deg']:.1f} ({r['n_inf']})"
+                               for r in res.values())
+            print(f"| {name} | {seed} | {d} | {cells} |")
+        means = " | ".join(
+            f"{sum(r[1][k]['joint'] for r in per_seed) / len(per_seed):.3f} | "
+            f"{sum(r[1][k]['doa'] for r in per_seed) / len(per_seed):.3f} | "
+            f"{sum(r[1][k]['mean_mae_deg'] for r in per_seed) / len(per_seed):.1f}" for k in sets)
+        print(f"| {name} | mean | | {means} |")
 
 
 if __name__ == "__main__":
