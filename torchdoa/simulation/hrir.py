@@ -42,8 +42,16 @@ class HrirSet:
 
     def nearest(self, azimuth_deg: float, elevation_deg: float = 0.0) -> int:
         """Index of the measured direction nearest (great circle) to the one given."""
-        return int(np.argmax(unit_vectors(self.azimuth_deg, self.elevation_deg)
-                             @ unit_vectors(np.array([azimuth_deg]), np.array([elevation_deg]))[0]))
+        return int(self.nearest_indices(np.array([azimuth_deg]), np.array([elevation_deg]))[0])
+
+    def nearest_indices(self, azimuth_deg: np.ndarray, elevation_deg: np.ndarray) -> np.ndarray:
+        """:meth:`nearest` of each of ``(m,)`` directions: ``(m,)`` indices."""
+        grid = unit_vectors(self.azimuth_deg, self.elevation_deg)
+        q = unit_vectors(np.asarray(azimuth_deg), np.asarray(elevation_deg))
+        out = np.empty(len(q), dtype=np.int64)
+        for s in range(0, len(q), 4096):  # bounded memory for many directions
+            out[s: s + 4096] = np.argmax(q[s: s + 4096] @ grid.T, axis=1)
+        return out
 
 
 def wrap_deg(a):
@@ -55,6 +63,15 @@ def unit_vectors(azimuth_deg: np.ndarray, elevation_deg: np.ndarray) -> np.ndarr
     """Directions as unit vectors ``(..., 3)`` (x forward, y left, z up)."""
     az, el = np.radians(azimuth_deg), np.radians(elevation_deg)
     return np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], -1)
+
+
+def directions(v: np.ndarray):
+    """Azimuth and elevation (deg) and length (m) of vectors ``(..., 3)`` (x forward, y
+    left, z up), each ``(...)``: the inverse of :func:`unit_vectors`."""
+    d = np.linalg.norm(v, axis=-1)
+    az = np.degrees(np.arctan2(v[..., 1], v[..., 0]))
+    el = np.degrees(np.arcsin(np.clip(v[..., 2] / d, -1, 1)))
+    return az, el, d
 
 
 def _resample(ir: np.ndarray, orig: int, new: int) -> np.ndarray:

@@ -24,7 +24,7 @@ import torch
 from torch import Tensor
 from torchaudio.functional import fftconvolve
 
-from .hrir import SPEED_OF_SOUND, HrirSet, HrtfTable, wrap_deg
+from .hrir import SPEED_OF_SOUND, HrirSet, HrtfTable, directions, unit_vectors, wrap_deg
 from .room import RoomSpec, diffuse_tail, image_sources
 
 MAX_HOP_S = 0.05
@@ -43,20 +43,15 @@ class Geometry:
     def relative(self, t: np.ndarray):
         """Direction of the source relative to the head at times ``(n,)``: azimuth and
         elevation in degrees and distance in m, each ``(n,)``."""
-        v = self.position(t) - self.head_m[None]
-        d = np.linalg.norm(v, axis=1)
-        az = wrap_deg(np.degrees(np.arctan2(v[:, 1], v[:, 0])) - self.yaw(t))
-        el = np.degrees(np.arcsin(np.clip(v[:, 2] / d, -1, 1)))
-        return az, el, d
+        az, el, d = directions(self.position(t) - self.head_m[None])
+        return wrap_deg(az - self.yaw(t)), el, d
 
 
 def block_hop(geometry: Geometry, duration_s: float, sample_rate: int) -> int:
     """Hop in samples: 50 ms, or less so that the relative direction (as a unit vector)
     moves by at most 2 degrees between block centres."""
     t = np.arange(0.0, duration_s + 0.01, 0.01)
-    az, el, _ = geometry.relative(t)
-    az_r, el_r = np.radians(az), np.radians(el)
-    u = np.stack([np.cos(el_r) * np.cos(az_r), np.cos(el_r) * np.sin(az_r), np.sin(el_r)], 1)
+    u = unit_vectors(*geometry.relative(t)[:2])
     step = np.degrees(np.arccos(np.clip((u[1:] * u[:-1]).sum(1), -1, 1)))
     rate = step.max(initial=0.0) / 0.01  # deg/s
     hop_s = MAX_HOP_S if rate <= 0 else min(MAX_HOP_S, MAX_STEP_DEG / rate)
@@ -87,10 +82,7 @@ class Renderer:
 
     def _images(self, geometry: Geometry, pos: np.ndarray, direct_only: bool):
         if self.room is None or direct_only:
-            v = pos - geometry.head_m[None]
-            d = np.linalg.norm(v, axis=1)[:, None]
-            az = np.degrees(np.arctan2(v[:, 1], v[:, 0]))[:, None]
-            el = np.degrees(np.arcsin(np.clip(v[:, 2:3] / d, -1, 1)))
+            az, el, d = (x[:, None] for x in directions(pos - geometry.head_m[None]))
             mix = None if self.room is None else np.full(len(pos), np.inf)
             return d, 1.0 / (4 * math.pi * d), np.zeros_like(d, dtype=np.int64), az, el, mix
         im = image_sources(self.room, geometry.head_m, pos)
@@ -126,7 +118,7 @@ class Renderer:
         # the two samples around it), added in the time domain
         p, i = np.nonzero(~direct & keep)
         if len(p):
-            near = _nearest(self.hrirs, rel[p, i], el[p, i])
+            near = self.hrirs.nearest_indices(rel[p, i], el[p, i])
             k = np.floor(delay[p, i]).astype(np.int64)
             frac = torch.from_numpy((delay[p, i] - k).astype(np.float32))[:, None, None]
             h = torch.from_numpy(self.hrirs.ir[near].astype(np.float32)) \
@@ -194,14 +186,3 @@ class Renderer:
         sel = times[:: max(len(times) // 16, 1)]
         return image_sources(self.room, geometry.head_m, geometry.position(sel)).mixing_time_s()
 
-
-def _nearest(hrirs: HrirSet, az: np.ndarray, el: np.ndarray) -> np.ndarray:
-    """Index of the nearest measured direction for each of ``(m,)`` directions."""
-    from .hrir import unit_vectors
-
-    grid = unit_vectors(hrirs.azimuth_deg, hrirs.elevation_deg)
-    q = unit_vectors(az, el)
-    out = np.empty(len(az), dtype=np.int64)
-    for s in range(0, len(az), 4096):
-        out[s: s + 4096] = np.argmax(q[s: s + 4096] @ grid.T, axis=1)
-    return out

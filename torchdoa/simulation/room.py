@@ -17,7 +17,7 @@ from typing import Sequence
 
 import numpy as np
 
-from .hrir import SPEED_OF_SOUND, HrirSet, unit_vectors
+from .hrir import SPEED_OF_SOUND, HrirSet, directions
 
 #: Reverberation time per octave band relative to ``rt60_s`` (the 500 Hz - 1 kHz value):
 #: longer in the bass, shorter in the treble where furnishings and air absorb more, a
@@ -115,14 +115,13 @@ def image_sources(room: RoomSpec, head_m: Sequence[float], sources_m: np.ndarray
     dist, gain, order = np.full(shape, np.inf), np.zeros(shape), np.full(shape, -1)
     az, el = np.zeros(shape), np.zeros(shape)
     for k, s in enumerate(pr.sources):
-        v = s.images.T - np.asarray(head_m)[None]
-        d = np.linalg.norm(v, axis=1)
+        a, e, d = directions(s.images.T - np.asarray(head_m)[None])
         m = len(d)
         dist[k, :m] = d
         gain[k, :m] = s.damping[0] / (4 * math.pi * d)
         order[k, :m] = s.orders
-        az[k, :m] = np.degrees(np.arctan2(v[:, 1], v[:, 0]))
-        el[k, :m] = np.degrees(np.arcsin(np.clip(v[:, 2] / d, -1, 1)))
+        az[k, :m] = a
+        el[k, :m] = e
     return Images(dist, gain, order, az, el)
 
 
@@ -143,7 +142,7 @@ def diffuse_field(signals: np.ndarray, hrirs: HrirSet, rng: np.random.Generator)
 
     count, n = signals.shape
     az, el = random_directions(count, rng)
-    near = np.argmax(unit_vectors(az, el) @ unit_vectors(hrirs.azimuth_deg, hrirs.elevation_deg).T, axis=1)
+    near = hrirs.nearest_indices(az, el)
     nfft = 1 << int(math.ceil(math.log2(n + hrirs.taps - 1)))
     S = torch.fft.rfft(torch.from_numpy(np.asarray(signals, dtype=np.float32)), nfft)
     H = torch.fft.rfft(torch.from_numpy(hrirs.ir[near].astype(np.float32)), nfft)

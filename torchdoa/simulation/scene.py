@@ -23,7 +23,15 @@ import numpy as np
 import torch
 
 from ..io.dataset import Dataset, Labels, MotionTrack, Recording, YawTrack, write_dataset
-from .hrir import HrirSet, perturb_magnitude, scale_itd, spherical_head, unit_vectors, wrap_deg
+from .hrir import (
+    SPEED_OF_SOUND,
+    HrirSet,
+    perturb_magnitude,
+    scale_itd,
+    spherical_head,
+    unit_vectors,
+    wrap_deg,
+)
 from .render import Geometry, Renderer
 from .room import RoomSpec, diffuse_noise
 from .sources import (
@@ -36,8 +44,6 @@ from .sources import (
     power,
     servo_noise,
 )
-
-SPEED_OF_SOUND = 343.0
 
 #: Every key a scene distribution may set; ranges are ``[low, high]``, drawn uniformly.
 DEFAULTS: Dict[str, dict] = {
