@@ -30,6 +30,8 @@ from typing import List, Tuple
 import torch
 from torch import Tensor
 
+from .metrics import mirror_azimuth, wrap_angle
+
 #: Names of the per-frame outputs, in the order :func:`track_step` returns them.
 TRACK_COLUMNS = ["track_azimuth_deg", "track_std_deg", "track_id", "p_front", "active",
                  "turn_request_deg"]
@@ -38,16 +40,6 @@ TRACK_COLUMNS = ["track_azimuth_deg", "track_std_deg", "track_id", "p_front", "a
 def bin_centres(bins: int, dtype: torch.dtype = torch.float64) -> Tensor:
     """World azimuths of the grid, rad in ``[-pi, pi)``: ``(bins,)``."""
     return -math.pi + (torch.arange(bins, dtype=dtype) + 0.5) * (2 * math.pi / bins)
-
-
-def wrap(a: Tensor) -> Tensor:
-    """Angles to ``[-pi, pi)``."""
-    return torch.remainder(a + math.pi, 2 * math.pi) - math.pi
-
-
-def mirror(a: Tensor) -> Tensor:
-    """The front-back mirror of a head-frame azimuth, rad (``pi - a``, wrapped)."""
-    return wrap(math.pi - a)
 
 
 def von_mises(grid: Tensor, mean: Tensor, kappa: float) -> Tensor:
@@ -62,8 +54,8 @@ def von_mises(grid: Tensor, mean: Tensor, kappa: float) -> Tensor:
 def both_hypotheses(grid: Tensor, head_az: Tensor, yaw: Tensor, kappa: float) -> Tensor:
     """The measurement's two world directions, ``(vM(a + yaw) + vM(pi - a + yaw)) / 2``,
     each summing to 1 over the bins: ``(..., bins)``."""
-    return 0.5 * (von_mises(grid, wrap(head_az + yaw), kappa)
-                  + von_mises(grid, wrap(mirror(head_az) + yaw), kappa))
+    return 0.5 * (von_mises(grid, wrap_angle(head_az + yaw), kappa)
+                  + von_mises(grid, wrap_angle(mirror_azimuth(head_az) + yaw), kappa))
 
 
 def diffuse(belief: Tensor, sigma: Tensor) -> Tensor:
@@ -87,12 +79,12 @@ def track_summary(belief: Tensor, grid: Tensor, yaw: Tensor,
     frontal-only estimate would say) and only on that side, so that a talker near 90
     degrees, whose two hypotheses touch, is not averaged with its mirror; and the
     belief's mass in front of the head."""
-    rel = wrap(grid - yaw.unsqueeze(-1))
+    rel = wrap_angle(grid - yaw.unsqueeze(-1))
     in_front = rel.abs() < math.pi / 2
     p_front = (belief * in_front).sum(-1)
     side = torch.where((p_front >= 0.5 - 1e-9).unsqueeze(-1), in_front, ~in_front)
     peak = grid[(belief * side).argmax(-1)]
-    near = wrap(grid - peak.unsqueeze(-1)).abs() <= window
+    near = wrap_angle(grid - peak.unsqueeze(-1)).abs() <= window
     w = belief * near * side
     mass = w.sum(-1).clamp(min=1e-300)
     c = (w * torch.cos(grid)).sum(-1) / mass
@@ -100,7 +92,7 @@ def track_summary(belief: Tensor, grid: Tensor, yaw: Tensor,
     mean = torch.atan2(s, c)
     r = torch.sqrt(c * c + s * s).clamp(min=1e-12, max=1.0)
     std = torch.sqrt(-2.0 * torch.log(r))
-    return wrap(mean - yaw), std, p_front
+    return wrap_angle(mean - yaw), std, p_front
 
 
 def initial_state(batch: List[int], bins: int = 360, birth_count: int = 3,
@@ -122,10 +114,10 @@ def _agree(head: Tensor, yaw: Tensor, times: Tensor, now_s: Tensor, window_s: fl
            gate: float) -> Tensor:
     """Whether all the candidates ``(..., n)`` are recent and each agrees with the newest
     (last) in some world direction (either hypothesis of each): ``(...)`` bool."""
-    front = wrap(head + yaw)
-    back = wrap(mirror(head) + yaw)
-    d = torch.stack([wrap(front - front[..., -1:]), wrap(front - back[..., -1:]),
-                     wrap(back - front[..., -1:]), wrap(back - back[..., -1:])], -1).abs()
+    front = wrap_angle(head + yaw)
+    back = wrap_angle(mirror_azimuth(head) + yaw)
+    d = torch.stack([wrap_angle(front - front[..., -1:]), wrap_angle(front - back[..., -1:]),
+                     wrap_angle(back - front[..., -1:]), wrap_angle(back - back[..., -1:])], -1).abs()
     close = d.amin(-1) <= gate
     recent = (now_s.unsqueeze(-1) - times) <= window_s
     return (close & recent).all(-1)
