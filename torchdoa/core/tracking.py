@@ -1,16 +1,16 @@
 """The talker tracker on top of the frame estimates: offline over a whole track, and as a
 stateful module for the stream (TorchScript). Both run
 :func:`torchdoa.functional.tracking.track_step` frame by frame, so they agree exactly."""
-from typing import List, Optional, Tuple
+from typing import Dict, List, Optional, Tuple
 
 import torch
 from torch import Tensor, nn
 
-from ..functional.tracking import TRACK_COLUMNS, bin_centres, initial_state, track_step
+from ..functional.tracking import TRACK_COLUMNS, TRACK_OPTIONS, bin_centres, initial_state, track_step
 from ..io.columns import AZIMUTH, CONFIDENCE, GOOD, TIME
 from ..io.config import Params
 
-__all__ = ["TalkerTracker", "track_columns", "measurement_weight", "TRACK_COLUMNS"]
+__all__ = ["TalkerTracker", "track_columns", "measurement_weight", "tracker_options", "TRACK_COLUMNS"]
 
 
 def measurement_weight(confidence: Tensor) -> Tensor:
@@ -27,27 +27,30 @@ class TalkerTracker(nn.Module):
     def __init__(self, params: Params = Params(), bins: int = 360):
         super().__init__()
         self.bins = bins
-        self.walk_deg_s = float(params.track_walk_deg_s)
-        self.meas_std_deg = float(params.track_meas_std_deg)
-        self.gate = float(params.track_gate)
         self.birth_count = int(params.track_birth_count)
-        self.birth_window_s = float(params.track_birth_window_s)
-        self.birth_gate_deg = float(params.track_birth_gate_deg)
-        self.birth_min_weight = float(params.track_min_weight)
-        self.hold_s = float(params.track_hold_s)
+        # one speed is a random walk alone: no need to keep the others
+        self.speeds = int(params.track_speeds) if params.track_max_speed_deg_s > 0 else 1
         self.register_buffer("grid", bin_centres(bins), persistent=False)
+        # the options as 0-dim tensors, as the functional takes them (batched in the search)
+        opts = tracker_options(params)
+        self.register_buffer("options", torch.stack([opts[k] for k in TRACK_OPTIONS]), persistent=False)
 
     @torch.jit.export
     def initial_state(self) -> List[Tensor]:
-        return initial_state([], self.bins, self.birth_count)
+        return initial_state([], self.bins, self.birth_count, self.speeds)
 
     def forward(self, time_s: Tensor, head_az: Tensor, weight: Tensor, valid: Tensor, yaw: Tensor,
                 state: List[Tensor]) -> Tuple[Tensor, List[Tensor]]:
+        o = self.options
         state, out = track_step(state, time_s, head_az, weight, valid, yaw, self.grid,
-                                self.walk_deg_s, self.meas_std_deg, 0.02, self.gate,
-                                self.birth_count, self.birth_window_s, self.birth_gate_deg,
-                                self.birth_min_weight, self.hold_s)
+                                o[0], o[1], o[2], o[3], o[4], o[5], o[6], o[7], o[8])
         return out, state
+
+
+def tracker_options(params: Params) -> Dict[str, Tensor]:
+    """``params``' ``track_*`` values of :data:`TRACK_OPTIONS`, as 0-dim float64 tensors."""
+    return {k: torch.tensor(float(getattr(params, "track_" + k)), dtype=torch.float64)
+            for k in TRACK_OPTIONS}
 
 
 def track_columns(times: Tensor, azimuth: Tensor, good: Tensor, confidence: Tensor,

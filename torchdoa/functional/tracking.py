@@ -5,23 +5,28 @@ world directions: ``a + yaw`` and its mirror ``180 - a + yaw``. The filter keeps
 probability for each of ``bins`` world azimuths (1 degree at the default 360), so both
 hypotheses live in it side by side; while the head turns they predict different world
 directions for the next measurement, and the product of the likelihoods leaves the true
-one. Between measurements the belief diffuses (a random walk of ``walk_deg_s`` degrees
-per square-root second, a walking talker); a measurement multiplies it by the mixture
+one. The belief is kept per talker speed too (``speeds`` angular speeds up to
+``max_speed_deg_s``, a constant-velocity model on the grid: a walking talker keeps
+moving between measurements); between measurements each speed's share moves by its speed
+and diffuses (a random walk of ``walk_deg_s`` degrees per square-root second), and the
+speeds mix with time constant ``speed_tc_s``. A measurement multiplies it by the mixture
 ``floor + w (vM(a + yaw) + vM(180 - a + yaw)) / 2`` of von Mises densities of
 concentration ``1 / meas_std^2``, weighted by the measurement's weight ``w`` (its
 confidence). A measurement that the track's belief does not expect (its predicted
 likelihood below ``gate`` times the uniform's) is a candidate for a new talker
-instead, when its weight is at least ``birth_min_weight``.
+instead, when its weight is at least ``min_weight``.
 
 Track management, per stream: a track is born when ``birth_count`` candidates within
 ``birth_window_s`` agree within ``birth_gate_deg`` (either hypothesis), and takes a new
 id; it is held through pauses (no accepted measurement) up to ``hold_s`` seconds and dies
 after that. A track whose candidates for a new talker agree replaces it with a new id.
 
-State (all tensors, batched over ``(...)``): ``belief (..., bins)``, ``active``,
+State (all tensors, batched over ``(...)``): ``belief (..., speeds, bins)``, ``active``,
 ``track_id``, ``last_s`` (time of the last accepted measurement), ``now_s`` (time of
 the last step), and the recent candidates' head-frame azimuths, yaws (rad) and times,
-each ``(..., birth_count)``. Pure functions; the module in
+each ``(..., birth_count)``. The options are tensors broadcast against the batch, so
+one run steps many parameter sets (the search of :mod:`torchdoa.tuning.track`). Pure
+functions; the module in
 :mod:`torchdoa.core.tracking` carries the state for a stream and for TorchScript.
 """
 import math
@@ -42,41 +47,54 @@ def bin_centres(bins: int, dtype: torch.dtype = torch.float64) -> Tensor:
     return -math.pi + (torch.arange(bins, dtype=dtype) + 0.5) * (2 * math.pi / bins)
 
 
-def von_mises(grid: Tensor, mean: Tensor, kappa: float) -> Tensor:
-    """Von Mises density over the grid ``(bins,)`` about ``mean (...)``, normalised to
-    sum 1 over the bins: ``(..., bins)``."""
-    logp = kappa * torch.cos(grid - mean.unsqueeze(-1))
+def von_mises(grid: Tensor, mean: Tensor, kappa: Tensor) -> Tensor:
+    """Von Mises density over the grid ``(bins,)`` about ``mean (...)`` with
+    concentration ``kappa`` (broadcast to ``(...)``), normalised to sum 1 over the bins:
+    ``(..., bins)``."""
+    logp = kappa.unsqueeze(-1) * torch.cos(grid - mean.unsqueeze(-1))
     logp = logp - logp.amax(-1, keepdim=True)
     p = logp.exp()
     return p / p.sum(-1, keepdim=True)
 
 
-def both_hypotheses(grid: Tensor, head_az: Tensor, yaw: Tensor, kappa: float) -> Tensor:
+def both_hypotheses(grid: Tensor, head_az: Tensor, yaw: Tensor, kappa: Tensor) -> Tensor:
     """The measurement's two world directions, ``(vM(a + yaw) + vM(pi - a + yaw)) / 2``,
     each summing to 1 over the bins: ``(..., bins)``."""
     return 0.5 * (von_mises(grid, wrap_angle(head_az + yaw), kappa)
                   + von_mises(grid, wrap_angle(mirror_azimuth(head_az) + yaw), kappa))
 
 
-def diffuse(belief: Tensor, sigma: Tensor) -> Tensor:
-    """Circular convolution of ``belief (..., bins)`` with a wrapped Gaussian of
-    standard deviation ``sigma (...)`` rad (the random walk over ``dt``), by FFT."""
+def predict(belief: Tensor, sigma: Tensor, shift: Tensor) -> Tensor:
+    """Circular convolution of ``belief (..., speeds, bins)`` with a wrapped Gaussian of
+    standard deviation ``sigma (...)`` rad (the random walk over ``dt``) centred at
+    ``shift (..., speeds)`` rad (each speed's motion over ``dt``), by FFT: the shift is a
+    phase ramp, so it is exact for any fraction of a bin."""
     bins = belief.shape[-1]
     k = torch.fft.rfftfreq(bins, 1.0 / bins, dtype=belief.dtype)
     # characteristic function of the wrapped normal at integer frequencies
-    gain = torch.exp(-0.5 * (k * sigma.unsqueeze(-1)) ** 2)
-    out = torch.fft.irfft(torch.fft.rfft(belief, dim=-1) * gain, bins, dim=-1)
+    gain = torch.exp(-0.5 * (k * sigma.unsqueeze(-1).unsqueeze(-1)) ** 2)
+    phase = torch.polar(gain, -k * shift.unsqueeze(-1))
+    out = torch.fft.irfft(torch.fft.rfft(belief, dim=-1) * phase, bins, dim=-1)
     out = out.clamp(min=0.0)
-    return out / out.sum(-1, keepdim=True).clamp(min=1e-300)
+    return out / out.sum((-2, -1), keepdim=True).clamp(min=1e-300)
+
+
+def speed_grid(speeds: int, max_speed_deg_s: Tensor) -> Tensor:
+    """The talker's angular speeds the filter keeps, rad/s, evenly from ``-max`` to
+    ``+max`` (``max_speed_deg_s (...)``): ``(..., speeds)``; one speed is 0 (a random
+    walk alone)."""
+    unit = torch.linspace(-1.0, 1.0, speeds, dtype=max_speed_deg_s.dtype) if speeds > 1 else \
+        torch.zeros(1, dtype=max_speed_deg_s.dtype)
+    return torch.deg2rad(max_speed_deg_s).unsqueeze(-1) * unit
 
 
 def track_summary(belief: Tensor, grid: Tensor, yaw: Tensor,
                   window: float = math.pi / 9) -> Tuple[Tensor, Tensor, Tensor]:
     """Head-frame azimuth (rad, full circle), its standard deviation (rad) and the front
-    probability of a belief ``(..., bins)`` at head yaw ``yaw (...)`` rad: the circular
-    mean and spread of the belief within ``window`` of its largest bin, on the side of
-    the head that holds more of the belief (the front when the two are equal, as a
-    frontal-only estimate would say) and only on that side, so that a talker near 90
+    probability of a belief over azimuth ``(..., bins)`` at head yaw ``yaw (...)`` rad: the
+    circular mean and spread of the belief within ``window`` of its largest bin, on the
+    side of the head that holds more of the belief (the front when the two are equal, as
+    a frontal-only estimate would say) and only on that side, so that a talker near 90
     degrees, whose two hypotheses touch, is not averaged with its mirror; and the
     belief's mass in front of the head."""
     rel = wrap_angle(grid - yaw.unsqueeze(-1))
@@ -95,12 +113,12 @@ def track_summary(belief: Tensor, grid: Tensor, yaw: Tensor,
     return wrap_angle(mean - yaw), std, p_front
 
 
-def initial_state(batch: List[int], bins: int = 360, birth_count: int = 3,
+def initial_state(batch: List[int], bins: int = 360, birth_count: int = 3, speeds: int = 1,
                   dtype: torch.dtype = torch.float64) -> List[Tensor]:
-    """A stream with no track yet: ``[belief, active, track_id, last_s, now_s,
-    cand_head, cand_yaw, cand_s]``."""
+    """A stream with no track yet: ``[belief (..., speeds, bins), active, track_id,
+    last_s, now_s, cand_head, cand_yaw, cand_s]``."""
     shape = list(batch)
-    return [torch.full(shape + [bins], 1.0 / bins, dtype=dtype),
+    return [torch.full(shape + [speeds, bins], 1.0 / (bins * speeds), dtype=dtype),
             torch.zeros(shape, dtype=torch.bool),
             torch.zeros(shape, dtype=torch.long),
             torch.full(shape, -1e9, dtype=dtype),
@@ -110,33 +128,46 @@ def initial_state(batch: List[int], bins: int = 360, birth_count: int = 3,
             torch.full(shape + [birth_count], -1e9, dtype=dtype)]
 
 
-def _agree(head: Tensor, yaw: Tensor, times: Tensor, now_s: Tensor, window_s: float,
-           gate: float) -> Tensor:
+def _agree(head: Tensor, yaw: Tensor, times: Tensor, now_s: Tensor, window_s: Tensor,
+           gate: Tensor) -> Tensor:
     """Whether all the candidates ``(..., n)`` are recent and each agrees with the newest
     (last) in some world direction (either hypothesis of each): ``(...)`` bool."""
     front = wrap_angle(head + yaw)
     back = wrap_angle(mirror_azimuth(head) + yaw)
     d = torch.stack([wrap_angle(front - front[..., -1:]), wrap_angle(front - back[..., -1:]),
                      wrap_angle(back - front[..., -1:]), wrap_angle(back - back[..., -1:])], -1).abs()
-    close = d.amin(-1) <= gate
-    recent = (now_s.unsqueeze(-1) - times) <= window_s
+    close = d.amin(-1) <= gate.unsqueeze(-1)
+    recent = (now_s.unsqueeze(-1) - times) <= window_s.unsqueeze(-1)
     return (close & recent).all(-1)
 
 
+#: The tracker's searched options, in the order :func:`track_step` takes them after
+#: ``grid``, with their :class:`~torchdoa.io.config.Params` fields (``track_`` + name).
+TRACK_OPTIONS = ["walk_deg_s", "meas_std_deg", "gate", "birth_window_s", "birth_gate_deg",
+                 "min_weight", "hold_s", "max_speed_deg_s", "speed_tc_s"]
+
+
 def track_step(state: List[Tensor], time_s: Tensor, head_az: Tensor, weight: Tensor, valid: Tensor,
-               yaw: Tensor, grid: Tensor, walk_deg_s: float = 12.0, meas_std_deg: float = 8.0,
-               floor: float = 0.02, gate: float = 3.0, birth_count: int = 3,
-               birth_window_s: float = 1.5, birth_gate_deg: float = 15.0,
-               birth_min_weight: float = 0.3, hold_s: float = 5.0, ambiguous: float = 0.2,
-               turn_deg: float = 20.0) -> Tuple[List[Tensor], Tensor]:
+               yaw: Tensor, grid: Tensor, walk_deg_s: Tensor, meas_std_deg: Tensor, gate: Tensor,
+               birth_window_s: Tensor, birth_gate_deg: Tensor, min_weight: Tensor, hold_s: Tensor,
+               max_speed_deg_s: Tensor, speed_tc_s: Tensor, floor: float = 0.02,
+               ambiguous: float = 0.2, turn_deg: float = 20.0) -> Tuple[List[Tensor], Tensor]:
     """One frame of the tracker.
 
     Args:
-        state: from :func:`initial_state` or the previous step.
+        state: from :func:`initial_state` or the previous step (its belief's ``speeds``
+            and candidates' ``birth_count`` fix those two).
         time_s: the frame's time ``(...)``. head_az: the frame's frontal estimate relative
             to the head, rad ``(...)``. weight: its weight in ``[0, 1]`` (confidence)
             ``(...)``. valid: whether it is a measurement at all (a good frame) ``(...)``.
         yaw: the head's yaw, rad ``(...)`` (0 when the head never turns).
+        walk_deg_s ... speed_tc_s: the :data:`TRACK_OPTIONS`, tensors that broadcast to
+            ``(...)``, so one call steps many parameter sets at once. The motion model:
+            each speed of :func:`speed_grid` (up to ``max_speed_deg_s``) moves its share of
+            the belief, which also diffuses by ``walk_deg_s`` per square-root second; a
+            talker keeps its speed for about ``speed_tc_s`` (the speeds mix towards their
+            mean at rate ``1 / speed_tc_s``). ``min_weight``: a candidate for a new talker
+            needs at least this weight.
 
     Returns:
         The new state, and ``(..., 6)`` outputs in :data:`TRACK_COLUMNS` order (degrees;
@@ -148,39 +179,46 @@ def track_step(state: List[Tensor], time_s: Tensor, head_az: Tensor, weight: Ten
     """
     belief, active, track_id, last_s, now_s, cand_head, cand_yaw, cand_s = state
     dtype = belief.dtype
+    speeds, bins = belief.shape[-2], belief.shape[-1]
     t = time_s.to(dtype)
     a = head_az.to(dtype)
     y = yaw.to(dtype)
     dt = (t - now_s).clamp(min=0.0)
-    belief = diffuse(belief, math.radians(walk_deg_s) * torch.sqrt(dt))
-    kappa = 1.0 / math.radians(meas_std_deg) ** 2
+    velocity = speed_grid(speeds, max_speed_deg_s.to(dtype))
+    belief = predict(belief, torch.deg2rad(walk_deg_s) * torch.sqrt(dt), velocity * dt.unsqueeze(-1))
+    if speeds > 1:
+        keep = torch.exp(-dt / speed_tc_s).unsqueeze(-1).unsqueeze(-1)
+        belief = keep * belief + (1.0 - keep) * belief.mean(-2, keepdim=True)
+    kappa = 1.0 / torch.deg2rad(meas_std_deg.to(dtype)) ** 2
     meas = both_hypotheses(grid, a, y, kappa)
-    bins = belief.shape[-1]
-    expected = (belief * meas).sum(-1) * bins  # predicted likelihood over the uniform's
+    # predicted likelihood over the uniform's
+    expected = (belief.sum(-2) * meas).sum(-1) * bins
     w = weight.to(dtype).clamp(0.0, 1.0)
     accept = valid & active & (expected >= gate)
-    updated = belief * (floor + w.unsqueeze(-1) * meas * bins)
-    updated = updated / updated.sum(-1, keepdim=True).clamp(min=1e-300)
-    belief = torch.where(accept.unsqueeze(-1), updated, belief)
+    updated = belief * (floor + w.unsqueeze(-1) * meas * bins).unsqueeze(-2)
+    updated = updated / updated.sum((-2, -1), keepdim=True).clamp(min=1e-300)
+    belief = torch.where(accept.unsqueeze(-1).unsqueeze(-1), updated, belief)
     last_s = torch.where(accept, t, last_s)
     # anything confident the track does not explain is a candidate for a (new) talker
-    candidate = (valid & ~accept & (w >= birth_min_weight)).unsqueeze(-1)
+    candidate = (valid & ~accept & (w >= min_weight)).unsqueeze(-1)
     cand_head = torch.where(candidate, torch.cat([cand_head[..., 1:], a.unsqueeze(-1)], -1), cand_head)
     cand_yaw = torch.where(candidate, torch.cat([cand_yaw[..., 1:], y.unsqueeze(-1)], -1), cand_yaw)
     cand_s = torch.where(candidate, torch.cat([cand_s[..., 1:], t.unsqueeze(-1)], -1), cand_s)
     born = candidate.squeeze(-1) & _agree(cand_head, cand_yaw, cand_s, t, birth_window_s,
-                                          math.radians(birth_gate_deg))
-    # a new track: the product of its candidates' likelihoods, each at its own yaw
-    fresh = torch.full_like(belief, 1.0 / bins)
+                                          torch.deg2rad(birth_gate_deg))
+    # a new track: the product of its candidates' likelihoods, each at its own yaw, at
+    # every speed alike
+    fresh = torch.full_like(belief[..., 0, :], 1.0 / bins)
     for j in range(cand_head.shape[-1]):
         fresh = fresh * (floor + bins * both_hypotheses(grid, cand_head[..., j], cand_yaw[..., j], kappa))
         fresh = fresh / fresh.sum(-1, keepdim=True)
-    belief = torch.where(born.unsqueeze(-1), fresh, belief)
+    fresh = fresh.unsqueeze(-2).expand_as(belief) / speeds
+    belief = torch.where(born.unsqueeze(-1).unsqueeze(-1), fresh, belief)
     track_id = torch.where(born, track_id + 1, track_id)
     last_s = torch.where(born, t, last_s)
     cand_s = torch.where(born.unsqueeze(-1), torch.full_like(cand_s, -1e9), cand_s)
     active = (active | born) & ((t - last_s) <= hold_s)
-    az, std, p_front = track_summary(belief, grid, y)
+    az, std, p_front = track_summary(belief.sum(-2), grid, y)
     nan = torch.full_like(az, math.nan)
     unsure = active & (p_front > ambiguous) & (p_front < 1.0 - ambiguous)
     side = torch.where(az >= 0, torch.ones_like(az), -torch.ones_like(az))
@@ -193,16 +231,30 @@ def track_step(state: List[Tensor], time_s: Tensor, head_az: Tensor, weight: Ten
     return [belief, active, track_id, last_s, t, cand_head, cand_yaw, cand_s], out
 
 
+#: The options' values when none is given (the :class:`~torchdoa.io.config.Params` defaults).
+DEFAULT_OPTIONS = {"walk_deg_s": 12.0, "meas_std_deg": 8.0, "gate": 3.0, "birth_window_s": 1.5,
+                   "birth_gate_deg": 15.0, "min_weight": 0.3, "hold_s": 5.0,
+                   "max_speed_deg_s": 0.0, "speed_tc_s": 2.0}
+
+
 def run_tracker(times: Tensor, head_az: Tensor, weight: Tensor, valid: Tensor, yaw: Tensor,
-                bins: int = 360, birth_count: int = 3, **options) -> Tensor:
+                bins: int = 360, birth_count: int = 3, speeds: int = 1, **options) -> Tensor:
     """The tracker over whole sequences: inputs ``(..., frames)`` (rad, s), outputs
     ``(..., frames, 6)`` in :data:`TRACK_COLUMNS` order, frame by frame as a stream
-    would give them."""
+    would give them. ``options``: any of :data:`TRACK_OPTIONS` (floats, or tensors that
+    broadcast against the batch ``(...)``: many parameter sets in one run), the others
+    at :data:`DEFAULT_OPTIONS`; and ``floor``, ``ambiguous``, ``turn_deg``."""
+    unknown = set(options) - set(TRACK_OPTIONS) - {"floor", "ambiguous", "turn_deg"}
+    if unknown:
+        raise TypeError(f"run_tracker: unknown options {sorted(unknown)}")
+    extra = {k: options[k] for k in ("floor", "ambiguous", "turn_deg") if k in options}
+    opts = [torch.as_tensor(options.get(k, DEFAULT_OPTIONS[k]), dtype=torch.float64) for k in TRACK_OPTIONS]
+    batch = torch.broadcast_shapes(times.shape[:-1], *(o.shape for o in opts))
+    inputs = [x.expand(batch + x.shape[-1:]) for x in (times, head_az, weight, valid, yaw)]
     grid = bin_centres(bins)
-    state = initial_state(list(times.shape[:-1]), bins, birth_count)
+    state = initial_state(list(batch), bins, birth_count, speeds)
     outs = []
     for i in range(times.shape[-1]):
-        state, out = track_step(state, times[..., i], head_az[..., i], weight[..., i], valid[..., i],
-                                yaw[..., i], grid, birth_count=birth_count, **options)
+        state, out = track_step(state, *(x[..., i] for x in inputs), grid, *opts, **extra)
         outs.append(out)
     return torch.stack(outs, -2)

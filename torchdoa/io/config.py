@@ -64,6 +64,11 @@ class Params:
     track_birth_window_s: float = 1.5
     track_birth_gate_deg: float = 15.0
     track_min_weight: float = 0.3
+    # A constant-velocity model: the belief is kept at track_speeds angular speeds up to
+    # this (0: a random walk alone, one speed), each kept for about track_speed_tc_s.
+    track_max_speed_deg_s: float = 0.0
+    track_speed_tc_s: float = 2.0
+    track_speeds: int = 9
 
     def __post_init__(self):
         object.__setattr__(self, "phat_beta", tuple(float(b) for b in self.phat_beta))
@@ -77,7 +82,7 @@ class Params:
         for name in ("frame_s", "step", "ear_distance_m", "c", "noise_tc_s", "noise_window_s",
                      "whiten_loading", "snr_oversubtraction", "integrate_tc_s", "track_hold_s",
                      "track_walk_deg_s", "track_meas_std_deg", "track_gate", "track_birth_window_s",
-                     "track_birth_gate_deg"):
+                     "track_birth_gate_deg", "track_speed_tc_s"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be a positive number, got {v!r}")
@@ -89,6 +94,10 @@ class Params:
             raise ValueError(f"track must be true or false, got {self.track!r}")
         if not (isinstance(self.track_birth_count, int) and self.track_birth_count >= 1):
             raise ValueError(f"track_birth_count must be a positive integer, got {self.track_birth_count!r}")
+        if not (isinstance(self.track_speeds, int) and self.track_speeds >= 3 and self.track_speeds % 2):
+            raise ValueError(f"track_speeds must be an odd integer >= 3, got {self.track_speeds!r}")
+        if not self.track_max_speed_deg_s >= 0.0:
+            raise ValueError(f"track_max_speed_deg_s must be >= 0, got {self.track_max_speed_deg_s!r}")
         if not 0.0 <= self.track_min_weight <= 1.0:
             raise ValueError(f"track_min_weight must be in [0, 1], got {self.track_min_weight!r}")
         if self.scot_width < 0:

@@ -224,3 +224,28 @@ def plot_confidence(report, path: Union[str, Path], title: str = "") -> Path:
     if title:
         fig.suptitle(title)
     return _save(fig, path, 120)
+
+
+def plot_track_candidates(res, weights, path: Union[str, Path]) -> Path:
+    """The tracker search's candidates (:class:`~torchdoa.tuning.track.TrackSearch`):
+    sigma-weighted coverage against false-track share, in-sample, with the ``--config``'s
+    and the chosen marked, and the held-out point of the procedure."""
+    from ..core.tracking import weighted_track_metrics
+
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(6, 4.5))
+    pts = [weighted_track_metrics(m, weights) for m in res.metrics]
+    ax.scatter([p["false_track_frac"] for p in pts], [p["coverage"] for p in pts], s=8, c="0.6",
+               label="candidates (in-sample)")
+    b, c = pts[0], pts[res.best]
+    ax.scatter([b["false_track_frac"]], [b["coverage"]], marker="s", c="k", label="--config")
+    ax.scatter([c["false_track_frac"]], [c["coverage"]], marker="*", s=120, c="tab:red",
+               label="chosen (in-sample)")
+    if res.chosen:
+        h = weighted_track_metrics(res.held_out(), weights)
+        ax.scatter([h["false_track_frac"]], [h["coverage"]], marker="D", c="tab:blue",
+                   label="held out (each fold's choice)")
+    ax.set_xlabel("false-track share of non-speech time")
+    ax.set_ylabel("coverage (track within 10 deg)")
+    ax.legend(fontsize=8)
+    return _save(fig, path)

@@ -19,10 +19,19 @@ KEYS = ("voice", "timing", "frame_s", "step", "low", "high")
 
 
 def add_arguments(p) -> None:
-    p.add_argument("--method", choices=["grid", "tpe", "gradient"], default="tpe")
+    p.add_argument("--method", choices=["grid", "tpe", "gradient", "track"], default="tpe",
+                   help="grid, tpe: Table 2 (frame selection and timing); gradient: the soft "
+                        "pipeline; track: the talker tracker's options with the framing and "
+                        "thresholds that feed it (configs/track_space.toml), scored by track "
+                        "coverage and false-track time, cross-validated (--validate, default "
+                        "auto)")
     p.add_argument("--objective", choices=list(OBJECTIVE_NAMES), default="joint_reg")
     p.add_argument("--lambda", dest="lam", type=float, default=0.5)
-    p.add_argument("--space", type=Path, help="search space TOML (default configs/table2.toml's)")
+    p.add_argument("--space", type=Path, help="search space TOML (default configs/table2.toml's; "
+                                              "--method track: a [track] table, default "
+                                              "configs/track_space.toml's)")
+    p.add_argument("--candidates", type=int, default=256,
+                   help="track: parameter sets drawn (a Sobol sequence; the --config's first)")
     p.add_argument("--trials", type=int, default=1000,
                    help="tpe: the trials this run adds (a resumed study keeps its earlier "
                         "ones and gains N more)")
@@ -232,6 +241,8 @@ def run(args) -> int:
     ds = load_dataset_arg(args)
     base = resolve_params(args, ds)
     recs = ds.split(args.split)
+    if args.method == "track":
+        return _track(args, recs, base)
     space = load_space(args.space) if args.space else SearchSpace()
     t0 = time.perf_counter()
     args.validation = None
@@ -320,3 +331,90 @@ def _table(summary) -> str:
                      f"{p.step:.2f} | {p.low:.2f} | {p.high:.2f} | {e.objectives['doa']:.3f} | "
                      f"{-e.objectives['classification']:.3f} | {e.objectives[name]:.4f} |")
     return "\n".join(lines)
+
+
+def _track(args, recs, base) -> int:
+    """``--method track``: :func:`~torchdoa.tuning.track.track_search`, the held-out
+    (each recording under its fold's choice) and in-sample track metrics side by side."""
+    from dataclasses import replace
+
+    from ...core.tracking import weighted_track_metrics
+    from ...tuning.track import DEFAULT_SPACE, TRACK_KEYS, load_track_space, track_search, weighted_cost
+    from ...tuning.validation import parse_validate
+
+    folds = parse_validate(args.validate or "auto", len(recs), [r.split for r in recs])
+    space = load_track_space(args.space) if args.space else DEFAULT_SPACE
+    if not args.space and get_selector(base.voice).probability:
+        space = replace(space, low=None, width=None)  # p > 0.5 is a definition, not a threshold
+    t0 = time.perf_counter()
+    res = track_search(recs, base, space, args.candidates, folds, args.seed,
+                       progress=not args.no_progress)
+    wall = time.perf_counter() - t0
+    best = replace(res.candidates[res.best], track=True)
+    weights = [r.weight for r in recs]
+    everyone = range(len(recs))
+    ins = res.in_sample()
+    held = res.held_out()
+    report = {
+        "method": "track", "n_evaluated": len(res.candidates), "wall_s": wall,
+        "objective_name": "track_cost (1 - coverage + false_track_frac)",
+        "best": {"params": params_record(best) | track_record(best),
+                 "track_cost": weighted_cost(ins, weights, everyone)},
+        "base": {"track": weighted_track_metrics(res.metrics[0], weights),
+                 "track_cost": weighted_cost(res.metrics[0], weights, everyone)},
+        "in_sample": {"track": weighted_track_metrics(ins, weights),
+                      "recordings": {r.id: m for r, m in zip(recs, ins, strict=True)}},
+    }
+    if folds:
+        report["validation"] = {
+            "scheme": args.validate or "auto", "folds": [[recs[i].id for i in f] for f in folds],
+            "held_out": {"track": weighted_track_metrics(held, weights),
+                         "track_cost": weighted_cost(held, weights, everyone),
+                         "recordings": {r.id: m for r, m in zip(recs, held, strict=True)}},
+            "chosen": {recs[r].id: params_record(res.candidates[c]) | track_record(res.candidates[c])
+                       for r, c in res.chosen.items()}}
+    if args.write_config:
+        save_params(best, args.write_config, f"torchdoa optimize --method track: the best of "
+                                             f"{len(res.candidates)} candidates on all "
+                                             f"{len(recs)} recordings (in-sample)")
+        print(f"wrote {args.write_config}", file=sys.stderr)
+    if args.plots:
+        from ...io.plots import plot_track_candidates
+
+        path = plot_track_candidates(res, weights, Path(args.plots) / "track_candidates.png")
+        print(f"wrote {path}", file=sys.stderr)
+    if args.json:
+        print(json.dumps(jsonable(report)))
+        return 0
+    print(f"track search, {len(res.candidates)} candidates in {wall:.1f} s\n")
+    cols = " | ".join(TRACK_KEYS)
+    lines = [f"| recording | weight | {cols} | held out: {cols} |",
+             "|---|---|" + "---|" * 2 * len(TRACK_KEYS)]
+    blank = " | ".join("" for _ in TRACK_KEYS)
+    for i, rec in enumerate(recs):
+        a = " | ".join(f"{ins[i][k]:.3f}" for k in TRACK_KEYS)
+        b = " | ".join(f"{held[i][k]:.3f}" for k in TRACK_KEYS) if folds else blank
+        lines.append(f"| {rec.id} | {rec.weight:g} | {a} | {b} |")
+    wi = report["in_sample"]["track"]
+    a = " | ".join(f"{wi[k]:.3f}" for k in TRACK_KEYS)
+    b = " | ".join(f"{report['validation']['held_out']['track'][k]:.3f}" for k in TRACK_KEYS) if folds \
+        else blank
+    lines.append(f"| sigma-weighted | | {a} | {b} |")
+    print("in-sample (chosen on all recordings) and held out (each recording under the choice "
+          "of the fold without it)")
+    print("\n".join(lines))
+    c = report["best"]["params"]
+    print(f"\nchosen on all: {c['voice']} {c['timing']} {c['frame_s']:.2f} s step {c['step']:.2f}, "
+          f"{c['low']:.2f} < r < {c['high']:.2f}; "
+          + ", ".join(f"{k} {v:.3g}" for k, v in c.items() if k.startswith("track_")))
+    base_cost = report["base"]["track_cost"]
+    print(f"track_cost: --config's {base_cost:.3f}, chosen in-sample {report['best']['track_cost']:.3f}"
+          + (f", held out {report['validation']['held_out']['track_cost']:.3f}" if folds else ""))
+    return 0
+
+
+def track_record(p) -> dict:
+    """The tracker's fields of ``p``."""
+    from dataclasses import fields
+
+    return {f.name: getattr(p, f.name) for f in fields(p) if f.name.startswith("track")}

@@ -61,6 +61,12 @@ PARAM_FLAGS = {
     "--track-birth": ("track_birth_count", int, "--track: agreeing measurements that start a track"),
     "--track-min-weight": ("track_min_weight", float, "--track: the least weight (1 - 1 / "
                            "confidence) of a measurement that may start a track"),
+    "--track-birth-window": ("track_birth_window_s", float, "--track: seconds within which the "
+                             "agreeing measurements must fall"),
+    "--track-birth-gate": ("track_birth_gate_deg", float, "--track: degrees within which they agree"),
+    "--track-max-speed": ("track_max_speed_deg_s", float, "--track: fastest talker of the "
+                          "constant-velocity model, deg/s (0: a random walk alone)"),
+    "--track-speed-tc": ("track_speed_tc_s", float, "--track: seconds a talker keeps its speed"),
 }
 
 

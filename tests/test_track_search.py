@@ -1,0 +1,155 @@
+"""The tracker's options as tensors (many parameter sets in one run), its
+constant-velocity model, and ``optimize --method track``: each fold's choice against a
+brute-force recount through the single-stream module."""
+import json
+import math
+import subprocess
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+import tomllib
+import torch
+
+from torchdoa.functional.tracking import run_tracker
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def sparse_stream(truth_deg, every, noise_deg, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    n = truth_deg.numel()
+    t = torch.arange(n, dtype=torch.float64) * 0.1
+    meas = torch.deg2rad(truth_deg + noise_deg * torch.randn(n, generator=g, dtype=torch.float64))
+    ok = torch.arange(n) % every == 0
+    return t, meas, torch.full((n,), 0.8, dtype=torch.float64), ok, torch.zeros(n, dtype=torch.float64)
+
+
+def test_batched_options_equal_one_run_per_parameter_set():
+    truth = torch.cat([torch.full((40,), 30.0), torch.linspace(30, -40, 60),
+                       torch.full((40,), 70.0)]).double()
+    t, az, w, ok, yaw = sparse_stream(truth, 2, 3.0)
+    sets = [dict(walk_deg_s=5.0, meas_std_deg=4.0, gate=2.0, hold_s=1.0, max_speed_deg_s=0.0),
+            dict(walk_deg_s=30.0, meas_std_deg=10.0, gate=5.0, hold_s=6.0, max_speed_deg_s=40.0,
+                 speed_tc_s=0.5),
+            dict(walk_deg_s=12.0, min_weight=0.9, birth_window_s=0.5, birth_gate_deg=5.0,
+                 max_speed_deg_s=20.0)]
+    keys = sorted({k for s in sets for k in s})
+    from torchdoa.functional.tracking import DEFAULT_OPTIONS
+
+    batched = {k: torch.tensor([s.get(k, DEFAULT_OPTIONS[k]) for s in sets]).unsqueeze(-1) for k in keys}
+    out = run_tracker(t.expand(2, -1), az.expand(2, -1), w.expand(2, -1), ok.expand(2, -1),
+                      yaw.expand(2, -1), speeds=9, **batched)
+    assert out.shape == (3, 2, t.numel(), 6)
+    for i, s in enumerate(sets):
+        alone = run_tracker(t, az, w, ok, yaw, speeds=9, **s)
+        for r in range(2):
+            assert torch.allclose(out[i, r], alone, equal_nan=True)
+    # the sets differ, so the test compares something
+    assert not torch.allclose(out[0, 0], out[1, 0], equal_nan=True)
+
+
+def test_the_constant_velocity_model_follows_a_fast_talker_the_random_walk_lags():
+    # 35 deg/s for 4 s, a measurement every 0.3 s: a random walk of 12 deg/sqrt(s) falls
+    # behind, the speeds up to 60 deg/s predict where the talker has gone
+    truth = (-70.0 + 35.0 * torch.arange(41, dtype=torch.float64) * 0.1)
+    t, az, w, ok, yaw = sparse_stream(truth, 3, 1.0)
+    walk = run_tracker(t, az, w, ok, yaw, walk_deg_s=12.0, gate=1.0, birth_count=2)
+    moving = run_tracker(t, az, w, ok, yaw, walk_deg_s=12.0, gate=1.0, birth_count=2, speeds=9,
+                         max_speed_deg_s=60.0, speed_tc_s=3.0)
+    late = slice(15, None)  # after the speed has been seen
+    err_walk = (walk[late, 0] - truth[late]).abs()
+    err_moving = (moving[late, 0] - truth[late]).abs()
+    assert bool((walk[late, 4] == 1).all()) and bool((moving[late, 4] == 1).all())
+    assert float(err_moving.mean()) < 0.5 * float(err_walk.mean())
+    assert float(err_moving.max()) < 6.0
+
+
+def test_unknown_tracker_options_are_refused():
+    t, az, w, ok, yaw = sparse_stream(torch.zeros(5, dtype=torch.float64), 1, 0.0)
+    with pytest.raises(TypeError, match="walk_deg"):
+        run_tracker(t, az, w, ok, yaw, walk_deg=3.0)
+
+
+def test_scripted_constant_velocity_tracker_equals_the_offline_run():
+    from torchdoa.core.tracking import TalkerTracker
+    from torchdoa.io.config import Params
+
+    p = replace(Params(), track_max_speed_deg_s=40.0, track_speed_tc_s=1.0, track_walk_deg_s=8.0)
+    truth = torch.linspace(-50, 50, 60, dtype=torch.float64)
+    t, az, w, ok, yaw = sparse_stream(truth, 2, 2.0)
+    m = torch.jit.script(TalkerTracker(p))
+    state = m.initial_state()
+    assert state[0].shape == (9, 360)
+    rows = []
+    for i in range(t.numel()):
+        o, state = m(t[i], az[i], w[i], ok[i], yaw[i], state)
+        rows.append(o)
+    offline = run_tracker(t, az, w, ok, yaw, speeds=9, walk_deg_s=8.0, max_speed_deg_s=40.0, speed_tc_s=1.0)
+    assert torch.allclose(torch.stack(rows), offline, equal_nan=True)
+
+
+def test_the_space_file_is_the_default_space_and_bad_entries_are_refused():
+    from torchdoa.tuning.track import DEFAULT_SPACE, TrackSpace, load_track_space
+
+    assert load_track_space(ROOT / "configs" / "track_space.toml") == DEFAULT_SPACE
+    with pytest.raises(ValueError, match="not a tracker option"):
+        TrackSpace.from_dict({"walk": [1.0, 2.0]})
+    with pytest.raises(ValueError, match="low <= high"):
+        TrackSpace.from_dict({"gate": [5.0, 1.0]})
+    with pytest.raises(ValueError, match="come together"):
+        TrackSpace.from_dict({"low": [1.0, 2.0]})
+
+
+def test_each_fold_takes_the_candidate_best_on_its_training_recordings():
+    """The batched search's metrics against each candidate run alone through the pipeline
+    and the single-stream tracker module, and each fold's choice against the argmin of
+    the recount over its training recordings."""
+    from torchdoa.core.pipeline import Pipeline
+    from torchdoa.core.tracking import recording_track, score_recording_track
+    from torchdoa.io.config import Params
+    from torchdoa.io.dataset import example_path, load_dataset
+    from torchdoa.tuning.track import DEFAULT_SPACE, track_cost, track_search
+
+    recs = load_dataset(example_path()).recordings
+    base = Params(ear_distance_m=0.18)
+    folds = [[i] for i in range(len(recs))]
+    res = track_search(recs, base, DEFAULT_SPACE, n=6, folds=folds, seed=3)
+    assert res.candidates[0] == base and len({(c.frame_s, c.step) for c in res.candidates}) > 1
+    recount = []
+    for cand in res.candidates:
+        tracks = Pipeline(cand).evaluate(recs).tracks
+        per = [score_recording_track(recording_track(tr, rec, cand), tr.times, rec)
+               for tr, rec in zip(tracks, recs, strict=True)]
+        recount.append(per)
+    for c in range(len(res.candidates)):
+        for r in range(len(recs)):
+            for k, v in recount[c][r].items():
+                got = res.metrics[c][r][k]
+                assert (math.isnan(v) and math.isnan(got)) or got == pytest.approx(v, abs=1e-9), (c, r, k)
+    w = [rec.weight for rec in recs]
+    for held in folds:
+        train = [r for r in range(len(recs)) if r not in held]
+        costs = [sum(w[r] * track_cost(recount[c][r]) for r in train) for c in range(len(recount))]
+        assert costs[res.chosen[held[0]]] == pytest.approx(min(costs))
+    assert res.held_out()[0] == res.metrics[res.chosen[0]][0]
+
+
+def test_optimize_track_writes_a_config_that_evaluate_scores_the_same(tmp_path):
+    cfg = tmp_path / "tracked.toml"
+    run = [sys.executable, "-m", "torchdoa", "optimize", "--method", "track", "--candidates", "4",
+           "--no-progress", "--json", "--write-config", str(cfg)]
+    done = subprocess.run(run, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr
+    report = json.loads(done.stdout)
+    assert report["validation"]["scheme"] == "auto" and len(report["validation"]["folds"]) == 3
+    with open(cfg, "rb") as f:
+        written = tomllib.load(f)["params"]
+    assert written["track"] is True
+    done = subprocess.run([sys.executable, "-m", "torchdoa", "evaluate", "--config", str(cfg), "--json"],
+                          capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr
+    ev = json.loads(done.stdout)
+    for key, value in report["in_sample"]["track"].items():
+        assert ev["track"][key] == pytest.approx(value, abs=1e-9), key

@@ -1,0 +1,273 @@
+"""The tracker's options, and the framing and thresholds that feed it, searched on a
+dataset, cross-validated.
+
+The frame estimates (azimuth, ratio, confidence) depend on the framing only, so the
+pipeline runs once per framing and recording; a candidate's thresholds select its
+measurements from the ratios, and its tracker options step over them. The candidates
+are a scrambled Sobol sequence over the space (``configs/track_space.toml``), the base
+parameters first, so they do not depend on the data: one pool serves every fold, each
+fold takes the candidate with the lowest sigma-weighted :func:`track_cost` on its
+training recordings, and the held-out recordings are scored with their fold's choice.
+The tracker's options are tensors (:func:`~torchdoa.functional.tracking.track_step`),
+so a batch of candidates runs over all recordings in one pass.
+"""
+import math
+from dataclasses import dataclass, replace
+from typing import Dict, List, Optional, Sequence, Tuple
+
+import torch
+
+from ..functional.tracking import TRACK_OPTIONS, run_tracker
+from ..functional.voice import select_frames
+from ..io.config import Params
+from ..selectors import get_selector
+
+#: The range of each option when the space file gives none: (low, high, scale).
+DEFAULT_RANGES: Dict[str, Tuple[float, float, str]] = {
+    "walk_deg_s": (2.0, 60.0, "log"),
+    "meas_std_deg": (2.0, 20.0, "log"),
+    "gate": (1.0, 10.0, "log"),
+    "birth_window_s": (0.5, 3.0, "linear"),
+    "birth_gate_deg": (5.0, 30.0, "linear"),
+    "min_weight": (0.0, 0.8, "linear"),
+    "hold_s": (0.5, 8.0, "log"),
+    "max_speed_deg_s": (0.0, 60.0, "linear"),
+    "speed_tc_s": (0.3, 5.0, "log"),
+}
+DEFAULT_BIRTH_COUNTS = (1, 2, 3, 4)
+TRACK_KEYS = ("rmse_deg", "coverage", "false_track_frac", "onset_to_track_s", "front_back_confusion")
+
+
+@dataclass(frozen=True)
+class TrackSpace:
+    """Ranges of :data:`~torchdoa.functional.tracking.TRACK_OPTIONS` (an option left out is
+    fixed at the base parameters' value), the birth counts to try, and optionally the
+    framings (``frame_s`` and ``step`` lists, every pair) and the ratio selector's
+    thresholds (``low`` a range, ``width`` = high / low a range; both or neither)."""
+
+    ranges: Dict[str, Tuple[float, float, str]]
+    birth_counts: Tuple[int, ...] = DEFAULT_BIRTH_COUNTS
+    frame_s: Tuple[float, ...] = ()
+    step: Tuple[float, ...] = ()
+    low: Optional[Tuple[float, float, str]] = None
+    width: Optional[Tuple[float, float, str]] = None
+
+    @staticmethod
+    def from_dict(d: dict) -> "TrackSpace":
+        """From a ``[track]`` table: ``option = [low, high]`` or ``[low, high, "log"]``,
+        ``birth_count = [1, 2, 3]``, ``frame_s = [0.2, 0.34]``, ``step = [0.5, 0.9]``,
+        ``low = [1.0, 8.0, "log"]``, ``width = [1.5, 30.0, "log"]``."""
+        ranges = {}
+        lists = {}
+        for key, value in d.items():
+            if key in ("birth_count", "frame_s", "step"):
+                if not (isinstance(value, list) and value):
+                    raise ValueError(f"[track] {key} must be a non-empty list, got {value!r}")
+                lists[key] = value
+                continue
+            if key not in TRACK_OPTIONS and key not in ("low", "width"):
+                raise ValueError(f"[track] {key}: not a tracker option; they are {TRACK_OPTIONS}, "
+                                 "birth_count, frame_s, step, low and width")
+            ranges[key] = _range(key, value)
+        if ("low" in ranges) != ("width" in ranges):
+            raise ValueError("[track] low and width come together (high = low * width)")
+        if "width" in ranges and ranges["width"][0] <= 1.0:
+            raise ValueError("[track] width must be above 1 (high = low * width)")
+        counts = tuple(int(c) for c in lists.get("birth_count", DEFAULT_BIRTH_COUNTS))
+        if min(counts) < 1:
+            raise ValueError(f"[track] birth_count must list positive integers, got {counts!r}")
+        frames = tuple(float(f) for f in lists.get("frame_s", ()))
+        steps = tuple(float(f) for f in lists.get("step", ()))
+        if any(f <= 0 for f in frames) or any(not 0 < f <= 1 for f in steps):
+            raise ValueError("[track] frame_s must be positive and step in (0, 1]")
+        low, width = ranges.pop("low", None), ranges.pop("width", None)
+        return TrackSpace(ranges, counts, frames, steps, low, width)
+
+
+def _range(key: str, value) -> Tuple[float, float, str]:
+    if not (isinstance(value, list) and len(value) in (2, 3)):
+        raise ValueError(f"[track] {key} must be [low, high] or [low, high, \"log\"], got {value!r}")
+    lo, hi = float(value[0]), float(value[1])
+    scale = value[2] if len(value) == 3 else "linear"
+    if scale not in ("linear", "log") or not lo <= hi or (scale == "log" and lo <= 0):
+        raise ValueError(f"[track] {key} = {value!r}: need low <= high (> 0 on a log scale) "
+                         "and the scale linear or log")
+    return lo, hi, scale
+
+
+def _draw(r: Tuple[float, float, str], x: float) -> float:
+    lo, hi, scale = r
+    if scale == "log":
+        return math.exp(math.log(lo) + x * (math.log(hi) - math.log(lo)))
+    return lo + x * (hi - lo)
+
+
+def _pick(options: Sequence, x: float):
+    return options[min(int(x * len(options)), len(options) - 1)]
+
+
+#: The space of ``configs/track_space.toml`` (a test keeps the two the same).
+DEFAULT_SPACE = TrackSpace(dict(DEFAULT_RANGES), DEFAULT_BIRTH_COUNTS, (0.1, 0.2, 0.34),
+                           (0.25, 0.5, 0.9), (0.5, 8.0, "log"), (1.5, 30.0, "log"))
+
+
+def load_track_space(path) -> TrackSpace:
+    """The ``[track]`` table of a TOML file."""
+    import tomllib
+
+    with open(path, "rb") as f:
+        data = tomllib.load(f)
+    if "track" not in data:
+        raise ValueError(f"{path}: no [track] table")
+    return TrackSpace.from_dict(data["track"])
+
+
+def sample_candidates(space: TrackSpace, n: int, base: Params, seed: int = 0) -> List[Params]:
+    """``n`` parameter sets: ``base`` first, then a scrambled Sobol sequence over the
+    space's ranges (log-uniform where the scale is log), birth counts, framings and
+    thresholds."""
+    if n < 1:
+        raise ValueError(f"need at least one candidate, got {n}")
+    if space.low is not None and get_selector(base.voice).probability:
+        raise ValueError(f"[track] low and width are a ratio selector's thresholds; "
+                         f"{base.voice} decides p > 0.5: leave them out")
+    names = sorted(space.ranges)
+    engine = torch.quasirandom.SobolEngine(len(names) + 5, scramble=True, seed=seed)
+    u = engine.draw(max(n - 1, 0), dtype=torch.float64).tolist()
+    out = [base]
+    for row in u:
+        values = {"track_" + name: _draw(space.ranges[name], row[j]) for j, name in enumerate(names)}
+        j = len(names)
+        values["track_birth_count"] = _pick(space.birth_counts, row[j])
+        if space.frame_s:
+            values["frame_s"] = _pick(space.frame_s, row[j + 1])
+        if space.step:
+            values["step"] = _pick(space.step, row[j + 2])
+        if space.low is not None and space.width is not None:
+            values["low"] = _draw(space.low, row[j + 3])
+            values["high"] = values["low"] * _draw(space.width, row[j + 4])
+        out.append(replace(base, **values))
+    return out
+
+
+def track_cost(metrics: dict) -> float:
+    """What the search minimises per recording: the share of speech time without a track
+    within 10 deg of the talker (``1 - coverage``) plus the share of non-speech time
+    with a false track, two shares of time in the same units."""
+    return (1.0 - metrics["coverage"]) + metrics["false_track_frac"]
+
+
+def _inputs(tracks, recs):
+    """The recordings' frame inputs padded to the longest, ``(recordings, frames)``
+    each; padded frames have a NaN ratio, so no threshold selects them, and are never
+    scored."""
+    from ..core.tracking import measurement_weight
+
+    n = max(int(tr.times.numel()) for tr in tracks)
+    rows = {k: [] for k in ("t", "az", "w", "ratio", "yaw")}
+    for tr, rec in zip(tracks, recs, strict=True):
+        m = int(tr.times.numel())
+        pad = n - m
+        step = float(tr.times[1] - tr.times[0]) if m > 1 else 1.0
+        t = torch.cat([tr.times.double(), tr.times[-1].double() + step * torch.arange(1, pad + 1)])
+        conf = tr.confidence if tr.confidence is not None else torch.full_like(tr.times, 100.0)
+        yaw = torch.deg2rad(rec.yaw.at(tr.times).double()) if rec.yaw is not None \
+            else torch.zeros(m, dtype=torch.float64)
+        zeros = torch.zeros(pad, dtype=torch.float64)
+        rows["t"].append(t)
+        rows["az"].append(torch.cat([tr.azimuth.double(), zeros]))
+        rows["w"].append(torch.cat([measurement_weight(conf), zeros]))
+        rows["ratio"].append(torch.cat([tr.ratio.double(), zeros + math.nan]))
+        rows["yaw"].append(torch.cat([yaw, yaw[-1:].expand(pad) if m else zeros]))
+    return {k: torch.stack(v) for k, v in rows.items()}
+
+
+def evaluate_candidates(candidates: Sequence[Params], recs, batch: int = 32,
+                        progress: bool = False) -> List[List[dict]]:
+    """The track metrics of every candidate on every recording, ``[candidate][recording]``
+    dicts of :data:`TRACK_KEYS`. The pipeline runs once per framing; candidates of one
+    framing, birth count and number of speeds step together, ``batch`` at a time, over
+    all recordings at once, each with its own thresholds' selection."""
+    from ..core.pipeline import Pipeline
+    from ..core.tracking import score_recording_track
+
+    out: List[Optional[List[dict]]] = [None] * len(candidates)
+    groups: Dict[Tuple[float, float, int, int], List[int]] = {}
+    for i, p in enumerate(candidates):
+        speeds = p.track_speeds if p.track_max_speed_deg_s > 0 else 1
+        groups.setdefault((p.frame_s, p.step, p.track_birth_count, speeds), []).append(i)
+    chunks = [(key, idx[j:j + batch]) for key, idx in sorted(groups.items())
+              for j in range(0, len(idx), batch)]
+    frames: Dict[Tuple[float, float], tuple] = {}
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(candidates), desc="tracker candidates", unit="set")
+    for (frame_s, step, birth, speeds), idx in chunks:
+        if (frame_s, step) not in frames:
+            p0 = candidates[idx[0]]
+            tracks = Pipeline(p0, recs[0].sample_rate).evaluate(recs).tracks
+            frames = {(frame_s, step): (tracks, _inputs(tracks, recs))}  # one framing at a time
+        tracks, x = frames[(frame_s, step)]
+        opts = {k: torch.tensor([float(getattr(candidates[i], "track_" + k)) for i in idx],
+                                dtype=torch.float64).unsqueeze(-1) for k in TRACK_OPTIONS}
+        valid = select_frames(x["ratio"], torch.tensor([candidates[i].low for i in idx]),
+                              torch.tensor([candidates[i].high for i in idx]))  # (C, R, F)
+        cols = run_tracker(x["t"], x["az"], x["w"], valid, x["yaw"], birth_count=birth,
+                           speeds=speeds, **opts)  # (candidates, recordings, frames, 6)
+        for c, i in enumerate(idx):
+            out[i] = [score_recording_track(cols[c, r, :tr.times.numel()], tr.times, rec)
+                      for r, (tr, rec) in enumerate(zip(tracks, recs, strict=True))]
+        if bar is not None:
+            bar.update(len(idx))
+    if bar is not None:
+        bar.close()
+    return out  # type: ignore[return-value]
+
+
+def weighted_cost(per_recording: List[dict], weights: Sequence[float], which: Sequence[int]) -> float:
+    """The sigma-weighted mean :func:`track_cost` over the recordings ``which``."""
+    total = sum(weights[r] for r in which)
+    return sum(weights[r] * track_cost(per_recording[r]) for r in which) / total
+
+
+@dataclass
+class TrackSearch:
+    """What :func:`track_search` found: ``best`` (chosen on all recordings, in-sample),
+    ``chosen[r]`` (the candidate index of the fold that held recording ``r`` out),
+    ``metrics[candidate][recording]``, and the candidates."""
+
+    candidates: List[Params]
+    metrics: List[List[dict]]
+    best: int
+    chosen: Dict[int, int]
+    folds: List[List[int]]
+
+    def held_out(self) -> List[dict]:
+        """Each held-out recording's metrics under its fold's choice (empty without folds)."""
+        return [self.metrics[self.chosen[r]][r] for r in sorted(self.chosen)]
+
+    def in_sample(self) -> List[dict]:
+        """Each recording's metrics under the choice made on all of them."""
+        return self.metrics[self.best]
+
+
+def track_search(recs, base: Params, space: TrackSpace = DEFAULT_SPACE, n: int = 256,
+                 folds: Optional[List[List[int]]] = None, seed: int = 0, batch: int = 32,
+                 progress: bool = False) -> TrackSearch:
+    """Search the tracker's options (and the space's framings and thresholds) on
+    ``recs`` around ``base``: the in-sample choice, and with ``folds`` (lists of
+    held-out recording indices) each fold's choice on its training recordings."""
+    candidates = sample_candidates(space, n, base, seed)
+    metrics = evaluate_candidates(candidates, recs, batch, progress)
+    weights = [r.weight for r in recs]
+    everyone = list(range(len(recs)))
+    best = min(range(len(candidates)), key=lambda c: weighted_cost(metrics[c], weights, everyone))
+    chosen: Dict[int, int] = {}
+    for held in folds or []:
+        train = [r for r in everyone if r not in held]
+        pick = min(range(len(candidates)), key=lambda c: weighted_cost(metrics[c], weights, train))
+        for r in held:
+            chosen[r] = pick
+    return TrackSearch(candidates, metrics, best, chosen, folds or [])
