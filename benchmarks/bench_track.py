@@ -9,9 +9,18 @@
    the same metrics, and the front-back confusion share of speech time after the first
    head turn has ended.
 3. The TorchScript tracker's compute per frame (1 thread): it runs once per frame hop,
-   so a 10 ms chunk that completes a frame pays one step.
+   so a 10 ms chunk that completes a frame pays one step; with one speed (a random walk)
+   and with the constant-velocity model's nine.
+4. With ``--candidates N``: ``optimize --method track`` on kemar-dev from each ``--bases``
+   config (the tracker's options, the framing and the srmr thresholds of
+   ``configs/track_space.toml``), leave-one-recording-out: each recording scored with
+   what the search chose on the other seven (held out), beside the in-sample choice; and
+   the choice on all of kemar-dev run on the simulated scenes (held out: never searched
+   on), side by side with the defaults; and the same search on other simulated scenes
+   (seed 100, heads turning too), its choice run on the seed-200 scenes (held out).
 
-    python benchmarks/bench_track.py [--dataset ../shared/data/kemar-dev] [--scenes 8]
+    python benchmarks/bench_track.py [--dataset ../shared/data/kemar-dev] [--scenes 8] \
+        [--candidates 256] [--bases configs/paper_best.toml,configs/robot_noise.toml]
 """
 import argparse
 import math
@@ -78,6 +87,53 @@ def run(recs, params):
     return tracks, cols, per
 
 
+def searched(recs, base_path, n, sim, sim_train):
+    """The track search from one base config, leave-one-recording-out, and its choice on
+    all of ``recs`` run on the simulated scenes."""
+    from dataclasses import replace
+
+    from torchdoa.tuning.track import DEFAULT_SPACE, track_search, weighted_cost
+
+    base = load_params(base_path)
+    t0 = time.perf_counter()
+    res = track_search(recs, base, DEFAULT_SPACE, n, [[i] for i in range(len(recs))], progress=True)
+    wall = time.perf_counter() - t0
+    w = [r.weight for r in recs]
+    name = Path(base_path).name
+    table(f"kemar-dev, optimize --method track from {name}, {n} candidates ({wall:.0f} s): HELD OUT, "
+          "each recording under the choice of the fold without it", recs, res.held_out())
+    print(f"track_cost held out {weighted_cost(res.held_out(), w, range(len(recs))):.3f}, "
+          f"in-sample choice {weighted_cost(res.in_sample(), w, range(len(recs))):.3f} (in-sample), "
+          f"{name} with the default tracker {weighted_cost(res.metrics[0], w, range(len(recs))):.3f}")
+    for r, c in sorted(res.chosen.items()):
+        p = res.candidates[c]
+        print(f"  fold without {recs[r].id}: candidate {c}, {p.frame_s:.2f} s step {p.step:.2f}, "
+              f"{p.low:.2f} < r < {p.high:.2f}, walk {p.track_walk_deg_s:.1f}, "
+              f"meas {p.track_meas_std_deg:.1f}, "
+              f"gate {p.track_gate:.2f}, birth {p.track_birth_count} in {p.track_birth_window_s:.2f} s "
+              f"within {p.track_birth_gate_deg:.0f} deg, min weight {p.track_min_weight:.2f}, "
+              f"hold {p.track_hold_s:.1f} s, max speed {p.track_max_speed_deg_s:.0f} deg/s, "
+              f"speed tc {p.track_speed_tc_s:.2f} s")
+    best = replace(res.candidates[res.best], track=True)
+    tracks, cols, per = run(sim, best)
+    extra = [after_turn_confusion(r, tr, c) for r, tr, c in zip(sim, tracks, cols, strict=True)]
+    table(f"simulated scenes, the choice on all of kemar-dev from {name} (held out: never "
+          "searched on)", sim, per, extra)
+    if sim_train is not None:
+        t0 = time.perf_counter()
+        res = track_search(sim_train, base, DEFAULT_SPACE, n, None, progress=True)
+        chosen = replace(res.candidates[res.best], track=True)
+        tracks, cols, per = run(sim, chosen)
+        extra = [after_turn_confusion(r, tr, c) for r, tr, c in zip(sim, tracks, cols, strict=True)]
+        table(f"simulated scenes (seed 200), the choice of the same search on {len(sim_train)} other "
+              f"simulated scenes (seed 100, {time.perf_counter() - t0:.0f} s; held out: seed 200 never "
+              "searched on)", sim, per, extra)
+        print(f"  chosen on seed 100: {chosen.frame_s:.2f} s step {chosen.step:.2f}, {chosen.low:.2f} < r < "
+              f"{chosen.high:.2f}, memory {chosen.track_memory:.2f}, ego suppress "
+              f"{chosen.track_ego_suppress:.2f}, hold {chosen.track_hold_s:.1f} s")
+    return best
+
+
 def step_times(params, frames: int = 2000):
     torch.set_num_threads(1)
     m = torch.jit.script(TalkerTracker(params))
@@ -98,6 +154,8 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--dataset", type=Path, default=DEFAULT)
     ap.add_argument("--scenes", type=int, default=8)
+    ap.add_argument("--candidates", type=int, default=0, help="run the track search with this many")
+    ap.add_argument("--bases", default="configs/paper_best.toml,configs/robot_noise.toml")
     args = ap.parse_args()
     params = load_params(PAPER)
     if (args.dataset / "dataset.json").is_file():
@@ -112,14 +170,25 @@ def main():
     with tempfile.TemporaryDirectory() as tmp:
         simulate_dataset(cfg, load_material(), args.scenes, 200, Path(tmp) / "sim", progress=False)
         sim = load_dataset(Path(tmp) / "sim")
-    recs = sim.recordings
-    tracks, cols, per = run(recs, params)
-    extra = [after_turn_confusion(r, tr, c) for r, tr, c in zip(recs, tracks, cols, strict=True)]
+        sim_train = None
+        if args.candidates:
+            simulate_dataset(cfg, load_material(), args.scenes, 100, Path(tmp) / "train", progress=False)
+            sim_train = load_dataset(Path(tmp) / "train").recordings
+    sim_recs = sim.recordings
+    tracks, cols, per = run(sim_recs, params)
+    extra = [after_turn_confusion(r, tr, c) for r, tr, c in zip(sim_recs, tracks, cols, strict=True)]
     table(f"simulated, seed 200, {args.scenes} scenes with head turns of 30-45 deg (held out: "
-          "never used for the defaults)", recs, per, extra)
-    ms = step_times(params)
-    print(f"\nTorchScript tracker step, 1 thread: median {np.median(ms):.3f} ms, p99 "
-          f"{np.percentile(ms, 99):.3f} ms, max {ms.max():.3f} ms per frame")
+          "never used for the defaults)", sim_recs, per, extra)
+    if args.candidates and (args.dataset / "dataset.json").is_file():
+        for base in args.bases.split(","):
+            searched(recs, ROOT / base, args.candidates, sim_recs, sim_train)
+    from dataclasses import replace
+
+    for label, p in (("one speed (random walk)", params),
+                     ("nine speeds (constant velocity)", replace(params, track_max_speed_deg_s=30.0))):
+        ms = step_times(p)
+        print(f"\nTorchScript tracker step, {label}, 1 thread: median {np.median(ms):.3f} ms, p99 "
+              f"{np.percentile(ms, 99):.3f} ms, max {ms.max():.3f} ms per frame")
 
 
 if __name__ == "__main__":

@@ -177,3 +177,117 @@ assert "torchdoa" not in sys.modules
     offline = recording_track(track, rec, Params())
     assert offline[:, 4].sum() > 0
     assert torch.allclose(tracks, offline, atol=1e-4, equal_nan=True)
+
+
+def test_pt2_tracker_step_loads_without_torchdoa_and_gives_the_offline_track(tmp_path):
+    """``torchdoa export --track --format pt2`` (the constant-velocity model on): the
+    per-frame program, with its state built from ``torchdoa.json`` alone in a process
+    that never imports torchdoa, reproduces the offline tracker over a recording."""
+    from dataclasses import replace
+
+    from torchdoa.core.pipeline import Pipeline
+    from torchdoa.core.tracking import measurement_weight, recording_track
+    from torchdoa.io.config import Params
+    from torchdoa.io.dataset import example_path, load_dataset
+
+    rec = load_dataset(example_path()).recordings[2]
+    params = replace(Params(), track_max_speed_deg_s=30.0, track_walk_deg_s=6.0)
+    path = tmp_path / "track.pt2"
+    done = subprocess.run([sys.executable, "-m", "torchdoa", "export", "--track", "--format", "pt2",
+                           "--track-max-speed", "30", "--track-walk", "6", "-o", str(path)],
+                          capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    track = Pipeline(params).estimate(rec.audio)
+    offline = recording_track(track, rec, params)
+    assert offline[:, 4].sum() > 0
+    torch.save({"t": track.times.double(), "az": track.azimuth.double(), "good": track.good.bool(),
+                "w": measurement_weight(track.confidence)}, tmp_path / "frames.pt")
+    code = f"""
+import json, sys, torch
+extra = {{"torchdoa.json": ""}}
+m = torch.export.load({str(path)!r}, extra_files=extra).module()
+meta = json.loads(extra["torchdoa.json"])
+state = []
+for name, s in meta["state"].items():
+    dtype = getattr(torch, s["dtype"])
+    t = torch.zeros(s["shape"], dtype=dtype)
+    if name == "belief":
+        t = torch.full(s["shape"], 1.0 / t.numel(), dtype=dtype)
+    elif name in ("last_s", "cand_s"):
+        t = torch.full(s["shape"], -1e9, dtype=dtype)
+    state.append(t)
+d = torch.load({str(tmp_path / 'frames.pt')!r})
+yaw = torch.zeros((), dtype=torch.float64)
+rows = []
+for i in range(d["t"].numel()):
+    out, *state = m(d["t"][i], d["az"][i], d["w"][i], d["good"][i], yaw, *state)
+    rows.append(out)
+torch.save(torch.stack(rows), {str(tmp_path / 'streamed.pt')!r})
+assert "torchdoa" not in sys.modules
+"""
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    streamed = torch.load(tmp_path / "streamed.pt")
+    assert torch.allclose(streamed, offline, equal_nan=True)
+
+
+def test_a_track_held_in_the_world_while_the_head_turns_is_not_false():
+    # talk 0..2 s at 30 deg (head frame, yaw 0); the head turns 40 deg left during the
+    # pause, so the talker's place is now at -10 deg in the head frame: a track there is
+    # held at the talker, one still at 30 deg is 40 deg away from it
+    times = torch.arange(6, dtype=torch.float64)
+    speech = torch.tensor([1, 1, 0, 0, 0, 0], dtype=torch.bool)
+    truth = torch.deg2rad(torch.tensor([30, 30, 0, 0, 0, 0], dtype=torch.float64))
+    row = torch.zeros(6, dtype=torch.long)
+    yaw = torch.deg2rad(torch.tensor([0, 0, 0, 40, 40, 40], dtype=torch.float64))
+    track = torch.tensor([30, 30, 30, -10, -10, 30], dtype=torch.float64)
+    active = torch.ones(6, dtype=torch.bool)
+    args = (times, track, active, speech, truth, row, torch.tensor([0.0]),
+            torch.deg2rad(torch.tensor([30.0])))
+    turned = track_metrics(*args, yaw=yaw, row_end_yaw=torch.zeros(1, dtype=torch.float64))
+    assert turned["false_track_frac"] == pytest.approx(1 / 4)  # only frame 5 (30 deg, 40 away)
+    still = track_metrics(*args)  # without the yaw: frames 3 and 4 look away from 30 deg
+    assert still["false_track_frac"] == pytest.approx(2 / 4)
+
+
+def test_ego_noise_map_keeps_the_robots_own_noise_from_starting_a_track():
+    # 20 s of a fan straight ahead (head frame 0 deg): rejected frames with a confident
+    # peak, one in four slipping through the selector; then a talker at 40 deg
+    n_noise, n_talk = 200, 60
+    truth = torch.cat([torch.zeros(n_noise), torch.full((n_talk,), 40.0)]).double()
+    valid = torch.cat([torch.arange(n_noise) % 4 == 0, torch.ones(n_talk, dtype=torch.bool)])
+    off, _ = stream(truth, valid=valid, noise_deg=1.0)
+    on_opts = dict(ego_suppress=1.0, ego_tc_s=30.0)
+    g = torch.Generator().manual_seed(0)
+    t = torch.arange(truth.numel(), dtype=torch.float64) * DT
+    meas = frontal(truth + 1.0 * torch.randn(truth.numel(), generator=g, dtype=torch.float64))
+    zero = torch.zeros_like(t)
+    on = run_tracker(t, meas, torch.full_like(t, 0.8), valid, zero, **on_opts)
+    assert off[:n_noise, 4].sum() > 100  # without the map the fan is tracked
+    assert on[20:n_noise, 4].sum() == 0  # with it, once the map has seen the fan, never
+    assert bool((on[n_noise + 5:, 4] == 1).all())
+    assert err_deg(on[n_noise + 5:, 0], truth[n_noise + 5:]).abs().max() < 5.0
+
+
+@pytest.mark.parametrize("memory", [0.0, 0.5])
+def test_memory_keeps_the_side_a_turn_told_apart_for_the_talkers_next_track(memory):
+    # a talker behind (150 deg world); the head turns 30 deg toward them at 3-4 s; they
+    # fall silent for 8 s (longer than the 5 s hold: the track dies) and speak again
+    # from the same place: the new track starts with nothing but its prior to tell front
+    # from back
+    n = 200
+    t = torch.arange(n, dtype=torch.float64) * DT
+    yaw = torch.clamp(30.0 * (t - 3.0), 0.0, 30.0)
+    valid = torch.ones(n, dtype=torch.bool)
+    valid[60:140] = False
+    g = torch.Generator().manual_seed(0)
+    meas = frontal(150.0 - yaw + 2.0 * torch.randn(n, generator=g, dtype=torch.float64))
+    out = run_tracker(t, meas, torch.full((n,), 0.8, dtype=torch.float64), valid, torch.deg2rad(yaw),
+                      memory=memory)
+    assert out[59, 3] < 0.05  # the turn resolved it: behind
+    assert out[130, 4] == 0 and out[-1, 4] == 1 and out[-1, 2] == 2  # died, and a new track
+    if memory > 0:
+        assert out[-1, 3] < 0.4  # the back holds more: the track is reported behind
+        assert abs(err_deg(out[-1, 0], 150.0 - 30.0)) < 5.0
+    else:
+        assert out[-1, 3] == pytest.approx(0.5, abs=0.05)  # nothing tells them apart

@@ -10,7 +10,8 @@ from ..functional.tracking import TRACK_COLUMNS, TRACK_OPTIONS, bin_centres, ini
 from ..io.columns import AZIMUTH, CONFIDENCE, GOOD, TIME
 from ..io.config import Params
 
-__all__ = ["TalkerTracker", "track_columns", "measurement_weight", "tracker_options", "TRACK_COLUMNS"]
+__all__ = ["TalkerTracker", "ExportedTrackStep", "track_columns", "measurement_weight", "tracker_options",
+           "save_tracker_program", "save_tracking_stream", "TRACK_COLUMNS", "STATE_NAMES"]
 
 
 def measurement_weight(confidence: Tensor) -> Tensor:
@@ -43,7 +44,7 @@ class TalkerTracker(nn.Module):
                 state: List[Tensor]) -> Tuple[Tensor, List[Tensor]]:
         o = self.options
         state, out = track_step(state, time_s, head_az, weight, valid, yaw, self.grid,
-                                o[0], o[1], o[2], o[3], o[4], o[5], o[6], o[7], o[8])
+                                o[0], o[1], o[2], o[3], o[4], o[5], o[6], o[7], o[8], o[9], o[10], o[11])
         return out, state
 
 
@@ -90,8 +91,12 @@ def score_recording_track(columns: Tensor, times: Tensor, rec) -> dict:
     lab = rec.labels
     speech, truth = lab.frames(times)
     row = torch.searchsorted(lab.start_s.contiguous(), times.double(), right=True) - 1
+    yaw = end_yaw = None
+    if getattr(rec, "yaw", None) is not None:
+        yaw = torch.deg2rad(rec.yaw.at(times.double()).double())
+        end_yaw = torch.deg2rad(rec.yaw.at(lab.end_s.double()).double())
     return track_metrics(times, columns[:, 0], columns[:, 4] > 0, speech, truth, row, lab.start_s,
-                         torch.deg2rad(lab.azimuth_end_deg))
+                         torch.deg2rad(lab.azimuth_end_deg), yaw=yaw, row_end_yaw=end_yaw)
 
 
 def weighted_track_metrics(per_recording: List[dict], weights: List[float]) -> dict:
@@ -132,10 +137,11 @@ class TrackingDOA(nn.Module):
         self.register_buffer("t_head", state[5])
         self.register_buffer("t_yaw", state[6])
         self.register_buffer("t_cand", state[7])
+        self.register_buffer("t_ego", state[8])
 
     def _state(self) -> List[Tensor]:
         return [self.t_belief, self.t_active, self.t_id, self.t_last, self.t_now, self.t_head,
-                self.t_yaw, self.t_cand]
+                self.t_yaw, self.t_cand, self.t_ego]
 
     def _keep(self, state: List[Tensor]) -> None:
         bufs = self._state()
@@ -180,4 +186,56 @@ def save_tracking_stream(params: Params, path, sample_rate: int = 16000):
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message=".*torch.jit.*deprecated")
         torch.jit.save(script(module), str(path), _extra_files={METADATA_FILE: json.dumps(meta)})
+    return path
+
+
+#: The tracker's state, in the order of :func:`~torchdoa.functional.tracking.initial_state`.
+STATE_NAMES = ["belief", "active", "track_id", "last_s", "now_s", "cand_head", "cand_yaw", "cand_s", "ego"]
+
+
+class ExportedTrackStep(nn.Module):
+    """One frame of :class:`TalkerTracker` with its state as separate tensors (in
+    :data:`STATE_NAMES` order), the module ``torch.export`` traces: ``forward(time_s,
+    head_az, weight, valid, yaw, *state) -> (out (6,), *state)``."""
+
+    def __init__(self, tracker: TalkerTracker):
+        super().__init__()
+        self.tracker = tracker
+
+    def forward(self, time_s: Tensor, head_az: Tensor, weight: Tensor, valid: Tensor, yaw: Tensor,
+                belief: Tensor, active: Tensor, track_id: Tensor, last_s: Tensor, now_s: Tensor,
+                cand_head: Tensor, cand_yaw: Tensor, cand_s: Tensor, ego: Tensor) -> Tuple[Tensor, ...]:
+        out, state = self.tracker(time_s, head_az, weight, valid, yaw,
+                                  [belief, active, track_id, last_s, now_s, cand_head, cand_yaw, cand_s, ego])
+        return (out,) + tuple(state)
+
+
+def save_tracker_program(params: Params, path):
+    """Write the tracker's per-frame step as a ``torch.export`` program
+    (``torch.export.load(path).module()``) with ``torchdoa.json``: the inputs, the state's
+    names, shapes and initial values' rule, and the track columns. It follows the pt2
+    stream of ``torchdoa export --format pt2``: feed it each valid row's time, azimuth,
+    ``1 - 1 / confidence`` and good flag."""
+    import json
+    from pathlib import Path
+
+    from .streaming import METADATA_FILE
+
+    tracker = TalkerTracker(params)
+    state = tracker.initial_state()
+    f64 = torch.float64
+    example = (torch.zeros((), dtype=f64), torch.zeros((), dtype=f64), torch.zeros((), dtype=f64),
+               torch.zeros((), dtype=torch.bool), torch.zeros((), dtype=f64)) + tuple(state)
+    program = torch.export.export(ExportedTrackStep(tracker), example)
+    meta = {"format": "torchdoa-track-step/1", "params": params.to_dict(),
+            "track_columns": list(TRACK_COLUMNS),
+            "inputs": {"time_s": "() float64", "head_az": "() float64, rad, the row's azimuth",
+                       "weight": "() float64, 1 - 1 / confidence", "valid": "() bool, the row's good",
+                       "yaw": "() float64, rad, + = turned left"},
+            "state": {name: {"shape": list(t.shape), "dtype": str(t.dtype).replace("torch.", "")}
+                      for name, t in zip(STATE_NAMES, state, strict=True)},
+            "initial_state": {"belief": "1 / belief.numel() everywhere", "last_s": -1e9,
+                              "cand_s": -1e9, "others": 0}}
+    path = Path(path)
+    torch.export.save(program, str(path), extra_files={METADATA_FILE: json.dumps(meta)})
     return path

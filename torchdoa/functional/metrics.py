@@ -214,13 +214,17 @@ TRACK_METRICS = ("rmse_deg", "coverage", "false_track_frac", "onset_to_track_s",
 
 def track_metrics(times: Tensor, track_azimuth_deg: Tensor, active: Tensor, speech: Tensor,
                   truth: Tensor, row: Tensor, row_start_s: Tensor, row_end_az: Tensor,
-                  hit_deg: float = 10.0, false_deg: float = 20.0) -> Dict[str, float]:
+                  hit_deg: float = 10.0, false_deg: float = 20.0, yaw: Optional[Tensor] = None,
+                  row_end_yaw: Optional[Tensor] = None) -> Dict[str, float]:
     """Metrics of a track against full-circle labels, over frame times ``(frames,)``.
 
     ``track_azimuth_deg`` and ``active``: the tracker's output; ``speech`` and ``truth``
     (rad): the labels at the frames; ``row``: each frame's label row (the last row
     starting at or before it, -1 before the first); ``row_start_s`` and ``row_end_az``
-    ``(rows,)``: each row's start and its azimuth at its end (rad).
+    ``(rows,)``: each row's start and its azimuth at its end (rad). ``yaw (frames,)`` and
+    ``row_end_yaw (rows,)``: the head's yaw (rad) at the frames and at each row's end, for
+    a head that turns: where the talker last was is a place in the world, so it is seen
+    from the head at ``row_end_az + row_end_yaw - yaw`` (0 when not given).
 
     - ``rmse_deg``: over speech frames with an active track (full-circle error, so a
       front-back confusion counts at its size);
@@ -244,6 +248,8 @@ def track_metrics(times: Tensor, track_azimuth_deg: Tensor, active: Tensor, spee
     coverage = float(hit.sum()) / max(int(sp.sum()), 1)
     quiet = ~sp
     last = torch.where(row >= 0, row_end_az[row.clamp(min=0)], torch.full_like(truth, math.nan))
+    if yaw is not None and row_end_yaw is not None:
+        last = wrap_angle(last + row_end_yaw[row.clamp(min=0)] - yaw.double())
     away = torch.where(torch.isfinite(last), wrap_angle(est - last).abs() > math.radians(false_deg),
                        torch.ones_like(on))
     false_frac = float((quiet & on & away).sum()) / max(int(quiet.sum()), 1)

@@ -116,7 +116,8 @@ def track_summary(belief: Tensor, grid: Tensor, yaw: Tensor,
 def initial_state(batch: List[int], bins: int = 360, birth_count: int = 3, speeds: int = 1,
                   dtype: torch.dtype = torch.float64) -> List[Tensor]:
     """A stream with no track yet: ``[belief (..., speeds, bins), active, track_id,
-    last_s, now_s, cand_head, cand_yaw, cand_s]``."""
+    last_s, now_s, cand_head, cand_yaw, cand_s, ego (..., bins)]``; ``ego`` is the map of
+    the robot's own noise over head-frame azimuth, empty at the start."""
     shape = list(batch)
     return [torch.full(shape + [speeds, bins], 1.0 / (bins * speeds), dtype=dtype),
             torch.zeros(shape, dtype=torch.bool),
@@ -125,7 +126,8 @@ def initial_state(batch: List[int], bins: int = 360, birth_count: int = 3, speed
             torch.zeros(shape, dtype=dtype),
             torch.zeros(shape + [birth_count], dtype=dtype),
             torch.zeros(shape + [birth_count], dtype=dtype),
-            torch.full(shape + [birth_count], -1e9, dtype=dtype)]
+            torch.full(shape + [birth_count], -1e9, dtype=dtype),
+            torch.zeros(shape + [bins], dtype=dtype)]
 
 
 def _agree(head: Tensor, yaw: Tensor, times: Tensor, now_s: Tensor, window_s: Tensor,
@@ -144,13 +146,15 @@ def _agree(head: Tensor, yaw: Tensor, times: Tensor, now_s: Tensor, window_s: Te
 #: The tracker's searched options, in the order :func:`track_step` takes them after
 #: ``grid``, with their :class:`~torchdoa.io.config.Params` fields (``track_`` + name).
 TRACK_OPTIONS = ["walk_deg_s", "meas_std_deg", "gate", "birth_window_s", "birth_gate_deg",
-                 "min_weight", "hold_s", "max_speed_deg_s", "speed_tc_s"]
+                 "min_weight", "hold_s", "max_speed_deg_s", "speed_tc_s", "ego_tc_s", "ego_suppress",
+                 "memory"]
 
 
 def track_step(state: List[Tensor], time_s: Tensor, head_az: Tensor, weight: Tensor, valid: Tensor,
                yaw: Tensor, grid: Tensor, walk_deg_s: Tensor, meas_std_deg: Tensor, gate: Tensor,
                birth_window_s: Tensor, birth_gate_deg: Tensor, min_weight: Tensor, hold_s: Tensor,
-               max_speed_deg_s: Tensor, speed_tc_s: Tensor, floor: float = 0.02,
+               max_speed_deg_s: Tensor, speed_tc_s: Tensor, ego_tc_s: Tensor, ego_suppress: Tensor,
+               memory: Tensor, floor: float = 0.02,
                ambiguous: float = 0.2, turn_deg: float = 20.0) -> Tuple[List[Tensor], Tensor]:
     """One frame of the tracker.
 
@@ -167,7 +171,15 @@ def track_step(state: List[Tensor], time_s: Tensor, head_az: Tensor, weight: Ten
             the belief, which also diffuses by ``walk_deg_s`` per square-root second; a
             talker keeps its speed for about ``speed_tc_s`` (the speeds mix towards their
             mean at rate ``1 / speed_tc_s``). ``min_weight``: a candidate for a new talker
-            needs at least this weight.
+            needs at least this weight. ``ego_tc_s``, ``ego_suppress``: the robot's own
+            noise stays where it is relative to the head, and the selector rejects it, so
+            the frames it rejects build a map of head-frame directions (each frame's two
+            hypotheses, weighted by its weight, forgotten with time constant
+            ``ego_tc_s``); a measurement's weight is multiplied by ``1 - ego_suppress *
+            overlap``, the overlap the map's value (peak 1) where the measurement points.
+            ``memory``: a new track's prior is ``1 - memory`` of the uniform and ``memory``
+            of the belief before it (world frame), so a talker who comes back to where a
+            head turn had placed them keeps the side the turn told apart.
 
     Returns:
         The new state, and ``(..., 6)`` outputs in :data:`TRACK_COLUMNS` order (degrees;
@@ -177,7 +189,7 @@ def track_step(state: List[Tensor], time_s: Tensor, head_az: Tensor, weight: Ten
         to turn the head to tell them apart: ``turn_deg`` (Two!Ears turns about 20)
         toward the talker's side, positive to the left, else 0.
     """
-    belief, active, track_id, last_s, now_s, cand_head, cand_yaw, cand_s = state
+    belief, active, track_id, last_s, now_s, cand_head, cand_yaw, cand_s, ego = state
     dtype = belief.dtype
     speeds, bins = belief.shape[-2], belief.shape[-1]
     t = time_s.to(dtype)
@@ -194,6 +206,14 @@ def track_step(state: List[Tensor], time_s: Tensor, head_az: Tensor, weight: Ten
     # predicted likelihood over the uniform's
     expected = (belief.sum(-2) * meas).sum(-1) * bins
     w = weight.to(dtype).clamp(0.0, 1.0)
+    # the ego-noise map, in the head frame: what the rejected frames pointed at
+    head_meas = both_hypotheses(grid, a, torch.zeros_like(a), kappa)
+    peak = ego.amax(-1).clamp(min=1e-300)
+    overlap = ((ego * head_meas).sum(-1) / peak).clamp(0.0, 1.0)
+    w = w * (1.0 - ego_suppress.to(dtype) * overlap)
+    forget = torch.exp(-dt / ego_tc_s).unsqueeze(-1)
+    rejected = (~valid).to(dtype) * weight.to(dtype).clamp(0.0, 1.0)
+    ego = forget * ego + (1.0 - forget) * rejected.unsqueeze(-1) * head_meas * bins
     accept = valid & active & (expected >= gate)
     updated = belief * (floor + w.unsqueeze(-1) * meas * bins).unsqueeze(-2)
     updated = updated / updated.sum((-2, -1), keepdim=True).clamp(min=1e-300)
@@ -208,7 +228,7 @@ def track_step(state: List[Tensor], time_s: Tensor, head_az: Tensor, weight: Ten
                                           torch.deg2rad(birth_gate_deg))
     # a new track: the product of its candidates' likelihoods, each at its own yaw, at
     # every speed alike
-    fresh = torch.full_like(belief[..., 0, :], 1.0 / bins)
+    fresh = (1.0 - memory.to(dtype)).unsqueeze(-1) / bins + memory.to(dtype).unsqueeze(-1) * belief.sum(-2)
     for j in range(cand_head.shape[-1]):
         fresh = fresh * (floor + bins * both_hypotheses(grid, cand_head[..., j], cand_yaw[..., j], kappa))
         fresh = fresh / fresh.sum(-1, keepdim=True)
@@ -228,13 +248,14 @@ def track_step(state: List[Tensor], time_s: Tensor, head_az: Tensor, weight: Ten
                        torch.where(active, p_front, torch.full_like(p_front, 0.5)),
                        active.to(dtype),
                        torch.where(unsure, turn_deg * side, torch.zeros_like(az))], -1)
-    return [belief, active, track_id, last_s, t, cand_head, cand_yaw, cand_s], out
+    return [belief, active, track_id, last_s, t, cand_head, cand_yaw, cand_s, ego], out
 
 
 #: The options' values when none is given (the :class:`~torchdoa.io.config.Params` defaults).
 DEFAULT_OPTIONS = {"walk_deg_s": 12.0, "meas_std_deg": 8.0, "gate": 3.0, "birth_window_s": 1.5,
                    "birth_gate_deg": 15.0, "min_weight": 0.3, "hold_s": 5.0,
-                   "max_speed_deg_s": 0.0, "speed_tc_s": 2.0}
+                   "max_speed_deg_s": 0.0, "speed_tc_s": 2.0, "ego_tc_s": 30.0, "ego_suppress": 0.0,
+                   "memory": 0.0}
 
 
 def run_tracker(times: Tensor, head_az: Tensor, weight: Tensor, valid: Tensor, yaw: Tensor,

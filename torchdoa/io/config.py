@@ -69,6 +69,13 @@ class Params:
     track_max_speed_deg_s: float = 0.0
     track_speed_tc_s: float = 2.0
     track_speeds: int = 9
+    # Ego-noise suppression: the rejected frames' head-frame directions, forgotten with this
+    # time constant, lower a measurement's weight by ego_suppress times their overlap (0: off).
+    track_ego_tc_s: float = 30.0
+    track_ego_suppress: float = 0.0
+    # A new track's prior: this share of the belief before it (a head turn's front-back
+    # evidence outlives the track), the rest uniform.
+    track_memory: float = 0.0
 
     def __post_init__(self):
         object.__setattr__(self, "phat_beta", tuple(float(b) for b in self.phat_beta))
@@ -82,7 +89,7 @@ class Params:
         for name in ("frame_s", "step", "ear_distance_m", "c", "noise_tc_s", "noise_window_s",
                      "whiten_loading", "snr_oversubtraction", "integrate_tc_s", "track_hold_s",
                      "track_walk_deg_s", "track_meas_std_deg", "track_gate", "track_birth_window_s",
-                     "track_birth_gate_deg", "track_speed_tc_s"):
+                     "track_birth_gate_deg", "track_speed_tc_s", "track_ego_tc_s"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be a positive number, got {v!r}")
@@ -98,6 +105,10 @@ class Params:
             raise ValueError(f"track_speeds must be an odd integer >= 3, got {self.track_speeds!r}")
         if not self.track_max_speed_deg_s >= 0.0:
             raise ValueError(f"track_max_speed_deg_s must be >= 0, got {self.track_max_speed_deg_s!r}")
+        if not 0.0 <= self.track_memory < 1.0:
+            raise ValueError(f"track_memory must be in [0, 1), got {self.track_memory!r}")
+        if not 0.0 <= self.track_ego_suppress <= 1.0:
+            raise ValueError(f"track_ego_suppress must be in [0, 1], got {self.track_ego_suppress!r}")
         if not 0.0 <= self.track_min_weight <= 1.0:
             raise ValueError(f"track_min_weight must be in [0, 1], got {self.track_min_weight!r}")
         if self.scot_width < 0:

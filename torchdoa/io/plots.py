@@ -226,24 +226,20 @@ def plot_confidence(report, path: Union[str, Path], title: str = "") -> Path:
     return _save(fig, path, 120)
 
 
-def plot_track_candidates(res, weights, path: Union[str, Path]) -> Path:
-    """The tracker search's candidates (:class:`~torchdoa.tuning.track.TrackSearch`):
-    sigma-weighted coverage against false-track share, in-sample, with the ``--config``'s
-    and the chosen marked, and the held-out point of the procedure."""
-    from ..core.tracking import weighted_track_metrics
-
+def plot_track_candidates(points, best: int, held_out, path: Union[str, Path]) -> Path:
+    """The tracker search's candidates: sigma-weighted coverage against false-track
+    share, in-sample (``points``: one dict per candidate, the ``--config``'s first), the
+    ``best`` marked, and ``held_out`` (the procedure's held-out dict, or None)."""
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(6, 4.5))
-    pts = [weighted_track_metrics(m, weights) for m in res.metrics]
-    ax.scatter([p["false_track_frac"] for p in pts], [p["coverage"] for p in pts], s=8, c="0.6",
+    ax.scatter([p["false_track_frac"] for p in points], [p["coverage"] for p in points], s=8, c="0.6",
                label="candidates (in-sample)")
-    b, c = pts[0], pts[res.best]
+    b, c = points[0], points[best]
     ax.scatter([b["false_track_frac"]], [b["coverage"]], marker="s", c="k", label="--config")
     ax.scatter([c["false_track_frac"]], [c["coverage"]], marker="*", s=120, c="tab:red",
                label="chosen (in-sample)")
-    if res.chosen:
-        h = weighted_track_metrics(res.held_out(), weights)
-        ax.scatter([h["false_track_frac"]], [h["coverage"]], marker="D", c="tab:blue",
+    if held_out is not None:
+        ax.scatter([held_out["false_track_frac"]], [held_out["coverage"]], marker="D", c="tab:blue",
                    label="held out (each fold's choice)")
     ax.set_xlabel("false-track share of non-speech time")
     ax.set_ylabel("coverage (track within 10 deg)")

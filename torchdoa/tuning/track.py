@@ -33,6 +33,9 @@ DEFAULT_RANGES: Dict[str, Tuple[float, float, str]] = {
     "hold_s": (0.5, 8.0, "log"),
     "max_speed_deg_s": (0.0, 60.0, "linear"),
     "speed_tc_s": (0.3, 5.0, "log"),
+    "ego_tc_s": (3.0, 100.0, "log"),
+    "ego_suppress": (0.0, 1.0, "linear"),
+    "memory": (0.0, 0.9, "linear"),
 }
 DEFAULT_BIRTH_COUNTS = (1, 2, 3, 4)
 TRACK_KEYS = ("rmse_deg", "coverage", "false_track_frac", "onset_to_track_s", "front_back_confusion")
@@ -107,8 +110,8 @@ def _pick(options: Sequence, x: float):
 
 
 #: The space of ``configs/track_space.toml`` (a test keeps the two the same).
-DEFAULT_SPACE = TrackSpace(dict(DEFAULT_RANGES), DEFAULT_BIRTH_COUNTS, (0.1, 0.2, 0.34),
-                           (0.25, 0.5, 0.9), (0.5, 8.0, "log"), (1.5, 30.0, "log"))
+DEFAULT_SPACE = TrackSpace(dict(DEFAULT_RANGES), DEFAULT_BIRTH_COUNTS, (0.15, 0.2, 0.34),
+                           (0.5, 0.9), (0.5, 8.0, "log"), (1.5, 30.0, "log"))
 
 
 def load_track_space(path) -> TrackSpace:

@@ -15,8 +15,10 @@ def add_arguments(p) -> None:
     p.add_argument("--format", choices=["torchscript", "pt2"], default="torchscript")
     p.add_argument("--sample-rate", type=int, default=16000)
     p.add_argument("--track", action="store_true",
-                   help="the stream with the talker tracker after it: forward(chunk, yaw) -> "
-                        "(rows, track rows); TorchScript only")
+                   help="torchscript: the stream with the talker tracker after it: "
+                        "forward(chunk, yaw) -> (rows, track rows); pt2: the tracker's "
+                        "per-frame step alone (forward(time, azimuth, weight, good, yaw, "
+                        "*state)), to follow the pt2 stream")
 
 
 def run(args) -> int:
@@ -26,8 +28,12 @@ def run(args) -> int:
     if args.track:
         from ...core.tracking import save_tracking_stream
 
-        if args.format != "torchscript":
-            raise ValueError("--track exports TorchScript only (the tracker loops over the chunk's frames)")
+        if args.format == "pt2":
+            from ...core.tracking import save_tracker_program
+
+            path = save_tracker_program(params, args.output)
+            print(f"wrote the talker tracker's per-frame step as a pt2 program to {path}", file=sys.stderr)
+            return 0
         path = save_tracking_stream(params, args.output, args.sample_rate)
         print(f"wrote torchscript streaming module with the talker tracker to {path}", file=sys.stderr)
         return 0

@@ -381,7 +381,9 @@ def _track(args, recs, base) -> int:
     if args.plots:
         from ...io.plots import plot_track_candidates
 
-        path = plot_track_candidates(res, weights, Path(args.plots) / "track_candidates.png")
+        points = [weighted_track_metrics(m, weights) for m in res.metrics]
+        held_w = report["validation"]["held_out"]["track"] if folds else None
+        path = plot_track_candidates(points, res.best, held_w, Path(args.plots) / "track_candidates.png")
         print(f"wrote {path}", file=sys.stderr)
     if args.json:
         print(json.dumps(jsonable(report)))

@@ -67,6 +67,12 @@ PARAM_FLAGS = {
     "--track-max-speed": ("track_max_speed_deg_s", float, "--track: fastest talker of the "
                           "constant-velocity model, deg/s (0: a random walk alone)"),
     "--track-speed-tc": ("track_speed_tc_s", float, "--track: seconds a talker keeps its speed"),
+    "--track-ego-suppress": ("track_ego_suppress", float, "--track: in [0, 1], how much a "
+                             "measurement where the rejected frames point (the robot's own "
+                             "noise, fixed to the head) loses of its weight (0: off)"),
+    "--track-ego-tc": ("track_ego_tc_s", float, "--track: seconds the ego-noise map remembers"),
+    "--track-memory": ("track_memory", float, "--track: in [0, 1), the share of a new track's "
+                       "prior taken from the belief before it (keeps a head turn's front-back)"),
 }
 
 
