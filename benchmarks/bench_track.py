@@ -134,6 +134,30 @@ def searched(recs, base_path, n, sim, sim_train):
     return best
 
 
+def chunk_times(config, rec):
+    """The scripted stream with the tracker after it (``export --track``), ``config``'s
+    parameters, one recording in 10 ms chunks, 1 thread: ms per chunk."""
+    from torchdoa.core.streaming import script
+    from torchdoa.core.tracking import TrackingDOA
+
+    torch.set_num_threads(1)
+    p = load_params(config).replace(ear_distance_m=0.18)
+    m = script(TrackingDOA(p, rec.sample_rate))
+    audio = rec.audio.float()
+    yaw = torch.zeros((), dtype=torch.float64)
+    hop = rec.sample_rate // 100
+    times = []
+    for i in range(0, audio.shape[1] - hop + 1, hop):
+        chunk = audio[:, i:i + hop].contiguous()
+        t0 = time.perf_counter()
+        m(chunk, yaw)
+        times.append(time.perf_counter() - t0)
+    ms = np.array(times[20:]) * 1e3
+    print(f"\n{Path(config).name}, stream + tracker (TorchScript, 1 thread), {rec.id} in 10 ms chunks: "
+          f"median {np.median(ms):.3f} ms, p99 {np.percentile(ms, 99):.3f} ms, "
+          f"max {ms.max():.3f} ms per chunk")
+
+
 def step_times(params, frames: int = 2000):
     torch.set_num_threads(1)
     m = torch.jit.script(TalkerTracker(params))
@@ -184,6 +208,7 @@ def main():
             searched(recs, ROOT / base, args.candidates, sim_recs, sim_train)
     from dataclasses import replace
 
+    chunk_times(ROOT / "configs" / "robot_track.toml", recs[0] if recs else sim_recs[0])
     for label, p in (("one speed (random walk)", params),
                      ("nine speeds (constant velocity)", replace(params, track_max_speed_deg_s=30.0))):
         ms = step_times(p)

@@ -131,3 +131,57 @@ def test_train_selector_cli(tmp_path):
         load_dataset(example_path()).recordings[0].audio)
     assert bool(((track.ratio >= 0) & (track.ratio <= 1)).all())
     assert sum(p.numel() for p in sel.parameters()) > 1000
+
+
+def test_early_stopping_split_takes_every_third_training_recording():
+    from torchdoa.tuning.gradient import early_stopping_split
+
+    assert early_stopping_split([0, 1, 2, 3, 4, 5, 6]) == ([0, 1, 3, 4, 6], [2, 5])
+    assert early_stopping_split([4, 7]) == ([4], [7])
+    with pytest.raises(ValueError, match="at least 2"):
+        early_stopping_split([3])
+
+
+def test_gradient_validation_scores_checkpoints_on_the_validation_recordings(example):
+    recs = example.split("train")
+    start = load_params(CONFIGS / "paper_best.toml").replace(ear_distance_m=example.ear_distance_m)
+    res = gradient_tune(recs[:2], start, "joint", steps=6, eval_every=2, progress=False,
+                        validation=recs[2:], patience=1)
+    val = Pipeline(start, 16000).evaluate(recs[2:]).objectives["joint"]
+    assert res.start_value == pytest.approx(val)
+    best = Pipeline(res.best_params, 16000).evaluate(recs[2:]).objectives["joint"]
+    assert res.best_value == pytest.approx(best)
+    assert res.n_steps <= 6
+
+
+def test_optimize_gradient_validate_scores_each_recording_with_a_descent_without_it(capsys):
+    from torchdoa.tuning.gradient import early_stopping_split
+
+    assert main(["optimize", "--method", "gradient", "--validate", "loo", "--steps", "4",
+                 "--eval-every", "2", "--config", str(CONFIGS / "paper_best.toml"), "--objective",
+                 "joint", "--json", "--no-progress"]) == 0
+    report = json.loads(capsys.readouterr().out)["validation"]
+    recs = load_dataset(example_path()).split("train")
+    start = load_params(CONFIGS / "paper_best.toml").replace(ear_distance_m=0.18)
+    assert [f[0] for f in report["folds"]] == [r.id for r in recs]
+    for k, rec in enumerate(recs):
+        train = [i for i in range(len(recs)) if i != k]
+        descent, val = early_stopping_split(train)
+        res = gradient_tune([recs[i] for i in descent], start, "joint", steps=4, eval_every=2,
+                            progress=False, validation=[recs[i] for i in val], patience=4)
+        ev = Pipeline(res.best_params, 16000).evaluate([rec]).recordings[0]
+        held = report["held_out"]["recordings"][rec.id]
+        assert held["f1"] == pytest.approx(ev.f1) and held["mse"] == pytest.approx(ev.mse)
+
+
+def test_optimize_gradient_validate_without_early_stopping_descends_on_every_training_recording(capsys):
+    assert main(["optimize", "--method", "gradient", "--validate", "loo", "--no-early-stopping",
+                 "--steps", "2", "--eval-every", "2", "--config", str(CONFIGS / "paper_best.toml"),
+                 "--objective", "joint", "--json", "--no-progress"]) == 0
+    report = json.loads(capsys.readouterr().out)["validation"]
+    recs = load_dataset(example_path()).split("train")
+    start = load_params(CONFIGS / "paper_best.toml").replace(ear_distance_m=0.18)
+    assert "no early stopping" in report["selection"]
+    res = gradient_tune(recs[1:], start, "joint", steps=2, eval_every=2, progress=False)
+    ev = Pipeline(res.best_params, 16000).evaluate(recs[:1]).recordings[0]
+    assert report["held_out"]["recordings"][recs[0].id]["f1"] == pytest.approx(ev.f1)

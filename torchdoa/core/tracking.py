@@ -94,7 +94,7 @@ def score_recording_track(columns: Tensor, times: Tensor, rec) -> dict:
     yaw = end_yaw = None
     if getattr(rec, "yaw", None) is not None:
         yaw = torch.deg2rad(rec.yaw.at(times.double()).double())
-        end_yaw = torch.deg2rad(rec.yaw.at(lab.end_s.double()).double())
+        end_yaw = torch.deg2rad(rec.yaw.at(lab.end_s.double().contiguous()).double())
     return track_metrics(times, columns[:, 0], columns[:, 4] > 0, speech, truth, row, lab.start_s,
                          torch.deg2rad(lab.azimuth_end_deg), yaw=yaw, row_end_yaw=end_yaw)
 

@@ -12,7 +12,7 @@ scores the current parameters, and the best hard value is the result.
 import math
 import time
 from dataclasses import dataclass, field
-from typing import Dict, List, Sequence, Tuple
+from typing import Dict, List, Optional, Sequence, Tuple
 
 import torch
 from torch import Tensor
@@ -120,12 +120,17 @@ def gradient_tune(recordings: Sequence[Recording], params: Params = Params(),
                   objective: str = "joint_reg", steps: int = 300, lr: float = 0.05,
                   n_bands: int = 16, lam: float = 0.5, eval_every: int = 25,
                   tune_ear_distance: bool = True, lag_temperature: float = 0.05,
-                  select_temperature: float = 0.1, progress: bool = True) -> GradientResult:
+                  select_temperature: float = 0.1, progress: bool = True,
+                  validation: Optional[Sequence[Recording]] = None,
+                  patience: Optional[int] = None) -> GradientResult:
     """Tune the band exponents, ``D`` and the thresholds of ``params`` by gradient
     descent on the soft ``objective``; voice, frame and step stay those of ``params``.
 
     Returns the parameters with the best hard objective among the start and the
-    checkpoints, as ``torchdoa evaluate`` scores them.
+    checkpoints, as ``torchdoa evaluate`` scores them: on ``validation`` when given
+    (early stopping on recordings the descent never sees; the values returned are
+    theirs), else on ``recordings``. With ``patience``, the descent stops after that
+    many checkpoints without a better value.
     """
     if not recordings:
         raise ValueError("no recordings to tune on (is the split empty?)")
@@ -148,12 +153,15 @@ def gradient_tune(recordings: Sequence[Recording], params: Params = Params(),
                               low=math.exp(float(log_low.detach())),
                               high=math.exp(float(log_high.detach())))
 
+    scored = list(validation) if validation else list(recordings)
+
     def hard(p: Params) -> float:
         if not 0 < p.low < p.high:
             return math.inf
-        return Pipeline(p, fs).evaluate(recordings, lam).objectives[objective]
+        return Pipeline(p, fs).evaluate(scored, lam).objectives[objective]
 
-    start_value = Pipeline(params, fs).evaluate(recordings, lam).objectives[objective]
+    start_value = Pipeline(params, fs).evaluate(scored, lam).objectives[objective]
+    stale = step = 0
     best_params, best_value = params, start_value
     evaluations = 1
     history = [(evaluations, best_value)]
@@ -173,10 +181,25 @@ def gradient_tune(recordings: Sequence[Recording], params: Params = Params(),
             value = hard(p)
             evaluations += 1
             if value < best_value:
-                best_params, best_value = p, value
+                best_params, best_value, stale = p, value, 0
+            else:
+                stale += 1
             bar.set_postfix(soft=f"{float(obj.detach()):.4f}", hard=f"{value:.4f}", best=f"{best_value:.4f}")
         history.append((evaluations, best_value))
         bar.update(1)
+        if patience is not None and stale >= patience:
+            break
     bar.close()
-    return GradientResult(best_params, best_value, start_value, steps, evaluations,
+    return GradientResult(best_params, best_value, start_value, step, evaluations,
                           time.perf_counter() - t0, history)
+
+
+def early_stopping_split(indices: Sequence[int]) -> Tuple[List[int], List[int]]:
+    """A fold's training recordings split for :func:`gradient_tune`: every third (the
+    3rd, 6th, ...; the last one when there are fewer than three) scores the checkpoints
+    (early stopping), the others are descended on. Needs two recordings."""
+    idx = list(indices)
+    if len(idx) < 2:
+        raise ValueError("gradient tuning with validation needs at least 2 training recordings")
+    val = idx[2::3] or idx[-1:]
+    return [i for i in idx if i not in val], val

@@ -56,13 +56,24 @@ def add_arguments(p) -> None:
     p.add_argument("--bands", type=int, default=16, help="gradient: GCC weighting bands")
     p.add_argument("--eval-every", type=int, default=25,
                    help="gradient: steps between hard evaluations")
+    p.add_argument("--no-early-stopping", action="store_true",
+                   help="gradient with --validate: descend on all of each fold's training "
+                        "recordings and take the best checkpoint on them (the in-sample "
+                        "protocol, scored held out)")
+    p.add_argument("--patience", type=int, default=4,
+                   help="gradient with --validate: stop after this many hard evaluations "
+                        "without a better early-stopping value")
     p.add_argument("--fixed-ear-distance", action="store_true",
                    help="gradient: hold D fixed as the other methods do")
     p.add_argument("--write-config", type=Path, help="store the best parameters as TOML")
     p.add_argument("--plots", type=Path, help="folder for PNG figures like the paper's Fig. 7-13")
     p.add_argument("--validate", default=None,
                    help="grid and tpe: rank configurations (trials) by their cross-validated "
-                        "objective, the thresholds fitted on the training folds: loo, kfold:K, "
+                        "objective, the thresholds fitted on the training folds; gradient: one "
+                        "descent per fold on its training recordings, early stopping on every "
+                        "third of them, each held-out recording scored with its fold's result; "
+                        "track: each fold's choice of the tracker on its training recordings: "
+                        "loo, kfold:K, "
                         "split (train on split train, score split test; with --split all), "
                         "auto (loo up to 20 recordings, else kfold:5; the grid's default) or "
                         "none (the paper's in-sample protocol; the default of tpe and "
@@ -195,22 +206,52 @@ def _tpe_nested_report(args, recs, folds, space, base) -> dict:
     return report
 
 
-def _no_validation(args) -> None:
-    if args.validate not in (None, "none"):
-        raise ValueError(f"--validate {args.validate} works with --method grid so far; "
-                         f"--method {args.method} is in-sample (--validate none)")
-
-
 def _gradient(args, recs, space, base):
-    from ...tuning.gradient import gradient_tune
+    """Gradient tuning; with ``--validate``, one descent per fold on its training
+    recordings (early stopping on every third of them), each held-out recording scored
+    with its fold's result, beside the descent on all recordings (in-sample)."""
+    from ...tuning.gradient import early_stopping_split, gradient_tune
+    from ...tuning.validation import parse_validate
 
-    _no_validation(args)
-    res = gradient_tune(recs, base, args.objective, args.steps, args.lr, args.bands, args.lam,
-                        args.eval_every, not args.fixed_ear_distance,
-                        progress=not args.no_progress)
-    print(f"gradient: hard {args.objective} {res.start_value:.4f} at the start, "
-          f"{res.best_value:.4f} after {res.n_steps} steps", file=sys.stderr)
-    return res.best_params, res.n_evaluated, [(args.objective, res.best_params)]
+    if args.nested:
+        raise ValueError("--nested works with --method grid and tpe; gradient's --validate "
+                         "already scores each recording with a descent that never saw it")
+    folds = parse_validate(args.validate or "none", len(recs), [r.split for r in recs])
+
+    def tune(indices, label):
+        if not folds or args.no_early_stopping:
+            return gradient_tune([recs[i] for i in indices], base, args.objective, args.steps, args.lr,
+                                 args.bands, args.lam, args.eval_every, not args.fixed_ear_distance,
+                                 progress=not args.no_progress)
+        descent, val = early_stopping_split(indices)
+        res = gradient_tune([recs[i] for i in descent], base, args.objective, args.steps, args.lr,
+                            args.bands, args.lam, args.eval_every, not args.fixed_ear_distance,
+                            progress=not args.no_progress, validation=[recs[i] for i in val],
+                            patience=args.patience)
+        print(f"gradient {label}: descent on {', '.join(recs[i].id for i in descent)}, early "
+              f"stopping on {', '.join(recs[i].id for i in val)}: {args.objective} "
+              f"{res.start_value:.4f} -> {res.best_value:.4f} after {res.n_steps} steps", file=sys.stderr)
+        return res
+
+    res = tune(range(len(recs)), "on all recordings")
+    n_eval = res.n_evaluated
+    if folds:
+        chosen = []
+        for f, held in enumerate(folds):
+            r = tune([i for i in range(len(recs)) if i not in held],
+                     f"fold {f + 1}/{len(folds)} (without {', '.join(recs[i].id for i in held)})")
+            chosen.append(r.best_params)
+            n_eval += r.n_evaluated
+        args.validation = _held_out_report(args, recs, folds, res.best_params, lambda f: chosen[f])
+        args.validation["selection"] = (
+            f"each fold's descent on all its training recordings, the best checkpoint on them "
+            f"({args.objective}, no early stopping)" if args.no_early_stopping else
+            f"each fold's descent on its training recordings, early stopping on every third of "
+            f"them ({args.objective})")
+    else:
+        print(f"gradient: hard {args.objective} {res.start_value:.4f} at the start, "
+              f"{res.best_value:.4f} after {res.n_steps} steps", file=sys.stderr)
+    return res.best_params, n_eval, [(args.objective, res.best_params)]
 
 
 def _tpe(args, recs, space, base):
