@@ -17,8 +17,14 @@ def example():
     return load_dataset(example_path())
 
 
-def floor(objectives, min_f1):
-    """The joint objective, +inf where the weighted F1 is below ``min_f1`` (by hand)."""
+def floor(objectives, min_f1, rows=None, min_recall=0.0):
+    """The joint objective, +inf where the weighted F1 is below ``min_f1`` or the
+    weighted recall of ``rows`` (tp / n_speech per recording) below ``min_recall``
+    (by hand)."""
+    if min_recall > 0:
+        recall = sum(r.weight * r.tp / r.n_speech for r in rows) / sum(r.weight for r in rows)
+        if recall < min_recall:
+            return math.inf
     return math.inf if -objectives["classification"] < min_f1 else objectives["joint"]
 
 
@@ -36,8 +42,8 @@ def test_parse_validate():
         parse_validate("split", 2, ["train", "train"])
 
 
-@pytest.mark.parametrize("min_f1", [0.0, 0.5])
-def test_grid_cross_validation_equals_a_loop_over_folds(example, min_f1):
+@pytest.mark.parametrize("min_f1, min_recall", [(0.0, 0.0), (0.5, 0.0), (0.0, 0.6)])
+def test_grid_cross_validation_equals_a_loop_over_folds(example, min_f1, min_recall):
     recs = example.split("all")
     assert len(recs) >= 3
     space = SearchSpace(voice=("srmr", "po"), timing=("phat",), frame_s=(0.2, 0.3, 0.1),
@@ -45,7 +51,7 @@ def test_grid_cross_validation_equals_a_loop_over_folds(example, min_f1):
     base = Params(ear_distance_m=example.ear_distance_m)
     folds = parse_validate("loo", len(recs))
     res = grid_search(recs, space, base, dtype=torch.float64, progress=False, folds=folds,
-                      min_f1=min_f1)
+                      min_f1=min_f1, min_recall=min_recall)
     pairs = threshold_pairs(space).tolist()
     held = {}
     for vi, v in enumerate(res.voices):
@@ -58,7 +64,7 @@ def test_grid_cross_validation_equals_a_loop_over_folds(example, min_f1):
                 chosen, admissible = [], True
                 for k in range(len(recs)):
                     train = [[r for j, r in enumerate(rows) if j != k] for rows in per_pair]
-                    values = [floor(objectives_of(t, f), min_f1) for t in train]
+                    values = [floor(objectives_of(t, f), min_f1, t, min_recall) for t in train]
                     best = min(range(len(pairs)), key=lambda i: (values[i], i))
                     assert int(res.held_out_pair["joint"][vi, 0, fi, si, k]) == best
                     chosen.append(per_pair[best][k])
@@ -69,7 +75,7 @@ def test_grid_cross_validation_equals_a_loop_over_folds(example, min_f1):
                 assert math.isinf(got) if math.isinf(ref) else got == pytest.approx(ref, rel=1e-9)
                 held[(vi, fi, si)] = ref
                 # in-sample, under the same floor
-                values = [floor(objectives_of(rows, f), min_f1) for rows in per_pair]
+                values = [floor(objectives_of(rows, f), min_f1, rows, min_recall) for rows in per_pair]
                 assert float(res.best["joint"][vi, 0, fi, si]) == pytest.approx(min(values),
                                                                                 rel=1e-9)
     finite = [k for k, v in held.items() if math.isfinite(v)]

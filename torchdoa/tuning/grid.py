@@ -180,7 +180,7 @@ class GridTable:
 
     def __init__(self, shape, n_pairs: int, keep_all: Optional[str] = None,
                  folds: Optional[List[List[int]]] = None, nested: bool = False,
-                 n_recordings: int = 0, min_f1: float = 0.0):
+                 n_recordings: int = 0, min_f1: float = 0.0, min_recall: float = 0.0):
         self.best = {o: torch.full(shape, math.inf, dtype=torch.float64) for o in OBJECTIVES}
         self.best_pair = {o: torch.zeros(shape, dtype=torch.long) for o in OBJECTIVES}
         self.mean_finite = {o: torch.full(shape, math.nan, dtype=torch.float64)
@@ -190,6 +190,7 @@ class GridTable:
                            if keep_all else None)
         self.folds = folds
         self.min_f1 = float(min_f1)
+        self.min_recall = float(min_recall)
         self.held_out = ({o: torch.full(shape, math.inf, dtype=torch.float64) for o in OBJECTIVES}
                          if folds else None)
         self.held_out_pair = ({o: torch.zeros(tuple(shape) + (len(folds),), dtype=torch.long)
@@ -220,7 +221,8 @@ class GridTable:
                 for ti in range(T):
                     obj = floor_f1(objectives_from_counts(  # (P, R) counts -> (P,)
                         n_good[vi, :, si].T, n_speech[:, si], tp[vi, :, si].T,
-                        sse[vi, ti, :, si].T, weights, frame_s, lam), self.min_f1)
+                        sse[vi, ti, :, si].T, weights, frame_s, lam), self.min_f1, self.min_recall,
+                        weights)
                     at = (vi, ti, fi, si)
                     if self.all_values is not None:
                         self.all_values[at] = obj[self.keep_all]
@@ -242,13 +244,13 @@ class GridTable:
                   frame_s: float, lam: float) -> None:
         """Cross-validate one configuration from its ``(P, R)`` counts (and the inner
         loop of nested cross-validation)."""
-        cv = cross_validate(counts, weights, frame_s, lam, self.folds, self.min_f1)
+        cv = cross_validate(counts, weights, frame_s, lam, self.folds, self.min_f1, self.min_recall)
         for o in OBJECTIVES:
             self.held_out[o][at] = cv[o][o]
             self.held_out_pair[o][at] = cv[o]["picks"]
         if self.inner is None:
             return
-        inner = nested_values(counts, weights, frame_s, lam, self.folds, self.min_f1)
+        inner = nested_values(counts, weights, frame_s, lam, self.folds, self.min_f1, self.min_recall)
         for o in OBJECTIVES:
             self.inner[o][at] = inner[o]
             held = cv[o]["counts"]
@@ -261,7 +263,7 @@ def grid_search(recordings: Sequence[Recording], space: SearchSpace = SearchSpac
                 progress: bool = True, keep_all: Optional[str] = None,
                 workers: Optional[int] = None,
                 folds: Optional[List[List[int]]] = None, nested: bool = False,
-                min_f1: float = 0.0) -> GridResult:
+                min_f1: float = 0.0, min_recall: float = 0.0) -> GridResult:
     """Every combination of the grid, none sampled or skipped.
 
     ``base`` gives everything the space does not vary: the ear distance, speed of
@@ -281,7 +283,8 @@ def grid_search(recordings: Sequence[Recording], space: SearchSpace = SearchSpac
     cross-validated from the same counts (``held_out``, ``held_out_pair``); ``nested``
     adds the inner loop of nested cross-validation (:meth:`GridResult.nested`).
     ``min_f1``: no threshold pair whose (training) sigma-weighted F1 is below it can be
-    chosen, in-sample or in a fold (:func:`~torchdoa.tuning.validation.floor_f1`).
+    chosen, in-sample or in a fold (:func:`~torchdoa.tuning.validation.floor_f1`);
+    ``min_recall`` the same for the sigma-weighted recall.
     """
     if not recordings:
         raise ValueError("no recordings to search on (is the split empty?)")
@@ -294,7 +297,7 @@ def grid_search(recordings: Sequence[Recording], space: SearchSpace = SearchSpac
     weights = torch.tensor([r.weight for r in recordings], dtype=torch.float64)
     K = max_lag(base.ear_distance_m, fs, base.c)
     table = GridTable((len(voices), len(timings), len(frames_s), len(steps)), len(pairs),
-                      keep_all, folds, nested, len(recordings), min_f1)
+                      keep_all, folds, nested, len(recordings), min_f1, min_recall)
     audio = [r.audio.to(dtype) for r in recordings]
     bar = tqdm(total=len(frames_s) * len(recordings), desc="grid: features", unit="rec",
                disable=not progress)

@@ -52,13 +52,23 @@ def parse_validate(text: str, n_recordings: int, splits: Optional[Sequence[str]]
     return folds
 
 
-def floor_f1(objectives: Dict[str, torch.Tensor], min_f1: float) -> Dict[str, torch.Tensor]:
+def floor_f1(objectives: Dict[str, torch.Tensor], min_f1: float, min_recall: float = 0.0,
+             weights: Optional[torch.Tensor] = None) -> Dict[str, torch.Tensor]:
     """The objectives with ``+inf`` wherever the sigma-weighted F1 is below ``min_f1``
-    (``--min-f1``): a threshold pair that keeps too few frames cannot win, however
-    accurate they were. ``min_f1 = 0`` leaves the paper's objectives unchanged."""
-    if min_f1 <= 0:
+    (``--min-f1``), or the sigma-weighted recall (``weights`` ``(recordings,)``, the
+    objectives' per-recording ``recall`` ``(..., recordings)``) below ``min_recall``
+    (``--min-recall``): a threshold pair that keeps too few frames, or too few of the
+    speech frames, cannot win, however accurate they were. Both 0 leave the paper's
+    objectives unchanged."""
+    if min_f1 <= 0 and min_recall <= 0:
         return objectives
     low = -objectives["classification"] < min_f1
+    if min_recall > 0:
+        if weights is None:
+            raise ValueError("a recall floor needs the recordings' weights")
+        w = weights.to(objectives["recall"].dtype)
+        recall = (objectives["recall"] * w).sum(-1) / w.sum(-1)
+        low = low | (recall < min_recall)
     out = dict(objectives)
     for o in OBJECTIVES:
         out[o] = torch.where(low, torch.full_like(objectives[o], math.inf), objectives[o])
@@ -67,16 +77,17 @@ def floor_f1(objectives: Dict[str, torch.Tensor], min_f1: float) -> Dict[str, to
 
 def fold_pairs(n_good: torch.Tensor, n_speech: torch.Tensor, tp: torch.Tensor,
                sse: torch.Tensor, weights: torch.Tensor, frame_s: float, lam: float,
-               folds: Sequence[Sequence[int]], min_f1: float = 0.0) -> Dict[str, torch.Tensor]:
+               folds: Sequence[Sequence[int]], min_f1: float = 0.0, min_recall: float = 0.0
+               ) -> Dict[str, torch.Tensor]:
     """Each fold's best pair on its training recordings, for every objective: counts
     ``(P, R)`` (``n_speech`` ``(R,)``) -> per objective ``(folds,)`` pair indices (the
     first of equal values, as the grid's ``argmin``)."""
-    return fold_fits(n_good, n_speech, tp, sse, weights, frame_s, lam, folds, min_f1)[0]
+    return fold_fits(n_good, n_speech, tp, sse, weights, frame_s, lam, folds, min_f1, min_recall)[0]
 
 
 def fold_fits(n_good: torch.Tensor, n_speech: torch.Tensor, tp: torch.Tensor,
               sse: torch.Tensor, weights: torch.Tensor, frame_s: float, lam: float,
-              folds: Sequence[Sequence[int]], min_f1: float = 0.0
+              folds: Sequence[Sequence[int]], min_f1: float = 0.0, min_recall: float = 0.0
               ) -> Tuple[Dict[str, torch.Tensor], Dict[str, torch.Tensor]]:
     """:func:`fold_pairs` and, per objective, each fold's ``(folds,)`` training value at
     its pick (``+inf`` where no pair is admissible on its training recordings).
@@ -91,7 +102,7 @@ def fold_fits(n_good: torch.Tensor, n_speech: torch.Tensor, tp: torch.Tensor,
                                      n_speech[idx].unsqueeze(1), tp[:, idx].transpose(0, 1),
                                      sse[:, idx].transpose(0, 1), weights[idx].unsqueeze(1),
                                      frame_s, lam)
-        obj = floor_f1(obj, min_f1)
+        obj = floor_f1(obj, min_f1, min_recall, weights[idx].unsqueeze(1))
         best = {o: torch.min(obj[o], -1) for o in OBJECTIVES}
         return ({o: b.indices for o, b in best.items()}, {o: b.values for o, b in best.items()})
     picks: Dict[str, List[torch.Tensor]] = {o: [] for o in OBJECTIVES}
@@ -99,7 +110,7 @@ def fold_fits(n_good: torch.Tensor, n_speech: torch.Tensor, tp: torch.Tensor,
     for train in trains:
         t = torch.tensor(train)
         obj = floor_f1(objectives_from_counts(n_good[:, t], n_speech[t], tp[:, t], sse[:, t],
-                                              weights[t], frame_s, lam), min_f1)
+                                              weights[t], frame_s, lam), min_f1, min_recall, weights[t])
         for o in OBJECTIVES:
             b = torch.min(obj[o], -1)
             picks[o].append(b.indices)
@@ -125,8 +136,8 @@ def held_out_counts(counts: Dict[str, torch.Tensor], picks: torch.Tensor,
 
 
 def cross_validate(counts: Dict[str, torch.Tensor], weights: torch.Tensor, frame_s: float,
-                   lam: float, folds: Sequence[Sequence[int]], min_f1: float = 0.0
-                   ) -> Dict[str, Dict[str, torch.Tensor]]:
+                   lam: float, folds: Sequence[Sequence[int]], min_f1: float = 0.0,
+                   min_recall: float = 0.0) -> Dict[str, Dict[str, torch.Tensor]]:
     """One configuration's cross-validated scores from its counts at every pair
     (``n_good``, ``tp``, ``sse`` ``(P, R)``, ``n_speech`` ``(R,)``).
 
@@ -139,7 +150,7 @@ def cross_validate(counts: Dict[str, torch.Tensor], weights: torch.Tensor, frame
     ``+inf``.
     """
     picks, fitted = fold_fits(counts["n_good"], counts["n_speech"], counts["tp"], counts["sse"],
-                              weights, frame_s, lam, folds, min_f1)
+                              weights, frame_s, lam, folds, min_f1, min_recall)
     out = {}
     for o in OBJECTIVES:
         held = held_out_counts(counts, picks[o], folds)
@@ -158,8 +169,8 @@ def cross_validate(counts: Dict[str, torch.Tensor], weights: torch.Tensor, frame
 
 
 def nested_values(counts: Dict[str, torch.Tensor], weights: torch.Tensor, frame_s: float,
-                  lam: float, folds: Sequence[Sequence[int]], min_f1: float = 0.0
-                  ) -> Dict[str, torch.Tensor]:
+                  lam: float, folds: Sequence[Sequence[int]], min_f1: float = 0.0,
+                  min_recall: float = 0.0) -> Dict[str, torch.Tensor]:
     """The inner loop of nested cross-validation for one configuration: for each outer
     fold, the configuration's leave-one-recording-out objective on that fold's
     training recordings alone (the held-out recordings take no part).
@@ -174,7 +185,7 @@ def nested_values(counts: Dict[str, torch.Tensor], weights: torch.Tensor, frame_
         sub = {k: counts[k][..., train] for k in ("n_good", "tp", "sse")}
         sub["n_speech"] = counts["n_speech"][train]
         inner = cross_validate(sub, weights[train], frame_s, lam,
-                               [[j] for j in range(len(train))], min_f1)
+                               [[j] for j in range(len(train))], min_f1, min_recall)
         for o in OBJECTIVES:
             out[o].append(inner[o][o])
     return {o: torch.stack(v) for o, v in out.items()}

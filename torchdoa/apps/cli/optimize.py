@@ -82,6 +82,10 @@ def add_arguments(p) -> None:
                    help="grid and cross-validated tpe: no threshold pair whose "
                         "sigma-weighted F1 (on the recordings it is fitted on) is below this "
                         "can be chosen (default 0: the paper's objective as it is)")
+    p.add_argument("--min-recall", type=float, default=0.0,
+                   help="grid: no threshold pair whose sigma-weighted recall of the speech "
+                        "frames (on the recordings it is fitted on) is below this can be "
+                        "chosen (default 0)")
     p.add_argument("--nested", action="store_true",
                    help="grid and tpe: also nested cross-validation, an honest estimate of "
                         "the whole procedure: each outer fold's configuration is chosen by a "
@@ -97,7 +101,8 @@ def _grid(args, recs, space, base):
 
     folds = parse_validate(args.validate or "auto", len(recs), [r.split for r in recs])
     res = grid_search(recs, space, base, args.lam, progress=not args.no_progress,
-                      folds=folds or None, nested=args.nested, min_f1=args.min_f1)
+                      folds=folds or None, nested=args.nested, min_f1=args.min_f1,
+                      min_recall=args.min_recall)
     held = bool(folds)
     bests = [(name, res.argbest(name, held)) for name in OBJECTIVE_NAMES]
     if held:
@@ -257,6 +262,9 @@ def _gradient(args, recs, space, base):
 def _tpe(args, recs, space, base):
     from ...tuning.tpe import tpe_search
     from ...tuning.validation import parse_validate
+
+    if args.min_recall > 0:
+        raise ValueError("--min-recall works with --method grid so far; tpe takes --min-f1")
 
     folds = parse_validate(args.validate or "none", len(recs), [r.split for r in recs])
     if args.nested and not folds:
