@@ -102,7 +102,8 @@ def test_the_space_file_is_the_default_space_and_bad_entries_are_refused():
         TrackSpace.from_dict({"low": [1.0, 2.0]})
 
 
-def test_each_fold_takes_the_candidate_best_on_its_training_recordings():
+@pytest.mark.parametrize("false_weight", [1.0, 4.0])
+def test_each_fold_takes_the_candidate_best_on_its_training_recordings(false_weight):
     """The batched search's metrics against each candidate run alone through the pipeline
     and the single-stream tracker module, and each fold's choice against the argmin of
     the recount over its training recordings."""
@@ -110,12 +111,12 @@ def test_each_fold_takes_the_candidate_best_on_its_training_recordings():
     from torchdoa.core.tracking import recording_track, score_recording_track
     from torchdoa.io.config import Params
     from torchdoa.io.dataset import example_path, load_dataset
-    from torchdoa.tuning.track import DEFAULT_SPACE, track_cost, track_search
+    from torchdoa.tuning.track import DEFAULT_SPACE, track_search
 
     recs = load_dataset(example_path()).recordings
     base = Params(ear_distance_m=0.18)
     folds = [[i] for i in range(len(recs))]
-    res = track_search(recs, base, DEFAULT_SPACE, n=6, folds=folds, seed=3)
+    res = track_search(recs, base, DEFAULT_SPACE, n=6, folds=folds, seed=3, false_weight=false_weight)
     assert res.candidates[0] == base and len({(c.frame_s, c.step) for c in res.candidates}) > 1
     recount = []
     for cand in res.candidates:
@@ -131,7 +132,8 @@ def test_each_fold_takes_the_candidate_best_on_its_training_recordings():
     w = [rec.weight for rec in recs]
     for held in folds:
         train = [r for r in range(len(recs)) if r not in held]
-        costs = [sum(w[r] * track_cost(recount[c][r]) for r in train) for c in range(len(recount))]
+        costs = [sum(w[r] * ((1 - m[r]["coverage"]) + false_weight * m[r]["false_track_frac"]) for r in train)
+                 for m in recount]
         assert costs[res.chosen[held[0]]] == pytest.approx(min(costs))
     assert res.held_out()[0] == res.metrics[res.chosen[0]][0]
 

@@ -153,11 +153,12 @@ def sample_candidates(space: TrackSpace, n: int, base: Params, seed: int = 0) ->
     return out
 
 
-def track_cost(metrics: dict) -> float:
+def track_cost(metrics: dict, false_weight: float = 1.0) -> float:
     """What the search minimises per recording: the share of speech time without a track
-    within 10 deg of the talker (``1 - coverage``) plus the share of non-speech time
-    with a false track, two shares of time in the same units."""
-    return (1.0 - metrics["coverage"]) + metrics["false_track_frac"]
+    within 10 deg of the talker (``1 - coverage``) plus ``false_weight`` times the share
+    of non-speech time with a false track (two shares of time in the same units; a weight
+    above 1 for a robot that must not turn to its own fan)."""
+    return (1.0 - metrics["coverage"]) + false_weight * metrics["false_track_frac"]
 
 
 def _inputs(tracks, recs):
@@ -229,10 +230,11 @@ def evaluate_candidates(candidates: Sequence[Params], recs, batch: int = 32,
     return out  # type: ignore[return-value]
 
 
-def weighted_cost(per_recording: List[dict], weights: Sequence[float], which: Sequence[int]) -> float:
+def weighted_cost(per_recording: List[dict], weights: Sequence[float], which: Sequence[int],
+                  false_weight: float = 1.0) -> float:
     """The sigma-weighted mean :func:`track_cost` over the recordings ``which``."""
     total = sum(weights[r] for r in which)
-    return sum(weights[r] * track_cost(per_recording[r]) for r in which) / total
+    return sum(weights[r] * track_cost(per_recording[r], false_weight) for r in which) / total
 
 
 @dataclass
@@ -258,19 +260,24 @@ class TrackSearch:
 
 def track_search(recs, base: Params, space: TrackSpace = DEFAULT_SPACE, n: int = 256,
                  folds: Optional[List[List[int]]] = None, seed: int = 0, batch: int = 32,
-                 progress: bool = False) -> TrackSearch:
+                 progress: bool = False, false_weight: float = 1.0) -> TrackSearch:
     """Search the tracker's options (and the space's framings and thresholds) on
     ``recs`` around ``base``: the in-sample choice, and with ``folds`` (lists of
-    held-out recording indices) each fold's choice on its training recordings."""
+    held-out recording indices) each fold's choice on its training recordings, by
+    :func:`track_cost` with ``false_weight``."""
     candidates = sample_candidates(space, n, base, seed)
     metrics = evaluate_candidates(candidates, recs, batch, progress)
     weights = [r.weight for r in recs]
     everyone = list(range(len(recs)))
-    best = min(range(len(candidates)), key=lambda c: weighted_cost(metrics[c], weights, everyone))
+
+    def best_on(which):
+        costs = [weighted_cost(m, weights, which, false_weight) for m in metrics]
+        return min(range(len(candidates)), key=costs.__getitem__)
+
+    best = best_on(everyone)
     chosen: Dict[int, int] = {}
     for held in folds or []:
-        train = [r for r in everyone if r not in held]
-        pick = min(range(len(candidates)), key=lambda c: weighted_cost(metrics[c], weights, train))
+        pick = best_on([r for r in everyone if r not in held])
         for r in held:
             chosen[r] = pick
     return TrackSearch(candidates, metrics, best, chosen, folds or [])

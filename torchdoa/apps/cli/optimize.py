@@ -32,6 +32,8 @@ def add_arguments(p) -> None:
                                               "configs/track_space.toml's)")
     p.add_argument("--candidates", type=int, default=256,
                    help="track: parameter sets drawn (a Sobol sequence; the --config's first)")
+    p.add_argument("--false-weight", type=float, default=1.0,
+                   help="track: the cost is (1 - coverage) + this times the false-track share")
     p.add_argument("--trials", type=int, default=1000,
                    help="tpe: the trials this run adds (a resumed study keeps its earlier "
                         "ones and gains N more)")
@@ -396,8 +398,10 @@ def _track(args, recs, base) -> int:
     if not args.space and get_selector(base.voice).probability:
         space = replace(space, low=None, width=None)  # p > 0.5 is a definition, not a threshold
     t0 = time.perf_counter()
+    if not args.false_weight >= 0:
+        raise ValueError(f"--false-weight must be >= 0, got {args.false_weight}")
     res = track_search(recs, base, space, args.candidates, folds, args.seed,
-                       progress=not args.no_progress)
+                       progress=not args.no_progress, false_weight=args.false_weight)
     wall = time.perf_counter() - t0
     best = replace(res.candidates[res.best], track=True)
     weights = [r.weight for r in recs]
@@ -406,11 +410,12 @@ def _track(args, recs, base) -> int:
     held = res.held_out()
     report = {
         "method": "track", "n_evaluated": len(res.candidates), "wall_s": wall,
-        "objective_name": "track_cost (1 - coverage + false_track_frac)",
+        "objective_name": f"track_cost (1 - coverage + {args.false_weight:g} * false_track_frac)",
+        "false_weight": args.false_weight,
         "best": {"params": params_record(best) | track_record(best),
-                 "track_cost": weighted_cost(ins, weights, everyone)},
+                 "track_cost": weighted_cost(ins, weights, everyone, args.false_weight)},
         "base": {"track": weighted_track_metrics(res.metrics[0], weights),
-                 "track_cost": weighted_cost(res.metrics[0], weights, everyone)},
+                 "track_cost": weighted_cost(res.metrics[0], weights, everyone, args.false_weight)},
         "in_sample": {"track": weighted_track_metrics(ins, weights),
                       "recordings": {r.id: m for r, m in zip(recs, ins, strict=True)}},
     }
@@ -418,7 +423,7 @@ def _track(args, recs, base) -> int:
         report["validation"] = {
             "scheme": args.validate or "auto", "folds": [[recs[i].id for i in f] for f in folds],
             "held_out": {"track": weighted_track_metrics(held, weights),
-                         "track_cost": weighted_cost(held, weights, everyone),
+                         "track_cost": weighted_cost(held, weights, everyone, args.false_weight),
                          "recordings": {r.id: m for r, m in zip(recs, held, strict=True)}},
             "chosen": {recs[r].id: params_record(res.candidates[c]) | track_record(res.candidates[c])
                        for r, c in res.chosen.items()}}
