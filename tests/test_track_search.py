@@ -155,3 +155,12 @@ def test_optimize_track_writes_a_config_that_evaluate_scores_the_same(tmp_path):
     ev = json.loads(done.stdout)
     for key, value in report["in_sample"]["track"].items():
         assert ev["track"][key] == pytest.approx(value, abs=1e-9), key
+
+
+def test_the_functional_defaults_are_the_params_defaults():
+    # functional/ cannot import io/, so run_tracker keeps its own copy of the defaults
+    from torchdoa.functional.tracking import DEFAULT_OPTIONS, TRACK_OPTIONS
+    from torchdoa.io.config import Params
+
+    assert set(DEFAULT_OPTIONS) == set(TRACK_OPTIONS)
+    assert DEFAULT_OPTIONS == {k: getattr(Params(), "track_" + k) for k in TRACK_OPTIONS}

@@ -34,6 +34,21 @@ def err_deg(a, b):
     return (a - b + 180) % 360 - 180
 
 
+def save_frames(track, path):
+    """A pipeline track's tracker inputs, for a process that never imports torchdoa."""
+    from torchdoa.core.tracking import measurement_weight
+
+    torch.save({"t": track.times.double(), "az": track.azimuth.double(), "good": track.good.bool(),
+                "w": measurement_weight(track.confidence)}, path)
+
+
+def run_without_torchdoa(code: str) -> None:
+    """Run ``code`` in a fresh Python that must never import torchdoa."""
+    code += '\nimport sys\nassert "torchdoa" not in sys.modules\n'
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+
+
 def test_constant_velocity_talker_is_followed_with_bounded_error():
     truth = -40.0 + 8.0 * torch.arange(100, dtype=torch.float64) * DT  # -40 .. +39 deg
     out, _ = stream(truth)
@@ -105,7 +120,7 @@ def test_track_metrics_against_hand_counts():
 
 def test_scripted_tracker_streams_the_offline_columns_and_loads_without_torchdoa(tmp_path):
     from torchdoa.core.pipeline import Pipeline
-    from torchdoa.core.tracking import TalkerTracker, measurement_weight, recording_track
+    from torchdoa.core.tracking import TalkerTracker, recording_track
     from torchdoa.io.config import Params
     from torchdoa.io.dataset import example_path, load_dataset
 
@@ -116,8 +131,7 @@ def test_scripted_tracker_streams_the_offline_columns_and_loads_without_torchdoa
     assert offline[:, 4].sum() > 0
     path = tmp_path / "tracker.ts"
     torch.jit.save(torch.jit.script(TalkerTracker(params)), str(path))
-    torch.save({"t": track.times.double(), "az": track.azimuth.double(), "good": track.good.bool(),
-                "w": measurement_weight(track.confidence)}, tmp_path / "frames.pt")
+    save_frames(track, tmp_path / "frames.pt")
     code = f"""
 import sys, torch
 m = torch.jit.load({str(path)!r})
@@ -129,10 +143,8 @@ for i in range(d["t"].numel()):
     out, state = m(d["t"][i], d["az"][i], d["w"][i], d["good"][i], yaw, state)
     rows.append(out)
 torch.save(torch.stack(rows), {str(tmp_path / 'streamed.pt')!r})
-assert "torchdoa" not in sys.modules
 """
-    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
-    assert done.returncode == 0, done.stderr
+    run_without_torchdoa(code)
     streamed = torch.load(tmp_path / "streamed.pt")
     assert torch.allclose(streamed, offline, equal_nan=True)
 
@@ -165,10 +177,8 @@ for i in range(0, audio.shape[1], 160):
     rows.append(r)
     tracks.append(t)
 torch.save((torch.cat(rows), torch.cat(tracks), meta["track_columns"]), {str(tmp_path / 'out.pt')!r})
-assert "torchdoa" not in sys.modules
 """
-    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
-    assert done.returncode == 0, done.stderr
+    run_without_torchdoa(code)
     rows, tracks, columns = torch.load(tmp_path / "out.pt")
     assert columns[:5] == ["track_azimuth_deg", "track_std_deg", "track_id", "p_front", "active"]
     track = Pipeline(Params()).estimate(rec.audio)
@@ -186,7 +196,7 @@ def test_pt2_tracker_step_loads_without_torchdoa_and_gives_the_offline_track(tmp
     from dataclasses import replace
 
     from torchdoa.core.pipeline import Pipeline
-    from torchdoa.core.tracking import measurement_weight, recording_track
+    from torchdoa.core.tracking import recording_track
     from torchdoa.io.config import Params
     from torchdoa.io.dataset import example_path, load_dataset
 
@@ -200,8 +210,7 @@ def test_pt2_tracker_step_loads_without_torchdoa_and_gives_the_offline_track(tmp
     track = Pipeline(params).estimate(rec.audio)
     offline = recording_track(track, rec, params)
     assert offline[:, 4].sum() > 0
-    torch.save({"t": track.times.double(), "az": track.azimuth.double(), "good": track.good.bool(),
-                "w": measurement_weight(track.confidence)}, tmp_path / "frames.pt")
+    save_frames(track, tmp_path / "frames.pt")
     code = f"""
 import json, sys, torch
 extra = {{"torchdoa.json": ""}}
@@ -223,10 +232,8 @@ for i in range(d["t"].numel()):
     out, *state = m(d["t"][i], d["az"][i], d["w"][i], d["good"][i], yaw, *state)
     rows.append(out)
 torch.save(torch.stack(rows), {str(tmp_path / 'streamed.pt')!r})
-assert "torchdoa" not in sys.modules
 """
-    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
-    assert done.returncode == 0, done.stderr
+    run_without_torchdoa(code)
     streamed = torch.load(tmp_path / "streamed.pt")
     assert torch.allclose(streamed, offline, equal_nan=True)
 

@@ -11,6 +11,7 @@ from ..io.columns import AZIMUTH, CONFIDENCE, GOOD, TIME
 from ..io.config import Params
 
 __all__ = ["TalkerTracker", "ExportedTrackStep", "track_columns", "measurement_weight", "tracker_options",
+           "track_confidence_and_yaw", "track_reference", "score_recording_track",
            "save_tracker_program", "save_tracking_stream", "TRACK_COLUMNS", "STATE_NAMES"]
 
 
@@ -73,30 +74,53 @@ def track_columns(times: Tensor, azimuth: Tensor, good: Tensor, confidence: Tens
     return torch.stack(rows)
 
 
+def track_confidence_and_yaw(track, rec) -> Tuple[Tensor, Tensor]:
+    """What the tracker reads of a pipeline :class:`~torchdoa.core.pipeline.Track` beside
+    its times, azimuths and good flags: each frame's confidence (100, one clear peak,
+    where the track has none) and the head's yaw in degrees at the frame times (from
+    ``rec``'s ``REC.yaw.csv``, 0 without one), each ``(frames,)``."""
+    conf = track.confidence if track.confidence is not None else torch.full_like(track.times, 100.0)
+    yaw = getattr(rec, "yaw", None) if rec is not None else None
+    yaw_deg = yaw.at(track.times).double() if yaw is not None \
+        else torch.zeros_like(track.times, dtype=torch.float64)
+    return conf, yaw_deg
+
+
 def recording_track(track, rec, params: Params = Params(), yaw_deg: Optional[Tensor] = None) -> Tensor:
     """The tracker over a pipeline :class:`~torchdoa.core.pipeline.Track` of a
     recording, with the recording's yaw track (``REC.yaw.csv``) unless ``yaw_deg``
     ``(frames,)`` is given: ``(frames, 6)``."""
-    if yaw_deg is None and rec is not None and rec.yaw is not None:
-        yaw_deg = rec.yaw.at(track.times)
-    conf = track.confidence if track.confidence is not None else torch.full_like(track.times, 100.0)
-    return track_columns(track.times, track.azimuth, track.good, conf, params, yaw_deg)
+    conf, rec_yaw = track_confidence_and_yaw(track, rec)
+    return track_columns(track.times, track.azimuth, track.good, conf, params,
+                         rec_yaw if yaw_deg is None else yaw_deg)
 
 
-def score_recording_track(columns: Tensor, times: Tensor, rec) -> dict:
-    """:func:`~torchdoa.functional.metrics.track_metrics` of tracker ``columns``
-    ``(frames, 6)`` at ``times`` against ``rec``'s labels."""
-    from ..functional.metrics import track_metrics
-
+def track_reference(times: Tensor, rec) -> dict:
+    """``rec``'s labels at frame ``times`` ``(frames,)`` as
+    :func:`~torchdoa.functional.metrics.track_metrics` reads them (``speech``, ``truth``,
+    ``row``, ``row_start_s``, ``row_end_az`` and, where the head turns, ``yaw`` and
+    ``row_end_yaw``): the same for every tracker run over those frames."""
     lab = rec.labels
     speech, truth = lab.frames(times)
-    row = torch.searchsorted(lab.start_s.contiguous(), times.double(), right=True) - 1
-    yaw = end_yaw = None
+    ref = {"speech": speech, "truth": truth,
+           "row": torch.searchsorted(lab.start_s.contiguous(), times.double(), right=True) - 1,
+           "row_start_s": lab.start_s, "row_end_az": torch.deg2rad(lab.azimuth_end_deg),
+           "yaw": None, "row_end_yaw": None}
     if getattr(rec, "yaw", None) is not None:
-        yaw = torch.deg2rad(rec.yaw.at(times.double()).double())
-        end_yaw = torch.deg2rad(rec.yaw.at(lab.end_s.double().contiguous()).double())
-    return track_metrics(times, columns[:, 0], columns[:, 4] > 0, speech, truth, row, lab.start_s,
-                         torch.deg2rad(lab.azimuth_end_deg), yaw=yaw, row_end_yaw=end_yaw)
+        ref["yaw"] = torch.deg2rad(rec.yaw.at(times.double()).double())
+        ref["row_end_yaw"] = torch.deg2rad(rec.yaw.at(lab.end_s.double().contiguous()).double())
+    return ref
+
+
+def score_recording_track(columns: Tensor, times: Tensor, rec, reference: Optional[dict] = None) -> dict:
+    """:func:`~torchdoa.functional.metrics.track_metrics` of tracker ``columns``
+    ``(frames, 6)`` at ``times`` against ``rec``'s labels (``reference``: their
+    :func:`track_reference`, when already at hand)."""
+    from ..functional.metrics import track_metrics
+
+    r = track_reference(times, rec) if reference is None else reference
+    return track_metrics(times, columns[:, 0], columns[:, 4] > 0, r["speech"], r["truth"], r["row"],
+                         r["row_start_s"], r["row_end_az"], yaw=r["yaw"], row_end_yaw=r["row_end_yaw"])
 
 
 def weighted_track_metrics(per_recording: List[dict], weights: List[float]) -> dict:

@@ -205,14 +205,14 @@ def track_step(state: List[Tensor], time_s: Tensor, head_az: Tensor, weight: Ten
     meas = both_hypotheses(grid, a, y, kappa)
     # predicted likelihood over the uniform's
     expected = (belief.sum(-2) * meas).sum(-1) * bins
-    w = weight.to(dtype).clamp(0.0, 1.0)
+    w_frame = weight.to(dtype).clamp(0.0, 1.0)
     # the ego-noise map, in the head frame: what the rejected frames pointed at
     head_meas = both_hypotheses(grid, a, torch.zeros_like(a), kappa)
     peak = ego.amax(-1).clamp(min=1e-300)
     overlap = ((ego * head_meas).sum(-1) / peak).clamp(0.0, 1.0)
-    w = w * (1.0 - ego_suppress.to(dtype) * overlap)
+    w = w_frame * (1.0 - ego_suppress.to(dtype) * overlap)
     forget = torch.exp(-dt / ego_tc_s).unsqueeze(-1)
-    rejected = (~valid).to(dtype) * weight.to(dtype).clamp(0.0, 1.0)
+    rejected = (~valid).to(dtype) * w_frame
     ego = forget * ego + (1.0 - forget) * rejected.unsqueeze(-1) * head_meas * bins
     accept = valid & active & (expected >= gate)
     updated = belief * (floor + w.unsqueeze(-1) * meas * bins).unsqueeze(-2)

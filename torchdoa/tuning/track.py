@@ -165,7 +165,7 @@ def _inputs(tracks, recs):
     """The recordings' frame inputs padded to the longest, ``(recordings, frames)``
     each; padded frames have a NaN ratio, so no threshold selects them, and are never
     scored."""
-    from ..core.tracking import measurement_weight
+    from ..core.tracking import measurement_weight, track_confidence_and_yaw
 
     n = max(int(tr.times.numel()) for tr in tracks)
     rows = {k: [] for k in ("t", "az", "w", "ratio", "yaw")}
@@ -174,9 +174,8 @@ def _inputs(tracks, recs):
         pad = n - m
         step = float(tr.times[1] - tr.times[0]) if m > 1 else 1.0
         t = torch.cat([tr.times.double(), tr.times[-1].double() + step * torch.arange(1, pad + 1)])
-        conf = tr.confidence if tr.confidence is not None else torch.full_like(tr.times, 100.0)
-        yaw = torch.deg2rad(rec.yaw.at(tr.times).double()) if rec.yaw is not None \
-            else torch.zeros(m, dtype=torch.float64)
+        conf, yaw_deg = track_confidence_and_yaw(tr, rec)
+        yaw = torch.deg2rad(yaw_deg)
         zeros = torch.zeros(pad, dtype=torch.float64)
         rows["t"].append(t)
         rows["az"].append(torch.cat([tr.azimuth.double(), zeros]))
@@ -193,7 +192,7 @@ def evaluate_candidates(candidates: Sequence[Params], recs, batch: int = 32,
     framing, birth count and number of speeds step together, ``batch`` at a time, over
     all recordings at once, each with its own thresholds' selection."""
     from ..core.pipeline import Pipeline
-    from ..core.tracking import score_recording_track
+    from ..core.tracking import score_recording_track, track_reference
 
     out: List[Optional[List[dict]]] = [None] * len(candidates)
     groups: Dict[Tuple[float, float, int, int], List[int]] = {}
@@ -212,8 +211,9 @@ def evaluate_candidates(candidates: Sequence[Params], recs, batch: int = 32,
         if (frame_s, step) not in frames:
             p0 = candidates[idx[0]]
             tracks = Pipeline(p0, recs[0].sample_rate).evaluate(recs).tracks
-            frames = {(frame_s, step): (tracks, _inputs(tracks, recs))}  # one framing at a time
-        tracks, x = frames[(frame_s, step)]
+            refs = [track_reference(tr.times, rec) for tr, rec in zip(tracks, recs, strict=True)]
+            frames = {(frame_s, step): (tracks, _inputs(tracks, recs), refs)}  # one framing at a time
+        tracks, x, refs = frames[(frame_s, step)]
         opts = {k: torch.tensor([float(getattr(candidates[i], "track_" + k)) for i in idx],
                                 dtype=torch.float64).unsqueeze(-1) for k in TRACK_OPTIONS}
         valid = select_frames(x["ratio"], torch.tensor([candidates[i].low for i in idx]),
@@ -221,7 +221,7 @@ def evaluate_candidates(candidates: Sequence[Params], recs, batch: int = 32,
         cols = run_tracker(x["t"], x["az"], x["w"], valid, x["yaw"], birth_count=birth,
                            speeds=speeds, **opts)  # (candidates, recordings, frames, 6)
         for c, i in enumerate(idx):
-            out[i] = [score_recording_track(cols[c, r, :tr.times.numel()], tr.times, rec)
+            out[i] = [score_recording_track(cols[c, r, :tr.times.numel()], tr.times, rec, refs[r])
                       for r, (tr, rec) in enumerate(zip(tracks, recs, strict=True))]
         if bar is not None:
             bar.update(len(idx))
