@@ -33,6 +33,31 @@ def fractional_delay(x: np.ndarray, delay: float) -> np.ndarray:
     return np.fft.irfft(np.fft.rfft(x) * np.exp(-2j * np.pi * f * delay), n)
 
 
+def fan_scene(snr_db: float, talker: float, noise: float, seed: int = 0, quiet_s: float = 1.0,
+              talk_s: float = 1.5, fs: int = 16000) -> torch.Tensor:
+    """``(2, time)`` float64: a fan (pink-ish noise and two blade tones) at ``noise``
+    samples of delay throughout, and from ``quiet_s`` on a voiced talker (20 harmonics
+    of a wavering 150 Hz, in syllables) at ``talker`` samples, ``snr_db`` below or above
+    the fan."""
+    rng = np.random.default_rng(seed)
+    n = int((quiet_s + talk_s) * fs)
+    t = np.arange(n) / fs
+    white = rng.standard_normal(n + fs)
+    fan = np.zeros_like(white)
+    for i in range(1, len(white)):
+        fan[i] = 0.95 * fan[i - 1] + white[i]
+    fan = fan[fs:] / np.std(fan[fs:])
+    fan += 0.5 * np.sin(2 * np.pi * 230 * t) + 0.3 * np.sin(2 * np.pi * 460 * t + 1.0)
+    phase = 2 * np.pi * np.cumsum(150 * (1 + 0.03 * np.sin(2 * np.pi * 3 * t))) / fs
+    talk = sum(np.sin(k * phase + rng.uniform(0, 2 * np.pi)) / k for k in range(1, 21))
+    talk *= 0.3 + np.abs(np.sin(2 * np.pi * 2 * t))
+    talk[t < quiet_s] = 0.0
+    talk *= np.sqrt(np.mean(fan ** 2) / np.mean(talk[t >= quiet_s] ** 2) * 10 ** (snr_db / 10))
+    left = talk + fan
+    right = fractional_delay(talk, talker) + fractional_delay(fan, noise)
+    return torch.from_numpy(np.stack([left, right]))
+
+
 def stereo_with_delay(src: np.ndarray, delay: float, snr_db: float, rng) -> torch.Tensor:
     """Left = src, right = src delayed by ``delay`` samples, white noise at ``snr_db``."""
     left = src

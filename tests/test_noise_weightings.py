@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 import torch
-from conftest import assert_stream_rows_equal_estimate, fractional_delay
+from conftest import assert_stream_rows_equal_estimate, fan_scene
 
 from torchdoa.core.pipeline import Pipeline
 from torchdoa.functional.itd import frame_spectra, lag_basis
@@ -27,26 +27,8 @@ AWARE = ("noise_subtracted_phat", "snr_weighted_phat", "whitened_gcc")
 
 
 def scene(snr_db: float, seed: int = 0, quiet_s: float = 1.0, talk_s: float = 1.5):
-    """A fan (pink-ish noise and two blade tones) at ``NOISE`` samples throughout, and
-    from ``quiet_s`` on a voiced talker (20 harmonics of a wavering 150 Hz, in
-    syllables) at ``TALKER`` samples, ``snr_db`` below or above the fan."""
-    rng = np.random.default_rng(seed)
-    n = int((quiet_s + talk_s) * FS)
-    t = np.arange(n) / FS
-    white = rng.standard_normal(n + FS)
-    fan = np.zeros_like(white)
-    for i in range(1, len(white)):
-        fan[i] = 0.95 * fan[i - 1] + white[i]
-    fan = fan[FS:] / np.std(fan[FS:])
-    fan += 0.5 * np.sin(2 * np.pi * 230 * t) + 0.3 * np.sin(2 * np.pi * 460 * t + 1.0)
-    phase = 2 * np.pi * np.cumsum(150 * (1 + 0.03 * np.sin(2 * np.pi * 3 * t))) / FS
-    talk = sum(np.sin(k * phase + rng.uniform(0, 2 * np.pi)) / k for k in range(1, 21))
-    talk *= 0.3 + np.abs(np.sin(2 * np.pi * 2 * t))
-    talk[t < quiet_s] = 0.0
-    talk *= np.sqrt(np.mean(fan ** 2) / np.mean(talk[t >= quiet_s] ** 2) * 10 ** (snr_db / 10))
-    left = talk + fan
-    right = fractional_delay(talk, TALKER) + fractional_delay(fan, NOISE)
-    return torch.from_numpy(np.stack([left, right]))
+    """The fan at ``NOISE`` samples and the talker at ``TALKER`` (conftest's ``fan_scene``)."""
+    return fan_scene(snr_db, TALKER, NOISE, seed, quiet_s, talk_s)
 
 
 def talk_lags(timing: str, audio: torch.Tensor, **options) -> np.ndarray:

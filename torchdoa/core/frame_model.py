@@ -56,8 +56,9 @@ class FrameModel(nn.Module):
             :mod:`torchdoa.selectors`).
         params: where each method's declared ``options`` are read (a ``Params``).
         dtype: of the fixed matrices and weights (float32 or float64).
-        models: by selector name, the ``model`` a selector that ``needs_model`` is
-            built with (e.g. a learned selector trained in memory) instead of its file.
+        models: by method name, the ``model`` a selector or weighting that
+            ``needs_model`` is built with (e.g. one trained in memory for a fold) instead
+            of its file.
     """
 
     def __init__(self, geometry: FrameGeometry, timings: Sequence[str], voices: Sequence[str],
@@ -75,7 +76,10 @@ class FrameModel(nn.Module):
         models = models or {}
         w_classes = [get_weighting(t) for t in self.timing_names]
         s_classes = [get_selector(v) for v in self.voice_names]
-        self.weightings = nn.ModuleList([cls(geometry, **_options(cls, params)) for cls in w_classes])
+        self.weightings = nn.ModuleList([
+            cls(geometry, **_options(cls, params),
+                **({"model": models[t]} if cls.needs_model and t in models else {}))
+            for t, cls in zip(self.timing_names, w_classes, strict=True)])
         self.selectors = nn.ModuleList([
             cls(geometry, **_options(cls, params),
                 **({"model": models[v]} if cls.needs_model and v in models else {}))
@@ -91,6 +95,7 @@ class FrameModel(nn.Module):
                                                 torch.float64), persistent=False)
         # What at_hop rebuilds from; the weightings' options, for the lattice's cache keys.
         self.params = params
+        self.models = models
         self.options = repr(sorted({k: v for cls in w_classes
                                     for k, v in _options(cls, params).items()}.items()))
         self._at_hop: Dict[Tuple[int, str], FrameModel] = {}
@@ -99,10 +104,13 @@ class FrameModel(nn.Module):
 
     @classmethod
     def from_params(cls, params: Any, sample_rate: int, model: Optional[nn.Module] = None,
-                    dtype: torch.dtype = torch.float32) -> "FrameModel":
-        """The model of one parameter set: its timing method and its selector (built
-        with ``model`` where the selector takes one)."""
-        models = {params.voice: model} if model is not None else None
+                    dtype: torch.dtype = torch.float32,
+                    weighting: Optional[nn.Module] = None) -> "FrameModel":
+        """The model of one parameter set: its timing method (built with ``weighting``
+        where it takes a model) and its selector (with ``model`` where it takes one)."""
+        models = {params.voice: model} if model is not None else {}
+        if weighting is not None:
+            models[params.timing] = weighting
         return cls(geometry_of(params, sample_rate), [params.timing], [params.voice], params,
                    models, dtype)
 
@@ -115,7 +123,7 @@ class FrameModel(nn.Module):
         if key not in self._at_hop:
             geometry = FrameGeometry(self.sample_rate, self.frame_length, hop, self.max_lag,
                                      self.history_length)
-            self._at_hop[key] = FrameModel(geometry, [timing], [], self.params,
+            self._at_hop[key] = FrameModel(geometry, [timing], [], self.params, self.models,
                                            dtype=self.basis.dtype)
         return self._at_hop[key]
 

@@ -5,7 +5,7 @@ from dataclasses import dataclass, field
 from typing import Dict, List, Optional, Sequence, Tuple
 
 import torch
-from torch import Tensor
+from torch import Tensor, nn
 
 from ..functional.framing import frame_times
 from ..functional.head import azimuth_from_itd
@@ -115,11 +115,12 @@ class Pipeline:
     """
 
     def __init__(self, params: Params = Params(), sample_rate: int = 16000,
-                 dtype: torch.dtype = torch.float32, selector: Optional[FrameSelector] = None):
+                 dtype: torch.dtype = torch.float32, selector: Optional[FrameSelector] = None,
+                 weighting: Optional[nn.Module] = None):
         self.params = params
         self.sample_rate = sample_rate
         self.dtype = dtype
-        self.model = FrameModel.from_params(params, sample_rate, selector, dtype)
+        self.model = FrameModel.from_params(params, sample_rate, selector, dtype, weighting)
         geo = self.model.geometry
         self.frame_length, self.hop = geo.frame_length, geo.hop
         self.max_lag, self.history_length = geo.max_lag, geo.history_length

@@ -16,7 +16,7 @@ module's compute per chunk, a twentieth of a millisecond, is left out).
 """
 import math
 from dataclasses import asdict, dataclass
-from typing import Callable, Dict, List, Optional, Sequence, Union
+from typing import Callable, Dict, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 import torch
@@ -31,6 +31,7 @@ from ..selectors import get_selector
 from ..selectors.gated import ConfidenceGated
 from ..tuning.selector_training import recording_selector_frames, selector_dataset, train_selector
 from ..tuning.thresholds import fit_without, track_frames
+from ..weightings import get_weighting
 from .latency import CHUNK_S, StreamRun, onset_latencies
 
 # The selectors compared by default (any registered selector may be named); those
@@ -243,13 +244,19 @@ def weightings_header(focus: Sequence[str]) -> str:
 def compare_weightings(recordings: Sequence[Recording], params: Params, weightings: Sequence[str],
                        frames: Sequence[float] = (0.34,), objective: str = "joint",
                        lam: float = 0.5, tolerance_deg: float = 20.0, chunk_s: float = CHUNK_S,
+                       weighting_steps: int = 400,
                        progress: Optional[Callable[[str], None]] = None) -> List[WeightingRow]:
     """Timing methods side by side with ``params``' selector, leave-one-recording-out:
     the selector's thresholds fitted on the other recordings for each held-out one (a
     probability selector decides ``p > 0.5``), F1, MSE and MAE as in
     :func:`compare_selectors`, each recording's own held-out MAE, the onset latency, and
     the TorchScript module's compute per ``chunk_s`` chunk (one thread, the first
-    recording streamed)."""
+    recording streamed).
+
+    A timing method with a model (``learned_phat``) is trained per fold on the other
+    recordings alone (:func:`~torchdoa.tuning.weighting_training.fit_weighting`,
+    ``weighting_steps`` steps, at the compared frame size), never the packaged model;
+    the fold's thresholds are fitted on that model's errors of its training recordings."""
     from ..core.streaming import StreamingDOA, script
     from .latency import stream_recording
 
@@ -267,11 +274,15 @@ def compare_weightings(recordings: Sequence[Recording], params: Params, weightin
     for frame_s in frames:
         for w in weightings:
             p = params.replace(timing=w, frame_s=frame_s)
-            base = [recording_selector_frames(rec, p) for rec in recordings]
-            speech = [b["speech"] for b in base]
-            sq_err = [b["error"].square() for b in base]
-            goods = held_out_goods(p.voice, _fold_ratios(p.voice, p, recordings, base, {}, False),
-                                   speech, sq_err, weights, frame_s, objective, lam)
+            ratios = _fold_ratios(p.voice, p, recordings, [], {}, False)
+            if get_weighting(w).needs_model:
+                base, goods = _trained_weighting_goods(recordings, p, ratios, weights, objective,
+                                                       lam, weighting_steps, progress)
+            else:
+                base = [recording_selector_frames(rec, p) for rec in recordings]
+                goods = held_out_goods(p.voice, ratios, [b["speech"] for b in base],
+                                       [b["error"].square() for b in base], weights, frame_s,
+                                       objective, lam)
             length, _ = frame_geometry(frame_s, p.step, fs)
             r = score_decisions(w, frame_s, length, recordings, base, goods, weights, lam,
                                 tolerance_deg, chunk_s)
@@ -293,3 +304,31 @@ def compare_weightings(recordings: Sequence[Recording], params: Params, weightin
             if progress is not None:
                 progress(f"{w} at {frame_s:.2f} s: F1 {r.f1:.3f}, MSE {r.mse:.4f}")
     return rows
+
+
+def _trained_weighting_goods(recordings: Sequence[Recording], p: Params,
+                             ratios: List[List[torch.Tensor]], weights: torch.Tensor,
+                             objective: str, lam: float, steps: int,
+                             progress: Optional[Callable[[str], None]]
+                             ) -> Tuple[List[Dict], List[torch.Tensor]]:
+    """Each recording's frames under the model trained without it, and its good flags
+    under thresholds fitted on the fold's training recordings (their errors under the
+    fold's model)."""
+    from ..tuning.weighting_training import fit_weighting
+
+    base, goods = [], []
+    for i in range(len(recordings)):
+        others = [r for j, r in enumerate(recordings) if j != i]
+        net = fit_weighting(others, p, [p.frame_s], steps=steps)
+        fold = [recording_selector_frames(r, p, net) for r in recordings]
+        if get_selector(p.voice).probability:
+            low, high = DECISION
+        else:
+            low, high = fit_without(i, ratios[i], [b["speech"] for b in fold],
+                                    [b["error"].square() for b in fold], weights, p.frame_s,
+                                    objective, lam)
+        base.append(fold[i])
+        goods.append((ratios[i][i] > low) & (ratios[i][i] < high))
+        if progress is not None:
+            progress(f"{p.timing} at {p.frame_s:.2f} s: fold {i + 1}/{len(recordings)} trained")
+    return base, goods

@@ -50,6 +50,8 @@ class Params:
     snr_floor: float = 0.0
     snr_oversubtraction: float = 3.0
     whiten_loading: float = 0.01
+    # learned_phat: path of a saved band-weighting network; empty means the packaged one.
+    weighting_model: str = ""
     # <timing>+integrated: the time constant of the sum of confident frames' correlations.
     integrate_tc_s: float = 1.0
     # The talker tracker (functional/tracking.py): hold through pauses, random walk of a

@@ -32,13 +32,16 @@ class SelectorData:
     frame_s: Tensor
 
 
-def recording_selector_frames(rec: Recording, params: Params) -> Dict[str, Tensor]:
+def recording_selector_frames(rec: Recording, params: Params,
+                              weighting: Optional[torch.nn.Module] = None) -> Dict[str, Tensor]:
     """One recording's selector features with the ITD, speech flags and azimuth error
     of each frame of ``params``' framing (its voice is ignored): ``features (frames,
-    14)``, ``error`` (rad), ``speech``, ``times``, ``azimuth`` ``(frames,)``."""
+    14)``, ``error`` (rad), ``speech``, ``times``, ``azimuth`` ``(frames,)``.
+    ``weighting``: the model of a timing method that takes one (e.g. a fold's)."""
     fs = rec.sample_rate
     # The learned selector's rows: its 13 raw features and the frame power.
-    model = FrameModel(geometry_of(params, fs), [params.timing], ["learned"], params)
+    model = FrameModel(geometry_of(params, fs), [params.timing], ["learned"], params,
+                       {params.timing: weighting} if weighting is not None else None)
     audio = rec.audio.to(torch.float32)
     frames = frame_signal(audio, model.frame_length, model.hop)
     with torch.no_grad():

@@ -1,9 +1,9 @@
 """Timing methods (correlation weightings) by name: one file per method and a registry.
 
 >>> sorted(WEIGHTINGS)  # doctest: +NORMALIZE_WHITESPACE
-['cc', 'noise_subtracted_phat', 'noise_subtracted_phat+integrated', 'phat', 'phat+integrated',
- 'phat_beta', 'scot', 'snr_weighted_phat', 'snr_weighted_phat+integrated', 'whitened_gcc',
- 'whitened_gcc+integrated', 'xcorr']
+['cc', 'learned_phat', 'noise_subtracted_phat', 'noise_subtracted_phat+integrated', 'phat',
+ 'phat+integrated', 'phat_beta', 'scot', 'snr_weighted_phat', 'snr_weighted_phat+integrated',
+ 'whitened_gcc', 'whitened_gcc+integrated', 'xcorr']
 
 A new weighting is a :class:`Weighting` subclass and one :func:`register_weighting`
 call; the pipeline, the searches and the streaming module then take it by name.
@@ -13,6 +13,7 @@ from typing import Dict, Type
 from .base import Weighting
 from .cc import PlainGCC
 from .integrated import integrated
+from .learned_phat import LearnedPHAT
 from .noise import NoiseAware
 from .noise_subtracted_phat import NoiseSubtractedPHAT
 from .phat import PHAT
@@ -43,7 +44,7 @@ def get_weighting(name: str) -> Type[Weighting]:
 
 
 for _cls in (CrossCorrelation, PlainGCC, PHAT, SCOT, PHATBeta, NoiseSubtractedPHAT,
-             SNRWeightedPHAT, WhitenedGCC, integrated(PHAT), integrated(WhitenedGCC),
+             SNRWeightedPHAT, WhitenedGCC, LearnedPHAT, integrated(PHAT), integrated(WhitenedGCC),
              integrated(SNRWeightedPHAT), integrated(NoiseSubtractedPHAT)):
     register_weighting(_cls)
 

@@ -25,6 +25,8 @@ class Weighting(nn.Module):
     name: str = ""
     needs_spectra: bool = True
     stateful: bool = False
+    # Built with a trained ``model`` keyword (e.g. one trained per fold) when one is given.
+    needs_model: bool = False
     options: Tuple[str, ...] = ()
 
     def __init__(self, geometry: FrameGeometry):

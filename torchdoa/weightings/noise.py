@@ -48,8 +48,13 @@ class NoiseAware(Weighting):
         estimates -> ``(..., frames, 2K + 1)``."""
         raise NotImplementedError
 
+    def estimate(self, frames: Tensor, spectra: Tensor, state: Tensor) -> Tuple[Tensor, Tensor]:
+        """The ``(..., frames, 4 bins)`` noise estimate before each frame and the
+        ``(..., frames, R)`` state after it (:func:`~torchdoa.functional.noise.track_noise`
+        with this weighting's options)."""
+        return track_noise(frames, spectra, state, self.decay, self.margin, self.bins, self.window)
+
     def sequence(self, frames: Tensor, spectra: Tensor, basis: Tensor,
                  state: Tensor) -> Tuple[Tensor, Tensor]:
-        noise, carried = track_noise(frames, spectra, state, self.decay, self.margin,
-                                     self.bins, self.window)
+        noise, carried = self.estimate(frames, spectra, state)
         return self.weigh(spectra, noise, basis), carried

@@ -17,10 +17,11 @@ from . import (
     optimize,
     simulate,
     train_selector,
+    train_weighting,
 )
 
-COMMANDS = (estimate, evaluate, calibrate, optimize, train_selector, compare, confidence, export,
-            listen, latency, simulate)
+COMMANDS = (estimate, evaluate, calibrate, optimize, train_selector, train_weighting, compare,
+            confidence, export, listen, latency, simulate)
 EXAMPLES = {c.NAME: c.EXAMPLE for c in COMMANDS}
 
 from .parser import build_parser, main, resolve_params  # noqa: E402

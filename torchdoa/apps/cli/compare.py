@@ -30,9 +30,11 @@ def add_arguments(p) -> None:
     p.add_argument("--plot", type=Path, help="PNG of F1, MSE and latency per frame size")
     p.add_argument("--weightings",
                    help="compare these timing methods instead (comma-separated, e.g. "
-                        "phat,scot,cc,xcorr) with the --voice selector, thresholds fitted "
-                        "per fold; prints each recording of --focus on its own and the "
-                        "TorchScript compute per chunk")
+                        "phat,scot,cc,xcorr) with the --voice selector, thresholds (and "
+                        "learned_phat's network) fitted per fold; prints each recording of "
+                        "--focus on its own and the TorchScript compute per chunk")
+    p.add_argument("--weighting-steps", type=int, default=400,
+                   help="--weightings learned_phat: training steps of each fold's network")
     p.add_argument("--focus", help="recordings whose held-out MAE --weightings prints on "
                                    "their own (default: those of the highest weight)")
 
@@ -81,7 +83,8 @@ def _weightings(args, ds, base) -> int:
              else [r.id for r in recs if r.weight == top])
     rows = compare_weightings(recs, base, [w.strip() for w in args.weightings.split(",")],
                               number_list(args.frames, "--frames"), args.objective, args.lam,
-                              args.tolerance, progress=say(args))
+                              args.tolerance, weighting_steps=args.weighting_steps,
+                              progress=say(args))
     if args.json:
         print(json.dumps({"selector": base.voice, "rows": [jsonable(vars(r)) for r in rows]}))
     else:

@@ -24,7 +24,7 @@ PARAM_FLAGS = {
     "--voice": ("voice", str, "frame selection: srmr, po, po_literal, srmr_causal, learned, "
                 "silero, confidence, srmr+confidence or learned+confidence"),
     "--timing": ("timing", str, "ITD method: xcorr, cc, phat, scot, phat_beta, "
-                 "noise_subtracted_phat, snr_weighted_phat, whitened_gcc, or phat, "
+                 "noise_subtracted_phat, snr_weighted_phat, whitened_gcc, learned_phat, or phat, "
                  "whitened_gcc... +integrated"),
     "--frame": ("frame_s", float, "frame size in seconds"),
     "--step": ("step", float, "hop as a fraction of the frame"),
@@ -51,6 +51,8 @@ PARAM_FLAGS = {
                               "snr_weighted_phat: beta of max(1 - beta / SNR, floor)"),
     "--whiten-loading": ("whiten_loading", float, "whitened_gcc: diagonal loading, a "
                          "fraction of the frame's power"),
+    "--weighting-model": ("weighting_model", str, "learned_phat: band-weighting network file "
+                          "(default: packaged; torchdoa train-weighting makes one)"),
     "--integrate-tc": ("integrate_tc_s", float, "<timing>+integrated: time constant of "
                        "the sum over frames in seconds"),
     "--track-hold": ("track_hold_s", float, "--track: seconds a track is held without a measurement"),

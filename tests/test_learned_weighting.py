@@ -1,0 +1,246 @@
+"""The learned band weighting of GCC-PHAT (learned_phat): its correlation and features
+against numpy, its training on synthetic scenes of a talker beside a louder fan and on
+kemar-dev (held-out loss), the stream against estimate, gradients, files and the CLI."""
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+from conftest import assert_stream_rows_equal_estimate, fan_scene
+
+from torchdoa.cli import main
+from torchdoa.core.pipeline import Pipeline
+from torchdoa.functional.head import azimuth_from_itd
+from torchdoa.functional.itd import frame_spectra, lag_basis
+from torchdoa.functional.tf_weighting import (
+    band_features,
+    band_index,
+    band_partials,
+    band_weighted_phat,
+)
+from torchdoa.io.config import Params, load_params
+from torchdoa.io.dataset import Labels, Recording, example_path, load_dataset
+from torchdoa.tuning.weighting_training import (
+    frame_errors,
+    noise_only,
+    train_weighting,
+    weighting_dataset,
+    weighting_loss,
+)
+from torchdoa.weightings.learned_phat import BandWeightNet, load_weighting, save_weighting
+
+FS = 16000
+
+
+def random_spectra(seed: int, frames: int = 3, length: int = 40):
+    g = torch.Generator().manual_seed(seed)
+    x = torch.randn(frames, 2, length, generator=g, dtype=torch.float64)
+    return x, frame_spectra(x)
+
+
+def test_band_weighted_phat_against_numpy():
+    """c_j = sum_k w_b(k) (a_k / n) Re(G_k / |G_k| exp(-2 pi i k j / n)), n = 2L."""
+    x, spectra = random_spectra(0)
+    bins, bands, k = spectra.size(-1), 7, 6
+    basis = lag_basis(80, k, torch.float64)
+    w = torch.rand(3, bands, generator=torch.Generator().manual_seed(1), dtype=torch.float64)
+    got = band_weighted_phat(spectra, w, band_index(bins, bands), basis)
+    X = np.fft.rfft(x.numpy(), 80)
+    G = X[:, 0] * np.conj(X[:, 1])
+    a = np.full(bins, 2.0)
+    a[[0, -1]] = 1.0
+    band = np.arange(bins) * bands // bins
+    lags = np.arange(-k, k + 1)
+    phase = np.exp(-2j * np.pi * np.arange(bins)[:, None] * lags[None, :] / 80)
+    ref = np.real(((w.numpy()[:, band] * a / 80) * G / np.abs(G))[:, :, None] * phase).sum(1)
+    np.testing.assert_allclose(got.numpy(), ref, rtol=1e-10, atol=1e-12)
+    # The band partials give the same correlation, and with every weight 1 plain PHAT.
+    partials = band_partials(spectra, band_index(bins, bands), bands, basis)
+    torch.testing.assert_close((w.unsqueeze(-2) @ partials).squeeze(-2), got)
+    from torchdoa.functional.itd import gcc_from_spectra
+
+    torch.testing.assert_close(partials.sum(-2), gcc_from_spectra(spectra, basis, "phat"))
+
+
+def test_band_features_against_numpy():
+    x, spectra = random_spectra(2, frames=2, length=30)
+    bins, bands = spectra.size(-1), 5
+    g = torch.Generator().manual_seed(3)
+    noise = torch.cat([torch.rand(2, 2 * bins, generator=g, dtype=torch.float64),
+                       torch.randn(2, 2 * bins, generator=g, dtype=torch.float64) * 0.3], -1)
+    got = band_features(spectra, noise, band_index(bins, bands), bands).numpy()
+    X = np.fft.rfft(x.numpy(), 60)
+    band = np.arange(bins) * bands // bins
+
+    def sums(v):
+        return np.stack([v[..., band == b].sum(-1) for b in range(bands)], -1)
+
+    pl, pr = sums(np.abs(X[:, 0]) ** 2), sums(np.abs(X[:, 1]) ** 2)
+    G = sums(X[:, 0] * np.conj(X[:, 1]))
+    n = noise.numpy()
+    nl, nr = sums(n[:, :bins]), sums(n[:, bins:2 * bins])
+    H = sums(n[:, 2 * bins:3 * bins] + 1j * n[:, 3 * bins:])
+    p, q = (pl + pr) / 2, (nl + nr) / 2
+    ref = np.stack([np.clip(np.log(p / q), -10, 15),
+                    np.log(p) - np.log(p).mean(-1, keepdims=True),
+                    np.log(q) - np.log(q).mean(-1, keepdims=True),
+                    np.abs(G) ** 2 / (pl * pr), np.abs(H) ** 2 / (nl * nr),
+                    np.real(G * np.conj(H)) / (np.abs(G) * np.abs(H)),
+                    np.log(pl / pr), np.log(nl / nr),
+                    np.broadcast_to((np.arange(bands) + 0.5) / bands, p.shape)], -1)
+    np.testing.assert_allclose(got, ref, rtol=1e-9, atol=1e-12)
+    assert np.all(got[..., 3] <= 1 + 1e-12)  # a band's coherence, Cauchy-Schwarz
+
+
+def test_gradients_reach_the_spectra_the_noise_and_the_weights():
+    _, spectra = random_spectra(4, frames=2, length=12)
+    bins = spectra.size(-1)
+    index = band_index(bins, 4)
+    basis = lag_basis(24, 3, torch.float64)
+    g = torch.Generator().manual_seed(5)
+    noise = torch.cat([torch.rand(2, 2 * bins, generator=g, dtype=torch.float64) + 0.1,
+                       torch.randn(2, 2 * bins, generator=g, dtype=torch.float64) * 0.1], -1)
+    w = torch.rand(2, 4, generator=g, dtype=torch.float64)
+    s = spectra.clone().requires_grad_(True)
+    n = noise.clone().requires_grad_(True)
+    wr = w.clone().requires_grad_(True)
+    assert torch.autograd.gradcheck(lambda a, b: band_features(a, b, index, 4), (s, n))
+    assert torch.autograd.gradcheck(lambda a, b: band_weighted_phat(a, b, index, basis), (s, wr))
+
+
+def scene_recording(rid: str, snr_db: float, talker: float, noise: float, seed: int) -> Recording:
+    """A fan_scene with its label: the talker from 1 s to the end at the azimuth of its delay."""
+    audio = fan_scene(snr_db, talker, noise, seed, quiet_s=1.0, talk_s=2.0).float()
+    az = math.degrees(float(azimuth_from_itd(torch.tensor(talker / FS, dtype=torch.float64), 0.18)))
+    return Recording(rid, audio, FS, Labels.from_rows([[1.0, 3.0, az, az]]))
+
+
+def test_trained_weighting_finds_the_talker_beside_a_louder_fan():
+    """Trained on 16 scenes of other talker and fan delays (at 0 and -5 dB), the
+    weighting finds the talker of a new scene (delays and signals it never saw) where
+    plain PHAT returns the fan's delay: every frame within half a sample at 0 dB; at
+    -5 dB most frames (measured: 12 of 14; one frame keeps the fan's delay, see
+    benchmarks/README.md), where whitened_gcc holds every frame."""
+    rng = np.random.default_rng(0)
+    pairs = []
+    while len(pairs) < 16:
+        talker, fan = rng.uniform(-9.0, 9.0, 2)
+        if abs(talker - fan) > 3.0:
+            pairs.append((talker, fan))
+    train = [scene_recording(f"s{i}", (0.0, -5.0)[i % 2], t, n, seed=10 + i)
+             for i, (t, n) in enumerate(pairs)]
+    params = Params(frame_s=0.2, step=0.5)
+    net = train_weighting(weighting_dataset(train, params, [0.2], ()), steps=600)
+    for snr in (0.0, -5.0):
+        audio = fan_scene(snr, 3.4, -6.0, seed=99, quiet_s=1.0, talk_s=1.5).float()
+        lags = {}
+        for timing in ("phat", "learned_phat"):
+            track = Pipeline(params.replace(timing=timing), FS, weighting=net).estimate(audio)
+            inside = track.times.numpy() - 0.1 >= 1.0
+            lags[timing] = track.itd.numpy()[inside] * FS
+        assert lags["phat"].size >= 10
+        assert np.all(np.abs(lags["phat"] + 6.0) < 0.5)
+        found = np.abs(lags["learned_phat"] - 3.4) < 0.5
+        assert found.all() if snr == 0.0 else found.mean() > 0.75, lags["learned_phat"]
+
+
+def test_training_lowers_the_held_out_loss_on_kemar_dev(kemar):
+    """Trained on the six recordings without robot noise (and their mixtures with each
+    other's noise), the network lowers the soft DOA loss and the MAE of r05 and r08,
+    the robot-noise recordings it never saw, below plain PHAT's and its own start's."""
+    recs = kemar.recordings
+    params = Params(ear_distance_m=kemar.ear_distance_m)
+    train = [r for r in recs if r.id not in ("r05", "r08")]
+    held = weighting_dataset([r for r in recs if r.id in ("r05", "r08")], params, [0.34], ())
+    data = weighting_dataset(train, params, [0.34], (0.0, 10.0))
+    val = data.recording % 3 == 2
+    net = train_weighting(data.subset(~val), data.subset(val), steps=200)
+    start = train_weighting(data, steps=0)
+    with torch.no_grad():
+        after = float(weighting_loss(net, held))
+        assert after < float(weighting_loss(None, held))
+        assert after < float(weighting_loss(start, held))
+    learned, phat = frame_errors(net, held, params, FS), frame_errors(None, held, params, FS)
+    for r in range(2):
+        assert learned[held.recording == r].mean() < phat[held.recording == r].mean()
+
+
+def test_noise_only_leaves_out_the_speech_and_its_margin():
+    audio = torch.arange(16 * FS, dtype=torch.float32).expand(2, -1) / FS
+    rec = Recording("x", audio, FS, Labels.from_rows([[2.0, 5.0, 0.0, 0.0], [9.0, 10.0, 0.0, 0.0]]))
+    t = noise_only(rec, margin_s=0.5)[0].numpy()
+    assert t.min() == 0.0 and t.max() == pytest.approx(16.0 - 1.0 / FS)
+    inside = ((t >= 1.5) & (t <= 5.5)) | ((t >= 8.5) & (t <= 10.5))
+    assert not inside.any()
+    assert t.size == pytest.approx((16.0 - 4.0 - 2.0) * FS, abs=4)
+
+
+def test_stream_rows_equal_estimate(kemar):
+    rec = kemar.recordings[4]  # r05: robot motion noise
+    params = Params(timing="learned_phat", frame_s=0.2, step=0.5,
+                    ear_distance_m=kemar.ear_distance_m)
+    # The network reads logs and ratios of the float32 noise sums (a block's matrix
+    # product against frame by frame): its weights move by ~1e-6, the peak by ~5e-5.
+    assert_stream_rows_equal_estimate(params, rec.audio[:, :8 * FS].float(), FS, 1e-4)
+
+
+def test_model_files(tmp_path):
+    net = BandWeightNet(hidden=8)
+    with torch.no_grad():
+        for p in net.parameters():
+            p.normal_()
+    save_weighting(net, tmp_path / "w.pt", {"note": "x"})
+    back = load_weighting(tmp_path / "w.pt")
+    feats = torch.randn(3, 256, 9)
+    torch.testing.assert_close(back(feats), net(feats))
+    assert 2000 < sum(p.numel() for p in load_weighting().net.parameters()) < 300000
+    with pytest.raises(ValueError, match="not found"):
+        Pipeline(Params(timing="learned_phat", weighting_model=str(tmp_path / "none.pt")))
+    data = torch.load(tmp_path / "w.pt", weights_only=True)
+    data["features"] = ["log_snr"]
+    torch.save(data, tmp_path / "old.pt")
+    with pytest.raises(ValueError, match="features"):
+        load_weighting(tmp_path / "old.pt")
+
+
+def test_cli_trains_reports_held_out_and_writes_a_config(tmp_path, capsys):
+    model, config = tmp_path / "w.pt", tmp_path / "learned.toml"
+    assert main(["train-weighting", "-o", str(model), "--frames", "0.2", "--steps", "30",
+                 "--holdout", "r05", "--write-config", str(config), "--json",
+                 "--no-progress"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["meta"]["recordings"] == ["r01", "r03"]
+    assert {r["recording"]: r["split"] for r in out["recordings"]} == {
+        "r01": "in sample", "r03": "in sample", "r05": "held out"}
+    params = load_params(config)
+    assert params.timing == "learned_phat" and params.weighting_model == str(model.resolve())
+    # The config's model is the file's: estimate's ITDs equal a pipeline built with it.
+    ds = load_dataset(example_path())
+    audio = ds.recordings[2].audio
+    track = Pipeline(params, FS).estimate(audio)
+    ref = Pipeline(params.replace(weighting_model=""), FS, weighting=load_weighting(model)).estimate(audio)
+    torch.testing.assert_close(track.itd, ref.itd)
+    assert main(["evaluate", "--config", str(config), "--json"]) == 0
+    assert main(["train-weighting", "-o", str(model), "--holdout", "r09"]) == 2
+    assert "r09" in capsys.readouterr().err
+
+
+def test_compare_trains_each_fold_without_its_recording(monkeypatch):
+    """compare --weightings learned_phat: each fold's network is trained on the other
+    recordings alone (the real training, watched), never on the one it scores."""
+    import torchdoa.tuning.weighting_training as wt
+    from torchdoa.experiments.compare import compare_weightings
+
+    seen = []
+    real = wt.fit_weighting
+
+    def watched(recordings, *args, **kwargs):
+        seen.append([r.id for r in recordings])
+        return real(recordings, *args, **kwargs)
+
+    monkeypatch.setattr(wt, "fit_weighting", watched)
+    recs = load_dataset(example_path()).recordings
+    rows = compare_weightings(recs, Params(), ["learned_phat"], frames=(0.2,), weighting_steps=5)
+    assert seen == [["r03", "r05"], ["r01", "r05"], ["r01", "r03"]]
+    assert 0 < rows[0].f1 <= 1 and math.isfinite(rows[0].mse)

@@ -1,0 +1,96 @@
+"""``torchdoa train-weighting``: train learned_phat's band-weighting network on
+labelled recordings (and their mixtures with each other's noise)."""
+import json
+import math
+import sys
+from pathlib import Path
+
+from .parser import load_dataset_arg, number_list, resolve_params
+
+NAME = "train-weighting"
+HELP = "train the learned time-frequency weighting of GCC-PHAT (learned_phat)"
+EXAMPLE = ("torchdoa train-weighting ../shared/data/kemar-dev -o weighting.pt "
+           "--holdout r05 --write-config learned.toml")
+PARENTS = ("params", "dataset", "json", "progress")
+
+
+def add_arguments(p) -> None:
+    p.add_argument("-o", "--output", type=Path, required=True, help="model file, e.g. weighting.pt")
+    p.add_argument("--frames", default="0.2,0.34,0.55", help="frame sizes in s to train on")
+    p.add_argument("--snrs", default="0,10",
+                   help="SNRs in dB of the mixtures with the other recordings' noise (empty: none)")
+    p.add_argument("--steps", type=int, default=400, help="Adam steps of 256 frames")
+    p.add_argument("--hidden", type=int, default=48, help="hidden units of the per-band MLP")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-early-stopping", action="store_true",
+                   help="train on every recording, no checkpoint chosen on every third")
+    p.add_argument("--holdout", help="recording ids left out of the training and reported as "
+                                     "held out (comma-separated)")
+    p.add_argument("--write-config", type=Path,
+                   help="a config with timing learned_phat, this model and the noise options")
+
+
+def run(args) -> int:
+    from ...io.config import save_params
+    from ...tuning.weighting_training import fit_weighting, frame_errors, weighting_dataset
+    from ...weightings.learned_phat import save_weighting
+
+    ds = load_dataset_arg(args)
+    base = resolve_params(args, ds)
+    recs = ds.split(args.split)
+    frames = number_list(args.frames, "--frames")
+    snrs = number_list(args.snrs, "--snrs") if args.snrs.strip() else []
+    held = {h.strip() for h in (args.holdout or "").split(",") if h.strip()}
+    unknown = held - {r.id for r in recs}
+    if unknown:
+        raise ValueError(f"--holdout names recordings not in the dataset: {sorted(unknown)}")
+    train = [r for r in recs if r.id not in held]
+    if len(train) < (1 if args.no_early_stopping else 2):
+        raise ValueError("train-weighting needs at least 2 training recordings (1 with "
+                         "--no-early-stopping)")
+    net = fit_weighting(train, base, frames, snrs,
+                        steps=args.steps, hidden=args.hidden, seed=args.seed,
+                        early_stopping=not args.no_early_stopping,
+                        progress=not args.no_progress)
+    meta = {"dataset": ds.name, "split": args.split, "recordings": [r.id for r in train],
+            "frames_s": frames, "snrs_db": snrs, "steps": args.steps, "hidden": args.hidden,
+            "seed": args.seed, "early_stopping": not args.no_early_stopping,
+            "noise_tc_s": base.noise_tc_s, "noise_window_s": base.noise_window_s,
+            "noise_margin": base.noise_margin, "ear_distance_m": base.ear_distance_m}
+    save_weighting(net, args.output, meta)
+    rows = []
+    for rec in recs:
+        for frame_s in frames:
+            data = weighting_dataset([rec], base, [frame_s], snrs_db=(), step=base.step)
+            if len(data) == 0:
+                continue
+            fs = rec.sample_rate
+            phat = frame_errors(None, data, base, fs)
+            learned = frame_errors(net, data, base, fs)
+            rows.append({"recording": rec.id, "frame_s": frame_s,
+                         "split": "held out" if rec.id in held else "in sample",
+                         "speech_frames": len(data),
+                         "mae_phat_deg": math.degrees(float(phat.mean())),
+                         "mae_learned_deg": math.degrees(float(learned.mean())),
+                         "median_phat_deg": math.degrees(float(phat.median())),
+                         "median_learned_deg": math.degrees(float(learned.median()))})
+    if args.write_config:
+        params = base.replace(timing="learned_phat", weighting_model=str(args.output.resolve()))
+        save_params(params, args.write_config,
+                    f"learned_phat with {args.output.name}, trained by torchdoa train-weighting "
+                    f"on {ds.name} ({', '.join(meta['recordings'])})")
+    n_params = sum(p.numel() for p in net.net.parameters())
+    if args.json:
+        print(json.dumps({"model": str(args.output), "parameters": n_params, "meta": meta,
+                          "recordings": rows}))
+    else:
+        print(f"every labelled speech frame at step {base.step:g}, MAE / median error (deg); "
+              f"'in sample': the network was trained on the recording")
+        print("| recording | frame (s) | split | frames | PHAT | learned_phat |\n|---|---|---|---|---|---|")
+        for r in rows:
+            print(f"| {r['recording']} | {r['frame_s']:.2f} | {r['split']} | {r['speech_frames']} | "
+                  f"{r['mae_phat_deg']:.2f} / {r['median_phat_deg']:.2f} | "
+                  f"{r['mae_learned_deg']:.2f} / {r['median_learned_deg']:.2f} |")
+    print(f"wrote {args.output}: {n_params} parameters"
+          + (f", and {args.write_config}" if args.write_config else ""), file=sys.stderr)
+    return 0

@@ -1,0 +1,99 @@
+"""``learned_phat``: GCC-PHAT weighted per frequency band by a small network that reads
+the frame's spectra and the causal noise estimate before it
+(:mod:`torchdoa.functional.tf_weighting`).
+
+The network is one MLP ``9 -> h -> h -> 1`` shared by every band (2 881 weights at
+``h = 48``) on standardised :func:`~torchdoa.functional.tf_weighting.band_features`,
+its sigmoid the band's weight. It works on ``B = 256`` bands whatever the frame size,
+so one model serves every framing and costs the same per frame. The package ships one
+trained on kemar-dev (``torchdoa/models/weighting.pt``); ``torchdoa train-weighting``
+retrains it on a user's labelled recordings (:mod:`torchdoa.tuning.weighting_training`).
+"""
+import copy
+import json
+from pathlib import Path
+from typing import Optional, Union
+
+import torch
+from torch import Tensor, nn
+
+from ..functional.framing import FrameGeometry
+from ..functional.tf_weighting import BANDS, FEATURES, band_features, band_index, band_weighted_phat
+from .noise import NOISE_OPTIONS, NoiseAware
+
+DEFAULT_MODEL = Path(__file__).parents[1] / "models" / "weighting.pt"
+# A new network's last bias: sigmoid(4) = 0.98 in every band, PHAT up to a constant.
+START_BIAS = 4.0
+
+
+class BandWeightNet(nn.Module):
+    """Input standardisation and an MLP ``F -> h -> h -> 1`` applied to every band:
+    ``(..., B, F)`` features -> ``(..., B)`` weights in ``(0, 1)``."""
+
+    def __init__(self, n_features: int = len(FEATURES), hidden: int = 48, bands: int = BANDS):
+        super().__init__()
+        self.bands = int(bands)
+        self.register_buffer("mean", torch.zeros(n_features))
+        self.register_buffer("std", torch.ones(n_features))
+        self.net = nn.Sequential(nn.Linear(n_features, hidden), nn.ReLU(),
+                                 nn.Linear(hidden, hidden), nn.ReLU(), nn.Linear(hidden, 1))
+
+    def logits(self, features: Tensor) -> Tensor:
+        return self.net((features - self.mean) / self.std).squeeze(-1)
+
+    def forward(self, features: Tensor) -> Tensor:
+        return torch.sigmoid(self.logits(features))
+
+
+def save_weighting(net: BandWeightNet, path: Union[str, Path], meta: Optional[dict] = None) -> None:
+    """A ``.pt`` state dict with the architecture and ``meta`` (how it was trained)."""
+    torch.save({"state_dict": net.state_dict(), "hidden": net.net[0].out_features,
+                "bands": net.bands, "features": list(FEATURES), "meta": meta or {}}, path)
+
+
+def load_weighting(path: Union[str, Path, None] = None) -> BandWeightNet:
+    """A network saved by :func:`save_weighting`; the packaged one when ``path`` is empty."""
+    path = Path(path) if path else DEFAULT_MODEL
+    try:
+        data = torch.load(path, map_location="cpu", weights_only=True)
+    except FileNotFoundError as exc:
+        raise ValueError(f"{path}: weighting model not found") from exc
+    if list(data.get("features", [])) != list(FEATURES):
+        raise ValueError(f"{path}: weighting trained on features {data.get('features')}, "
+                         f"this version computes {list(FEATURES)}")
+    net = BandWeightNet(len(FEATURES), int(data["hidden"]), int(data["bands"]))
+    net.load_state_dict(data["state_dict"])
+    return net.eval()
+
+
+def weighting_meta(path: Union[str, Path, None] = None) -> dict:
+    """What :func:`save_weighting` recorded of the training (the packaged model's by default)."""
+    path = Path(path) if path else DEFAULT_MODEL
+    return json.loads(json.dumps(torch.load(path, map_location="cpu", weights_only=True)["meta"]))
+
+
+class LearnedPHAT(NoiseAware):
+    """``learned_phat`` (module docstring). ``model``: a :class:`BandWeightNet` (default:
+    ``weighting_model``'s file, or the packaged one); the noise options are
+    :class:`NoiseAware`'s, and should be the ones the model was trained with."""
+
+    name = "learned_phat"
+    needs_model = True
+    options = NOISE_OPTIONS + ("weighting_model",)
+
+    def __init__(self, geometry: FrameGeometry, weighting_model: str = "",
+                 model: Optional[BandWeightNet] = None, **noise_options):
+        super().__init__(geometry, **noise_options)
+        # A frozen copy: the weighting runs inference (train_weighting fits the network).
+        net = copy.deepcopy(model) if model is not None else load_weighting(weighting_model)
+        self.net = net.eval().requires_grad_(False)
+        self.bands = int(net.bands)
+        self.register_buffer("band_of_bin", band_index(self.bins, self.bands), persistent=False)
+
+    def band_weights(self, spectra: Tensor, noise: Tensor) -> Tensor:
+        """``(..., 2, 2, bins)`` spectra and ``(..., 4 bins)`` noise -> ``(..., B)``."""
+        return self.net(band_features(spectra, noise, self.band_of_bin, self.bands))
+
+    def weigh(self, spectra: Tensor, noise: Tensor, basis: Tensor) -> Tensor:
+        return band_weighted_phat(spectra, self.band_weights(spectra, noise), self.band_of_bin,
+                                  basis)
