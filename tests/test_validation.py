@@ -28,6 +28,22 @@ def floor(objectives, min_f1, rows=None, min_recall=0.0):
     return math.inf if -objectives["classification"] < min_f1 else objectives["joint"]
 
 
+def pick(values, pairs, radius=0, steps=(0.5, 1.5)):
+    """The pair chosen and its value (by hand): the first minimum of the values, or of
+    the means over the pairs within ``radius`` grid steps (``steps``) in low and high."""
+    if radius:
+        chooser = []
+        for lo, hi in pairs:
+            near = [values[q] for q, (l2, h2) in enumerate(pairs)
+                    if abs(l2 - lo) <= radius * steps[0] + 1e-9
+                    and abs(h2 - hi) <= radius * steps[1] + 1e-9]
+            chooser.append(sum(near) / len(near))
+    else:
+        chooser = values
+    best = min(range(len(pairs)), key=lambda i: (chooser[i], i))
+    return best, values[best] if math.isfinite(chooser[best]) else math.inf
+
+
 def test_parse_validate():
     assert parse_validate("loo", 3) == [[0], [1], [2]]
     assert parse_validate("kfold:2", 5) == [[0, 2, 4], [1, 3]]
@@ -42,8 +58,9 @@ def test_parse_validate():
         parse_validate("split", 2, ["train", "train"])
 
 
-@pytest.mark.parametrize("min_f1, min_recall", [(0.0, 0.0), (0.5, 0.0), (0.0, 0.6)])
-def test_grid_cross_validation_equals_a_loop_over_folds(example, min_f1, min_recall):
+@pytest.mark.parametrize("min_f1, min_recall, smooth",
+                         [(0.0, 0.0, 0), (0.5, 0.0, 0), (0.0, 0.6, 0), (0.0, 0.0, 1), (0.5, 0.0, 1)])
+def test_grid_cross_validation_equals_a_loop_over_folds(example, min_f1, min_recall, smooth):
     recs = example.split("all")
     assert len(recs) >= 3
     space = SearchSpace(voice=("srmr", "po"), timing=("phat",), frame_s=(0.2, 0.3, 0.1),
@@ -51,7 +68,7 @@ def test_grid_cross_validation_equals_a_loop_over_folds(example, min_f1, min_rec
     base = Params(ear_distance_m=example.ear_distance_m)
     folds = parse_validate("loo", len(recs))
     res = grid_search(recs, space, base, dtype=torch.float64, progress=False, folds=folds,
-                      min_f1=min_f1, min_recall=min_recall)
+                      min_f1=min_f1, min_recall=min_recall, smooth_pairs=smooth)
     pairs = threshold_pairs(space).tolist()
     held = {}
     for vi, v in enumerate(res.voices):
@@ -65,19 +82,20 @@ def test_grid_cross_validation_equals_a_loop_over_folds(example, min_f1, min_rec
                 for k in range(len(recs)):
                     train = [[r for j, r in enumerate(rows) if j != k] for rows in per_pair]
                     values = [floor(objectives_of(t, f), min_f1, t, min_recall) for t in train]
-                    best = min(range(len(pairs)), key=lambda i: (values[i], i))
+                    best, value = pick(values, pairs, smooth)
                     assert int(res.held_out_pair["joint"][vi, 0, fi, si, k]) == best
                     chosen.append(per_pair[best][k])
                     # A fold with no admissible pair fails the configuration.
-                    admissible &= math.isfinite(values[best])
+                    admissible &= math.isfinite(value)
                 ref = objectives_of(chosen, f)["joint"] if admissible else math.inf
                 got = float(res.held_out["joint"][vi, 0, fi, si])
                 assert math.isinf(got) if math.isinf(ref) else got == pytest.approx(ref, rel=1e-9)
                 held[(vi, fi, si)] = ref
                 # in-sample, under the same floor
                 values = [floor(objectives_of(rows, f), min_f1, rows, min_recall) for rows in per_pair]
-                assert float(res.best["joint"][vi, 0, fi, si]) == pytest.approx(min(values),
-                                                                                rel=1e-9)
+                best, value = pick(values, pairs, smooth)
+                assert int(res.best_pair["joint"][vi, 0, fi, si]) == best
+                assert float(res.best["joint"][vi, 0, fi, si]) == pytest.approx(value, rel=1e-9)
     finite = [k for k, v in held.items() if math.isfinite(v)]
     assert len(finite) >= 2
     v, t, f, s = res.best_index("joint", held_out=True)

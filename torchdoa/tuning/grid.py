@@ -24,7 +24,7 @@ from ..functional.metrics import OBJECTIVES, frontal_azimuth, objectives_from_co
 from ..io.config import Params, SearchSpace
 from ..io.dataset import Recording
 from .lattice import lattice_cache, lattice_step, step_lattice, step_ratio
-from .validation import cross_validate, floor_f1, nested_values
+from .validation import cross_validate, floor_f1, nested_values, pair_neighbours, pick_pairs
 
 
 @dataclass
@@ -180,7 +180,8 @@ class GridTable:
 
     def __init__(self, shape, n_pairs: int, keep_all: Optional[str] = None,
                  folds: Optional[List[List[int]]] = None, nested: bool = False,
-                 n_recordings: int = 0, min_f1: float = 0.0, min_recall: float = 0.0):
+                 n_recordings: int = 0, min_f1: float = 0.0, min_recall: float = 0.0,
+                 neighbours: Optional[torch.Tensor] = None):
         self.best = {o: torch.full(shape, math.inf, dtype=torch.float64) for o in OBJECTIVES}
         self.best_pair = {o: torch.zeros(shape, dtype=torch.long) for o in OBJECTIVES}
         self.mean_finite = {o: torch.full(shape, math.nan, dtype=torch.float64)
@@ -191,6 +192,7 @@ class GridTable:
         self.folds = folds
         self.min_f1 = float(min_f1)
         self.min_recall = float(min_recall)
+        self.neighbours = neighbours
         self.held_out = ({o: torch.full(shape, math.inf, dtype=torch.float64) for o in OBJECTIVES}
                          if folds else None)
         self.held_out_pair = ({o: torch.zeros(tuple(shape) + (len(folds),), dtype=torch.long)
@@ -228,8 +230,8 @@ class GridTable:
                         self.all_values[at] = obj[self.keep_all]
                     for o in OBJECTIVES:
                         v = obj[o]
-                        j = int(torch.argmin(v))
-                        self.best[o][at] = v[j]
+                        j, value = pick_pairs(v, self.neighbours)
+                        self.best[o][at] = value
                         self.best_pair[o][at] = j
                         fin = torch.isfinite(v)
                         if bool(fin.any()):
@@ -244,13 +246,15 @@ class GridTable:
                   frame_s: float, lam: float) -> None:
         """Cross-validate one configuration from its ``(P, R)`` counts (and the inner
         loop of nested cross-validation)."""
-        cv = cross_validate(counts, weights, frame_s, lam, self.folds, self.min_f1, self.min_recall)
+        cv = cross_validate(counts, weights, frame_s, lam, self.folds, self.min_f1, self.min_recall,
+                            self.neighbours)
         for o in OBJECTIVES:
             self.held_out[o][at] = cv[o][o]
             self.held_out_pair[o][at] = cv[o]["picks"]
         if self.inner is None:
             return
-        inner = nested_values(counts, weights, frame_s, lam, self.folds, self.min_f1, self.min_recall)
+        inner = nested_values(counts, weights, frame_s, lam, self.folds, self.min_f1,
+                              self.min_recall, self.neighbours)
         for o in OBJECTIVES:
             self.inner[o][at] = inner[o]
             held = cv[o]["counts"]
@@ -263,7 +267,7 @@ def grid_search(recordings: Sequence[Recording], space: SearchSpace = SearchSpac
                 progress: bool = True, keep_all: Optional[str] = None,
                 workers: Optional[int] = None,
                 folds: Optional[List[List[int]]] = None, nested: bool = False,
-                min_f1: float = 0.0, min_recall: float = 0.0) -> GridResult:
+                min_f1: float = 0.0, min_recall: float = 0.0, smooth_pairs: int = 0) -> GridResult:
     """Every combination of the grid, none sampled or skipped.
 
     ``base`` gives everything the space does not vary: the ear distance, speed of
@@ -284,7 +288,9 @@ def grid_search(recordings: Sequence[Recording], space: SearchSpace = SearchSpac
     adds the inner loop of nested cross-validation (:meth:`GridResult.nested`).
     ``min_f1``: no threshold pair whose (training) sigma-weighted F1 is below it can be
     chosen, in-sample or in a fold (:func:`~torchdoa.tuning.validation.floor_f1`);
-    ``min_recall`` the same for the sigma-weighted recall.
+    ``min_recall`` the same for the sigma-weighted recall. ``smooth_pairs``: a pair is
+    chosen by the mean objective of the pairs within that many grid steps of it
+    (:func:`~torchdoa.tuning.validation.pick_pairs`; 0, the default: its own).
     """
     if not recordings:
         raise ValueError("no recordings to search on (is the split empty?)")
@@ -297,7 +303,8 @@ def grid_search(recordings: Sequence[Recording], space: SearchSpace = SearchSpac
     weights = torch.tensor([r.weight for r in recordings], dtype=torch.float64)
     K = max_lag(base.ear_distance_m, fs, base.c)
     table = GridTable((len(voices), len(timings), len(frames_s), len(steps)), len(pairs),
-                      keep_all, folds, nested, len(recordings), min_f1, min_recall)
+                      keep_all, folds, nested, len(recordings), min_f1, min_recall,
+                      pair_neighbours(pairs, smooth_pairs) if smooth_pairs > 0 else None)
     audio = [r.audio.to(dtype) for r in recordings]
     bar = tqdm(total=len(frames_s) * len(recordings), desc="grid: features", unit="rec",
                disable=not progress)

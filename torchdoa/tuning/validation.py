@@ -75,22 +75,65 @@ def floor_f1(objectives: Dict[str, torch.Tensor], min_f1: float, min_recall: flo
     return out
 
 
+def pair_neighbours(pairs: torch.Tensor, radius: int) -> torch.Tensor:
+    """The threshold pairs within ``radius`` grid steps of each pair, in ``low`` and in
+    ``high`` (itself included): ``(P, 2)`` pairs of a grid ``lows x highs`` (those with
+    ``low < high``) -> ``(P, (2 radius + 1)^2)`` pair indices, ``-1`` where the grid
+    has no such pair (beyond its edge, or ``low >= high``)."""
+    lows, highs = torch.unique(pairs[:, 0]), torch.unique(pairs[:, 1])
+    i = torch.searchsorted(lows, pairs[:, 0].contiguous())
+    j = torch.searchsorted(highs, pairs[:, 1].contiguous())
+    grid = torch.full((lows.numel() + 2 * radius, highs.numel() + 2 * radius), -1,
+                      dtype=torch.long)
+    grid[i + radius, j + radius] = torch.arange(pairs.size(0))
+    shifts = range(-radius, radius + 1)
+    return torch.stack([grid[i + radius + di, j + radius + dj] for di in shifts for dj in shifts], 1)
+
+
+def smooth_objective(values: torch.Tensor, neighbours: torch.Tensor) -> torch.Tensor:
+    """Each pair's value replaced by the mean of its neighbours' (:func:`pair_neighbours`):
+    ``(..., P)`` -> ``(..., P)``. A neighbour at ``+inf`` (no good frame, or below a
+    floor) makes the mean ``+inf``: a pair on the edge of what is admissible loses."""
+    valid = neighbours >= 0
+    gathered = values[..., neighbours.clamp(min=0)]
+    total = torch.where(valid, gathered, torch.zeros_like(gathered)).sum(-1)
+    return total / valid.sum(-1).to(values.dtype)
+
+
+def pick_pairs(values: torch.Tensor, neighbours: Optional[torch.Tensor] = None
+               ) -> Tuple[torch.Tensor, torch.Tensor]:
+    """The pair chosen from ``(..., P)`` values and its value: the ``argmin`` (the first
+    of equal values), of the neighbour means when ``neighbours`` are given
+    (``--smooth-pairs``); the value is the pair's own, ``+inf`` where no pair is
+    admissible."""
+    if neighbours is None:
+        best = torch.min(values, -1)
+        return best.indices, best.values
+    smooth = torch.min(smooth_objective(values, neighbours), -1)
+    own = values.gather(-1, smooth.indices.unsqueeze(-1)).squeeze(-1)
+    return smooth.indices, torch.where(torch.isfinite(smooth.values), own,
+                                       torch.full_like(own, math.inf))
+
+
 def fold_pairs(n_good: torch.Tensor, n_speech: torch.Tensor, tp: torch.Tensor,
                sse: torch.Tensor, weights: torch.Tensor, frame_s: float, lam: float,
-               folds: Sequence[Sequence[int]], min_f1: float = 0.0, min_recall: float = 0.0
-               ) -> Dict[str, torch.Tensor]:
+               folds: Sequence[Sequence[int]], min_f1: float = 0.0, min_recall: float = 0.0,
+               neighbours: Optional[torch.Tensor] = None) -> Dict[str, torch.Tensor]:
     """Each fold's best pair on its training recordings, for every objective: counts
     ``(P, R)`` (``n_speech`` ``(R,)``) -> per objective ``(folds,)`` pair indices (the
     first of equal values, as the grid's ``argmin``)."""
-    return fold_fits(n_good, n_speech, tp, sse, weights, frame_s, lam, folds, min_f1, min_recall)[0]
+    return fold_fits(n_good, n_speech, tp, sse, weights, frame_s, lam, folds, min_f1, min_recall,
+                     neighbours)[0]
 
 
 def fold_fits(n_good: torch.Tensor, n_speech: torch.Tensor, tp: torch.Tensor,
               sse: torch.Tensor, weights: torch.Tensor, frame_s: float, lam: float,
-              folds: Sequence[Sequence[int]], min_f1: float = 0.0, min_recall: float = 0.0
+              folds: Sequence[Sequence[int]], min_f1: float = 0.0, min_recall: float = 0.0,
+              neighbours: Optional[torch.Tensor] = None
               ) -> Tuple[Dict[str, torch.Tensor], Dict[str, torch.Tensor]]:
     """:func:`fold_pairs` and, per objective, each fold's ``(folds,)`` training value at
     its pick (``+inf`` where no pair is admissible on its training recordings).
+    ``neighbours``: pick by the neighbour means (:func:`pick_pairs`).
 
     The folds' training sets are gathered into one ``(folds, P, R - k)`` batch where
     they are of one size (leave-one-out), so the fits are one call."""
@@ -103,8 +146,8 @@ def fold_fits(n_good: torch.Tensor, n_speech: torch.Tensor, tp: torch.Tensor,
                                      sse[:, idx].transpose(0, 1), weights[idx].unsqueeze(1),
                                      frame_s, lam)
         obj = floor_f1(obj, min_f1, min_recall, weights[idx].unsqueeze(1))
-        best = {o: torch.min(obj[o], -1) for o in OBJECTIVES}
-        return ({o: b.indices for o, b in best.items()}, {o: b.values for o, b in best.items()})
+        best = {o: pick_pairs(obj[o], neighbours) for o in OBJECTIVES}
+        return ({o: b[0] for o, b in best.items()}, {o: b[1] for o, b in best.items()})
     picks: Dict[str, List[torch.Tensor]] = {o: [] for o in OBJECTIVES}
     values: Dict[str, List[torch.Tensor]] = {o: [] for o in OBJECTIVES}
     for train in trains:
@@ -112,9 +155,9 @@ def fold_fits(n_good: torch.Tensor, n_speech: torch.Tensor, tp: torch.Tensor,
         obj = floor_f1(objectives_from_counts(n_good[:, t], n_speech[t], tp[:, t], sse[:, t],
                                               weights[t], frame_s, lam), min_f1, min_recall, weights[t])
         for o in OBJECTIVES:
-            b = torch.min(obj[o], -1)
-            picks[o].append(b.indices)
-            values[o].append(b.values)
+            pick, value = pick_pairs(obj[o], neighbours)
+            picks[o].append(pick)
+            values[o].append(value)
     return ({o: torch.stack(p, -1) for o, p in picks.items()},
             {o: torch.stack(v, -1) for o, v in values.items()})
 
@@ -137,7 +180,8 @@ def held_out_counts(counts: Dict[str, torch.Tensor], picks: torch.Tensor,
 
 def cross_validate(counts: Dict[str, torch.Tensor], weights: torch.Tensor, frame_s: float,
                    lam: float, folds: Sequence[Sequence[int]], min_f1: float = 0.0,
-                   min_recall: float = 0.0) -> Dict[str, Dict[str, torch.Tensor]]:
+                   min_recall: float = 0.0, neighbours: Optional[torch.Tensor] = None
+                   ) -> Dict[str, Dict[str, torch.Tensor]]:
     """One configuration's cross-validated scores from its counts at every pair
     (``n_good``, ``tp``, ``sse`` ``(P, R)``, ``n_speech`` ``(R,)``).
 
@@ -147,10 +191,11 @@ def cross_validate(counts: Dict[str, torch.Tensor], weights: torch.Tensor, frame
     training fits obey ``min_f1`` (:func:`floor_f1`); the held-out scores do not. A
     fold whose training recordings admit no pair (every one ``+inf``: a recording
     without a good speech frame, or the F1 floor out of reach) makes the objectives
-    ``+inf``.
+    ``+inf``. ``neighbours``: the training fits pick by neighbour means
+    (:func:`pick_pairs`).
     """
     picks, fitted = fold_fits(counts["n_good"], counts["n_speech"], counts["tp"], counts["sse"],
-                              weights, frame_s, lam, folds, min_f1, min_recall)
+                              weights, frame_s, lam, folds, min_f1, min_recall, neighbours)
     out = {}
     for o in OBJECTIVES:
         held = held_out_counts(counts, picks[o], folds)
@@ -170,7 +215,8 @@ def cross_validate(counts: Dict[str, torch.Tensor], weights: torch.Tensor, frame
 
 def nested_values(counts: Dict[str, torch.Tensor], weights: torch.Tensor, frame_s: float,
                   lam: float, folds: Sequence[Sequence[int]], min_f1: float = 0.0,
-                  min_recall: float = 0.0) -> Dict[str, torch.Tensor]:
+                  min_recall: float = 0.0, neighbours: Optional[torch.Tensor] = None
+                  ) -> Dict[str, torch.Tensor]:
     """The inner loop of nested cross-validation for one configuration: for each outer
     fold, the configuration's leave-one-recording-out objective on that fold's
     training recordings alone (the held-out recordings take no part).
@@ -185,7 +231,7 @@ def nested_values(counts: Dict[str, torch.Tensor], weights: torch.Tensor, frame_
         sub = {k: counts[k][..., train] for k in ("n_good", "tp", "sse")}
         sub["n_speech"] = counts["n_speech"][train]
         inner = cross_validate(sub, weights[train], frame_s, lam,
-                               [[j] for j in range(len(train))], min_f1, min_recall)
+                               [[j] for j in range(len(train))], min_f1, min_recall, neighbours)
         for o in OBJECTIVES:
             out[o].append(inner[o][o])
     return {o: torch.stack(v) for o, v in out.items()}

@@ -88,6 +88,10 @@ def add_arguments(p) -> None:
                    help="grid: no threshold pair whose sigma-weighted recall of the speech "
                         "frames (on the recordings it is fitted on) is below this can be "
                         "chosen (default 0)")
+    p.add_argument("--smooth-pairs", type=int, default=0, metavar="R",
+                   help="grid: choose a threshold pair by the mean objective of the pairs "
+                        "within R grid steps of it in low and high (a pair next to a worse "
+                        "one loses; default 0: its own value)")
     p.add_argument("--nested", action="store_true",
                    help="grid and tpe: also nested cross-validation, an honest estimate of "
                         "the whole procedure: each outer fold's configuration is chosen by a "
@@ -104,7 +108,7 @@ def _grid(args, recs, space, base):
     folds = parse_validate(args.validate or "auto", len(recs), [r.split for r in recs])
     res = grid_search(recs, space, base, args.lam, progress=not args.no_progress,
                       folds=folds or None, nested=args.nested, min_f1=args.min_f1,
-                      min_recall=args.min_recall)
+                      min_recall=args.min_recall, smooth_pairs=args.smooth_pairs)
     held = bool(folds)
     bests = [(name, res.argbest(name, held)) for name in OBJECTIVE_NAMES]
     if held:
@@ -265,8 +269,9 @@ def _tpe(args, recs, space, base):
     from ...tuning.tpe import tpe_search
     from ...tuning.validation import parse_validate
 
-    if args.min_recall > 0:
-        raise ValueError("--min-recall works with --method grid so far; tpe takes --min-f1")
+    if args.min_recall > 0 or args.smooth_pairs > 0:
+        raise ValueError("--min-recall and --smooth-pairs work with --method grid so far "
+                         "(its threshold pairs); tpe takes --min-f1")
 
     folds = parse_validate(args.validate or "none", len(recs), [r.split for r in recs])
     if args.nested and not folds:
