@@ -149,12 +149,18 @@ def test_optimize_validate_reports_held_out_beside_in_sample(example, tmp_path, 
     assert v["in_sample"]["objectives"]["joint"] == pytest.approx(out["best"]["objective"])
 
 
-def test_optimize_validate_none_is_the_in_sample_search(tmp_path, capsys):
-    none = run_optimize(tmp_path, capsys, "--validate", "none")
+@pytest.mark.parametrize("flags, rule", [((), (0.7, 2)), (("--paper-thresholds",), (0.0, 0)),
+                                         (("--min-recall", "0", "--smooth-pairs", "1"), (0.0, 1))])
+def test_optimize_validate_none_is_the_in_sample_search(tmp_path, capsys, flags, rule):
+    """The grid's default threshold rule is the recall floor 0.7 with pairs smoothed
+    over 2 grid steps; --paper-thresholds is Eq. 15 as it is."""
+    none = run_optimize(tmp_path, capsys, "--validate", "none", *flags)
     assert "validation" not in none
+    assert none["threshold_rule"] == {"min_f1": 0.0, "min_recall": rule[0], "smooth_pairs": rule[1]}
     res = grid_search(load_dataset(example_path()).split("all"),
                       load_space_text(tmp_path), Params(ear_distance_m=load_dataset(
-                          example_path()).ear_distance_m), progress=False)
+                          example_path()).ear_distance_m), progress=False,
+                      min_recall=rule[0], smooth_pairs=rule[1])
     p = res.argbest("joint")
     assert none["best"]["params"] == {k: getattr(p, k) for k in
                                       ("voice", "timing", "frame_s", "step", "low", "high")}
@@ -209,3 +215,12 @@ def test_optimize_validate_plots_the_gap(tmp_path, capsys):
     run_optimize(tmp_path, capsys, "--validate", "loo", "--plots", str(tmp_path / "plots"))
     gap = tmp_path / "plots" / "grid_joint_in_sample_vs_held_out.png"
     assert gap.stat().st_size > 10_000
+
+
+def test_threshold_rule_errors(tmp_path, capsys):
+    from torchdoa.cli import main
+
+    assert main(["optimize", "--method", "grid", "--paper-thresholds", "--min-recall", "0.5"]) == 2
+    assert "one or the other" in capsys.readouterr().err
+    assert main(["optimize", "--method", "tpe", "--smooth-pairs", "2", "--trials", "2"]) == 2
+    assert "--smooth-pairs" in capsys.readouterr().err

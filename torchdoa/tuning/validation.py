@@ -15,6 +15,14 @@ import torch
 from ..functional.metrics import OBJECTIVES, objectives_from_counts
 
 SCHEMES = ("loo", "kfold", "split", "none")
+# The grid's default threshold rule (``optimize --method grid``): no pair that keeps less
+# than 0.7 of the training recordings' speech frames (sigma-weighted recall), and the pair
+# chosen by the mean objective of the pairs within 2 grid steps of it. Chosen by nested
+# leave-one-recording-out on kemar-dev among the rules measured (benchmarks/README.md,
+# "Cross-validated grid"): the first whose nested joint_reg beats the paper's untuned
+# configuration. ``--paper-thresholds`` (both 0) is Eq. 15's choice as it is.
+ROBUST_MIN_RECALL = 0.7
+ROBUST_SMOOTH_PAIRS = 2
 
 
 def parse_validate(text: str, n_recordings: int, splits: Optional[Sequence[str]] = None

@@ -8,6 +8,7 @@ from pathlib import Path
 from ...io.config import save_params
 from ...io.reports import jsonable
 from ...selectors import get_selector
+from ...tuning.validation import ROBUST_MIN_RECALL, ROBUST_SMOOTH_PAIRS
 from ...weightings import get_weighting
 from .parser import OBJECTIVE_NAMES, load_dataset_arg, resolve_params
 
@@ -84,14 +85,19 @@ def add_arguments(p) -> None:
                    help="grid and cross-validated tpe: no threshold pair whose "
                         "sigma-weighted F1 (on the recordings it is fitted on) is below this "
                         "can be chosen (default 0: the paper's objective as it is)")
-    p.add_argument("--min-recall", type=float, default=0.0,
+    p.add_argument("--min-recall", type=float, default=None,
                    help="grid: no threshold pair whose sigma-weighted recall of the speech "
                         "frames (on the recordings it is fitted on) is below this can be "
-                        "chosen (default 0)")
-    p.add_argument("--smooth-pairs", type=int, default=0, metavar="R",
+                        f"chosen (grid default {ROBUST_MIN_RECALL:g}; 0: no floor)")
+    p.add_argument("--smooth-pairs", type=int, default=None, metavar="R",
                    help="grid: choose a threshold pair by the mean objective of the pairs "
                         "within R grid steps of it in low and high (a pair next to a worse "
-                        "one loses; default 0: its own value)")
+                        f"one loses; grid default {ROBUST_SMOOTH_PAIRS}; 0: its own value)")
+    p.add_argument("--paper-thresholds", action="store_true",
+                   help="grid: choose the thresholds by the objective as it is (Eq. 15: "
+                        "no recall floor, no smoothing; the same as --min-recall 0 "
+                        "--smooth-pairs 0). The default rule was chosen by nested "
+                        "cross-validation (benchmarks/README.md)")
     p.add_argument("--nested", action="store_true",
                    help="grid and tpe: also nested cross-validation, an honest estimate of "
                         "the whole procedure: each outer fold's configuration is chosen by a "
@@ -297,6 +303,7 @@ def run(args) -> int:
     ds = load_dataset_arg(args)
     base = resolve_params(args, ds)
     recs = ds.split(args.split)
+    _threshold_rule(args)
     if args.method == "track":
         return _track(args, recs, base)
     space = load_space(args.space) if args.space else SearchSpace()
@@ -318,10 +325,29 @@ def run(args) -> int:
         print(json.dumps(out))
     else:
         print(f"{args.method} search, {n_eval} evaluated in {wall:.1f} s\n")
+        if args.method == "grid":
+            print(f"threshold pairs: F1 floor {args.min_f1:g}, recall floor {args.min_recall:g}, "
+                  f"chosen by the mean over +-{args.smooth_pairs} grid steps"
+                  + (" (--paper-thresholds: Eq. 15 as it is)" if args.min_recall or args.smooth_pairs
+                     else "") + "\n")
         print(_table(summary))
         if args.validation is not None:
             print(_validation_table(args.validation, args.objective))
     return 0
+
+
+def _threshold_rule(args) -> None:
+    """``--min-recall`` and ``--smooth-pairs`` as given, else the grid's default rule
+    (0 under ``--paper-thresholds`` and for the other methods)."""
+    robust = args.method == "grid" and not args.paper_thresholds
+    if args.paper_thresholds and (args.min_recall or args.smooth_pairs):
+        raise ValueError("--paper-thresholds is --min-recall 0 --smooth-pairs 0: give one or the other")
+    if args.min_recall is None:
+        args.min_recall = ROBUST_MIN_RECALL if robust else 0.0
+    if args.smooth_pairs is None:
+        args.smooth_pairs = ROBUST_SMOOTH_PAIRS if robust else 0
+    if args.smooth_pairs < 0:
+        raise ValueError(f"--smooth-pairs must be >= 0, got {args.smooth_pairs}")
 
 
 def _validation_table(v: dict, objective: str) -> str:
@@ -372,11 +398,15 @@ def _json(args, best, summary, n_eval: int, wall: float) -> dict:
     params = params_record(best)
     if args.method == "gradient":
         params.update(ear_distance_m=best.ear_distance_m, phat_beta=list(best.phat_beta))
-    return {"method": args.method, "objective_name": args.objective,
-            "best": {"params": params, "objective": json_number(ev.objectives[args.objective]),
-                     "f1": -ev.objectives["classification"],
-                     "mse": json_number(ev.objectives["doa"])},
-            "n_evaluated": n_eval, "wall_s": wall}
+    out = {"method": args.method, "objective_name": args.objective,
+           "best": {"params": params, "objective": json_number(ev.objectives[args.objective]),
+                    "f1": -ev.objectives["classification"],
+                    "mse": json_number(ev.objectives["doa"])},
+           "n_evaluated": n_eval, "wall_s": wall}
+    if args.method == "grid":
+        out["threshold_rule"] = {"min_f1": args.min_f1, "min_recall": args.min_recall,
+                                 "smooth_pairs": args.smooth_pairs}
+    return out
 
 
 def _table(summary) -> str:
