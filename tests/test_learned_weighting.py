@@ -208,7 +208,8 @@ def test_cli_trains_reports_held_out_and_writes_a_config(tmp_path, capsys):
     model, config = tmp_path / "w.pt", tmp_path / "learned.toml"
     assert main(["train-weighting", "-o", str(model), "--frames", "0.2", "--steps", "30",
                  "--holdout", "r05", "--write-config", str(config), "--json",
-                 "--no-progress"]) == 0
+                 "--no-progress", "--plot", str(tmp_path / "bands.png")]) == 0
+    assert (tmp_path / "bands.png").stat().st_size > 10_000
     out = json.loads(capsys.readouterr().out)
     assert out["meta"]["recordings"] == ["r01", "r03"]
     assert {r["recording"]: r["split"] for r in out["recordings"]} == {

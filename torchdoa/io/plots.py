@@ -249,3 +249,20 @@ def plot_track_candidates(points, best: int, held_out, path: Union[str, Path]) -
     ax.set_ylabel("coverage (track within 10 deg)")
     ax.legend(fontsize=8)
     return _save(fig, path)
+
+
+def plot_band_weights(frequency_hz, weights: dict, path: Union[str, Path], title: str = "") -> Path:
+    """learned_phat's mean band weight over each recording's speech frames against
+    frequency: ``frequency_hz`` ``(B,)``, ``weights`` ``{label: (B,)}``
+    (``torchdoa train-weighting --plot``)."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(7, 3.8))
+    for label, w in weights.items():
+        ax.plot(frequency_hz, w, lw=1.2, label=label)
+    ax.set_xlabel("frequency (Hz)")
+    ax.set_ylabel("mean weight over speech frames")
+    ax.set_ylim(0, 1.02)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, ncol=2)
+    ax.set_title(title or "learned_phat: band weights (1 = plain PHAT)")
+    return _save(fig, path, 120)

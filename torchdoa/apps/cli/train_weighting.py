@@ -26,11 +26,15 @@ def add_arguments(p) -> None:
                    help="train on every recording, no checkpoint chosen on every third")
     p.add_argument("--holdout", help="recording ids left out of the training and reported as "
                                      "held out (comma-separated)")
+    p.add_argument("--plot", type=Path, help="PNG of each recording's mean band weight over "
+                                             "its speech frames against frequency")
     p.add_argument("--write-config", type=Path,
                    help="a config with timing learned_phat, this model and the noise options")
 
 
 def run(args) -> int:
+    import torch
+
     from ...io.config import save_params
     from ...tuning.weighting_training import fit_weighting, frame_errors, weighting_dataset
     from ...weightings.learned_phat import save_weighting
@@ -58,13 +62,17 @@ def run(args) -> int:
             "noise_tc_s": base.noise_tc_s, "noise_window_s": base.noise_window_s,
             "noise_margin": base.noise_margin, "ear_distance_m": base.ear_distance_m}
     save_weighting(net, args.output, meta)
-    rows = []
+    rows, curves = [], {}
     for rec in recs:
         for frame_s in frames:
             data = weighting_dataset([rec], base, [frame_s], snrs_db=(), step=base.step)
             if len(data) == 0:
                 continue
             fs = rec.sample_rate
+            if frame_s == frames[0]:
+                with torch.no_grad():
+                    curves[f"{rec.id}" + (" (held out)" if rec.id in held else "")] = \
+                        net(data.features).mean(0).numpy()
             phat = frame_errors(None, data, base, fs)
             learned = frame_errors(net, data, base, fs)
             rows.append({"recording": rec.id, "frame_s": frame_s,
@@ -74,6 +82,14 @@ def run(args) -> int:
                          "mae_learned_deg": math.degrees(float(learned.mean())),
                          "median_phat_deg": math.degrees(float(phat.median())),
                          "median_learned_deg": math.degrees(float(learned.median()))})
+    if args.plot and curves:
+        from ...io.plots import plot_band_weights
+
+        bands = net.bands
+        freq = (torch.arange(bands) + 0.5).numpy() * recs[0].sample_rate / (2 * bands)
+        path = plot_band_weights(freq, curves, args.plot,
+                                 f"learned_phat band weights, {frames[0]:g} s frames")
+        print(f"wrote {path}", file=sys.stderr)
     if args.write_config:
         params = base.replace(timing="learned_phat", weighting_model=str(args.output.resolve()))
         save_params(params, args.write_config,
