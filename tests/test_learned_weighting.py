@@ -176,10 +176,10 @@ def test_noise_only_leaves_out_the_speech_and_its_margin():
     assert t.size == pytest.approx((16.0 - 4.0 - 2.0) * FS, abs=4)
 
 
-def test_stream_rows_equal_estimate(kemar):
+@pytest.mark.parametrize("timing", ["learned_phat", "learned_phat+integrated"])
+def test_stream_rows_equal_estimate(kemar, timing):
     rec = kemar.recordings[4]  # r05: robot motion noise
-    params = Params(timing="learned_phat", frame_s=0.2, step=0.5,
-                    ear_distance_m=kemar.ear_distance_m)
+    params = Params(timing=timing, frame_s=0.2, step=0.5, ear_distance_m=kemar.ear_distance_m)
     # The network reads logs and ratios of the float32 noise sums (a block's matrix
     # product against frame by frame): its weights move by ~1e-6, the peak by ~5e-5.
     assert_stream_rows_equal_estimate(params, rec.audio[:, :8 * FS].float(), FS, 1e-4)
@@ -242,6 +242,22 @@ def test_compare_trains_each_fold_without_its_recording(monkeypatch):
 
     monkeypatch.setattr(wt, "fit_weighting", watched)
     recs = load_dataset(example_path()).recordings
-    rows = compare_weightings(recs, Params(), ["learned_phat"], frames=(0.2,), weighting_steps=5)
-    assert seen == [["r03", "r05"], ["r01", "r05"], ["r01", "r03"]]
-    assert 0 < rows[0].f1 <= 1 and math.isfinite(rows[0].mse)
+    rows = compare_weightings(recs, Params(), ["learned_phat", "learned_phat+integrated"],
+                              frames=(0.2,), weighting_steps=5)
+    assert seen == [["r03", "r05"], ["r01", "r05"], ["r01", "r03"]] * 2
+    for row in rows:
+        assert 0 < row.f1 <= 1 and math.isfinite(row.mse)
+    # The integrated timing runs the network it is given: its first frame (a sum of one
+    # frame) peaks where that network's learned_phat does, not where the packaged one's does.
+    net = BandWeightNet(hidden=8)
+    with torch.no_grad():
+        for p in net.parameters():
+            p.normal_(generator=torch.Generator().manual_seed(7))
+    base = Params(timing="learned_phat", frame_s=0.2)
+    audio = recs[0].audio[:, :FS]
+    own = Pipeline(base, FS, weighting=net).estimate(audio).itd
+    summed = Pipeline(base.replace(timing="learned_phat+integrated"), FS,
+                      weighting=net).estimate(audio).itd
+    packaged = Pipeline(base, FS).estimate(audio).itd
+    assert float(summed[0]) == pytest.approx(float(own[0]), abs=1e-9)
+    assert not torch.allclose(own, packaged)

@@ -1,9 +1,10 @@
 """Timing methods (correlation weightings) by name: one file per method and a registry.
 
 >>> sorted(WEIGHTINGS)  # doctest: +NORMALIZE_WHITESPACE
-['cc', 'learned_phat', 'noise_subtracted_phat', 'noise_subtracted_phat+integrated', 'phat',
- 'phat+integrated', 'phat_beta', 'scot', 'snr_weighted_phat', 'snr_weighted_phat+integrated',
- 'whitened_gcc', 'whitened_gcc+integrated', 'xcorr']
+['cc', 'learned_phat', 'learned_phat+integrated', 'noise_subtracted_phat',
+ 'noise_subtracted_phat+integrated', 'phat', 'phat+integrated', 'phat_beta', 'scot',
+ 'snr_weighted_phat', 'snr_weighted_phat+integrated', 'whitened_gcc',
+ 'whitened_gcc+integrated', 'xcorr']
 
 A new weighting is a :class:`Weighting` subclass and one :func:`register_weighting`
 call; the pipeline, the searches and the streaming module then take it by name.
@@ -45,7 +46,8 @@ def get_weighting(name: str) -> Type[Weighting]:
 
 for _cls in (CrossCorrelation, PlainGCC, PHAT, SCOT, PHATBeta, NoiseSubtractedPHAT,
              SNRWeightedPHAT, WhitenedGCC, LearnedPHAT, integrated(PHAT), integrated(WhitenedGCC),
-             integrated(SNRWeightedPHAT), integrated(NoiseSubtractedPHAT)):
+             integrated(SNRWeightedPHAT), integrated(NoiseSubtractedPHAT),
+             integrated(LearnedPHAT)):
     register_weighting(_cls)
 
 __all__ = ["Weighting", "NoiseAware", "WEIGHTINGS", "register_weighting", "get_weighting"]

@@ -58,7 +58,7 @@ class Integrated(Weighting):
 def integrated(base: Type[Weighting]) -> Type[Weighting]:
     """The timing ``<base.name>+integrated`` (module docstring)."""
     attrs = {"name": f"{base.name}+integrated", "base_class": base,
-             "needs_spectra": base.needs_spectra,
+             "needs_spectra": base.needs_spectra, "needs_model": base.needs_model,
              "options": tuple(dict.fromkeys(base.options + ("integrate_tc_s",))),
              "__doc__": f"``{base.name}`` integrated over frames (module docstring)."}
     return type(f"{base.__name__}Integrated", (Integrated,), attrs)
