@@ -28,7 +28,12 @@ from torchdoa.tuning.weighting_training import (
     weighting_dataset,
     weighting_loss,
 )
-from torchdoa.weightings.learned_phat import BandWeightNet, load_weighting, save_weighting
+from torchdoa.weightings.learned_phat import (
+    BandWeightNet,
+    load_weighting,
+    save_weighting,
+    weighting_meta,
+)
 
 FS = 16000
 
@@ -212,6 +217,7 @@ def test_cli_trains_reports_held_out_and_writes_a_config(tmp_path, capsys):
     assert (tmp_path / "bands.png").stat().st_size > 10_000
     out = json.loads(capsys.readouterr().out)
     assert out["meta"]["recordings"] == ["r01", "r03"]
+    assert weighting_meta(model) == out["meta"]
     assert {r["recording"]: r["split"] for r in out["recordings"]} == {
         "r01": "in sample", "r03": "in sample", "r05": "held out"}
     params = load_params(config)

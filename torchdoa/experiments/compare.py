@@ -140,14 +140,21 @@ def held_out_goods(sel: str, fold_ratios: List[List[torch.Tensor]], speech, sq_e
     """Each recording's good flags under its fold's thresholds: fitted on the other
     recordings' ``fold_ratios[i]`` (``[fold][recording]``), or ``p > 0.5`` for a
     probability selector unless ``fit_probability_thresholds``."""
-    goods = []
-    for i, ratios in enumerate(fold_ratios):
-        if get_selector(sel).probability and not fit_probability_thresholds:
-            low, high = DECISION
-        else:
-            low, high = fit_without(i, ratios, speech, sq_err, weights, frame_s, objective, lam)
-        goods.append((ratios[i] > low) & (ratios[i] < high))
-    return goods
+    return [fold_goods(sel, i, ratios, speech, sq_err, weights, frame_s, objective, lam,
+                       fit_probability_thresholds) for i, ratios in enumerate(fold_ratios)]
+
+
+def fold_goods(sel: str, i: int, ratios: List[torch.Tensor], speech, sq_err,
+               weights: torch.Tensor, frame_s: float, objective: str, lam: float,
+               fit_probability_thresholds: bool = False) -> torch.Tensor:
+    """Recording ``i``'s good flags under thresholds fitted on the other recordings'
+    ``ratios``, ``speech`` and ``sq_err`` (each per recording), or ``p > 0.5`` for a
+    probability selector unless ``fit_probability_thresholds``."""
+    if get_selector(sel).probability and not fit_probability_thresholds:
+        low, high = DECISION
+    else:
+        low, high = fit_without(i, ratios, speech, sq_err, weights, frame_s, objective, lam)
+    return (ratios[i] > low) & (ratios[i] < high)
 
 
 def _fold_ratios(sel: str, p: Params, recordings: Sequence[Recording], base: List[Dict],
@@ -321,14 +328,10 @@ def _trained_weighting_goods(recordings: Sequence[Recording], p: Params,
         others = [r for j, r in enumerate(recordings) if j != i]
         net = fit_weighting(others, p, [p.frame_s], steps=steps)
         fold = [recording_selector_frames(r, p, net) for r in recordings]
-        if get_selector(p.voice).probability:
-            low, high = DECISION
-        else:
-            low, high = fit_without(i, ratios[i], [b["speech"] for b in fold],
-                                    [b["error"].square() for b in fold], weights, p.frame_s,
-                                    objective, lam)
         base.append(fold[i])
-        goods.append((ratios[i][i] > low) & (ratios[i][i] < high))
+        goods.append(fold_goods(p.voice, i, ratios[i], [b["speech"] for b in fold],
+                                [b["error"].square() for b in fold], weights, p.frame_s,
+                                objective, lam))
         if progress is not None:
             progress(f"{p.timing} at {p.frame_s:.2f} s: fold {i + 1}/{len(recordings)} trained")
     return base, goods

@@ -86,10 +86,8 @@ def noise_only(rec: Recording, margin_s: float = NOISE_MARGIN_S) -> Tensor:
 
 def speech_power(rec: Recording) -> float:
     """Mean power per channel over the labelled speech samples."""
-    t = torch.arange(rec.audio.size(-1), dtype=torch.float64) / rec.sample_rate
-    speech = torch.zeros_like(t, dtype=torch.bool)
-    for start, end in zip(rec.labels.start_s.tolist(), rec.labels.end_s.tolist(), strict=True):
-        speech |= (t >= start) & (t < end)
+    speech, _ = rec.labels.frames(torch.arange(rec.audio.size(-1), dtype=torch.float64)
+                                  / rec.sample_rate)
     if not bool(speech.any()):
         raise ValueError(f"{rec.id}: no labelled speech to set an SNR against")
     return float(rec.audio[:, speech].double().pow(2).mean())
@@ -158,7 +156,7 @@ def weighting_dataset(recordings: Sequence[Recording], params: Params,
         raise ValueError("no recordings to train the weighting on")
     fs = recordings[0].sample_rate
     gen = torch.Generator().manual_seed(seed)
-    banks = [noise_only(r) for r in recordings]
+    banks = [noise_only(r) for r in recordings] if snrs_db else []
     parts: List[WeightingFrames] = []
     jobs = [(i, f, s) for i in range(len(recordings)) for f in frame_sizes
             for s in [None, *snrs_db]]
