@@ -267,3 +267,51 @@ def test_compare_trains_each_fold_without_its_recording(monkeypatch):
     packaged = Pipeline(base, FS).estimate(audio).itd
     assert float(summed[0]) == pytest.approx(float(own[0]), abs=1e-9)
     assert not torch.allclose(own, packaged)
+
+
+def test_extra_recordings_are_trained_on_but_never_choose_the_checkpoint(monkeypatch):
+    """fit_weighting(extra=...): the extra recordings' frames (and noise) enter the
+    training set alone; early stopping scores every third of the given recordings."""
+    import torchdoa.tuning.weighting_training as wt
+
+    recs = load_dataset(example_path()).recordings  # r01, r03, r05
+    extra = [scene_recording("x1", 0.0, 2.0, -5.0, seed=3)]
+    seen = {}
+
+    def watched(data, validation=None, **kwargs):
+        seen["train"] = sorted(set(data.recording.tolist()))
+        seen["validation"] = sorted(set(validation.recording.tolist()))
+        return wt.new_network(data, 8, 0)
+
+    monkeypatch.setattr(wt, "train_weighting", watched)
+    wt.fit_weighting(recs, Params(frame_s=0.2), [0.2], snrs_db=(), extra=extra)
+    # Indices: the given recordings 0..2, then the extra one, 3; the third (2) validates.
+    assert seen == {"train": [0, 1, 3], "validation": [2]}
+    with pytest.raises(ValueError, match="Hz"):
+        odd = Recording("x2", extra[0].audio, 8000, extra[0].labels)
+        wt.fit_weighting(recs, Params(frame_s=0.2), [0.2], extra=[odd])
+
+
+def test_cli_extra_datasets_join_the_training(tmp_path, capsys):
+    """train-weighting --extra DIR and compare --weighting-extra DIR read a dataset in the
+    format (here the example itself, written elsewhere) and train on it as well: the
+    network differs from the one trained without it, the meta says what was added."""
+    from torchdoa.io.dataset import write_dataset
+
+    ds = load_dataset(example_path())
+    extra_dir = tmp_path / "extra"
+    write_dataset(ds, extra_dir)
+    plain, more = tmp_path / "a.pt", tmp_path / "b.pt"
+    common = ["--frames", "0.2", "--steps", "20", "--json", "--no-progress"]
+    assert main(["train-weighting", "-o", str(plain), *common]) == 0
+    capsys.readouterr()
+    assert main(["train-weighting", "-o", str(more), "--extra", str(extra_dir), *common]) == 0
+    meta = json.loads(capsys.readouterr().out)["meta"]
+    assert meta["extra_recordings"] == len(ds.recordings) and meta["extra"] == [str(extra_dir)]
+    a, b = load_weighting(plain), load_weighting(more)
+    assert not torch.allclose(a.mean, b.mean) or not all(
+        torch.equal(x, y) for x, y in zip(a.parameters(), b.parameters(), strict=True))
+    assert main(["compare", "--weightings", "learned_phat", "--frames", "0.2",
+                 "--weighting-steps", "5", "--weighting-extra", str(tmp_path / "none"),
+                 "--no-progress"]) == 2
+    assert "none" in capsys.readouterr().err

@@ -251,7 +251,7 @@ def weightings_header(focus: Sequence[str]) -> str:
 def compare_weightings(recordings: Sequence[Recording], params: Params, weightings: Sequence[str],
                        frames: Sequence[float] = (0.34,), objective: str = "joint",
                        lam: float = 0.5, tolerance_deg: float = 20.0, chunk_s: float = CHUNK_S,
-                       weighting_steps: int = 400,
+                       weighting_steps: int = 400, weighting_extra: Sequence[Recording] = (),
                        progress: Optional[Callable[[str], None]] = None) -> List[WeightingRow]:
     """Timing methods side by side with ``params``' selector, leave-one-recording-out:
     the selector's thresholds fitted on the other recordings for each held-out one (a
@@ -262,8 +262,10 @@ def compare_weightings(recordings: Sequence[Recording], params: Params, weightin
 
     A timing method with a model (``learned_phat``) is trained per fold on the other
     recordings alone (:func:`~torchdoa.tuning.weighting_training.fit_weighting`,
-    ``weighting_steps`` steps, at the compared frame size), never the packaged model;
-    the fold's thresholds are fitted on that model's errors of its training recordings."""
+    ``weighting_steps`` steps, at the compared frame size), never the packaged model,
+    with the ``weighting_extra`` recordings added to every fold's training (never
+    scored); the fold's thresholds are fitted on that model's errors of its training
+    recordings."""
     from ..core.streaming import StreamingDOA, script
     from .latency import stream_recording
 
@@ -284,7 +286,8 @@ def compare_weightings(recordings: Sequence[Recording], params: Params, weightin
             ratios = _fold_ratios(p.voice, p, recordings, [], {}, False)
             if get_weighting(w).needs_model:
                 base, goods = _trained_weighting_goods(recordings, p, ratios, weights, objective,
-                                                       lam, weighting_steps, progress)
+                                                       lam, weighting_steps, progress,
+                                                       weighting_extra)
             else:
                 base = [recording_selector_frames(rec, p) for rec in recordings]
                 goods = held_out_goods(p.voice, ratios, [b["speech"] for b in base],
@@ -316,7 +319,8 @@ def compare_weightings(recordings: Sequence[Recording], params: Params, weightin
 def _trained_weighting_goods(recordings: Sequence[Recording], p: Params,
                              ratios: List[List[torch.Tensor]], weights: torch.Tensor,
                              objective: str, lam: float, steps: int,
-                             progress: Optional[Callable[[str], None]]
+                             progress: Optional[Callable[[str], None]],
+                             extra: Sequence[Recording] = ()
                              ) -> Tuple[List[Dict], List[torch.Tensor]]:
     """Each recording's frames under the model trained without it, and its good flags
     under thresholds fitted on the fold's training recordings (their errors under the
@@ -326,7 +330,7 @@ def _trained_weighting_goods(recordings: Sequence[Recording], p: Params,
     base, goods = [], []
     for i in range(len(recordings)):
         others = [r for j, r in enumerate(recordings) if j != i]
-        net = fit_weighting(others, p, [p.frame_s], steps=steps)
+        net = fit_weighting(others, p, [p.frame_s], steps=steps, extra=extra)
         fold = [recording_selector_frames(r, p, net) for r in recordings]
         base.append(fold[i])
         goods.append(fold_goods(p.voice, i, ratios[i], [b["speech"] for b in fold],

@@ -259,11 +259,19 @@ def train_weighting(data: WeightingFrames, validation: Optional[WeightingFrames]
 def fit_weighting(recordings: Sequence[Recording], params: Params,
                   frame_sizes: Sequence[float], snrs_db: Sequence[float] = SNRS_DB,
                   steps: int = 400, hidden: int = 48, seed: int = 0,
-                  early_stopping: bool = True, progress: bool = False) -> BandWeightNet:
+                  early_stopping: bool = True, extra: Sequence[Recording] = (),
+                  progress: bool = False) -> BandWeightNet:
     """A network trained on ``recordings`` (and their mixtures): with
     ``early_stopping``, every third recording's frames (:func:`early_stopping_split`)
-    choose the checkpoint and the others are trained on."""
-    data = weighting_dataset(recordings, params, frame_sizes, snrs_db, seed=seed,
+    choose the checkpoint and the others are trained on.
+
+    ``extra`` recordings (e.g. ``torchdoa simulate`` scenes of the same head) are
+    always trained on, their noise joins the mixtures' bank, and they never choose the
+    checkpoint: early stopping stays on ``recordings``, the kind the model is for."""
+    if extra and extra[0].sample_rate != recordings[0].sample_rate:
+        raise ValueError(f"extra recordings at {extra[0].sample_rate} Hz, the training "
+                         f"recordings at {recordings[0].sample_rate} Hz")
+    data = weighting_dataset([*recordings, *extra], params, frame_sizes, snrs_db, seed=seed,
                              progress=progress)
     if not early_stopping:
         return train_weighting(data, hidden=hidden, steps=steps, seed=seed, progress=progress)

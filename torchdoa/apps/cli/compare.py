@@ -4,7 +4,7 @@ import sys
 from pathlib import Path
 
 from ...io.config import params_from_table, params_table
-from .parser import OBJECTIVE_NAMES, load_dataset_arg, number_list, resolve_params, say
+from .parser import OBJECTIVE_NAMES, extra_recordings, load_dataset_arg, number_list, resolve_params, say
 
 NAME = "compare"
 HELP = "frame selectors side by side, leave-one-recording-out"
@@ -35,6 +35,10 @@ def add_arguments(p) -> None:
                         "--focus on its own and the TorchScript compute per chunk")
     p.add_argument("--weighting-steps", type=int, default=400,
                    help="--weightings learned_phat: training steps of each fold's network")
+    p.add_argument("--weighting-extra", action="append", type=Path, metavar="DATASET",
+                   help="--weightings learned_phat: a dataset (e.g. torchdoa simulate scenes "
+                        "of configs/simulate/weighting_training.toml) every fold's network is "
+                        "also trained on; never scored, never held out (repeatable)")
     p.add_argument("--focus", help="recordings whose held-out MAE --weightings prints on "
                                    "their own (default: those of the highest weight)")
 
@@ -84,6 +88,8 @@ def _weightings(args, ds, base) -> int:
     rows = compare_weightings(recs, base, [w.strip() for w in args.weightings.split(",")],
                               number_list(args.frames, "--frames"), args.objective, args.lam,
                               args.tolerance, weighting_steps=args.weighting_steps,
+                              weighting_extra=extra_recordings(args.weighting_extra, ds,
+                                                               "--weighting-extra"),
                               progress=say(args))
     if args.json:
         print(json.dumps({"selector": base.voice, "rows": [jsonable(vars(r)) for r in rows]}))

@@ -136,6 +136,18 @@ def load_dataset_arg(args) -> Dataset:
     return load_dataset(path, resample_to=args.resample)
 
 
+def extra_recordings(paths, ds: Dataset, flag: str) -> list:
+    """Every recording of the datasets ``paths`` names (``flag``'s values, e.g. scenes of
+    ``torchdoa simulate``), at ``ds``'s sample rate."""
+    recs = []
+    for path in paths or []:
+        extra = load_dataset(path, resample_to=ds.sample_rate)
+        recs.extend(extra.recordings)
+    if recs and not any(len(r.labels) for r in recs):
+        raise ValueError(f"{flag}: the datasets have no labelled speech")
+    return recs
+
+
 def number_list(text: str, flag: str) -> list:
     """The numbers of a comma-separated flag such as ``--frames 0.35,0.45``."""
     try:

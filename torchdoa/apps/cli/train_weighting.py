@@ -5,7 +5,7 @@ import math
 import sys
 from pathlib import Path
 
-from .parser import load_dataset_arg, number_list, resolve_params
+from .parser import extra_recordings, load_dataset_arg, number_list, resolve_params
 
 NAME = "train-weighting"
 HELP = "train the learned time-frequency weighting of GCC-PHAT (learned_phat)"
@@ -26,6 +26,10 @@ def add_arguments(p) -> None:
                    help="train on every recording, no checkpoint chosen on every third")
     p.add_argument("--holdout", help="recording ids left out of the training and reported as "
                                      "held out (comma-separated)")
+    p.add_argument("--extra", action="append", type=Path, metavar="DATASET",
+                   help="a dataset trained on as well, never choosing the checkpoint nor "
+                        "reported (e.g. torchdoa simulate --config "
+                        "configs/simulate/weighting_training.toml; repeatable)")
     p.add_argument("--plot", type=Path, help="PNG of each recording's mean band weight over "
                                              "its speech frames against frequency")
     p.add_argument("--write-config", type=Path,
@@ -52,11 +56,14 @@ def run(args) -> int:
     if len(train) < (1 if args.no_early_stopping else 2):
         raise ValueError("train-weighting needs at least 2 training recordings (1 with "
                          "--no-early-stopping)")
+    extra = extra_recordings(args.extra, ds, "--extra")
     net = fit_weighting(train, base, frames, snrs,
                         steps=args.steps, hidden=args.hidden, seed=args.seed,
-                        early_stopping=not args.no_early_stopping,
+                        early_stopping=not args.no_early_stopping, extra=extra,
                         progress=not args.no_progress)
     meta = {"dataset": ds.name, "split": args.split, "recordings": [r.id for r in train],
+            "extra": [str(e) for e in args.extra or []],
+            "extra_recordings": len(extra),
             "frames_s": frames, "snrs_db": snrs, "steps": args.steps, "hidden": args.hidden,
             "seed": args.seed, "early_stopping": not args.no_early_stopping,
             "noise_tc_s": base.noise_tc_s, "noise_window_s": base.noise_window_s,
