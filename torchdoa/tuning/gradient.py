@@ -2,11 +2,15 @@
 
 :func:`gradient_tune` makes the whole pipeline soft: the GCC of the learnable
 ``phat_beta`` weighting (one exponent per frequency band, between ``cc`` at 0 and
-``phat`` at 1), the soft-argmax ITD, the Woodworth azimuth of the ear distance ``D``,
+``phat`` at 1) or, for a noise-aware timing (:data:`NOISE_TUNABLE`), that weighting on
+its causal noise estimate with its continuous options learnable (the noise time
+constant, and the SNR gain's floor and over-subtraction or the whitening's loading;
+the minimum-statistics window and margin decide which frames count as noise, a step
+with no gradient, and stay fixed), the soft-argmax ITD, the Woodworth azimuth of the ear distance ``D``,
 the sigmoid selection ``low < r < high`` (on ``log r``), and soft F1 and MSE in the
-weighted objectives of Eq. 13 to 16. ``torch.optim.Adam`` tunes the band exponents,
-``D`` and the thresholds; every ``eval_every`` steps the hard pipeline
-(:class:`torchdoa.core.pipeline.Pipeline`, the very one ``torchdoa evaluate`` runs)
+weighted objectives of Eq. 13 to 16. ``torch.optim.Adam`` tunes the band exponents
+(or the noise options), ``D`` and the thresholds; every ``eval_every`` steps the hard
+pipeline (:class:`torchdoa.core.pipeline.Pipeline`, the very one ``torchdoa evaluate`` runs)
 scores the current parameters, and the best hard value is the result.
 """
 import math
@@ -18,6 +22,7 @@ import torch
 from torch import Tensor
 from tqdm.auto import tqdm
 
+from ..core.frame_model import geometry_of
 from ..core.pipeline import Pipeline
 from ..functional.framing import frame_signal, frame_times
 from ..functional.head import azimuth_from_itd
@@ -26,6 +31,18 @@ from ..functional.metrics import frontal_azimuth, soft_scores, weighted_objectiv
 from ..functional.voice import soft_select_frames
 from ..io.config import Params
 from ..io.dataset import Recording
+from ..weightings import get_weighting
+
+# The continuous options of each noise-aware timing that the soft pipeline tunes, with
+# how an unconstrained parameter maps onto each: "positive" through exp, "unit" (in
+# [0, 1)) through a sigmoid. noise_tc_s is every one's.
+NOISE_TUNABLE = {
+    "noise_subtracted_phat": {"noise_tc_s": "positive"},
+    "snr_weighted_phat": {"noise_tc_s": "positive", "snr_floor": "unit",
+                          "snr_oversubtraction": "positive"},
+    "whitened_gcc": {"noise_tc_s": "positive", "whiten_loading": "positive"},
+}
+NOISE_BLOCK = 96  # frames per block: the noise recursion's (frames, frames) mix stays small
 
 
 @dataclass
@@ -39,6 +56,7 @@ class TuningFrames:
     speech: Tensor
     truth: Tensor
     weight: float
+    frames: Optional[Tensor] = None  # (frames, 2, L), kept for a noise-aware timing
 
 
 def tuning_frames(recordings: Sequence[Recording], params: Params,
@@ -53,17 +71,55 @@ def tuning_frames(recordings: Sequence[Recording], params: Params,
         speech, truth = rec.labels.frames(times)
         # frontal-only estimates: a talker behind the head is scored at its mirror
         out.append(TuningFrames(frame_spectra(frames), ratio, speech, frontal_azimuth(truth).to(dtype),
-                                float(rec.weight)))
+                                float(rec.weight),
+                                frames if params.timing in NOISE_TUNABLE else None))
     return out
 
 
-def soft_objectives(data: Sequence[TuningFrames], sample_rate: int, beta: Tensor,
+def noise_correlations(d: TuningFrames, weighting: torch.nn.Module, basis: Tensor) -> Tensor:
+    """``(frames, 2K + 1)``: a noise-aware ``weighting``'s correlation of every frame of
+    ``d``, the noise estimate carried from the recording's start as the stream carries
+    it, differentiable in the weighting's tensors (set by :func:`set_noise_options`)."""
+    if d.frames is None:
+        raise ValueError("these tuning frames were made for a timing without a noise estimate")
+    state = torch.zeros(weighting.state_width(), dtype=d.spectra.dtype)
+    out = []
+    for at in range(0, d.spectra.size(0), NOISE_BLOCK):
+        corr, carried = weighting.sequence(d.frames[at:at + NOISE_BLOCK],
+                                           d.spectra[at:at + NOISE_BLOCK], basis, state)
+        state = carried[-1]
+        out.append(corr)
+    return torch.cat(out)
+
+
+def noise_option_values(theta: Dict[str, Tensor], timing: str) -> Dict[str, Tensor]:
+    """The options (scalar tensors) that unconstrained ``theta`` stand for (:data:`NOISE_TUNABLE`)."""
+    kinds = NOISE_TUNABLE[timing]
+    return {k: torch.exp(t) if kinds[k] == "positive" else torch.sigmoid(t)
+            for k, t in theta.items()}
+
+
+def set_noise_options(weighting: torch.nn.Module, values: Dict[str, Tensor], hop_s: float) -> None:
+    """Put ``values`` (:func:`noise_option_values`) into ``weighting``'s tensors, the ones
+    its constructor makes of the same options, keeping the graph to them."""
+    names = {"snr_floor": "floor", "snr_oversubtraction": "oversubtraction",
+             "whiten_loading": "loading"}
+    for k, v in values.items():
+        if k == "noise_tc_s":
+            weighting.decay = torch.exp(-hop_s / v)
+        else:
+            setattr(weighting, names[k], v)
+
+
+def soft_objectives(data: Sequence[TuningFrames], sample_rate: int, beta: Optional[Tensor],
                     ear_distance: Tensor, log_low: Tensor, log_high: Tensor, frame_s: float,
                     c: float = 343.0, head: str = "woodworth", lam: float = 0.5,
-                    lag_temperature: float = 0.05,
-                    select_temperature: float = 0.1) -> Dict[str, Tensor]:
+                    lag_temperature: float = 0.05, select_temperature: float = 0.1,
+                    weighting: Optional[torch.nn.Module] = None) -> Dict[str, Tensor]:
     """The four weighted objectives of the soft pipeline, differentiable in ``beta``
-    ``(B,)``, ``ear_distance``, ``log_low`` and ``log_high`` (scalars).
+    ``(B,)``, ``ear_distance``, ``log_low`` and ``log_high`` (scalars); with a
+    noise-aware ``weighting`` instead of ``beta`` (None), in the tensors
+    :func:`set_noise_options` put into it.
 
     The lag range is the hard pipeline's for the current ``D``.
     """
@@ -72,7 +128,10 @@ def soft_objectives(data: Sequence[TuningFrames], sample_rate: int, beta: Tensor
     for d in data:
         bins = d.spectra.size(-1)
         basis = lag_basis(2 * (bins - 1), k, d.spectra.dtype)
-        corr = gcc_from_spectra(d.spectra, basis, "phat_beta", beta=beta)
+        if weighting is not None:
+            corr = noise_correlations(d, weighting, basis)
+        else:
+            corr = gcc_from_spectra(d.spectra, basis, "phat_beta", beta=beta)
         tau = soft_peak_lag(corr, lag_temperature) / sample_rate
         az = azimuth_from_itd(tau, ear_distance, c, head)
         sq = (az - d.truth).square()
@@ -125,6 +184,8 @@ def gradient_tune(recordings: Sequence[Recording], params: Params = Params(),
                   patience: Optional[int] = None) -> GradientResult:
     """Tune the band exponents, ``D`` and the thresholds of ``params`` by gradient
     descent on the soft ``objective``; voice, frame and step stay those of ``params``.
+    A noise-aware timing (:data:`NOISE_TUNABLE`) keeps its weighting and has its
+    continuous options tuned instead of band exponents.
 
     Returns the parameters with the best hard objective among the start and the
     checkpoints, as ``torchdoa evaluate`` scores them: on ``validation`` when given
@@ -139,19 +200,37 @@ def gradient_tune(recordings: Sequence[Recording], params: Params = Params(),
     t0 = time.perf_counter()
     fs = recordings[0].sample_rate
     data = tuning_frames(recordings, params)
-    theta = torch.tensor([_logit(b) for b in initial_beta(params, n_bands)], requires_grad=True)
+    noisy = params.timing in NOISE_TUNABLE
+    weighting = None
+    if noisy:
+        # One module built as the pipeline builds it; its tensors are replaced each step.
+        geometry = geometry_of(params, fs)
+        cls = get_weighting(params.timing)
+        weighting = cls(geometry, **{k: getattr(params, k) for k in cls.options})
+        hop_s = geometry.hop / float(fs)
+        noise_theta = {k: torch.tensor(math.log(float(getattr(params, k))) if kind == "positive"
+                                       else _logit(float(getattr(params, k))),
+                                       dtype=torch.float64, requires_grad=True)
+                       for k, kind in NOISE_TUNABLE[params.timing].items()}
+        theta = None
+        shape_params = list(noise_theta.values())
+    else:
+        theta = torch.tensor([_logit(b) for b in initial_beta(params, n_bands)], requires_grad=True)
+        shape_params = [theta]
     ear = torch.tensor(float(params.ear_distance_m), requires_grad=tune_ear_distance)
     log_low = torch.tensor(math.log(params.low) if params.low > 0 else -5.0, requires_grad=True)
     log_high = torch.tensor(math.log(params.high), requires_grad=True)
-    opt = torch.optim.Adam([{"params": [theta, log_low, log_high], "lr": lr},
+    opt = torch.optim.Adam([{"params": [*shape_params, log_low, log_high], "lr": lr},
                             {"params": [ear], "lr": lr * 1e-3}])
 
     def current() -> Params:
+        common = {"ear_distance_m": float(ear.detach()), "low": math.exp(float(log_low.detach())),
+                  "high": math.exp(float(log_high.detach()))}
+        if noisy:
+            values = noise_option_values(noise_theta, params.timing)
+            return params.replace(**{k: float(v.detach()) for k, v in values.items()}, **common)
         beta = torch.sigmoid(theta).detach().tolist()
-        return params.replace(timing="phat_beta", phat_beta=tuple(beta),
-                              ear_distance_m=float(ear.detach()),
-                              low=math.exp(float(log_low.detach())),
-                              high=math.exp(float(log_high.detach())))
+        return params.replace(timing="phat_beta", phat_beta=tuple(beta), **common)
 
     scored = list(validation) if validation else list(recordings)
 
@@ -168,9 +247,11 @@ def gradient_tune(recordings: Sequence[Recording], params: Params = Params(),
     bar = tqdm(total=steps, desc=f"gradient: {objective}", unit="step", disable=not progress)
     for step in range(1, steps + 1):
         opt.zero_grad()
-        obj = soft_objectives(data, fs, torch.sigmoid(theta), ear, log_low, log_high,
-                              params.frame_s, params.c, params.head, lam, lag_temperature,
-                              select_temperature)[objective]
+        if noisy:
+            set_noise_options(weighting, noise_option_values(noise_theta, params.timing), hop_s)
+        obj = soft_objectives(data, fs, None if noisy else torch.sigmoid(theta), ear, log_low,
+                              log_high, params.frame_s, params.c, params.head, lam,
+                              lag_temperature, select_temperature, weighting)[objective]
         obj.backward()
         opt.step()
         with torch.no_grad():

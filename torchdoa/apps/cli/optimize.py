@@ -22,7 +22,9 @@ KEYS = ("voice", "timing", "frame_s", "step", "low", "high")
 def add_arguments(p) -> None:
     p.add_argument("--method", choices=["grid", "tpe", "gradient", "track"], default="tpe",
                    help="grid, tpe: Table 2 (frame selection and timing); gradient: the soft "
-                        "pipeline; track: the talker tracker's options with the framing and "
+                        "pipeline (band exponents of phat_beta, or with a noise-aware --timing "
+                        "its noise time constant and SNR or whitening options; D and the "
+                        "thresholds); track: the talker tracker's options with the framing and "
                         "thresholds that feed it (configs/track_space.toml), scored by track "
                         "coverage and false-track time, cross-validated (--validate, default "
                         "auto)")
@@ -56,7 +58,8 @@ def add_arguments(p) -> None:
                         "which lets trials share features)")
     p.add_argument("--steps", type=int, default=300, help="gradient: optimizer steps")
     p.add_argument("--lr", type=float, default=0.05, help="gradient: Adam learning rate")
-    p.add_argument("--bands", type=int, default=16, help="gradient: GCC weighting bands")
+    p.add_argument("--bands", type=int, default=16,
+                   help="gradient: phat_beta's bands (not used by a noise-aware timing)")
     p.add_argument("--eval-every", type=int, default=25,
                    help="gradient: steps between hard evaluations")
     p.add_argument("--no-early-stopping", action="store_true",
