@@ -1,5 +1,6 @@
 """Cross-validated grid search: thresholds fitted on the training folds, scored on the
 held-out fold, against a brute-force loop over folds with the pipeline."""
+import dataclasses
 import math
 
 import pytest
@@ -58,17 +59,44 @@ def test_parse_validate():
         parse_validate("split", 2, ["train", "train"])
 
 
-@pytest.mark.parametrize("min_f1, min_recall, smooth",
-                         [(0.0, 0.0, 0), (0.5, 0.0, 0), (0.0, 0.6, 0), (0.0, 0.0, 1), (0.5, 0.0, 1)])
-def test_grid_cross_validation_equals_a_loop_over_folds(example, min_f1, min_recall, smooth):
+def quantile_pairs(speech_ratios, weights, pairs, k):
+    """The pairs whose low and high are the first grid values reaching each k-quantile of
+    the sigma-weighted distribution of the speech ratios between the lowest low and
+    highest high (by hand, from the frames' ratios)."""
+    lows = sorted({lo for lo, _ in pairs})
+    highs = sorted({hi for _, hi in pairs})
+
+    def share(lo, hi):
+        return sum(w * sum(lo < r < hi for r in rs) / len(rs)
+                   for rs, w in zip(speech_ratios, weights, strict=True)) / sum(weights)
+
+    total = share(lows[0], highs[-1])
+    f_low = [1 - share(lo, highs[-1]) / total for lo in lows]
+    g_high = [share(lows[0], hi) / total for hi in highs]
+    ok_low = {next((lo for lo, f in zip(lows, f_low, strict=True) if f >= q / k - 1e-9), None)
+              for q in range(k)}
+    ok_high = {next((hi for hi, g in zip(highs, g_high, strict=True) if g >= q / k - 1e-9), None)
+               for q in range(1, k + 1)}
+    return [lo in ok_low and hi in ok_high for lo, hi in pairs]
+
+
+@pytest.mark.parametrize("min_f1, min_recall, smooth, quantiles",
+                         [(0.0, 0.0, 0, 0), (0.5, 0.0, 0, 0), (0.0, 0.6, 0, 0), (0.0, 0.0, 1, 0),
+                          (0.5, 0.0, 1, 0), (0.0, 0.0, 0, 3)])
+def test_grid_cross_validation_equals_a_loop_over_folds(example, min_f1, min_recall, smooth,
+                                                        quantiles):
     recs = example.split("all")
     assert len(recs) >= 3
     space = SearchSpace(voice=("srmr", "po"), timing=("phat",), frame_s=(0.2, 0.3, 0.1),
                         step=(0.5, 1.0, 0.5), low=(1.0, 2.0, 0.5), high=(2.0, 5.0, 1.5))
+    if quantiles:  # finer thresholds, so that quantiles pick among them
+        space = dataclasses.replace(space, voice=("srmr",), frame_s=(0.2, 0.2, 0.1),
+                                    low=(1.0, 3.0, 0.5), high=(2.0, 8.0, 1.0))
     base = Params(ear_distance_m=example.ear_distance_m)
     folds = parse_validate("loo", len(recs))
     res = grid_search(recs, space, base, dtype=torch.float64, progress=False, folds=folds,
-                      min_f1=min_f1, min_recall=min_recall, smooth_pairs=smooth)
+                      min_f1=min_f1, min_recall=min_recall, smooth_pairs=smooth,
+                      threshold_quantiles=quantiles)
     pairs = threshold_pairs(space).tolist()
     held = {}
     for vi, v in enumerate(res.voices):
@@ -78,10 +106,26 @@ def test_grid_cross_validation_equals_a_loop_over_folds(example, min_f1, min_rec
                 per_pair = [Pipeline(base.replace(voice=v, frame_s=f, step=s, low=lo, high=hi),
                                      example.sample_rate, torch.float64).evaluate(recs).recordings
                             for lo, hi in pairs]
+                speech_ratios = []
+                for rec in recs:
+                    track = Pipeline(base.replace(voice=v, frame_s=f, step=s),
+                                     example.sample_rate, torch.float64).estimate(rec.audio)
+                    speech, _ = rec.labels.frames(track.times)
+                    speech_ratios.append(track.ratio[speech].tolist())
+
+                def at_quantiles(keep, speech_ratios=speech_ratios):
+                    if not quantiles:
+                        return [True] * len(pairs)
+                    return quantile_pairs([speech_ratios[j] for j in keep],
+                                          [recs[j].weight for j in keep], pairs, quantiles)
+
                 chosen, admissible = [], True
                 for k in range(len(recs)):
                     train = [[r for j, r in enumerate(rows) if j != k] for rows in per_pair]
-                    values = [floor(objectives_of(t, f), min_f1, t, min_recall) for t in train]
+                    ok = at_quantiles([j for j in range(len(recs)) if j != k])
+                    assert 1 < sum(ok) < len(pairs) or not quantiles
+                    values = [floor(objectives_of(t, f), min_f1, t, min_recall) if q else math.inf
+                              for t, q in zip(train, ok, strict=True)]
                     best, value = pick(values, pairs, smooth)
                     assert int(res.held_out_pair["joint"][vi, 0, fi, si, k]) == best
                     chosen.append(per_pair[best][k])
@@ -92,7 +136,8 @@ def test_grid_cross_validation_equals_a_loop_over_folds(example, min_f1, min_rec
                 assert math.isinf(got) if math.isinf(ref) else got == pytest.approx(ref, rel=1e-9)
                 held[(vi, fi, si)] = ref
                 # in-sample, under the same floor
-                values = [floor(objectives_of(rows, f), min_f1, rows, min_recall) for rows in per_pair]
+                values = [floor(objectives_of(rows, f), min_f1, rows, min_recall) if q else math.inf
+                          for rows, q in zip(per_pair, at_quantiles(range(len(recs))), strict=True)]
                 best, value = pick(values, pairs, smooth)
                 assert int(res.best_pair["joint"][vi, 0, fi, si]) == best
                 assert float(res.best["joint"][vi, 0, fi, si]) == pytest.approx(value, rel=1e-9)
@@ -156,7 +201,8 @@ def test_optimize_validate_none_is_the_in_sample_search(tmp_path, capsys, flags,
     over 2 grid steps; --paper-thresholds is Eq. 15 as it is."""
     none = run_optimize(tmp_path, capsys, "--validate", "none", *flags)
     assert "validation" not in none
-    assert none["threshold_rule"] == {"min_f1": 0.0, "min_recall": rule[0], "smooth_pairs": rule[1]}
+    assert none["threshold_rule"] == {"min_f1": 0.0, "min_recall": rule[0], "smooth_pairs": rule[1],
+                                      "threshold_quantiles": 0}
     res = grid_search(load_dataset(example_path()).split("all"),
                       load_space_text(tmp_path), Params(ear_distance_m=load_dataset(
                           example_path()).ear_distance_m), progress=False,
@@ -224,3 +270,17 @@ def test_threshold_rule_errors(tmp_path, capsys):
     assert "one or the other" in capsys.readouterr().err
     assert main(["optimize", "--method", "tpe", "--smooth-pairs", "2", "--trials", "2"]) == 2
     assert "--smooth-pairs" in capsys.readouterr().err
+    assert main(["optimize", "--method", "grid", "--threshold-quantiles", "10",
+                 "--smooth-pairs", "1"]) == 2
+    assert "--smooth-pairs" in capsys.readouterr().err
+    for flags in (["--method", "tpe", "--trials", "2"], ["--method", "grid"]):
+        assert main(["optimize", *flags, "--threshold-quantiles", "1"]) == 2
+        assert "K >= 2" in capsys.readouterr().err
+
+
+def test_optimize_threshold_quantiles_reports_its_rule(tmp_path, capsys):
+    """--threshold-quantiles without --smooth-pairs: the grid's recall floor stays, the
+    smoothing is off, and the JSON names the rule."""
+    out = run_optimize(tmp_path, capsys, "--threshold-quantiles", "3", "--validate", "none")
+    assert out["threshold_rule"] == {"min_f1": 0.0, "min_recall": 0.7, "smooth_pairs": 0,
+                                     "threshold_quantiles": 3}

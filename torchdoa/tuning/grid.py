@@ -24,7 +24,14 @@ from ..functional.metrics import OBJECTIVES, frontal_azimuth, objectives_from_co
 from ..io.config import Params, SearchSpace
 from ..io.dataset import Recording
 from .lattice import lattice_cache, lattice_step, step_lattice, step_ratio
-from .validation import cross_validate, floor_f1, nested_values, pair_neighbours, pick_pairs
+from .validation import (
+    cross_validate,
+    floor_f1,
+    nested_values,
+    pair_neighbours,
+    pick_pairs,
+    quantile_rule,
+)
 
 
 @dataclass
@@ -181,7 +188,8 @@ class GridTable:
     def __init__(self, shape, n_pairs: int, keep_all: Optional[str] = None,
                  folds: Optional[List[List[int]]] = None, nested: bool = False,
                  n_recordings: int = 0, min_f1: float = 0.0, min_recall: float = 0.0,
-                 neighbours: Optional[torch.Tensor] = None):
+                 neighbours: Optional[torch.Tensor] = None,
+                 quantiles: Optional[Dict[str, torch.Tensor]] = None):
         self.best = {o: torch.full(shape, math.inf, dtype=torch.float64) for o in OBJECTIVES}
         self.best_pair = {o: torch.zeros(shape, dtype=torch.long) for o in OBJECTIVES}
         self.mean_finite = {o: torch.full(shape, math.nan, dtype=torch.float64)
@@ -193,6 +201,7 @@ class GridTable:
         self.min_f1 = float(min_f1)
         self.min_recall = float(min_recall)
         self.neighbours = neighbours
+        self.quantiles = quantiles
         self.held_out = ({o: torch.full(shape, math.inf, dtype=torch.float64) for o in OBJECTIVES}
                          if folds else None)
         self.held_out_pair = ({o: torch.zeros(tuple(shape) + (len(folds),), dtype=torch.long)
@@ -224,7 +233,7 @@ class GridTable:
                     obj = floor_f1(objectives_from_counts(  # (P, R) counts -> (P,)
                         n_good[vi, :, si].T, n_speech[:, si], tp[vi, :, si].T,
                         sse[vi, ti, :, si].T, weights, frame_s, lam), self.min_f1, self.min_recall,
-                        weights)
+                        weights, self.quantiles)
                     at = (vi, ti, fi, si)
                     if self.all_values is not None:
                         self.all_values[at] = obj[self.keep_all]
@@ -247,14 +256,14 @@ class GridTable:
         """Cross-validate one configuration from its ``(P, R)`` counts (and the inner
         loop of nested cross-validation)."""
         cv = cross_validate(counts, weights, frame_s, lam, self.folds, self.min_f1, self.min_recall,
-                            self.neighbours)
+                            self.neighbours, self.quantiles)
         for o in OBJECTIVES:
             self.held_out[o][at] = cv[o][o]
             self.held_out_pair[o][at] = cv[o]["picks"]
         if self.inner is None:
             return
         inner = nested_values(counts, weights, frame_s, lam, self.folds, self.min_f1,
-                              self.min_recall, self.neighbours)
+                              self.min_recall, self.neighbours, self.quantiles)
         for o in OBJECTIVES:
             self.inner[o][at] = inner[o]
             held = cv[o]["counts"]
@@ -267,7 +276,8 @@ def grid_search(recordings: Sequence[Recording], space: SearchSpace = SearchSpac
                 progress: bool = True, keep_all: Optional[str] = None,
                 workers: Optional[int] = None,
                 folds: Optional[List[List[int]]] = None, nested: bool = False,
-                min_f1: float = 0.0, min_recall: float = 0.0, smooth_pairs: int = 0) -> GridResult:
+                min_f1: float = 0.0, min_recall: float = 0.0, smooth_pairs: int = 0,
+                threshold_quantiles: int = 0) -> GridResult:
     """Every combination of the grid, none sampled or skipped.
 
     ``base`` gives everything the space does not vary: the ear distance, speed of
@@ -291,6 +301,9 @@ def grid_search(recordings: Sequence[Recording], space: SearchSpace = SearchSpac
     ``min_recall`` the same for the sigma-weighted recall. ``smooth_pairs``: a pair is
     chosen by the mean objective of the pairs within that many grid steps of it
     (:func:`~torchdoa.tuning.validation.pick_pairs`; 0, the default: its own).
+    ``threshold_quantiles`` K (>= 2; 0: off): only pairs whose low and high are the grid
+    values at K-quantiles of the fitting recordings' speech-frame ratios can be chosen
+    (:func:`~torchdoa.tuning.validation.quantile_admissible`), in-sample and per fold.
     """
     if not recordings:
         raise ValueError("no recordings to search on (is the split empty?)")
@@ -304,7 +317,8 @@ def grid_search(recordings: Sequence[Recording], space: SearchSpace = SearchSpac
     K = max_lag(base.ear_distance_m, fs, base.c)
     table = GridTable((len(voices), len(timings), len(frames_s), len(steps)), len(pairs),
                       keep_all, folds, nested, len(recordings), min_f1, min_recall,
-                      pair_neighbours(pairs, smooth_pairs) if smooth_pairs > 0 else None)
+                      pair_neighbours(pairs, smooth_pairs) if smooth_pairs > 0 else None,
+                      quantile_rule(pairs, threshold_quantiles) if threshold_quantiles else None)
     audio = [r.audio.to(dtype) for r in recordings]
     bar = tqdm(total=len(frames_s) * len(recordings), desc="grid: features", unit="rec",
                disable=not progress)

@@ -60,23 +60,83 @@ def parse_validate(text: str, n_recordings: int, splits: Optional[Sequence[str]]
     return folds
 
 
+def quantile_rule(pairs: torch.Tensor, quantiles: int) -> Dict[str, torch.Tensor]:
+    """What :func:`quantile_admissible` needs of a grid's ``(P, 2)`` threshold pairs
+    (``lows x highs`` with ``low < high``) for ``quantiles`` K: each pair's low and high
+    index, the pair ``(low, highest high)`` of every low, ``(lowest low, high)`` of
+    every high, and the widest pair, and the levels ``k / K``."""
+    if quantiles < 2:
+        raise ValueError(f"threshold quantiles need K >= 2, got {quantiles}")
+    lows, highs = torch.unique(pairs[:, 0]), torch.unique(pairs[:, 1])
+    li = torch.searchsorted(lows, pairs[:, 0].contiguous())
+    hi = torch.searchsorted(highs, pairs[:, 1].contiguous())
+    at = torch.full((lows.numel(), highs.numel()), -1, dtype=torch.long)
+    at[li, hi] = torch.arange(pairs.size(0))
+    top, bottom = at[:, -1], at[0, :]
+    if bool((top < 0).any()) or bool((bottom < 0).any()):
+        raise ValueError("threshold quantiles need every low below the highest high and the "
+                         "lowest low below every high")
+    levels = torch.arange(quantiles + 1, dtype=torch.float64) / quantiles
+    return {"low_index": li, "high_index": hi, "top": top, "bottom": bottom,
+            "widest": at[0, -1], "low_levels": levels[:-1], "high_levels": levels[1:]}
+
+
+def _first_at_level(cdf: torch.Tensor, levels: torch.Tensor) -> torch.Tensor:
+    """``(..., n)`` nondecreasing shares and ``(K,)`` levels -> ``(..., n)`` True at the
+    first index whose share reaches each level (none where no share does)."""
+    reach = cdf.unsqueeze(-1) >= levels - 1e-9  # (..., n, K)
+    first = reach.to(torch.uint8).argmax(-2)  # (..., K): the first True, 0 where none
+    hit = torch.zeros(cdf.shape, dtype=torch.uint8)
+    return hit.scatter_reduce(-1, first, reach.any(-2).to(torch.uint8), "amax").bool()
+
+
+def quantile_admissible(recall: torch.Tensor, weights: torch.Tensor,
+                        rule: Dict[str, torch.Tensor]) -> torch.Tensor:
+    """Which pairs have both thresholds at quantiles of the fitting recordings' speech
+    ratios (``--threshold-quantiles K``): ``(..., P, R)`` per-recording recall at each
+    pair and ``(..., R)`` sigmas -> ``(..., P)`` bool.
+
+    The sigma-weighted share of speech frames a pair keeps is the distribution of the
+    speech frames' ratios between the grid's lowest low and highest high: ``F(l)``, the
+    share at or below ``l``, is ``1 - keep(l, top) / keep(bottom, top)``, and ``G(h)``,
+    the share below ``h``, ``keep(bottom, h) / keep(bottom, top)``. The admissible lows
+    are the first grid lows with ``F >= k / K`` (``k = 0..K-1``), the highs the first
+    grid highs with ``G >= k / K`` (``k = 1..K``): the grid values at (just above) the
+    training ratios' quantiles, so a band's width is counted in frames, not in ratio
+    units, and the bands are K-quantile bands of what the training recordings hold."""
+    w = weights.to(recall.dtype)  # broadcasts against recall, as in floor_f1
+    share = (recall * w).sum(-1) / w.sum(-1)  # (..., P)
+    total = share[..., rule["widest"]].unsqueeze(-1).clamp(min=1e-12)
+    f_low = 1.0 - share[..., rule["top"]] / total
+    g_high = share[..., rule["bottom"]] / total
+    low_ok = _first_at_level(f_low, rule["low_levels"].to(recall.dtype))
+    high_ok = _first_at_level(g_high, rule["high_levels"].to(recall.dtype))
+    return low_ok[..., rule["low_index"]] & high_ok[..., rule["high_index"]]
+
+
 def floor_f1(objectives: Dict[str, torch.Tensor], min_f1: float, min_recall: float = 0.0,
-             weights: Optional[torch.Tensor] = None) -> Dict[str, torch.Tensor]:
+             weights: Optional[torch.Tensor] = None,
+             quantiles: Optional[Dict[str, torch.Tensor]] = None) -> Dict[str, torch.Tensor]:
     """The objectives with ``+inf`` wherever the sigma-weighted F1 is below ``min_f1``
     (``--min-f1``), or the sigma-weighted recall (``weights`` ``(recordings,)``, the
     objectives' per-recording ``recall`` ``(..., recordings)``) below ``min_recall``
     (``--min-recall``): a threshold pair that keeps too few frames, or too few of the
-    speech frames, cannot win, however accurate they were. Both 0 leave the paper's
-    objectives unchanged."""
-    if min_f1 <= 0 and min_recall <= 0:
+    speech frames, cannot win, however accurate they were. With ``quantiles``
+    (:func:`quantile_rule`), also wherever a threshold is not at a quantile of the
+    speech ratios (:func:`quantile_admissible`). All off leave the paper's objectives
+    unchanged."""
+    if min_f1 <= 0 and min_recall <= 0 and quantiles is None:
         return objectives
     low = -objectives["classification"] < min_f1
-    if min_recall > 0:
+    if min_recall > 0 or quantiles is not None:
         if weights is None:
-            raise ValueError("a recall floor needs the recordings' weights")
+            raise ValueError("a recall floor and threshold quantiles need the recordings' weights")
         w = weights.to(objectives["recall"].dtype)
+    if min_recall > 0:
         recall = (objectives["recall"] * w).sum(-1) / w.sum(-1)
         low = low | (recall < min_recall)
+    if quantiles is not None:
+        low = low | ~quantile_admissible(objectives["recall"], w, quantiles)
     out = dict(objectives)
     for o in OBJECTIVES:
         out[o] = torch.where(low, torch.full_like(objectives[o], math.inf), objectives[o])
@@ -126,22 +186,25 @@ def pick_pairs(values: torch.Tensor, neighbours: Optional[torch.Tensor] = None
 def fold_pairs(n_good: torch.Tensor, n_speech: torch.Tensor, tp: torch.Tensor,
                sse: torch.Tensor, weights: torch.Tensor, frame_s: float, lam: float,
                folds: Sequence[Sequence[int]], min_f1: float = 0.0, min_recall: float = 0.0,
-               neighbours: Optional[torch.Tensor] = None) -> Dict[str, torch.Tensor]:
+               neighbours: Optional[torch.Tensor] = None,
+               quantiles: Optional[Dict[str, torch.Tensor]] = None) -> Dict[str, torch.Tensor]:
     """Each fold's best pair on its training recordings, for every objective: counts
     ``(P, R)`` (``n_speech`` ``(R,)``) -> per objective ``(folds,)`` pair indices (the
     first of equal values, as the grid's ``argmin``)."""
     return fold_fits(n_good, n_speech, tp, sse, weights, frame_s, lam, folds, min_f1, min_recall,
-                     neighbours)[0]
+                     neighbours, quantiles)[0]
 
 
 def fold_fits(n_good: torch.Tensor, n_speech: torch.Tensor, tp: torch.Tensor,
               sse: torch.Tensor, weights: torch.Tensor, frame_s: float, lam: float,
               folds: Sequence[Sequence[int]], min_f1: float = 0.0, min_recall: float = 0.0,
-              neighbours: Optional[torch.Tensor] = None
+              neighbours: Optional[torch.Tensor] = None,
+              quantiles: Optional[Dict[str, torch.Tensor]] = None
               ) -> Tuple[Dict[str, torch.Tensor], Dict[str, torch.Tensor]]:
     """:func:`fold_pairs` and, per objective, each fold's ``(folds,)`` training value at
     its pick (``+inf`` where no pair is admissible on its training recordings).
-    ``neighbours``: pick by the neighbour means (:func:`pick_pairs`).
+    ``neighbours``: pick by the neighbour means (:func:`pick_pairs`); ``quantiles``:
+    only pairs at quantiles of each fold's training ratios (:func:`quantile_admissible`).
 
     The folds' training sets are gathered into one ``(folds, P, R - k)`` batch where
     they are of one size (leave-one-out), so the fits are one call."""
@@ -153,7 +216,7 @@ def fold_fits(n_good: torch.Tensor, n_speech: torch.Tensor, tp: torch.Tensor,
                                      n_speech[idx].unsqueeze(1), tp[:, idx].transpose(0, 1),
                                      sse[:, idx].transpose(0, 1), weights[idx].unsqueeze(1),
                                      frame_s, lam)
-        obj = floor_f1(obj, min_f1, min_recall, weights[idx].unsqueeze(1))
+        obj = floor_f1(obj, min_f1, min_recall, weights[idx].unsqueeze(1), quantiles)
         best = {o: pick_pairs(obj[o], neighbours) for o in OBJECTIVES}
         return ({o: b[0] for o, b in best.items()}, {o: b[1] for o, b in best.items()})
     picks: Dict[str, List[torch.Tensor]] = {o: [] for o in OBJECTIVES}
@@ -161,7 +224,8 @@ def fold_fits(n_good: torch.Tensor, n_speech: torch.Tensor, tp: torch.Tensor,
     for train in trains:
         t = torch.tensor(train)
         obj = floor_f1(objectives_from_counts(n_good[:, t], n_speech[t], tp[:, t], sse[:, t],
-                                              weights[t], frame_s, lam), min_f1, min_recall, weights[t])
+                                              weights[t], frame_s, lam), min_f1, min_recall, weights[t],
+                       quantiles)
         for o in OBJECTIVES:
             pick, value = pick_pairs(obj[o], neighbours)
             picks[o].append(pick)
@@ -188,7 +252,8 @@ def held_out_counts(counts: Dict[str, torch.Tensor], picks: torch.Tensor,
 
 def cross_validate(counts: Dict[str, torch.Tensor], weights: torch.Tensor, frame_s: float,
                    lam: float, folds: Sequence[Sequence[int]], min_f1: float = 0.0,
-                   min_recall: float = 0.0, neighbours: Optional[torch.Tensor] = None
+                   min_recall: float = 0.0, neighbours: Optional[torch.Tensor] = None,
+                   quantiles: Optional[Dict[str, torch.Tensor]] = None
                    ) -> Dict[str, Dict[str, torch.Tensor]]:
     """One configuration's cross-validated scores from its counts at every pair
     (``n_good``, ``tp``, ``sse`` ``(P, R)``, ``n_speech`` ``(R,)``).
@@ -203,7 +268,8 @@ def cross_validate(counts: Dict[str, torch.Tensor], weights: torch.Tensor, frame
     (:func:`pick_pairs`).
     """
     picks, fitted = fold_fits(counts["n_good"], counts["n_speech"], counts["tp"], counts["sse"],
-                              weights, frame_s, lam, folds, min_f1, min_recall, neighbours)
+                              weights, frame_s, lam, folds, min_f1, min_recall, neighbours,
+                              quantiles)
     out = {}
     for o in OBJECTIVES:
         held = held_out_counts(counts, picks[o], folds)
@@ -223,7 +289,8 @@ def cross_validate(counts: Dict[str, torch.Tensor], weights: torch.Tensor, frame
 
 def nested_values(counts: Dict[str, torch.Tensor], weights: torch.Tensor, frame_s: float,
                   lam: float, folds: Sequence[Sequence[int]], min_f1: float = 0.0,
-                  min_recall: float = 0.0, neighbours: Optional[torch.Tensor] = None
+                  min_recall: float = 0.0, neighbours: Optional[torch.Tensor] = None,
+                  quantiles: Optional[Dict[str, torch.Tensor]] = None
                   ) -> Dict[str, torch.Tensor]:
     """The inner loop of nested cross-validation for one configuration: for each outer
     fold, the configuration's leave-one-recording-out objective on that fold's
@@ -239,7 +306,8 @@ def nested_values(counts: Dict[str, torch.Tensor], weights: torch.Tensor, frame_
         sub = {k: counts[k][..., train] for k in ("n_good", "tp", "sse")}
         sub["n_speech"] = counts["n_speech"][train]
         inner = cross_validate(sub, weights[train], frame_s, lam,
-                               [[j] for j in range(len(train))], min_f1, min_recall, neighbours)
+                               [[j] for j in range(len(train))], min_f1, min_recall, neighbours,
+                               quantiles)
         for o in OBJECTIVES:
             out[o].append(inner[o][o])
     return {o: torch.stack(v) for o, v in out.items()}

@@ -96,6 +96,12 @@ def add_arguments(p) -> None:
                    help="grid: choose a threshold pair by the mean objective of the pairs "
                         "within R grid steps of it in low and high (a pair next to a worse "
                         f"one loses; grid default {ROBUST_SMOOTH_PAIRS}; 0: its own value)")
+    p.add_argument("--threshold-quantiles", type=int, default=0, metavar="K",
+                   help="grid: only threshold pairs whose low and high are the grid values "
+                        "at K-quantiles of the fitting recordings' speech-frame ratios (K = "
+                        "10: deciles, as compare fits them; default 0: every pair); with "
+                        "the recall floor, without smoothing (a quantile pair's grid "
+                        "neighbours are not quantile pairs)")
     p.add_argument("--paper-thresholds", action="store_true",
                    help="grid: choose the thresholds by the objective as it is (Eq. 15: "
                         "no recall floor, no smoothing; the same as --min-recall 0 "
@@ -117,7 +123,8 @@ def _grid(args, recs, space, base):
     folds = parse_validate(args.validate or "auto", len(recs), [r.split for r in recs])
     res = grid_search(recs, space, base, args.lam, progress=not args.no_progress,
                       folds=folds or None, nested=args.nested, min_f1=args.min_f1,
-                      min_recall=args.min_recall, smooth_pairs=args.smooth_pairs)
+                      min_recall=args.min_recall, smooth_pairs=args.smooth_pairs,
+                      threshold_quantiles=args.threshold_quantiles)
     held = bool(folds)
     bests = [(name, res.argbest(name, held)) for name in OBJECTIVE_NAMES]
     if held:
@@ -331,6 +338,8 @@ def run(args) -> int:
         if args.method == "grid":
             print(f"threshold pairs: F1 floor {args.min_f1:g}, recall floor {args.min_recall:g}, "
                   f"chosen by the mean over +-{args.smooth_pairs} grid steps"
+                  + (f", at {args.threshold_quantiles}-quantiles of the speech ratios"
+                     if args.threshold_quantiles else "")
                   + (" (--paper-thresholds: Eq. 15 as it is)" if args.min_recall or args.smooth_pairs
                      else "") + "\n")
         print(_table(summary))
@@ -347,10 +356,16 @@ def _threshold_rule(args) -> None:
         raise ValueError("--paper-thresholds is --min-recall 0 --smooth-pairs 0: give one or the other")
     if args.min_recall is None:
         args.min_recall = ROBUST_MIN_RECALL if robust else 0.0
+    if args.threshold_quantiles and args.smooth_pairs:
+        raise ValueError("--threshold-quantiles picks among quantile pairs, whose grid "
+                         "neighbours are not admissible: it takes no --smooth-pairs")
     if args.smooth_pairs is None:
-        args.smooth_pairs = ROBUST_SMOOTH_PAIRS if robust else 0
+        args.smooth_pairs = ROBUST_SMOOTH_PAIRS if robust and not args.threshold_quantiles else 0
     if args.smooth_pairs < 0:
         raise ValueError(f"--smooth-pairs must be >= 0, got {args.smooth_pairs}")
+    if args.threshold_quantiles and (args.method != "grid" or args.threshold_quantiles < 2):
+        raise ValueError("--threshold-quantiles K takes K >= 2 and works with --method grid "
+                         f"(its threshold pairs), got {args.threshold_quantiles}")
 
 
 def _validation_table(v: dict, objective: str) -> str:
@@ -408,7 +423,8 @@ def _json(args, best, summary, n_eval: int, wall: float) -> dict:
            "n_evaluated": n_eval, "wall_s": wall}
     if args.method == "grid":
         out["threshold_rule"] = {"min_f1": args.min_f1, "min_recall": args.min_recall,
-                                 "smooth_pairs": args.smooth_pairs}
+                                 "smooth_pairs": args.smooth_pairs,
+                                 "threshold_quantiles": args.threshold_quantiles}
     return out
 
 
