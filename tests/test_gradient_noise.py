@@ -119,3 +119,21 @@ def test_optimize_gradient_writes_the_tuned_noise_options(tmp_path, capsys):
         assert getattr(p, k) == pytest.approx(res["best"]["params"][k])
     ev = Pipeline(p, 16000).evaluate(load_dataset(example_path()).split("train"))
     assert ev.objectives["joint"] == pytest.approx(res["best"]["objective"])
+
+
+def test_optimize_gradient_validate_reports_each_folds_noise_options(capsys):
+    """--validate: the report says what each fold's descent chose, its noise options
+    included, and each recording's held-out score is the pipeline's under them."""
+    assert main(["optimize", "--method", "gradient", "--steps", "2", "--eval-every", "1",
+                 "--config", str(CONFIGS / "paper_best.toml"), "--timing", "whitened_gcc",
+                 "--validate", "loo", "--fixed-ear-distance", "--objective", "joint", "--json",
+                 "--no-progress"]) == 0
+    v = json.loads(capsys.readouterr().out)["validation"]
+    recs = {r.id: r for r in load_dataset(example_path()).recordings}
+    assert set(v["chosen"]) == set(recs)
+    for rid, chosen in v["chosen"].items():
+        assert chosen["timing"] == "whitened_gcc"
+        assert [chosen["low"], chosen["high"]] == v["thresholds"][rid]
+        p = load_params(CONFIGS / "paper_best.toml").replace(**chosen)
+        got = Pipeline(p, 16000).evaluate([recs[rid]]).recordings[0]
+        assert got.f1 == pytest.approx(v["held_out"]["recordings"][rid]["f1"])

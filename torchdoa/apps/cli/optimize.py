@@ -183,8 +183,16 @@ def _held_out_report(args, recs, folds, chosen, params_of) -> dict:
     held, params = _score_folds(recs, folds, params_of, args.lam)
     return {"scheme": args.validate or "auto", "folds": [[recs[i].id for i in m] for m in folds],
             "thresholds": {r.id: [p.low, p.high] for r, p in zip(held, params, strict=True)},
+            "chosen": {r.id: _described(p) for r, p in zip(held, params, strict=True)},
             "held_out": _part(held, objectives_of(held, chosen.frame_s, args.lam)),
             "in_sample": _part(in_sample.recordings, in_sample.objectives)}
+
+
+def _described(p) -> dict:
+    """What a fold chose: the searched keys and its timing method's own options."""
+    from ...weightings import get_weighting
+
+    return {k: getattr(p, k) for k in KEYS + tuple(get_weighting(p.timing).options)}
 
 
 def _nested_report(args, res, recs, folds) -> dict:
