@@ -125,6 +125,18 @@ def assert_trials_equal_pipeline(recordings, trials, base, objective="joint", re
     return n_finite
 
 
+def assert_rows_close(rows, ref, rtol: float, params) -> None:
+    """Stream rows against ``estimate``'s: every column within ``rtol`` and 1e-6 (the
+    ITD in s), the azimuth within the same 1e-6 s of ITD carried through the head model
+    (``c / D`` rad per s, the Woodworth slope's least), so that a float32 difference of
+    the refined peak is not counted twice as strictly in the azimuth as in the ITD."""
+    az = [2]
+    other = [c for c in range(ref.size(1)) if c not in az]
+    torch.testing.assert_close(rows[:, other], ref[:, other], rtol=rtol, atol=1e-6)
+    torch.testing.assert_close(rows[:, az], ref[:, az], rtol=rtol,
+                               atol=1e-6 * params.c / params.ear_distance_m)
+
+
 def assert_stream_rows_equal_estimate(params, audio, sample_rate: int, rtol: float = 1e-5
                                       ) -> None:
     """TorchScript (160-sample chunks) and pt2 (1000-sample chunks) rows equal
@@ -138,7 +150,7 @@ def assert_stream_rows_equal_estimate(params, audio, sample_rate: int, rtol: flo
                        track.good.float(), track.confidence], 1)
     module = script(StreamingDOA(params, sample_rate))
     rows = torch.cat([module(c) for c in torch.split(audio, 160, -1)])
-    torch.testing.assert_close(rows, ref, rtol=rtol, atol=1e-6)
+    assert_rows_close(rows, ref, rtol, params)
     stream = StreamingDOA(params, sample_rate)
     step = export_program(stream).module()
     state = initial_state(stream.frame_length, stream.buffer_length, stream.previous_width)
@@ -146,4 +158,4 @@ def assert_stream_rows_equal_estimate(params, audio, sample_rate: int, rtol: flo
     for c in torch.split(audio, 1000, -1):
         out, valid, *state = step(c, *state)
         got.append(out[valid])
-    torch.testing.assert_close(torch.cat(got), ref, rtol=rtol, atol=1e-6)
+    assert_rows_close(torch.cat(got), ref, rtol, params)

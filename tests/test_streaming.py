@@ -24,6 +24,10 @@ FIELDS = {"history": "history_s"}
 # A stateful timing's noise sums are float32, added in another order in the offline
 # blocks than frame by frame: its ITD and azimuth agree to this relative tolerance.
 ITD_RTOL = {"learned_phat": 1e-4}
+# learned_phat's network runs in float32 on a block of frames offline and on one frame in
+# the stream; where a frame's peak is flat the refined lag moves by up to a few 1e-4
+# samples (measured: 4e-4 on one frame of this recording): a thousandth of a sample is the bound.
+ITD_ATOL = {"learned_phat": 1e-3 / 16000}
 
 
 def flags_of(name):
@@ -68,10 +72,11 @@ def stream(module, audio: torch.Tensor, sizes) -> np.ndarray:
     return torch.cat(out).double().numpy()
 
 
-def assert_rows_equal(rows: np.ndarray, ref: np.ndarray, itd_rtol: float = 0.0) -> None:
+def assert_rows_equal(rows: np.ndarray, ref: np.ndarray, itd_rtol: float = 0.0,
+                     itd_atol: float = 1e-8) -> None:
     assert rows.shape == ref.shape
     np.testing.assert_allclose(rows[:, 0], ref[:, 0], atol=1e-5)          # time
-    np.testing.assert_allclose(rows[:, 1], ref[:, 1], atol=1e-8, rtol=itd_rtol)  # itd
+    np.testing.assert_allclose(rows[:, 1], ref[:, 1], atol=itd_atol, rtol=itd_rtol)  # itd
     np.testing.assert_allclose(rows[:, 2], ref[:, 2], atol=1e-4, rtol=itd_rtol)  # azimuth
     np.testing.assert_allclose(rows[:, 3], ref[:, 3], rtol=1e-4)          # ratio
     np.testing.assert_array_equal(rows[:, 4], ref[:, 4])                 # good
@@ -95,16 +100,16 @@ def test_stream_rows_equal_estimate(name, recording, wav_path, tmp_path):
     rng = np.random.default_rng(0)
     for kind in (160, 1000, "whole", "random"):
         rows = stream(module, audio, sizes_for(kind, audio.size(1), rng))
-        assert_rows_equal(rows, ref, ITD_RTOL.get(name, 0.0))
+        assert_rows_equal(rows, ref, ITD_RTOL.get(name, 0.0), ITD_ATOL.get(name, 1e-8))
     # Sample-by-sample and 7-sample chunks on a prefix: its rows are the track's first rows.
     for size, seconds in ((1, 1.0), (7, 2.5)):
         prefix = audio[:, : int(seconds * recording.sample_rate)]
         rows = stream(module, prefix, sizes_for(size, prefix.size(1), rng))
         assert len(rows) >= 3
-        assert_rows_equal(rows, ref[: len(rows)], ITD_RTOL.get(name, 0.0))
+        assert_rows_equal(rows, ref[: len(rows)], ITD_RTOL.get(name, 0.0), ITD_ATOL.get(name, 1e-8))
     scripted = script(StreamingDOA(params_of(name), recording.sample_rate))
     assert_rows_equal(stream(scripted, audio, sizes_for("random", audio.size(1), rng)), ref,
-                      ITD_RTOL.get(name, 0.0))
+                      ITD_RTOL.get(name, 0.0), ITD_ATOL.get(name, 1e-8))
 
 
 def test_reset_and_bounded_state():
@@ -200,4 +205,4 @@ def test_exported_module_in_plain_torch(fmt, name, recording, wav_path, tmp_path
                            str(tmp_path / "sizes.npy"), str(out)], cwd=tmp_path,
                           capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    assert_rows_equal(np.load(out), ref, ITD_RTOL.get(name, 0.0))
+    assert_rows_equal(np.load(out), ref, ITD_RTOL.get(name, 0.0), ITD_ATOL.get(name, 1e-8))
