@@ -43,7 +43,8 @@ def block_frames(frame_length: int) -> int:
     return max(4, min(256, BLOCK_SAMPLES // max(frame_length, 1)))
 
 
-def _options(cls, params: Any) -> Dict[str, Any]:
+def method_options(cls, params: Any) -> Dict[str, Any]:
+    """The options a weighting or selector class declares, read from ``params``."""
     return {name: getattr(params, name) for name in cls.options}
 
 
@@ -77,11 +78,11 @@ class FrameModel(nn.Module):
         w_classes = [get_weighting(t) for t in self.timing_names]
         s_classes = [get_selector(v) for v in self.voice_names]
         self.weightings = nn.ModuleList([
-            cls(geometry, **_options(cls, params),
+            cls(geometry, **method_options(cls, params),
                 **({"model": models[t]} if cls.needs_model and t in models else {}))
             for t, cls in zip(self.timing_names, w_classes, strict=True)])
         self.selectors = nn.ModuleList([
-            cls(geometry, **_options(cls, params),
+            cls(geometry, **method_options(cls, params),
                 **({"model": models[v]} if cls.needs_model and v in models else {}))
             for v, cls in zip(self.voice_names, s_classes, strict=True)])
         self.needs_spectra = (any(c.needs_spectra for c in w_classes)
@@ -97,7 +98,7 @@ class FrameModel(nn.Module):
         self.params = params
         self.models = models
         self.options = repr(sorted({k: v for cls in w_classes
-                                    for k, v in _options(cls, params).items()}.items()))
+                                    for k, v in method_options(cls, params).items()}.items()))
         self._at_hop: Dict[Tuple[int, str], FrameModel] = {}
         # The fixed matrices are computed in float64 and cast once, as the functions do.
         self.to(dtype)

@@ -22,7 +22,7 @@ import torch
 from torch import Tensor
 from tqdm.auto import tqdm
 
-from ..core.frame_model import geometry_of
+from ..core.frame_model import geometry_of, method_options
 from ..core.pipeline import Pipeline
 from ..functional.framing import frame_signal, frame_times
 from ..functional.head import azimuth_from_itd
@@ -206,7 +206,7 @@ def gradient_tune(recordings: Sequence[Recording], params: Params = Params(),
         # One module built as the pipeline builds it; its tensors are replaced each step.
         geometry = geometry_of(params, fs)
         cls = get_weighting(params.timing)
-        weighting = cls(geometry, **{k: getattr(params, k) for k in cls.options})
+        weighting = cls(geometry, **method_options(cls, params))
         hop_s = geometry.hop / float(fs)
         noise_theta = {k: torch.tensor(math.log(float(getattr(params, k))) if kind == "positive"
                                        else _logit(float(getattr(params, k))),

@@ -268,9 +268,10 @@ def fit_weighting(recordings: Sequence[Recording], params: Params,
     ``extra`` recordings (e.g. ``torchdoa simulate`` scenes of the same head) are
     always trained on, their noise joins the mixtures' bank, and they never choose the
     checkpoint: early stopping stays on ``recordings``, the kind the model is for."""
-    if extra and extra[0].sample_rate != recordings[0].sample_rate:
-        raise ValueError(f"extra recordings at {extra[0].sample_rate} Hz, the training "
-                         f"recordings at {recordings[0].sample_rate} Hz")
+    rates = sorted({r.sample_rate for r in [*recordings, *extra]})
+    if len(rates) > 1:
+        raise ValueError(f"the training and extra recordings must share one sample rate, got "
+                         f"{', '.join(f'{r} Hz' for r in rates)}")
     data = weighting_dataset([*recordings, *extra], params, frame_sizes, snrs_db, seed=seed,
                              progress=progress)
     if not early_stopping:

@@ -190,9 +190,9 @@ def _held_out_report(args, recs, folds, chosen, params_of) -> dict:
 
 def _described(p) -> dict:
     """What a fold chose: the searched keys and its timing method's own options."""
-    from ...weightings import get_weighting
+    from ...core.frame_model import method_options
 
-    return {k: getattr(p, k) for k in KEYS + tuple(get_weighting(p.timing).options)}
+    return {**{k: getattr(p, k) for k in KEYS}, **method_options(get_weighting(p.timing), p)}
 
 
 def _nested_report(args, res, recs, folds) -> dict:
