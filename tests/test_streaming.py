@@ -18,6 +18,8 @@ CONFIGS = {"default": {}, "po": {"voice": "po"}, "scot": {"timing": "scot"},
            "causal": {"voice": "srmr_causal", "history": "0.6"},
            "learned": {"voice": "learned", "low": "0.5", "high": "2"},
            "silero": {"voice": "silero", "low": "0.5", "high": "2"},
+           # a row selector gated by the stream-level silero-vad
+           "srmr+silero": {"voice": "srmr+silero"},
            # a stateful timing with a network: the causal noise estimate, the band weights
            "learned_phat": {"timing": "learned_phat"}}
 FIELDS = {"history": "history_s"}
@@ -185,6 +187,7 @@ CONSUMER = textwrap.dedent("""
 @pytest.mark.parametrize("fmt,name", [("torchscript", "default"), ("torchscript", "po"),
                                       ("torchscript", "scot"), ("torchscript", "causal"),
                                       ("torchscript", "learned"), ("torchscript", "silero"),
+                                      ("torchscript", "srmr+silero"),
                                       ("torchscript", "learned_phat"), ("pt2", "default"),
                                       ("pt2", "learned"), ("pt2", "learned_phat")])
 def test_exported_module_in_plain_torch(fmt, name, recording, wav_path, tmp_path):

@@ -274,7 +274,7 @@ class FrameModel(nn.Module):
                 continue
             if audio.dim() != 2:
                 raise ValueError(f"the {s.name} selector takes one (2, time) recording at a time")
-            ratios.append(s.offline_ratio(audio, self.hop).to(tau.dtype))
+            ratios.append(s.offline_ratio(audio, self.hop, rows[i]).to(tau.dtype))
         lead = list(frames.shape[:-3]) + [frames.size(-3)]
         ratio = torch.stack(ratios) if ratios else frames.new_zeros([0] + lead)
         return tau, ratio, confidence

@@ -10,7 +10,7 @@ import tomllib
 from ..functional.head import MODELS
 from ..selectors import SELECTORS
 from ..selectors.confidence import CONFIDENCE_TIMINGS
-from ..selectors.gated import MIN_CONFIDENCE
+from ..selectors.gated import MIN_CONFIDENCE, MIN_SPEECH_PROBABILITY
 from ..weightings import WEIGHTINGS
 
 
@@ -38,6 +38,8 @@ class Params:
     confidence_timing: str = "phat"
     # srmr+confidence, learned+confidence: the confidence a kept frame must exceed.
     min_confidence: float = MIN_CONFIDENCE
+    # srmr+silero, srmr+confidence+silero: the silero-vad speech probability a kept frame must exceed.
+    min_speech_probability: float = MIN_SPEECH_PROBABILITY
     # noise_subtracted_phat, snr_weighted_phat, whitened_gcc: the causal noise estimate
     # (functional/noise.py): its time constant in seconds of noise frames, the
     # minimum-statistics window in seconds, and how far above the window's lowest frame
@@ -122,6 +124,9 @@ class Params:
         if not (math.isfinite(self.min_confidence) and self.min_confidence >= 1.0):
             raise ValueError(f"min_confidence must be a number >= 1 (the peak ratio's floor), "
                              f"got {self.min_confidence!r}")
+        if not 0.0 <= self.min_speech_probability < 1.0:
+            raise ValueError(f"min_speech_probability must be in [0, 1) (silero-vad's probability), "
+                             f"got {self.min_speech_probability!r}")
         if self.confidence_timing not in CONFIDENCE_TIMINGS:
             raise ValueError(f"confidence_timing must be one of {CONFIDENCE_TIMINGS}, got "
                              f"{self.confidence_timing!r}")

@@ -12,7 +12,7 @@ from typing import Dict, Type
 
 from .base import Selector, onset_with_previous
 from .confidence import ConfidenceSelector
-from .gated import confidence_gated
+from .gated import confidence_gated, silero_gated
 from .learned import LearnedSelector
 from .power_onset import PowerOnset
 from .power_onset_literal import LiteralPowerOnset
@@ -41,7 +41,8 @@ def get_selector(name: str) -> Type[Selector]:
 
 
 for _cls in (SRMR, PowerOnset, LiteralPowerOnset, CausalSRMR, LearnedSelector, SileroSelector,
-             ConfidenceSelector, confidence_gated(SRMR), confidence_gated(LearnedSelector)):
+             ConfidenceSelector, confidence_gated(SRMR), confidence_gated(LearnedSelector),
+             silero_gated(SRMR), silero_gated(confidence_gated(SRMR))):
     register_selector(_cls)
 
 __all__ = ["Selector", "SELECTORS", "register_selector", "get_selector", "onset_with_previous"]

@@ -75,9 +75,10 @@ class Selector(nn.Module):
     def reset(self) -> None:
         """Forget the stream (a stream-level selector's state)."""
 
-    def offline_ratio(self, audio: Tensor, hop: int) -> Tensor:
+    def offline_ratio(self, audio: Tensor, hop: int, rows: Tensor) -> Tensor:
         """A stream-level selector's ratio of every frame, ``hop`` apart, of
-        ``(2, time)`` audio."""
+        ``(2, time)`` audio; ``rows`` ``(frames, S)`` are those frames' :meth:`scores`
+        (a gate that combines a row selector with the stream reads them)."""
         raise NotImplementedError
 
 

@@ -1,4 +1,5 @@
-"""Selectors gated by the confidence: ``srmr+confidence`` and ``learned+confidence``.
+"""Selectors gated by the confidence (``srmr+confidence``, ``learned+confidence``) or by
+silero-vad's speech probability (``srmr+silero``, ``srmr+confidence+silero``).
 
 A frame passes when its selector keeps it and its correlation's confidence
 (:func:`~torchdoa.functional.itd.peak_ratio`, as the ``confidence`` selector reads it)
@@ -8,6 +9,14 @@ direction". The ratio is the inner selector's where the confidence is above
 ``compare`` fit are the inner selector's own (any ``low >= 0`` rejects a gated frame;
 a probability selector's ``p > 0.5`` does too). The default ``min_confidence = 2``
 (the peak at least twice its strongest rival) is a definition, not a fitted value.
+
+The silero gate is the same with silero-vad's speech probability of the frame
+(:class:`~torchdoa.selectors.silero.SileroSelector`) above ``min_speech_probability``
+(default 0.5, silero's own decision): the paper's ratio then picks the frames whose
+DOA is good among those a strong speech detector calls speech, where on its own it
+also passes the fan's and the foley's frames whose modulation looks like speech. The
+gate reads the whole stream (silero's recurrent state), so the gated selector is
+stream-level: exported with TorchScript only, as ``silero`` is.
 """
 from typing import Optional, Tuple, Type
 
@@ -18,8 +27,10 @@ from ..functional.framing import FrameGeometry
 from ..functional.itd import SCOT_WIDTH
 from .base import Selector
 from .confidence import ConfidenceSelector
+from .silero import SileroSelector
 
 MIN_CONFIDENCE = 2.0
+MIN_SPEECH_PROBABILITY = 0.5
 
 
 class ConfidenceGated(Selector):
@@ -65,3 +76,64 @@ def confidence_gated(inner: Type[Selector]) -> Type[Selector]:
              "options": tuple(dict.fromkeys(inner.options + ConfidenceGated.gate_options)),
              "__doc__": f"``{inner.name}`` gated by the confidence (module docstring)."}
     return type(f"{inner.__name__}ConfidenceGated", (ConfidenceGated,), attrs)
+
+
+class SileroGated(Selector):
+    """Base of the silero-gated selectors; :func:`silero_gated` makes one per selector."""
+
+    inner_class: Type[Selector] = Selector
+    stream_level = True
+    gate_options: Tuple[str, ...] = ("min_speech_probability",)
+
+    def __init__(self, geometry: FrameGeometry, min_speech_probability: float = MIN_SPEECH_PROBABILITY,
+                 model: Optional[nn.Module] = None, **inner_options):
+        super().__init__(geometry)
+        if model is not None:
+            inner_options["model"] = model
+        self.inner = self.inner_class(geometry, **inner_options)
+        self.vad_gate = SileroSelector(geometry)
+        self.min_speech_probability = float(min_speech_probability)
+
+    def width(self) -> int:
+        return int(self.inner.width())
+
+    def scores(self, frames: Tensor, spectra: Tensor, basis: Tensor, history: Tensor) -> Tensor:
+        return self.inner.scores(frames, spectra, basis, history)
+
+    def _gated(self, inner_ratio: Tensor, speech: Tensor) -> Tensor:
+        speech = speech.to(inner_ratio.dtype)
+        return torch.where(speech > self.min_speech_probability, inner_ratio, torch.zeros_like(inner_ratio))
+
+    def ratio(self, scores: Tensor, previous: Tensor, has_previous: Tensor,
+              starts: Tensor) -> Tensor:
+        r = self.inner.ratio(scores, previous, has_previous, starts)
+        return self._gated(r, self.vad_gate.ratio(scores, previous, has_previous, starts))
+
+    def offline_ratio(self, audio: Tensor, hop: int, rows: Tensor) -> Tensor:
+        # the inner ratio of consecutive frames that start the stream, as FrameModel.sequence_ratio
+        starts = torch.arange(rows.size(-2), dtype=torch.int64) * hop
+        r = self.inner.ratio(rows, rows.new_zeros(rows.shape[:-2] + rows.shape[-1:]),
+                             torch.tensor(False), starts)
+        return self._gated(r, self.vad_gate.offline_ratio(audio, hop, rows))
+
+    @torch.jit.export
+    def reset(self) -> None:
+        self.vad_gate.reset()
+
+    @torch.jit.export
+    def observe(self, chunk: Tensor) -> None:
+        self.vad_gate.observe(chunk)
+
+
+def silero_gated(inner: Type[Selector]) -> Type[Selector]:
+    """The selector ``<inner.name>+silero``: ``inner`` gated by silero-vad (module docstring)."""
+    if inner.stream_level:
+        raise ValueError(f"the {inner.name} selector already decides from the whole stream; "
+                         "gate a frame selector")
+    attrs = {"name": f"{inner.name}+silero", "inner_class": inner,
+             "needs_spectra": inner.needs_spectra, "needs_history": inner.needs_history,
+             "needs_previous": inner.needs_previous, "probability": inner.probability,
+             "needs_model": inner.needs_model,
+             "options": tuple(dict.fromkeys(inner.options + SileroGated.gate_options)),
+             "__doc__": f"``{inner.name}`` gated by silero-vad (module docstring)."}
+    return type(f"{inner.__name__}SileroGated", (SileroGated,), attrs)

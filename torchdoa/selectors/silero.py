@@ -166,7 +166,7 @@ class SileroSelector(Selector):
         # The ratio comes from the stream (observe), not from a frame's row.
         return frames.new_zeros(frames.shape[:-2] + (1,))
 
-    def offline_ratio(self, audio: Tensor, hop: int) -> Tensor:
+    def offline_ratio(self, audio: Tensor, hop: int, rows: Tensor) -> Tensor:
         return silero_ratio(audio, self.sample_rate, self.frame_length, hop)
 
     @torch.jit.export

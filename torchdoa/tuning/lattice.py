@@ -138,5 +138,5 @@ def step_ratio(cache: LatticeCache, model: FrameModel, voice: str, rows: torch.T
     (:func:`lattice_step`): ``(frames, S) -> (frames,)``."""
     i = model.voice_names.index(voice)
     if model.stream_level[i]:
-        return model.selectors[i].offline_ratio(cache.rec.audio, hop).to(rows.dtype)
+        return model.selectors[i].offline_ratio(cache.rec.audio, hop, rows).to(rows.dtype)
     return model.sequence_ratio(i, rows, hop)

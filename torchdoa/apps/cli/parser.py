@@ -22,7 +22,8 @@ OBJECTIVE_NAMES = ("classification", "doa", "joint", "joint_reg")
 PARAM_FLAGS = {
     # flag: (field, type, help)
     "--voice": ("voice", str, "frame selection: srmr, po, po_literal, srmr_causal, learned, "
-                "silero, confidence, srmr+confidence or learned+confidence"),
+                "silero, confidence, srmr+confidence, learned+confidence, srmr+silero or "
+                "srmr+confidence+silero"),
     "--timing": ("timing", str, "ITD method: xcorr, cc, phat, scot, phat_beta, "
                  "noise_subtracted_phat, snr_weighted_phat, whitened_gcc, learned_phat, or phat, "
                  "whitened_gcc... +integrated"),
@@ -38,6 +39,9 @@ PARAM_FLAGS = {
     "--selector-model": ("selector_model", str, "learned selector file (default: packaged)"),
     "--min-confidence": ("min_confidence", float,
                          "srmr+confidence, learned+confidence: the confidence a frame must exceed"),
+    "--min-speech-probability": ("min_speech_probability", float,
+                                 "srmr+silero, srmr+confidence+silero: the silero-vad speech "
+                                 "probability a frame must exceed (default 0.5)"),
     "--confidence-timing": ("confidence_timing", str,
                             "correlation the confidence selector reads: xcorr, cc, phat or scot"),
     "--noise-tc": ("noise_tc_s", float, "noise-aware timings: time constant of the noise "
