@@ -68,11 +68,18 @@ def vad_probabilities(mono: Tensor, sample_rate: int) -> Tensor:
     n = chunk_length(sample_rate)
     x = mono.detach().to(torch.float32).contiguous()
     probs = [x.new_zeros(0)]
+    threads = torch.get_num_threads()
     with _LOCK, torch.no_grad():
         model = load_vad()
         model.reset_states()
-        for i in range(0, x.numel() - n + 1, n):
-            probs.append(model(x[i:i + n], sample_rate).reshape(1))
+        # A chunk's ops are tiny: intra-op threads only add overhead (4x slower on two
+        # busy cores than on one).
+        torch.set_num_threads(1)
+        try:
+            for i in range(0, x.numel() - n + 1, n):
+                probs.append(model(x[i:i + n], sample_rate).reshape(1))
+        finally:
+            torch.set_num_threads(threads)
         model.reset_states()
     return torch.cat(probs)
 
