@@ -20,7 +20,8 @@
    (seed 100, heads turning too), its choice run on the seed-200 scenes (held out).
 
     python benchmarks/bench_track.py [--dataset ../shared/data/kemar-dev] [--scenes 8] \
-        [--candidates 256] [--bases configs/paper_best.toml,configs/robot_noise.toml]
+        [--candidates 256] [--bases configs/paper_best.toml,configs/robot_noise.toml] \
+        [--space configs/track_space_gates.toml]
 """
 import argparse
 import math
@@ -87,16 +88,16 @@ def run(recs, params):
     return tracks, cols, per
 
 
-def searched(recs, base_path, n, sim, sim_train):
-    """The track search from one base config, leave-one-recording-out, and its choice on
-    all of ``recs`` run on the simulated scenes."""
+def searched(recs, base_path, n, sim, sim_train, space):
+    """The track search over ``space`` from one base config, leave-one-recording-out, and
+    its choice on all of ``recs`` run on the simulated scenes."""
     from dataclasses import replace
 
-    from torchdoa.tuning.track import DEFAULT_SPACE, track_search, weighted_cost
+    from torchdoa.tuning.track import track_search, weighted_cost
 
     base = load_params(base_path)
     t0 = time.perf_counter()
-    res = track_search(recs, base, DEFAULT_SPACE, n, [[i] for i in range(len(recs))], progress=True)
+    res = track_search(recs, base, space, n, [[i] for i in range(len(recs))], progress=True)
     wall = time.perf_counter() - t0
     w = [r.weight for r in recs]
     name = Path(base_path).name
@@ -121,7 +122,7 @@ def searched(recs, base_path, n, sim, sim_train):
           "searched on)", sim, per, extra)
     if sim_train is not None:
         t0 = time.perf_counter()
-        res = track_search(sim_train, base, DEFAULT_SPACE, n, None, progress=True)
+        res = track_search(sim_train, base, space, n, None, progress=True)
         chosen = replace(res.candidates[res.best], track=True)
         tracks, cols, per = run(sim, chosen)
         extra = [after_turn_confusion(r, tr, c) for r, tr, c in zip(sim, tracks, cols, strict=True)]
@@ -180,7 +181,13 @@ def main():
     ap.add_argument("--scenes", type=int, default=8)
     ap.add_argument("--candidates", type=int, default=0, help="run the track search with this many")
     ap.add_argument("--bases", default="configs/paper_best.toml,configs/robot_noise.toml")
+    ap.add_argument("--space", type=Path, default=None,
+                    help="the search's [track] space (default configs/track_space.toml's; "
+                         "configs/track_space_gates.toml searches the selector too)")
     args = ap.parse_args()
+    from torchdoa.tuning.track import DEFAULT_SPACE, load_track_space
+
+    space = load_track_space(args.space) if args.space else DEFAULT_SPACE
     params = load_params(PAPER)
     if (args.dataset / "dataset.json").is_file():
         ds = load_dataset(args.dataset)
@@ -205,7 +212,7 @@ def main():
           "never used for the defaults)", sim_recs, per, extra)
     if args.candidates and (args.dataset / "dataset.json").is_file():
         for base in args.bases.split(","):
-            searched(recs, ROOT / base, args.candidates, sim_recs, sim_train)
+            searched(recs, ROOT / base, args.candidates, sim_recs, sim_train, space)
     from dataclasses import replace
 
     chunk_times(ROOT / "configs" / "robot_track.toml", recs[0] if recs else sim_recs[0])

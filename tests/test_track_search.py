@@ -100,6 +100,37 @@ def test_the_space_file_is_the_default_space_and_bad_entries_are_refused():
         TrackSpace.from_dict({"gate": [5.0, 1.0]})
     with pytest.raises(ValueError, match="come together"):
         TrackSpace.from_dict({"low": [1.0, 2.0]})
+    with pytest.raises(ValueError, match="unknown frame selector"):
+        TrackSpace.from_dict({"voice": ["srmr+nothing"]})
+    with pytest.raises(ValueError, match="p > 0.5"):
+        from torchdoa.io.config import Params
+        from torchdoa.tuning.track import sample_candidates
+
+        sample_candidates(TrackSpace.from_dict({"low": [1.0, 2.0], "width": [2.0, 3.0],
+                                                "voice": ["srmr", "silero"]}), 3, Params())
+
+
+def test_the_search_draws_the_selector_and_scores_each_with_its_own_frames():
+    """With a ``voice`` list the candidates take selectors from it, and each candidate's
+    metrics are those of the pipeline and the tracker run on its own selector."""
+    from torchdoa.core.pipeline import Pipeline
+    from torchdoa.core.tracking import recording_track, score_recording_track
+    from torchdoa.io.config import Params
+    from torchdoa.io.dataset import example_path, load_dataset
+    from torchdoa.tuning.track import DEFAULT_SPACE, evaluate_candidates, sample_candidates
+
+    recs = load_dataset(example_path()).recordings
+    base = Params(ear_distance_m=0.18, min_confidence=1.5)
+    space = replace(DEFAULT_SPACE, frame_s=(0.2,), step=(0.5,), voice=("srmr", "srmr+confidence"))
+    cands = sample_candidates(space, 7, base, seed=1)
+    assert {c.voice for c in cands[1:]} == {"srmr", "srmr+confidence"}
+    metrics = evaluate_candidates(cands, recs)
+    for cand, got in zip(cands, metrics, strict=True):
+        tracks = Pipeline(cand).evaluate(recs).tracks
+        for tr, rec, m in zip(tracks, recs, got, strict=True):
+            ref = score_recording_track(recording_track(tr, rec, cand), tr.times, rec)
+            for k, v in ref.items():
+                assert (math.isnan(v) and math.isnan(m[k])) or m[k] == pytest.approx(v, abs=1e-9)
 
 
 @pytest.mark.parametrize("false_weight", [1.0, 4.0])

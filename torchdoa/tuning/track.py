@@ -45,8 +45,10 @@ TRACK_KEYS = ("rmse_deg", "coverage", "false_track_frac", "onset_to_track_s", "f
 class TrackSpace:
     """Ranges of :data:`~torchdoa.functional.tracking.TRACK_OPTIONS` (an option left out is
     fixed at the base parameters' value), the birth counts to try, and optionally the
-    framings (``frame_s`` and ``step`` lists, every pair) and the ratio selector's
-    thresholds (``low`` a range, ``width`` = high / low a range; both or neither)."""
+    framings (``frame_s`` and ``step`` lists, every pair), the ratio selector's
+    thresholds (``low`` a range, ``width`` = high / low a range; both or neither) and the
+    frame selectors to try (``voice``, registered names: e.g. the confidence gate with
+    and without silero-vad's)."""
 
     ranges: Dict[str, Tuple[float, float, str]]
     birth_counts: Tuple[int, ...] = DEFAULT_BIRTH_COUNTS
@@ -54,23 +56,25 @@ class TrackSpace:
     step: Tuple[float, ...] = ()
     low: Optional[Tuple[float, float, str]] = None
     width: Optional[Tuple[float, float, str]] = None
+    voice: Tuple[str, ...] = ()
 
     @staticmethod
     def from_dict(d: dict) -> "TrackSpace":
         """From a ``[track]`` table: ``option = [low, high]`` or ``[low, high, "log"]``,
         ``birth_count = [1, 2, 3]``, ``frame_s = [0.2, 0.34]``, ``step = [0.5, 0.9]``,
-        ``low = [1.0, 8.0, "log"]``, ``width = [1.5, 30.0, "log"]``."""
+        ``low = [1.0, 8.0, "log"]``, ``width = [1.5, 30.0, "log"]``,
+        ``voice = ["srmr+confidence", "srmr+confidence+silero"]``."""
         ranges = {}
         lists = {}
         for key, value in d.items():
-            if key in ("birth_count", "frame_s", "step"):
+            if key in ("birth_count", "frame_s", "step", "voice"):
                 if not (isinstance(value, list) and value):
                     raise ValueError(f"[track] {key} must be a non-empty list, got {value!r}")
                 lists[key] = value
                 continue
             if key not in TRACK_OPTIONS and key not in ("low", "width"):
                 raise ValueError(f"[track] {key}: not a tracker option; they are {TRACK_OPTIONS}, "
-                                 "birth_count, frame_s, step, low and width")
+                                 "birth_count, frame_s, step, low, width and voice")
             ranges[key] = _range(key, value)
         if ("low" in ranges) != ("width" in ranges):
             raise ValueError("[track] low and width come together (high = low * width)")
@@ -83,8 +87,11 @@ class TrackSpace:
         steps = tuple(float(f) for f in lists.get("step", ()))
         if any(f <= 0 for f in frames) or any(not 0 < f <= 1 for f in steps):
             raise ValueError("[track] frame_s must be positive and step in (0, 1]")
+        voices = tuple(str(v) for v in lists.get("voice", ()))
+        for v in voices:
+            get_selector(v)  # a clear error for an unknown name
         low, width = ranges.pop("low", None), ranges.pop("width", None)
-        return TrackSpace(ranges, counts, frames, steps, low, width)
+        return TrackSpace(ranges, counts, frames, steps, low, width, voices)
 
 
 def _range(key: str, value) -> Tuple[float, float, str]:
@@ -127,15 +134,17 @@ def load_track_space(path) -> TrackSpace:
 
 def sample_candidates(space: TrackSpace, n: int, base: Params, seed: int = 0) -> List[Params]:
     """``n`` parameter sets: ``base`` first, then a scrambled Sobol sequence over the
-    space's ranges (log-uniform where the scale is log), birth counts, framings and
-    thresholds."""
+    space's ranges (log-uniform where the scale is log), birth counts, framings,
+    thresholds and selectors (a space without ``voice`` draws the same sequence as
+    before that dimension existed)."""
     if n < 1:
         raise ValueError(f"need at least one candidate, got {n}")
-    if space.low is not None and get_selector(base.voice).probability:
-        raise ValueError(f"[track] low and width are a ratio selector's thresholds; "
-                         f"{base.voice} decides p > 0.5: leave them out")
+    for v in (base.voice,) + space.voice:
+        if space.low is not None and get_selector(v).probability:
+            raise ValueError(f"[track] low and width are a ratio selector's thresholds; "
+                             f"{v} decides p > 0.5: leave them out")
     names = sorted(space.ranges)
-    engine = torch.quasirandom.SobolEngine(len(names) + 5, scramble=True, seed=seed)
+    engine = torch.quasirandom.SobolEngine(len(names) + 5 + bool(space.voice), scramble=True, seed=seed)
     u = engine.draw(max(n - 1, 0), dtype=torch.float64).tolist()
     out = [base]
     for row in u:
@@ -149,6 +158,8 @@ def sample_candidates(space: TrackSpace, n: int, base: Params, seed: int = 0) ->
         if space.low is not None and space.width is not None:
             values["low"] = _draw(space.low, row[j + 3])
             values["high"] = values["low"] * _draw(space.width, row[j + 4])
+        if space.voice:
+            values["voice"] = _pick(space.voice, row[j + 5])
         out.append(replace(base, **values))
     return out
 
@@ -188,32 +199,34 @@ def _inputs(tracks, recs):
 def evaluate_candidates(candidates: Sequence[Params], recs, batch: int = 32,
                         progress: bool = False) -> List[List[dict]]:
     """The track metrics of every candidate on every recording, ``[candidate][recording]``
-    dicts of :data:`TRACK_KEYS`. The pipeline runs once per framing; candidates of one
-    framing, birth count and number of speeds step together, ``batch`` at a time, over
-    all recordings at once, each with its own thresholds' selection."""
+    dicts of :data:`TRACK_KEYS`. The pipeline runs once per selector and framing;
+    candidates of one selector, framing, birth count and number of speeds step together,
+    ``batch`` at a time, over all recordings at once, each with its own thresholds'
+    selection."""
     from ..core.pipeline import Pipeline
     from ..core.tracking import score_recording_track, track_reference
 
     out: List[Optional[List[dict]]] = [None] * len(candidates)
-    groups: Dict[Tuple[float, float, int, int], List[int]] = {}
+    groups: Dict[Tuple[str, float, float, int, int], List[int]] = {}
     for i, p in enumerate(candidates):
         speeds = p.track_speeds if p.track_max_speed_deg_s > 0 else 1
-        groups.setdefault((p.frame_s, p.step, p.track_birth_count, speeds), []).append(i)
+        groups.setdefault((p.voice, p.frame_s, p.step, p.track_birth_count, speeds), []).append(i)
     chunks = [(key, idx[j:j + batch]) for key, idx in sorted(groups.items())
               for j in range(0, len(idx), batch)]
-    frames: Dict[Tuple[float, float], tuple] = {}
+    frames: Dict[Tuple[str, float, float], tuple] = {}
     bar = None
     if progress:
         from tqdm import tqdm
 
         bar = tqdm(total=len(candidates), desc="tracker candidates", unit="set")
-    for (frame_s, step, birth, speeds), idx in chunks:
-        if (frame_s, step) not in frames:
+    for (voice, frame_s, step, birth, speeds), idx in chunks:
+        if (voice, frame_s, step) not in frames:
             p0 = candidates[idx[0]]
             tracks = Pipeline(p0, recs[0].sample_rate).evaluate(recs).tracks
             refs = [track_reference(tr.times, rec) for tr, rec in zip(tracks, recs, strict=True)]
-            frames = {(frame_s, step): (tracks, _inputs(tracks, recs), refs)}  # one framing at a time
-        tracks, x, refs = frames[(frame_s, step)]
+            # one selector and framing at a time
+            frames = {(voice, frame_s, step): (tracks, _inputs(tracks, recs), refs)}
+        tracks, x, refs = frames[(voice, frame_s, step)]
         opts = {k: torch.tensor([float(getattr(candidates[i], "track_" + k)) for i in idx],
                                 dtype=torch.float64).unsqueeze(-1) for k in TRACK_OPTIONS}
         valid = select_frames(x["ratio"], torch.tensor([candidates[i].low for i in idx]),
