@@ -149,19 +149,29 @@ torch.save(torch.stack(rows), {str(tmp_path / 'streamed.pt')!r})
     assert torch.allclose(streamed, offline, equal_nan=True)
 
 
-def test_exported_tracking_stream_gives_the_offline_rows_and_track(tmp_path):
-    """``torchdoa export --track``: loaded in a process that never imports torchdoa and
-    fed 10 ms chunks, its rows are the offline estimate's and its track rows the offline
-    tracker's."""
+@pytest.mark.parametrize("config", [None, "robot_track_silero.toml"])
+def test_exported_tracking_stream_gives_the_offline_rows_and_track(tmp_path, config):
+    """``torchdoa export --track`` (the defaults, and the robot configuration with the
+    confidence and silero-vad gates): loaded in a process that never imports torchdoa
+    and fed 10 ms chunks, its rows are the offline estimate's and its track rows the
+    offline tracker's."""
+    from pathlib import Path
+
     from torchdoa.core.pipeline import Pipeline
     from torchdoa.core.tracking import recording_track
-    from torchdoa.io.config import Params
+    from torchdoa.io.config import Params, load_params
     from torchdoa.io.dataset import example_path, load_dataset
 
     rec = load_dataset(example_path()).recordings[1]
     path = tmp_path / "doa_track.ts"
-    done = subprocess.run([sys.executable, "-m", "torchdoa", "export", "--track", "-o", str(path)],
-                          capture_output=True, text=True, timeout=300)
+    extra_args = []
+    params = Params()
+    if config is not None:
+        file = Path(__file__).resolve().parents[1] / "configs" / config
+        extra_args = ["--config", str(file)]
+        params = load_params(file)
+    done = subprocess.run([sys.executable, "-m", "torchdoa", "export", "--track", "-o", str(path),
+                           *extra_args], capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
     torch.save(rec.audio.float(), tmp_path / "audio.pt")
     code = f"""
@@ -181,10 +191,11 @@ torch.save((torch.cat(rows), torch.cat(tracks), meta["track_columns"]), {str(tmp
     run_without_torchdoa(code)
     rows, tracks, columns = torch.load(tmp_path / "out.pt")
     assert columns[:5] == ["track_azimuth_deg", "track_std_deg", "track_id", "p_front", "active"]
-    track = Pipeline(Params()).estimate(rec.audio)
+    track = Pipeline(params).estimate(rec.audio)
     assert rows.shape[0] == len(track)
     assert torch.allclose(rows[:, 2].double(), track.azimuth.double(), atol=1e-5)
-    offline = recording_track(track, rec, Params())
+    assert torch.equal(rows[:, 4].bool(), track.good)
+    offline = recording_track(track, rec, params)
     assert offline[:, 4].sum() > 0
     assert torch.allclose(tracks, offline, atol=1e-4, equal_nan=True)
 
