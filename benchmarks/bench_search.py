@@ -1,12 +1,17 @@
 """The full Table 2 grid (joint_reg) and TPE on kemar-dev's train split.
 
     python benchmarks/bench_search.py [--dataset ...] [--tpe-trials 1000 5000] [--sample 200]
-        [--validate loo] [--storages 300]
+        [--validate loo] [--storages 300] [--smoothing]
 
 With ``--validate`` the grid runs a second time with that cross-validation (the same
 features, thresholds fitted per fold from the counts): the row gives its time and
 its ratio to the plain grid's, and the held-out joint_reg of the configuration it
 ranks first; TPE likewise (each trial's value held out).
+
+``--smoothing``: the threshold pairs' smoothing of one nested fold batch of the Table 2
+grid (``--smooth-pairs 2``: 7 folds x 171 configurations of a frame size x 7556 pairs),
+``validation.smooth_objective`` (a sparse sum) against the gather of every pair's
+neighbour values it replaced, side by side, and whether the two agree.
 
 ``--storages N``: TPE's own cost per trial on a journal file, SQLite and PostgreSQL
 (a throwaway local server), side by side: N trials of a one-framing space, so after
@@ -42,8 +47,13 @@ def main():
                     help="TPE's overhead per trial on journal, SQLite and PostgreSQL, N trials")
     ap.add_argument("--continuous", type=int, default=0,
                     help="also this many TPE trials with continuous frame and step")
+    ap.add_argument("--smoothing", action="store_true",
+                    help="only the threshold pairs' smoothing, sparse against the gather")
     args = ap.parse_args()
     torch.set_num_threads(2)
+    if args.smoothing:
+        smoothing_rows()
+        return
     torch.set_flush_denormal(True)  # as the command line does
     ds = load_dataset(args.dataset)
     recs = ds.split("train")
@@ -107,6 +117,42 @@ def main():
                                      f"low {p.low:.2f}, high {p.high:.2f}")
         value = "" if math.isnan(v) else f"{v:.4f}"
         print(f"| {name} | {n} | {wall:.1f} | {rate:.3g} | {value} | {desc} |")
+
+
+def smoothing_rows(radius: int = 2, repeats: int = 3) -> None:
+    from torchdoa.tuning.validation import pair_neighbours, smooth_objective
+
+    pairs = threshold_pairs(SearchSpace())
+    nb = pair_neighbours(pairs, radius)
+    gen = torch.Generator().manual_seed(0)
+    values = torch.rand(7, 3 * 3 * 19, pairs.size(0), generator=gen, dtype=torch.float64)
+    values[values < 0.05] = math.inf  # pairs below a floor
+
+    def gather(v, nb):
+        valid = nb >= 0
+        g = v[..., nb.clamp(min=0)]
+        return torch.where(valid, g, torch.zeros_like(g)).sum(-1) / valid.sum(-1).to(v.dtype)
+
+    times = {}
+    out = {}
+    for name, fn in (("gather (before)", gather), ("smooth_objective (sparse sum)", smooth_objective)):
+        best = math.inf
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            out[name] = fn(values, nb)
+            best = min(best, time.perf_counter() - t0)
+        times[name] = best
+    a, b = out.values()
+    same_inf = torch.equal(torch.isinf(a), torch.isinf(b))
+    fin = torch.isfinite(a)
+    print(f"\nsmoothing of {tuple(values.shape)} values, radius {radius} ({nb.size(1)} neighbours), "
+          f"best of {repeats}\n\n| method | s per call | ratio |\n|---|---|---|")
+    base = times["gather (before)"]
+    for name, t in times.items():
+        print(f"| {name} | {t:.3f} | {base / t:.1f}x |")
+    same_pick = torch.equal(a.argmin(-1), b.argmin(-1))
+    print(f"\nsame +inf pairs: {same_inf}; largest difference elsewhere "
+          f"{float((a[fin] - b[fin]).abs().max()):.1e}; same argmin: {same_pick}")
 
 
 def storage_rows(recs, D: float, n: int) -> None:

@@ -3,6 +3,7 @@ held-out fold, against a brute-force loop over folds with the pipeline."""
 import dataclasses
 import math
 
+import numpy as np
 import pytest
 import torch
 
@@ -284,3 +285,24 @@ def test_optimize_threshold_quantiles_reports_its_rule(tmp_path, capsys):
     out = run_optimize(tmp_path, capsys, "--threshold-quantiles", "3", "--validate", "none")
     assert out["threshold_rule"] == {"min_f1": 0.0, "min_recall": 0.7, "smooth_pairs": 0,
                                      "threshold_quantiles": 3}
+
+
+def test_smooth_objective_is_the_mean_of_the_neighbours_by_hand():
+    """Each pair's smoothed value is the mean of the grid pairs within the radius (by
+    hand, from the thresholds), +inf where one of them is +inf, over any batch shape."""
+    from torchdoa.tuning.validation import pair_neighbours, smooth_objective
+
+    lows, highs = [1.0, 1.5, 2.0, 2.5, 3.0], [2.0, 2.5, 3.0, 3.5, 4.0, 4.5]
+    pairs = torch.tensor([(lo, hi) for lo in lows for hi in highs if lo < hi], dtype=torch.float64)
+    rng = np.random.default_rng(5)
+    values = torch.from_numpy(rng.random((2, 3, pairs.size(0))))
+    values[0, 1, 4] = math.inf
+    got = smooth_objective(values, pair_neighbours(pairs, 1))
+    for b in np.ndindex(2, 3):
+        for p, (lo, hi) in enumerate(pairs.tolist()):
+            near = [float(values[b][q]) for q, (l2, h2) in enumerate(pairs.tolist())
+                    if abs(l2 - lo) <= 0.5 + 1e-9 and abs(h2 - hi) <= 0.5 + 1e-9]
+            want, have = sum(near) / len(near), float(got[b][p])
+            assert (math.isinf(want) and math.isinf(have)) or have == pytest.approx(want)
+    assert torch.isinf(got[0, 1]).sum() > 1 and bool(torch.isfinite(got[1]).all())
+    assert smooth_objective(values.float(), pair_neighbours(pairs, 1)).dtype == torch.float32

@@ -8,6 +8,8 @@ that pair are scored together (each recording with the pair of the fold that hel
 out), with :func:`~torchdoa.functional.metrics.objectives_from_counts` as everywhere.
 """
 import math
+import warnings
+import weakref
 from typing import Dict, List, Optional, Sequence, Tuple
 
 import torch
@@ -162,10 +164,39 @@ def smooth_objective(values: torch.Tensor, neighbours: torch.Tensor) -> torch.Te
     """Each pair's value replaced by the mean of its neighbours' (:func:`pair_neighbours`):
     ``(..., P)`` -> ``(..., P)``. A neighbour at ``+inf`` (no good frame, or below a
     floor) makes the mean ``+inf``: a pair on the edge of what is admissible loses."""
+    # One sparse (P, P) matrix of ones summing each pair's neighbours, instead of
+    # gathering (..., P, (2R + 1)^2) values: the nested grid smooths a few rows of ~7500
+    # pairs thousands of times, 17x faster this way at 7 rows. Only the stored entries
+    # multiply, so an +inf stays +inf and no 0 * inf appears.
+    summing, count = _summing_matrix(neighbours, values.dtype)
+    n_pairs = neighbours.size(0)
+    total = (summing @ values.reshape(-1, n_pairs).T).T.reshape(values.shape)
+    return total / count
+
+
+# The summing matrix of a neighbours tensor, built once per tensor (a search smooths with
+# the same one thousands of times); keyed by identity, dropped with the tensor.
+_SUMMING: Dict[Tuple[int, torch.dtype], Tuple["weakref.ref[torch.Tensor]", torch.Tensor, torch.Tensor]] = {}
+
+
+def _summing_matrix(neighbours: torch.Tensor, dtype: torch.dtype) -> Tuple[torch.Tensor, torch.Tensor]:
+    key = (id(neighbours), dtype)
+    hit = _SUMMING.get(key)
+    if hit is not None and hit[0]() is neighbours:
+        return hit[1], hit[2]
     valid = neighbours >= 0
-    gathered = values[..., neighbours.clamp(min=0)]
-    total = torch.where(valid, gathered, torch.zeros_like(gathered)).sum(-1)
-    return total / valid.sum(-1).to(values.dtype)
+    n_pairs = neighbours.size(0)
+    rows = torch.arange(n_pairs).unsqueeze(1).expand_as(neighbours)[valid]
+    ones = torch.ones(rows.numel(), dtype=dtype)
+    summing = torch.sparse_coo_tensor(torch.stack([rows, neighbours[valid]]), ones,
+                                      (n_pairs, n_pairs), check_invariants=False).coalesce()
+    with warnings.catch_warnings():
+        # CSR is "beta" upstream; its CPU product is 5-17x faster than COO's at 1-56 rows
+        warnings.filterwarnings("ignore", message=".*Sparse CSR tensor support is in beta.*")
+        summing = summing.to_sparse_csr()
+    count = valid.sum(-1).to(dtype)
+    _SUMMING[key] = (weakref.ref(neighbours, lambda _: _SUMMING.pop(key, None)), summing, count)
+    return summing, count
 
 
 def pick_pairs(values: torch.Tensor, neighbours: Optional[torch.Tensor] = None
