@@ -30,6 +30,7 @@ from ..functional.itd import frame_spectra, lag_basis, max_lag, peak_lag, peak_r
 from ..functional.voice import mono_mix
 from ..io.config import Params
 from ..selectors import get_selector
+from ..selectors.base import stream_start_ratio
 from ..weightings import get_weighting
 
 # Samples per channel in one block of frames: about 1e5 keeps a block's spectra and
@@ -251,10 +252,7 @@ class FrameModel(nn.Module):
     def sequence_ratio(self, index: int, rows: Tensor, hop: int) -> Tensor:
         """Selector ``index``'s ratio of ``(..., frames, S)`` rows of consecutive frames,
         ``hop`` samples apart, that start a stream (no previous frame)."""
-        s = self.selectors[index]
-        previous = rows.new_zeros(list(rows.shape[:-2]) + [rows.size(-1)])
-        starts = torch.arange(rows.size(-2), dtype=torch.int64) * hop
-        return s.ratio(rows, previous, torch.tensor(False), starts)
+        return stream_start_ratio(self.selectors[index], rows, hop)
 
     def sequence_ratios(self, rows: List[Tensor], hop: Optional[int] = None) -> List[Tensor]:
         """:meth:`sequence_ratio` of every selector (``hop`` default the model's)."""

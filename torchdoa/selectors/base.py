@@ -82,6 +82,14 @@ class Selector(nn.Module):
         raise NotImplementedError
 
 
+def stream_start_ratio(selector: Selector, rows: Tensor, hop: int) -> Tensor:
+    """``selector``'s ratio of ``(..., frames, S)`` rows of consecutive frames, ``hop``
+    samples apart, that start a stream (no previous frame): ``(..., frames)``."""
+    previous = rows.new_zeros(list(rows.shape[:-2]) + [rows.size(-1)])
+    starts = torch.arange(rows.size(-2), dtype=torch.int64) * hop
+    return selector.ratio(rows, previous, torch.tensor(False), starts)
+
+
 def onset_with_previous(power: Tensor, previous: Tensor, has_previous: Tensor) -> Tensor:
     """Power onset of consecutive frames continuing from the frame before them.
 

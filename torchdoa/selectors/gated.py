@@ -25,7 +25,7 @@ from torch import Tensor, nn
 
 from ..functional.framing import FrameGeometry
 from ..functional.itd import SCOT_WIDTH
-from .base import Selector
+from .base import Selector, stream_start_ratio
 from .confidence import ConfidenceSelector
 from .silero import SileroSelector
 
@@ -44,9 +44,7 @@ class ConfidenceGated(Selector):
                  confidence_timing: str = "phat", scot_width: int = SCOT_WIDTH,
                  model: Optional[nn.Module] = None, **inner_options):
         super().__init__(geometry)
-        if model is not None:
-            inner_options["model"] = model
-        self.inner = self.inner_class(geometry, **inner_options)
+        self.inner = _inner(self.inner_class, geometry, model, inner_options)
         self.gate = ConfidenceSelector(geometry, confidence_timing, scot_width)
         self.min_confidence = float(min_confidence)
         self.inner_width = int(self.inner.width())
@@ -65,17 +63,30 @@ class ConfidenceGated(Selector):
         return torch.where(scores[..., n] > self.min_confidence, r, torch.zeros_like(r))
 
 
-def confidence_gated(inner: Type[Selector]) -> Type[Selector]:
-    """The selector ``<inner.name>+confidence``: ``inner`` gated by the confidence."""
+def _inner(cls: Type[Selector], geometry: FrameGeometry, model: Optional[nn.Module],
+           options: dict) -> Selector:
+    """A gate's inner selector, built with ``model`` where one is given."""
+    return cls(geometry, **options, **({"model": model} if model is not None else {}))
+
+
+def _gated_class(inner: Type[Selector], base: Type[Selector], suffix: str, by: str,
+                 **attrs) -> Type[Selector]:
+    """The class ``<inner.name>+<suffix>``: ``base`` around ``inner``, declaring what
+    ``inner`` needs (``attrs`` add or override) and both their options."""
     if inner.stream_level:
         raise ValueError(f"the {inner.name} selector decides from the whole stream and "
                          "cannot be gated frame by frame")
-    attrs = {"name": f"{inner.name}+confidence", "inner_class": inner,
-             "needs_history": inner.needs_history, "needs_previous": inner.needs_previous,
-             "probability": inner.probability, "needs_model": inner.needs_model,
-             "options": tuple(dict.fromkeys(inner.options + ConfidenceGated.gate_options)),
-             "__doc__": f"``{inner.name}`` gated by the confidence (module docstring)."}
-    return type(f"{inner.__name__}ConfidenceGated", (ConfidenceGated,), attrs)
+    declared = {"name": f"{inner.name}+{suffix}", "inner_class": inner,
+                "needs_history": inner.needs_history, "needs_previous": inner.needs_previous,
+                "probability": inner.probability, "needs_model": inner.needs_model,
+                "options": tuple(dict.fromkeys(inner.options + base.gate_options)),
+                "__doc__": f"``{inner.name}`` gated by {by} (module docstring)."}
+    return type(f"{inner.__name__}{base.__name__}", (base,), {**declared, **attrs})
+
+
+def confidence_gated(inner: Type[Selector]) -> Type[Selector]:
+    """The selector ``<inner.name>+confidence``: ``inner`` gated by the confidence."""
+    return _gated_class(inner, ConfidenceGated, "confidence", "the confidence")
 
 
 class SileroGated(Selector):
@@ -88,9 +99,7 @@ class SileroGated(Selector):
     def __init__(self, geometry: FrameGeometry, min_speech_probability: float = MIN_SPEECH_PROBABILITY,
                  model: Optional[nn.Module] = None, **inner_options):
         super().__init__(geometry)
-        if model is not None:
-            inner_options["model"] = model
-        self.inner = self.inner_class(geometry, **inner_options)
+        self.inner = _inner(self.inner_class, geometry, model, inner_options)
         self.vad_gate = SileroSelector(geometry)
         self.min_speech_probability = float(min_speech_probability)
 
@@ -110,11 +119,8 @@ class SileroGated(Selector):
         return self._gated(r, self.vad_gate.ratio(scores, previous, has_previous, starts))
 
     def offline_ratio(self, audio: Tensor, hop: int, rows: Tensor) -> Tensor:
-        # the inner ratio of consecutive frames that start the stream, as FrameModel.sequence_ratio
-        starts = torch.arange(rows.size(-2), dtype=torch.int64) * hop
-        r = self.inner.ratio(rows, rows.new_zeros(rows.shape[:-2] + rows.shape[-1:]),
-                             torch.tensor(False), starts)
-        return self._gated(r, self.vad_gate.offline_ratio(audio, hop, rows))
+        return self._gated(stream_start_ratio(self.inner, rows, hop),
+                           self.vad_gate.offline_ratio(audio, hop, rows))
 
     @torch.jit.export
     def reset(self) -> None:
@@ -127,13 +133,4 @@ class SileroGated(Selector):
 
 def silero_gated(inner: Type[Selector]) -> Type[Selector]:
     """The selector ``<inner.name>+silero``: ``inner`` gated by silero-vad (module docstring)."""
-    if inner.stream_level:
-        raise ValueError(f"the {inner.name} selector already decides from the whole stream; "
-                         "gate a frame selector")
-    attrs = {"name": f"{inner.name}+silero", "inner_class": inner,
-             "needs_spectra": inner.needs_spectra, "needs_history": inner.needs_history,
-             "needs_previous": inner.needs_previous, "probability": inner.probability,
-             "needs_model": inner.needs_model,
-             "options": tuple(dict.fromkeys(inner.options + SileroGated.gate_options)),
-             "__doc__": f"``{inner.name}`` gated by silero-vad (module docstring)."}
-    return type(f"{inner.__name__}SileroGated", (SileroGated,), attrs)
+    return _gated_class(inner, SileroGated, "silero", "silero-vad", needs_spectra=inner.needs_spectra)
