@@ -24,7 +24,6 @@
         [--space configs/track_space_gates.toml]
 """
 import argparse
-import math
 import tempfile
 import time
 from pathlib import Path
@@ -39,46 +38,27 @@ from torchdoa.core.tracking import (
     score_recording_track,
     weighted_track_metrics,
 )
-from torchdoa.functional.metrics import CONFUSION_BAND_DEG, mirror_azimuth, wrap_angle
 from torchdoa.io.config import load_params
 from torchdoa.io.dataset import load_dataset
 from torchdoa.simulation.scene import SceneConfig, load_material, simulate_dataset
+from torchdoa.tuning.track import TRACK_KEYS
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT = ROOT.parent / "shared" / "data" / "kemar-dev"
 PAPER = ROOT / "configs" / "paper_best.toml"
 TABLE1 = ROOT / "configs" / "simulate" / "table1.toml"
-KEYS = ("rmse_deg", "coverage", "false_track_frac", "onset_to_track_s", "front_back_confusion")
+FRONT_BACK = ROOT / "configs" / "simulate" / "front_back.toml"
+KEYS = TRACK_KEYS
 
 
-def table(title, recs, per, extra=None):
+def table(title, recs, per):
     print(f"\n{title}")
-    cols = list(KEYS) + ([] if extra is None else ["front_back_after_turn"])
-    print("| recording | weight | " + " | ".join(cols) + " |")
-    print("|" + "---|" * (2 + len(cols)))
-    for i, (rec, m) in enumerate(zip(recs, per, strict=True)):
-        cells = [f"{m[k]:.3f}" for k in KEYS] + ([] if extra is None else [f"{extra[i]:.3f}"])
-        print(f"| {rec.id} | {rec.weight:g} | " + " | ".join(cells) + " |")
+    print("| recording | weight | " + " | ".join(KEYS) + " |")
+    print("|" + "---|" * (2 + len(KEYS)))
+    for rec, m in zip(recs, per, strict=True):
+        print(f"| {rec.id} | {rec.weight:g} | " + " | ".join(f"{m[k]:.3f}" for k in KEYS) + " |")
     w = weighted_track_metrics(per, [r.weight for r in recs])
-    cells = [f"{w[k]:.3f}" for k in KEYS]
-    if extra is not None:
-        fin = [(e, r.weight) for e, r in zip(extra, recs, strict=True) if math.isfinite(e)]
-        cells.append(f"{sum(e * wt for e, wt in fin) / max(sum(wt for _, wt in fin), 1e-12):.3f}")
-    print("| sigma-weighted | | " + " | ".join(cells) + " |")
-
-
-def after_turn_confusion(rec, track, columns) -> float:
-    """Front-back confusions per speech frame after the first head turn has ended."""
-    if rec.yaw is None or rec.yaw.time_s.numel() < 3:
-        return math.nan
-    end = float(rec.yaw.time_s[2])
-    speech, truth = rec.labels.frames(track.times)
-    lo, hi = (math.radians(a) for a in CONFUSION_BAND_DEG)
-    counted = speech & (track.times >= end) & ((truth.abs() < lo) | (truth.abs() > hi))
-    est = torch.deg2rad(columns[:, 0])
-    on = (columns[:, 4] > 0) & torch.isfinite(est)
-    confused = counted & on & (wrap_angle(est - mirror_azimuth(truth)).abs() < wrap_angle(est - truth).abs())
-    return float(confused.sum()) / max(int(counted.sum()), 1)
+    print("| sigma-weighted | | " + " | ".join(f"{w[k]:.3f}" for k in KEYS) + " |")
 
 
 def run(recs, params):
@@ -88,23 +68,27 @@ def run(recs, params):
     return tracks, cols, per
 
 
-def searched(recs, base_path, n, sim, sim_train, space):
-    """The track search over ``space`` from one base config, leave-one-recording-out, and
-    its choice on all of ``recs`` run on the simulated scenes."""
+def searched(recs, base_path, n, sims, sim_train, space, fb_train=(), fb_weight=0.0):
+    """The track search over ``space`` from one base config, leave-one-recording-out
+    (``fb_train`` scenes in every fold's training, ``fb_weight`` on their front-back
+    share after the turn), and its choice on all of ``recs`` run on each of ``sims``
+    (``{name: recordings}``, never searched on)."""
     from dataclasses import replace
 
     from torchdoa.tuning.track import track_search, weighted_cost
 
     base = load_params(base_path)
     t0 = time.perf_counter()
-    res = track_search(recs, base, space, n, [[i] for i in range(len(recs))], progress=True)
+    res = track_search(recs, base, space, n, [[i] for i in range(len(recs))], progress=True,
+                       front_back_weight=fb_weight, extra=fb_train)
     wall = time.perf_counter() - t0
     w = [r.weight for r in recs]
     name = Path(base_path).name
     table(f"kemar-dev, optimize --method track from {name}, {n} candidates ({wall:.0f} s): HELD OUT, "
           "each recording under the choice of the fold without it", recs, res.held_out())
     print(f"track_cost held out {weighted_cost(res.held_out(), w, range(len(recs))):.3f}, "
-          f"in-sample choice {weighted_cost(res.in_sample(), w, range(len(recs))):.3f} (in-sample), "
+          f"in-sample choice {weighted_cost(res.in_sample()[:len(recs)], w, range(len(recs))):.3f} "
+          "(in-sample), "
           f"{name} with the default tracker {weighted_cost(res.metrics[0], w, range(len(recs))):.3f}")
     for r, c in sorted(res.chosen.items()):
         p = res.candidates[c]
@@ -114,21 +98,22 @@ def searched(recs, base_path, n, sim, sim_train, space):
               f"gate {p.track_gate:.2f}, birth {p.track_birth_count} in {p.track_birth_window_s:.2f} s "
               f"within {p.track_birth_gate_deg:.0f} deg, min weight {p.track_min_weight:.2f}, "
               f"hold {p.track_hold_s:.1f} s, max speed {p.track_max_speed_deg_s:.0f} deg/s, "
-              f"speed tc {p.track_speed_tc_s:.2f} s")
+              f"speed tc {p.track_speed_tc_s:.2f} s, memory {p.track_memory:.2f}, voice {p.voice}")
     best = replace(res.candidates[res.best], track=True)
-    tracks, cols, per = run(sim, best)
-    extra = [after_turn_confusion(r, tr, c) for r, tr, c in zip(sim, tracks, cols, strict=True)]
-    table(f"simulated scenes, the choice on all of kemar-dev from {name} (held out: never "
-          "searched on)", sim, per, extra)
+    trained = f" and {len(fb_train)} front-back scenes (weight {fb_weight:g})" if fb_train else ""
+    for sim_name, sim in sims.items():
+        _, _, per = run(sim, best)
+        table(f"{sim_name}, the choice on all of kemar-dev{trained} from {name} (held out: never "
+              "searched on)", sim, per)
     if sim_train is not None:
         t0 = time.perf_counter()
         res = track_search(sim_train, base, space, n, None, progress=True)
         chosen = replace(res.candidates[res.best], track=True)
-        tracks, cols, per = run(sim, chosen)
-        extra = [after_turn_confusion(r, tr, c) for r, tr, c in zip(sim, tracks, cols, strict=True)]
-        table(f"simulated scenes (seed 200), the choice of the same search on {len(sim_train)} other "
-              f"simulated scenes (seed 100, {time.perf_counter() - t0:.0f} s; held out: seed 200 never "
-              "searched on)", sim, per, extra)
+        for sim_name, sim in sims.items():
+            _, _, per = run(sim, chosen)
+            table(f"{sim_name}, the choice of the same search on {len(sim_train)} other table1 "
+                  f"scenes (seed 100, {time.perf_counter() - t0:.0f} s; held out: never searched on)",
+                  sim, per)
         print(f"  chosen on seed 100: {chosen.frame_s:.2f} s step {chosen.step:.2f}, {chosen.low:.2f} < r < "
               f"{chosen.high:.2f}, memory {chosen.track_memory:.2f}, ego suppress "
               f"{chosen.track_ego_suppress:.2f}, hold {chosen.track_hold_s:.1f} s")
@@ -184,11 +169,17 @@ def main():
     ap.add_argument("--space", type=Path, default=None,
                     help="the search's [track] space (default configs/track_space.toml's; "
                          "configs/track_space_gates.toml searches the selector too)")
+    ap.add_argument("--front-back-weight", type=float, default=0.0,
+                    help="train the search on front_back.toml scenes (seed 100) too, with this "
+                         "weight on their front-back share after the turn")
+    ap.add_argument("--configs", default="configs/robot_track.toml",
+                    help="configs run as they are on the simulated scenes (held out)")
     args = ap.parse_args()
     from torchdoa.tuning.track import DEFAULT_SPACE, load_track_space
 
     space = load_track_space(args.space) if args.space else DEFAULT_SPACE
     params = load_params(PAPER)
+    recs = []
     if (args.dataset / "dataset.json").is_file():
         ds = load_dataset(args.dataset)
         recs = ds.split("train")
@@ -198,24 +189,34 @@ def main():
     cfg = SceneConfig.from_toml(TABLE1)
     cfg.sections["head_turn"].update({"prob": 1.0, "count": [1, 2], "angle_deg": [30.0, 45.0],
                                       "toward_talker": 1.0})
+    fb_cfg = SceneConfig.from_toml(FRONT_BACK)
     with tempfile.TemporaryDirectory() as tmp:
-        simulate_dataset(cfg, load_material(), args.scenes, 200, Path(tmp) / "sim", progress=False)
-        sim = load_dataset(Path(tmp) / "sim")
-        sim_train = None
+        made = {}
+        for key, c, seed in (("table1", cfg, 200), ("front_back", fb_cfg, 300)):
+            simulate_dataset(c, load_material(), args.scenes, seed, Path(tmp) / key, progress=False)
+            made[key] = load_dataset(Path(tmp) / key).recordings
+        sim_train = fb_train = None
         if args.candidates:
             simulate_dataset(cfg, load_material(), args.scenes, 100, Path(tmp) / "train", progress=False)
             sim_train = load_dataset(Path(tmp) / "train").recordings
-    sim_recs = sim.recordings
-    tracks, cols, per = run(sim_recs, params)
-    extra = [after_turn_confusion(r, tr, c) for r, tr, c in zip(sim_recs, tracks, cols, strict=True)]
-    table(f"simulated, seed 200, {args.scenes} scenes with head turns of 30-45 deg (held out: "
-          "never used for the defaults)", sim_recs, per, extra)
-    if args.candidates and (args.dataset / "dataset.json").is_file():
+        if args.candidates and args.front_back_weight:
+            simulate_dataset(fb_cfg, load_material(), args.scenes, 100, Path(tmp) / "fb", progress=False)
+            fb_train = load_dataset(Path(tmp) / "fb").recordings
+    sims = {f"table1.toml scenes (seed 200, {args.scenes}, head turns of 30-45 deg)": made["table1"],
+            f"front_back.toml scenes (seed 300, {args.scenes})": made["front_back"]}
+    for name, sim in sims.items():
+        _, _, per = run(sim, params)
+        table(f"{name}, paper_best, tracker defaults (held out: never used for the defaults)", sim, per)
+        for config in filter(None, args.configs.split(",")):
+            _, _, per = run(sim, load_params(ROOT / config).replace(track=True))
+            table(f"{name}, {Path(config).name} (held out: never searched on)", sim, per)
+    if args.candidates and recs:
         for base in args.bases.split(","):
-            searched(recs, ROOT / base, args.candidates, sim_recs, sim_train, space)
+            searched(recs, ROOT / base, args.candidates, sims, sim_train, space, fb_train or (),
+                     args.front_back_weight)
     from dataclasses import replace
 
-    chunk_times(ROOT / "configs" / "robot_track.toml", recs[0] if recs else sim_recs[0])
+    chunk_times(ROOT / "configs" / "robot_track.toml", recs[0] if recs else made["table1"][0])
     for label, p in (("one speed (random walk)", params),
                      ("nine speeds (constant velocity)", replace(params, track_max_speed_deg_s=30.0))):
         ms = step_times(p)

@@ -133,39 +133,66 @@ def test_the_search_draws_the_selector_and_scores_each_with_its_own_frames():
                 assert (math.isnan(v) and math.isnan(m[k])) or m[k] == pytest.approx(v, abs=1e-9)
 
 
-@pytest.mark.parametrize("false_weight", [1.0, 4.0])
-def test_each_fold_takes_the_candidate_best_on_its_training_recordings(false_weight):
+@pytest.mark.parametrize("false_weight,front_back_weight,extra",
+                         [(1.0, 0.0, False), (4.0, 0.0, False), (1.0, 3.0, True)])
+def test_each_fold_takes_the_candidate_best_on_its_training_recordings(false_weight, front_back_weight,
+                                                                       extra):
     """The batched search's metrics against each candidate run alone through the pipeline
     and the single-stream tracker module, and each fold's choice against the argmin of
-    the recount over its training recordings."""
+    the recount over its training recordings (with ``extra`` recordings, one with a head
+    turn, in every fold's training and never held out)."""
+    from dataclasses import replace
+
     from torchdoa.core.pipeline import Pipeline
     from torchdoa.core.tracking import recording_track, score_recording_track
     from torchdoa.io.config import Params
-    from torchdoa.io.dataset import example_path, load_dataset
+    from torchdoa.io.dataset import Labels, YawTrack, example_path, load_dataset
     from torchdoa.tuning.track import DEFAULT_SPACE, track_search
 
     recs = load_dataset(example_path()).recordings
+    more = []
+    if extra:
+        # the first recording again, its head turning 40 deg right at 10 s, labelled as a
+        # talker who stays put in the world (the audio does not turn: this checks the
+        # search's bookkeeping, not the tracker)
+        turn = YawTrack(torch.tensor([0.0, 10.0, 10.8], dtype=torch.float64),
+                        torch.tensor([0.0, 0.0, -40.0], dtype=torch.float64))
+        lab = recs[0].labels
+        lab = Labels(lab.start_s, lab.end_s, lab.azimuth_start_deg - turn.at(lab.start_s),
+                     lab.azimuth_end_deg - turn.at(lab.end_s))
+        more = [replace(recs[0], id="turning", yaw=turn, labels=lab)]
     base = Params(ear_distance_m=0.18)
     folds = [[i] for i in range(len(recs))]
-    res = track_search(recs, base, DEFAULT_SPACE, n=6, folds=folds, seed=3, false_weight=false_weight)
+    res = track_search(recs, base, DEFAULT_SPACE, n=6, folds=folds, seed=3, false_weight=false_weight,
+                       front_back_weight=front_back_weight, extra=more)
     assert res.candidates[0] == base and len({(c.frame_s, c.step) for c in res.candidates}) > 1
+    everything = recs + more
     recount = []
     for cand in res.candidates:
-        tracks = Pipeline(cand).evaluate(recs).tracks
+        tracks = Pipeline(cand).evaluate(everything).tracks
         per = [score_recording_track(recording_track(tr, rec, cand), tr.times, rec)
-               for tr, rec in zip(tracks, recs, strict=True)]
+               for tr, rec in zip(tracks, everything, strict=True)]
         recount.append(per)
     for c in range(len(res.candidates)):
-        for r in range(len(recs)):
+        for r in range(len(everything)):
             for k, v in recount[c][r].items():
                 got = res.metrics[c][r][k]
                 assert (math.isnan(v) and math.isnan(got)) or got == pytest.approx(v, abs=1e-9), (c, r, k)
-    w = [rec.weight for rec in recs]
+    if extra:  # the turning copy is scored after its turn; the others have no turn
+        assert all(math.isfinite(m[-1]["front_back_after_turn"]) for m in recount)
+        assert all(math.isnan(m[0]["front_back_after_turn"]) for m in recount)
+
+    def cost(m):
+        fb = m["front_back_after_turn"]
+        return ((1 - m["coverage"]) + false_weight * m["false_track_frac"]
+                + (front_back_weight * fb if math.isfinite(fb) else 0.0))
+
+    w = [rec.weight for rec in everything]
     for held in folds:
-        train = [r for r in range(len(recs)) if r not in held]
-        costs = [sum(w[r] * ((1 - m[r]["coverage"]) + false_weight * m[r]["false_track_frac"]) for r in train)
-                 for m in recount]
+        train = [r for r in range(len(everything)) if r not in held]
+        costs = [sum(w[r] * cost(m[r]) for r in train) for m in recount]
         assert costs[res.chosen[held[0]]] == pytest.approx(min(costs))
+    assert sorted(res.chosen) == list(range(len(recs)))  # the extra one is never held out
     assert res.held_out()[0] == res.metrics[res.chosen[0]][0]
 
 

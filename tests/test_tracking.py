@@ -118,6 +118,50 @@ def test_track_metrics_against_hand_counts():
     assert m["front_back_confusion"] == pytest.approx(1 / 7)
 
 
+def test_first_turn_end_and_the_talkers_place_since_by_hand():
+    from torchdoa.functional.metrics import first_turn_end_s, same_place_since
+
+    t = torch.tensor([0.0, 5.0, 5.5, 6.0, 9.0, 9.4])
+    # a 15 deg step, then on to 35 without standing still: the turn of 30 ends at 6 s
+    assert first_turn_end_s(t, torch.tensor([0.0, 0.0, 15.0, 35.0, 35.0, 20.0])) == 6.0
+    # a 20 deg turn that stops, then another of 15: neither reaches 30
+    assert math.isnan(first_turn_end_s(t, torch.tensor([0.0, 0.0, 20.0, 20.0, 20.0, 35.0])))
+    assert first_turn_end_s(t, torch.tensor([0.0, 0.0, 20.0, 20.0, 20.0, 35.0]), min_deg=15.0) == 5.5
+    # rows in the world: 100 (through the turn), 100 again, walking 100 -> 130, on from
+    # 125 (within 20 deg), then a new place at -40
+    start = torch.tensor([1.0, 7.0, 10.0, 14.0, 18.0])
+    end = torch.tensor([6.5, 9.0, 13.0, 16.0, 20.0])
+    ws = torch.tensor([100.0, 100.0, 100.0, 125.0, -40.0])
+    we = torch.tensor([100.0, 100.0, 130.0, 128.0, -40.0])
+    frames = torch.arange(0.0, 21.0, 0.5)
+    got = same_place_since(frames, start, end, ws, we, 6.0)
+    assert torch.equal(got, (frames >= 6.0) & (frames < 18.0))
+    # a jump across the +-180 seam is measured the short way: 170 -> -175 is 15 deg
+    ws2, we2 = torch.tensor([170.0, -175.0]), torch.tensor([170.0, -175.0])
+    got = same_place_since(frames, start[:2], end[:2], ws2, we2, 6.0)
+    assert torch.equal(got, frames >= 6.0)
+    assert not same_place_since(frames, start, end, ws, we, math.nan).any()
+
+
+def test_front_back_after_the_turn_against_hand_counts():
+    times = torch.arange(10, dtype=torch.float64)
+    speech = torch.tensor([1, 1, 1, 1, 0, 1, 1, 1, 1, 1], dtype=torch.bool)
+    truth = torch.deg2rad(torch.tensor([150, 150, 150, 150, 0, 150, 150, 150, 90, 150], dtype=torch.float64))
+    row = torch.tensor([0, 0, 0, 0, 0, 1, 1, 1, 1, 1])
+    # confused (at the mirror, 30) in frames 0, 1, 5; frame 8 is in the band; 9 inactive
+    track = torch.tensor([30, 30, 148, 152, 150, 30, 151, 149, 90, 150], dtype=torch.float64)
+    active = torch.tensor([1, 1, 1, 1, 1, 1, 1, 1, 1, 0], dtype=torch.bool)
+    after = times >= 3
+    args = (times, track, active, speech, truth, row, torch.tensor([0.0, 5.0]),
+            torch.deg2rad(torch.tensor([150.0, 150.0])))
+    m = track_metrics(*args, after_turn=after)
+    # counted after the turn: speech frames 3, 5, 6, 7, 9 (8 in the band); confused: 5
+    assert m["front_back_after_turn"] == pytest.approx(1 / 5)
+    assert m["front_back_confusion"] == pytest.approx(3 / 8)
+    assert math.isnan(track_metrics(*args)["front_back_after_turn"])
+    assert math.isnan(track_metrics(*args, after_turn=times > 100)["front_back_after_turn"])
+
+
 def test_scripted_tracker_streams_the_offline_columns_and_loads_without_torchdoa(tmp_path):
     from torchdoa.core.pipeline import Pipeline
     from torchdoa.core.tracking import TalkerTracker, recording_track

@@ -6,6 +6,7 @@ from typing import Dict, List, Optional, Tuple
 import torch
 from torch import Tensor, nn
 
+from ..functional.metrics import first_turn_end_s, same_place_since
 from ..functional.tracking import TRACK_COLUMNS, TRACK_OPTIONS, bin_centres, initial_state, track_step
 from ..io.columns import AZIMUTH, CONFIDENCE, GOOD, TIME
 from ..io.config import Params
@@ -99,16 +100,22 @@ def track_reference(times: Tensor, rec) -> dict:
     """``rec``'s labels at frame ``times`` ``(frames,)`` as
     :func:`~torchdoa.functional.metrics.track_metrics` reads them (``speech``, ``truth``,
     ``row``, ``row_start_s``, ``row_end_az`` and, where the head turns, ``yaw`` and
-    ``row_end_yaw``): the same for every tracker run over those frames."""
+    ``row_end_yaw``, and ``after_turn``, the frames a head turn of 30 degrees has told
+    front from back): the same for every tracker run over those frames."""
     lab = rec.labels
     speech, truth = lab.frames(times)
     ref = {"speech": speech, "truth": truth,
            "row": torch.searchsorted(lab.start_s.contiguous(), times.double(), right=True) - 1,
            "row_start_s": lab.start_s, "row_end_az": torch.deg2rad(lab.azimuth_end_deg),
-           "yaw": None, "row_end_yaw": None}
+           "yaw": None, "row_end_yaw": None, "after_turn": None}
     if getattr(rec, "yaw", None) is not None:
         ref["yaw"] = torch.deg2rad(rec.yaw.at(times.double()).double())
-        ref["row_end_yaw"] = torch.deg2rad(rec.yaw.at(lab.end_s.double().contiguous()).double())
+        start_yaw = rec.yaw.at(lab.start_s.double().contiguous()).double()
+        end_yaw = rec.yaw.at(lab.end_s.double().contiguous()).double()
+        ref["row_end_yaw"] = torch.deg2rad(end_yaw)
+        ref["after_turn"] = same_place_since(times, lab.start_s, lab.end_s, lab.azimuth_start_deg + start_yaw,
+                                             lab.azimuth_end_deg + end_yaw,
+                                             first_turn_end_s(rec.yaw.time_s, rec.yaw.yaw_deg))
     return ref
 
 
@@ -120,7 +127,8 @@ def score_recording_track(columns: Tensor, times: Tensor, rec, reference: Option
 
     r = track_reference(times, rec) if reference is None else reference
     return track_metrics(times, columns[:, 0], columns[:, 4] > 0, r["speech"], r["truth"], r["row"],
-                         r["row_start_s"], r["row_end_az"], yaw=r["yaw"], row_end_yaw=r["row_end_yaw"])
+                         r["row_start_s"], r["row_end_az"], yaw=r["yaw"], row_end_yaw=r["row_end_yaw"],
+                         after_turn=r["after_turn"])
 
 
 def weighted_track_metrics(per_recording: List[dict], weights: List[float]) -> dict:

@@ -209,13 +209,54 @@ def objectives_from_counts(n_good: Tensor, n_speech: Tensor, tp: Tensor, sse: Te
 
 
 #: The per-recording metrics of a talker track (``evaluate --track``).
-TRACK_METRICS = ("rmse_deg", "coverage", "false_track_frac", "onset_to_track_s", "front_back_confusion")
+TRACK_METRICS = ("rmse_deg", "coverage", "false_track_frac", "onset_to_track_s", "front_back_confusion",
+                 "front_back_after_turn")
+
+
+def first_turn_end_s(knot_t: Tensor, knot_deg: Tensor, min_deg: float = 30.0) -> float:
+    """When the head's first turn of at least ``min_deg`` ends: the time of the first
+    yaw knot that ends a run of knots whose yaw moved by ``min_deg`` or more since the
+    head last stood still (knots ``(knots,)``, s and deg, linear between them); NaN when
+    the head never turns that far."""
+    t, y = knot_t.double(), knot_deg.double()
+    start = 0
+    for k in range(1, t.numel()):
+        if float(y[k]) == float(y[k - 1]):
+            start = k
+        elif abs(float(y[k] - y[start])) >= min_deg - 1e-9:
+            return float(t[k])
+    return math.nan
+
+
+def same_place_since(times: Tensor, start_s: Tensor, end_s: Tensor, world_start_deg: Tensor,
+                     world_end_deg: Tensor, since_s: float, jump_deg: float = 20.0) -> Tensor:
+    """Frames from ``since_s`` until the talker first moves to a new place: ``(frames,)``
+    bool at frame times ``(frames,)``.
+
+    The label rows ``(rows,)`` give the talker's world azimuth (deg: the row's relative
+    azimuth plus the head's yaw) at each row's start and end. A talker who walks during
+    a row stays one continuous place; a row that starts more than ``jump_deg`` from
+    where the row before it ended is a new place, which no earlier head turn has
+    observed, so a two-microphone array cannot tell its front from its back until the
+    head turns again. NaN ``since_s`` gives no frames."""
+    t = times.double()
+    if not math.isfinite(since_s):
+        return torch.zeros_like(t, dtype=torch.bool)
+    stop = math.inf
+    first = int((start_s < since_s).sum())  # rows from here start after since_s
+    for k in range(max(first, 1), start_s.numel()):
+        step = math.radians(float(world_start_deg[k] - world_end_deg[k - 1]))
+        if abs(float(wrap_angle(torch.tensor(step)))) > math.radians(jump_deg):
+            stop = float(start_s[k])
+            break
+    return (t >= since_s) & (t < stop)
 
 
 def track_metrics(times: Tensor, track_azimuth_deg: Tensor, active: Tensor, speech: Tensor,
                   truth: Tensor, row: Tensor, row_start_s: Tensor, row_end_az: Tensor,
                   hit_deg: float = 10.0, false_deg: float = 20.0, yaw: Optional[Tensor] = None,
-                  row_end_yaw: Optional[Tensor] = None) -> Dict[str, float]:
+                  row_end_yaw: Optional[Tensor] = None,
+                  after_turn: Optional[Tensor] = None) -> Dict[str, float]:
     """Metrics of a track against full-circle labels, over frame times ``(frames,)``.
 
     ``track_azimuth_deg`` and ``active``: the tracker's output; ``speech`` and ``truth``
@@ -236,7 +277,12 @@ def track_metrics(times: Tensor, track_azimuth_deg: Tensor, active: Tensor, spee
       first frame with a track within ``hit_deg`` (rows never reached are left out;
       NaN when none is reached);
     - ``front_back_confusion``: the share of speech frames, truth outside
-      :data:`CONFUSION_BAND_DEG`, whose active track is nearer the truth's mirror.
+      :data:`CONFUSION_BAND_DEG`, whose active track is nearer the truth's mirror;
+    - ``front_back_after_turn``: the same share among the speech frames of
+      ``after_turn (frames,)`` bool (those a head turn has told front from back: after
+      the first turn, while the talker stays where the turn saw them,
+      :func:`first_turn_end_s` and :func:`same_place_since`); NaN when not given or
+      when it holds no counted frame.
     """
     est = torch.deg2rad(track_azimuth_deg.double())
     on = active.bool() & torch.isfinite(est)
@@ -263,6 +309,10 @@ def track_metrics(times: Tensor, track_azimuth_deg: Tensor, active: Tensor, spee
     counted = on_sp & ((truth.abs() < lo) | (truth.abs() > hi))
     mirror = mirror_azimuth(truth)
     confused = counted & (wrap_angle(est - mirror).abs() < err)
-    fb = float(confused.sum()) / max(int((sp & ((truth.abs() < lo) | (truth.abs() > hi))).sum()), 1)
+    outside = sp & ((truth.abs() < lo) | (truth.abs() > hi))
+    fb = float(confused.sum()) / max(int(outside.sum()), 1)
+    fb_turn = math.nan
+    if after_turn is not None and bool((outside & after_turn).any()):
+        fb_turn = float((confused & after_turn).sum()) / int((outside & after_turn).sum())
     return {"rmse_deg": rmse, "coverage": coverage, "false_track_frac": false_frac,
-            "onset_to_track_s": onset, "front_back_confusion": fb}
+            "onset_to_track_s": onset, "front_back_confusion": fb, "front_back_after_turn": fb_turn}

@@ -56,10 +56,13 @@ DEFAULTS: Dict[str, dict] = {
     "head": {"height_m": [1.2, 1.7], "wall_margin_m": 1.0,
              "variants": {"measured": 1.0, "itd_jitter": 0.0, "spherical": 0.0, "perturbed": 0.0},
              "ear_distance_m": [0.14, 0.22], "perturb_db": 3.0},
+    # between turns a stationary talker moves to a new place with probability move_prob,
+    # and a mobile one steps up to jump_deg along the arc (0: it goes on from where it
+    # stopped, so a head turn's front-back evidence stays valid)
     "talker": {"distance_m": [1.0, 3.0], "elevation_deg": [-10.0, 30.0],
                "azimuth_deg": [-180.0, 180.0], "speed_deg_s": [5.0, 25.0],
                "turn_s": [1.5, 4.0], "gap_s": [0.8, 2.5], "prompt_gap_s": [0.05, 0.25],
-               "level_sd_db": 2.0, "move_prob": 0.3},
+               "level_sd_db": 2.0, "move_prob": 0.3, "jump_deg": 60.0},
     "head_turn": {"prob": 0.5, "count": [1, 3], "angle_deg": [20.0, 60.0],
                   "speed_deg_s": [30.0, 90.0], "toward_talker": 0.7, "max_yaw_deg": 90.0},
     "noise": {"room_snr_db": [20.0, 30.0], "fan_snr_db": [18.0, 30.0], "fan_prob": 0.3,
@@ -318,7 +321,7 @@ def draw_talker(cfg: SceneConfig, cond: dict, room: RoomSpec, head: np.ndarray, 
             break
         if turns and rng.random() < (1.0 if cond["talker"] == "mobile" else c["move_prob"]):
             new_az = _u(rng, az_range) if cond["talker"] == "stationary" else \
-                az + rng.uniform(-60, 60)
+                az + rng.uniform(-c["jump_deg"], c["jump_deg"])
             if az_range[1] - az_range[0] < 360:
                 new_az = float(np.clip(wrap_deg(new_az), *az_range))
             az = az + float(wrap_deg(new_az - az))

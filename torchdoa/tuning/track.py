@@ -38,7 +38,8 @@ DEFAULT_RANGES: Dict[str, Tuple[float, float, str]] = {
     "memory": (0.0, 0.9, "linear"),
 }
 DEFAULT_BIRTH_COUNTS = (1, 2, 3, 4)
-TRACK_KEYS = ("rmse_deg", "coverage", "false_track_frac", "onset_to_track_s", "front_back_confusion")
+TRACK_KEYS = ("rmse_deg", "coverage", "false_track_frac", "onset_to_track_s", "front_back_confusion",
+              "front_back_after_turn")
 
 
 @dataclass(frozen=True)
@@ -164,12 +165,19 @@ def sample_candidates(space: TrackSpace, n: int, base: Params, seed: int = 0) ->
     return out
 
 
-def track_cost(metrics: dict, false_weight: float = 1.0) -> float:
+def track_cost(metrics: dict, false_weight: float = 1.0, front_back_weight: float = 0.0) -> float:
     """What the search minimises per recording: the share of speech time without a track
     within 10 deg of the talker (``1 - coverage``) plus ``false_weight`` times the share
     of non-speech time with a false track (two shares of time in the same units; a weight
-    above 1 for a robot that must not turn to its own fan)."""
-    return (1.0 - metrics["coverage"]) + false_weight * metrics["false_track_frac"]
+    above 1 for a robot that must not turn to its own fan), plus ``front_back_weight``
+    times the front-back confusion share after the first head turn
+    (``front_back_after_turn``, in recordings where the head turns; coverage counts a
+    confused track as a miss already, and this term asks for the side a turn told)."""
+    cost = (1.0 - metrics["coverage"]) + false_weight * metrics["false_track_frac"]
+    fb = metrics.get("front_back_after_turn", math.nan)
+    if front_back_weight and math.isfinite(fb):
+        cost += front_back_weight * fb
+    return cost
 
 
 def _inputs(tracks, recs):
@@ -244,10 +252,11 @@ def evaluate_candidates(candidates: Sequence[Params], recs, batch: int = 32,
 
 
 def weighted_cost(per_recording: List[dict], weights: Sequence[float], which: Sequence[int],
-                  false_weight: float = 1.0) -> float:
+                  false_weight: float = 1.0, front_back_weight: float = 0.0) -> float:
     """The sigma-weighted mean :func:`track_cost` over the recordings ``which``."""
     total = sum(weights[r] for r in which)
-    return sum(weights[r] * track_cost(per_recording[r], false_weight) for r in which) / total
+    return sum(weights[r] * track_cost(per_recording[r], false_weight, front_back_weight)
+               for r in which) / total
 
 
 @dataclass
@@ -273,18 +282,23 @@ class TrackSearch:
 
 def track_search(recs, base: Params, space: TrackSpace = DEFAULT_SPACE, n: int = 256,
                  folds: Optional[List[List[int]]] = None, seed: int = 0, batch: int = 32,
-                 progress: bool = False, false_weight: float = 1.0) -> TrackSearch:
+                 progress: bool = False, false_weight: float = 1.0, front_back_weight: float = 0.0,
+                 extra: Sequence = ()) -> TrackSearch:
     """Search the tracker's options (and the space's framings and thresholds) on
     ``recs`` around ``base``: the in-sample choice, and with ``folds`` (lists of
     held-out recording indices) each fold's choice on its training recordings, by
-    :func:`track_cost` with ``false_weight``."""
+    :func:`track_cost` with ``false_weight`` and ``front_back_weight``. ``extra``
+    recordings (e.g. simulated scenes with head turns, which teach front and back) are
+    in every fold's training and never held out; their metrics follow ``recs``' in
+    :attr:`TrackSearch.metrics`."""
     candidates = sample_candidates(space, n, base, seed)
-    metrics = evaluate_candidates(candidates, recs, batch, progress)
-    weights = [r.weight for r in recs]
-    everyone = list(range(len(recs)))
+    everything = list(recs) + list(extra)
+    metrics = evaluate_candidates(candidates, everything, batch, progress)
+    weights = [r.weight for r in everything]
+    everyone = list(range(len(everything)))
 
     def best_on(which):
-        costs = [weighted_cost(m, weights, which, false_weight) for m in metrics]
+        costs = [weighted_cost(m, weights, which, false_weight, front_back_weight) for m in metrics]
         return min(range(len(candidates)), key=costs.__getitem__)
 
     best = best_on(everyone)

@@ -10,7 +10,7 @@ from ...io.reports import jsonable
 from ...selectors import get_selector
 from ...tuning.validation import ROBUST_MIN_RECALL, ROBUST_SMOOTH_PAIRS
 from ...weightings import get_weighting
-from .parser import OBJECTIVE_NAMES, load_dataset_arg, resolve_params
+from .parser import OBJECTIVE_NAMES, extra_recordings, load_dataset_arg, resolve_params
 
 NAME = "optimize"
 HELP = "grid or TPE search over Table 2, or gradient tuning"
@@ -37,6 +37,13 @@ def add_arguments(p) -> None:
                    help="track: parameter sets drawn (a Sobol sequence; the --config's first)")
     p.add_argument("--false-weight", type=float, default=1.0,
                    help="track: the cost is (1 - coverage) + this times the false-track share")
+    p.add_argument("--front-back-weight", type=float, default=0.0,
+                   help="track: + this times the front-back confusion share after the first "
+                        "head turn (recordings with REC.yaw.csv; default 0, off)")
+    p.add_argument("--train-extra", action="append", type=Path, metavar="DATASET",
+                   help="track: recordings in every fold's training, never held out (e.g. "
+                        "torchdoa simulate scenes with head turns, configs/simulate/"
+                        "front_back.toml); repeatable")
     p.add_argument("--trials", type=int, default=1000,
                    help="tpe: the trials this run adds (a resumed study keeps its earlier "
                         "ones and gains N more)")
@@ -323,7 +330,7 @@ def run(args) -> int:
     recs = ds.split(args.split)
     _threshold_rule(args)
     if args.method == "track":
-        return _track(args, recs, base)
+        return _track(args, recs, base, ds)
     space = load_space(args.space) if args.space else SearchSpace()
     t0 = time.perf_counter()
     args.validation = None
@@ -446,7 +453,7 @@ def _table(summary) -> str:
     return "\n".join(lines)
 
 
-def _track(args, recs, base) -> int:
+def _track(args, recs, base, ds) -> int:
     """``--method track``: :func:`~torchdoa.tuning.track.track_search`, the held-out
     (each recording under its fold's choice) and in-sample track metrics side by side."""
     from dataclasses import replace
@@ -460,32 +467,44 @@ def _track(args, recs, base) -> int:
     if not args.space and get_selector(base.voice).probability:
         space = replace(space, low=None, width=None)  # p > 0.5 is a definition, not a threshold
     t0 = time.perf_counter()
-    if not args.false_weight >= 0:
-        raise ValueError(f"--false-weight must be >= 0, got {args.false_weight}")
+    for flag, value in (("--false-weight", args.false_weight),
+                        ("--front-back-weight", args.front_back_weight)):
+        if not value >= 0:
+            raise ValueError(f"{flag} must be >= 0, got {value}")
+    extra = extra_recordings(args.train_extra, ds, "--train-extra")
+    fw, bw = args.false_weight, args.front_back_weight
     res = track_search(recs, base, space, args.candidates, folds, args.seed,
-                       progress=not args.no_progress, false_weight=args.false_weight)
+                       progress=not args.no_progress, false_weight=fw, front_back_weight=bw, extra=extra)
     wall = time.perf_counter() - t0
     best = replace(res.candidates[res.best], track=True)
+    n = len(recs)
     weights = [r.weight for r in recs]
-    everyone = range(len(recs))
-    ins = res.in_sample()
+    everyone = range(n)
+    ins = res.in_sample()[:n]
     held = res.held_out()
+    base_m = res.metrics[0][:n]
     report = {
         "method": "track", "n_evaluated": len(res.candidates), "wall_s": wall,
-        "objective_name": f"track_cost (1 - coverage + {args.false_weight:g} * false_track_frac)",
-        "false_weight": args.false_weight,
+        "objective_name": f"track_cost (1 - coverage + {fw:g} * false_track_frac"
+                          + (f" + {bw:g} * front_back_after_turn)" if bw else ")"),
+        "false_weight": fw, "front_back_weight": bw,
         "best": {"params": params_record(best) | track_record(best),
-                 "track_cost": weighted_cost(ins, weights, everyone, args.false_weight)},
-        "base": {"track": weighted_track_metrics(res.metrics[0], weights),
-                 "track_cost": weighted_cost(res.metrics[0], weights, everyone, args.false_weight)},
+                 "track_cost": weighted_cost(ins, weights, everyone, fw, bw)},
+        "base": {"track": weighted_track_metrics(base_m, weights),
+                 "track_cost": weighted_cost(base_m, weights, everyone, fw, bw)},
         "in_sample": {"track": weighted_track_metrics(ins, weights),
                       "recordings": {r.id: m for r, m in zip(recs, ins, strict=True)}},
     }
+    if extra:
+        # training only: what the choice on all does on them is in-sample too
+        ex = res.in_sample()[n:]
+        report["train_extra"] = {"track": weighted_track_metrics(ex, [r.weight for r in extra]),
+                                 "recordings": {r.id: m for r, m in zip(extra, ex, strict=True)}}
     if folds:
         report["validation"] = {
             "scheme": args.validate or "auto", "folds": [[recs[i].id for i in f] for f in folds],
             "held_out": {"track": weighted_track_metrics(held, weights),
-                         "track_cost": weighted_cost(held, weights, everyone, args.false_weight),
+                         "track_cost": weighted_cost(held, weights, everyone, fw, bw),
                          "recordings": {r.id: m for r, m in zip(recs, held, strict=True)}},
             "chosen": {recs[r].id: params_record(res.candidates[c]) | track_record(res.candidates[c])
                        for r, c in res.chosen.items()}}
@@ -497,7 +516,7 @@ def _track(args, recs, base) -> int:
     if args.plots:
         from ...io.plots import plot_track_candidates
 
-        points = [weighted_track_metrics(m, weights) for m in res.metrics]
+        points = [weighted_track_metrics(m[:n], weights) for m in res.metrics]
         held_w = report["validation"]["held_out"]["track"] if folds else None
         path = plot_track_candidates(points, res.best, held_w, Path(args.plots) / "track_candidates.png")
         print(f"wrote {path}", file=sys.stderr)
