@@ -68,6 +68,29 @@ def run(recs, params):
     return tracks, cols, per
 
 
+def lateral_errors(recs, config, timings):
+    """Per scene, the selected speech frames' error of the lateral angle (front and back
+    folded: the ITD's own error), median / mean in deg, with ``config``'s selector and
+    framing and each of ``timings``."""
+    print(f"\nlateral-angle error of the selected speech frames, {Path(config).name}'s selector "
+          "and framing, median / mean (deg)")
+    print("| scene | truth (median abs) | " + " | ".join(timings) + " |")
+    print("|" + "---|" * (2 + len(timings)))
+    rows = {r.id: [] for r in recs}
+    truth_med = {}
+    for timing in timings:
+        p = load_params(config).replace(timing=timing)
+        for rec, tr in zip(recs, Pipeline(p).evaluate(recs).tracks, strict=True):
+            speech, truth = rec.labels.frames(tr.times)
+            g = tr.good & speech & torch.isfinite(tr.azimuth)
+            err = torch.rad2deg((torch.asin(torch.sin(tr.azimuth[g].double()))
+                                 - torch.asin(torch.sin(truth[g]))).abs())
+            rows[rec.id].append(f"{err.median():.1f} / {err.mean():.1f}" if g.any() else "-")
+            truth_med[rec.id] = float(torch.rad2deg(truth[g].abs()).median()) if g.any() else float("nan")
+    for rec in recs:
+        print(f"| {rec.id} | {truth_med[rec.id]:.0f} | " + " | ".join(rows[rec.id]) + " |")
+
+
 def searched(recs, base_path, n, sims, sim_train, space, fb_train=(), fb_weight=0.0):
     """The track search over ``space`` from one base config, leave-one-recording-out
     (``fb_train`` scenes in every fold's training, ``fb_weight`` on their front-back
@@ -174,6 +197,9 @@ def main():
                          "weight on their front-back share after the turn")
     ap.add_argument("--configs", default="configs/robot_track.toml",
                     help="configs run as they are on the simulated scenes (held out)")
+    ap.add_argument("--lateral", default="whitened_gcc,phat,snr_weighted_phat",
+                    help="timings whose lateral-angle error the front_back scenes print, with "
+                         "the last of --configs' selector and framing (empty: none)")
     args = ap.parse_args()
     from torchdoa.tuning.track import DEFAULT_SPACE, load_track_space
 
@@ -210,6 +236,8 @@ def main():
         for config in filter(None, args.configs.split(",")):
             _, _, per = run(sim, load_params(ROOT / config).replace(track=True))
             table(f"{name}, {Path(config).name} (held out: never searched on)", sim, per)
+    if args.lateral and args.configs:
+        lateral_errors(made["front_back"], ROOT / args.configs.split(",")[-1], args.lateral.split(","))
     if args.candidates and recs:
         for base in args.bases.split(","):
             searched(recs, ROOT / base, args.candidates, sims, sim_train, space, fb_train or (),
