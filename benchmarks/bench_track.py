@@ -91,6 +91,39 @@ def lateral_errors(recs, config, timings):
         print(f"| {rec.id} | {truth_med[rec.id]:.0f} | " + " | ".join(rows[rec.id]) + " |")
 
 
+def whitening_diagnostic(rec, config, loadings=(0.018, 1.0)):
+    """One scene's lateral-angle error of every speech frame (median, deg) with whitened
+    GCC on ``config``'s framing: the causal noise estimate and, as an oracle, the mean
+    spectral matrix of the label gaps, at each loading."""
+    from torchdoa.core.frame_model import FrameModel
+    from torchdoa.functional.framing import frame_signal
+    from torchdoa.functional.head import woodworth_azimuth
+    from torchdoa.functional.itd import frame_spectra, peak_lag
+    from torchdoa.functional.noise import spectral_entries, whitened_gcc
+
+    p = load_params(config).replace(timing="whitened_gcc", ear_distance_m=0.18)
+    model = FrameModel.from_params(p, rec.sample_rate)
+    geo = model.geometry
+    frames = frame_signal(rec.audio.float(), geo.frame_length, geo.hop)
+    times = (torch.arange(frames.shape[0]) * geo.hop + geo.frame_length / 2) / rec.sample_rate
+    speech, truth = rec.labels.frames(times)
+    spectra = frame_spectra(frames)
+    _, states = model.split_state(torch.zeros(model.state_width()))
+    causal, _ = model.weightings[0].estimate(frames, spectra, states[0])
+    oracle = spectral_entries(spectra)[~speech].mean(0).expand_as(causal)
+
+    def median_error(noise, loading):
+        tau = peak_lag(whitened_gcc(spectra, noise, model.basis, torch.tensor(loading))) / rec.sample_rate
+        az = woodworth_azimuth(tau, 0.18)
+        return float(torch.rad2deg((az - torch.asin(torch.sin(truth))).abs())[speech].median())
+
+    print(f"\nwhitened GCC in {rec.id}, every speech frame, {p.frame_s:.2f} s: median lateral error (deg)")
+    print("| noise matrix | " + " | ".join(f"loading {x:g}" for x in loadings) + " |")
+    print("|---|" + "---|" * len(loadings))
+    for name, noise in (("causal estimate", causal), ("label gaps (oracle)", oracle)):
+        print(f"| {name} | " + " | ".join(f"{median_error(noise, x):.1f}" for x in loadings) + " |")
+
+
 def searched(recs, base_path, n, sims, sim_train, space, fb_train=(), fb_weight=0.0):
     """The track search over ``space`` from one base config, leave-one-recording-out
     (``fb_train`` scenes in every fold's training, ``fb_weight`` on their front-back
@@ -199,7 +232,8 @@ def main():
                     help="configs run as they are on the simulated scenes (held out)")
     ap.add_argument("--lateral", default="whitened_gcc,phat,snr_weighted_phat",
                     help="timings whose lateral-angle error the front_back scenes print, with "
-                         "the last of --configs' selector and framing (empty: none)")
+                         "the last of --configs' selector and framing, and whitened GCC's in the "
+                         "first scene with the label gaps' noise matrix too (empty: none)")
     args = ap.parse_args()
     from torchdoa.tuning.track import DEFAULT_SPACE, load_track_space
 
@@ -237,7 +271,9 @@ def main():
             _, _, per = run(sim, load_params(ROOT / config).replace(track=True))
             table(f"{name}, {Path(config).name} (held out: never searched on)", sim, per)
     if args.lateral and args.configs:
-        lateral_errors(made["front_back"], ROOT / args.configs.split(",")[-1], args.lateral.split(","))
+        last = ROOT / args.configs.split(",")[-1]
+        lateral_errors(made["front_back"], last, args.lateral.split(","))
+        whitening_diagnostic(made["front_back"][0], last)
     if args.candidates and recs:
         for base in args.bases.split(","):
             searched(recs, ROOT / base, args.candidates, sims, sim_train, space, fb_train or (),

@@ -109,6 +109,33 @@ def test_noise_estimate_is_the_mean_of_the_noise_frames_before():
     torch.testing.assert_close(est2, est[7:], rtol=1e-12, atol=1e-9)
 
 
+@pytest.mark.parametrize("snr_db", [0.0, 18.0])
+@pytest.mark.parametrize("talker_lag", [1, 3, 6])
+def test_whitened_gcc_finds_a_talker_beside_a_coherent_noise(talker_lag, snr_db):
+    """Free field: a coherent noise at lag 0 (a fan on the interaural axis's normal) and
+    a white talker ``talker_lag`` samples away, louder by ``snr_db``; the noise matrix
+    from noise-only frames. The whitened peak stays at the talker's analytic delay, even
+    one sample from the noise (benchmarks/README.md: in a room, a talker within a sample
+    of the fan is lost with it)."""
+    from torchdoa.functional.itd import peak_lag
+    from torchdoa.functional.noise import spectral_entries
+
+    g = torch.Generator().manual_seed(talker_lag)
+    n = 2048
+
+    def frame(talker_db):
+        fan = torch.randn(n, generator=g, dtype=torch.float64)
+        s = torch.randn(n + talker_lag, generator=g, dtype=torch.float64) * 10 ** (talker_db / 20)
+        # left leads by talker_lag samples: tau > 0
+        return torch.stack([fan + s[talker_lag:], fan + s[:n]])
+
+    noise = spectral_entries(frame_spectra(torch.stack([frame(-300.0) for _ in range(30)]))).mean(0)
+    spectra = frame_spectra(frame(snr_db))
+    corr = whitened_gcc(spectra, noise, lag_basis(2 * n, 10, torch.float64),
+                        torch.tensor(Params().whiten_loading, dtype=torch.float64))
+    assert abs(float(peak_lag(corr)) - talker_lag) < 0.5
+
+
 def test_whitened_gcc_with_white_noise_is_gcc_over_the_noise_power():
     """N = s^2 I: the lag-dependent part is Re(G exp(-i w j)) / s^2 (loading -> 0)."""
     g = torch.Generator().manual_seed(2)
