@@ -98,6 +98,32 @@ def test_a_30_degree_head_turn_resolves_front_and_back(world, front):
     assert abs(err_deg(out[-1, 0], world - yaw[-1])) < 5.0  # the head-frame azimuth, full circle
 
 
+def test_a_talker_walking_behind_the_head_after_a_turn_keeps_its_side_with_constant_velocity():
+    """A turn tells the talker is in front (60 deg); then the talker walks at 15 deg/s
+    across the interaural axis to behind the head. The frontal measurements go up to 80
+    deg (the largest lag) and back down, as they would if the talker had turned round:
+    only the motion model tells the two apart, so the constant-velocity model follows
+    the talker behind and the random walk does not."""
+    dt = 0.17
+    n = int(16 / dt)
+    t = torch.arange(n, dtype=torch.float64) * dt
+    yaw = torch.clamp((t - 1.0) * 30.0, 0.0, 30.0)
+    world = torch.where(t < 4.0, torch.full_like(t, 60.0), 60.0 + 15.0 * (t - 4.0))
+    g = torch.Generator().manual_seed(0)
+    meas = frontal(world - yaw + 3.0 * torch.randn(n, generator=g, dtype=torch.float64))
+    meas = meas.clamp(-math.radians(80), math.radians(80))
+    args = (t, meas, torch.full((n,), 0.8, dtype=torch.float64), torch.ones(n, dtype=torch.bool),
+            torch.deg2rad(yaw))
+    walking = run_tracker(*args, speeds=9, max_speed_deg_s=30.0, speed_tc_s=5.0, walk_deg_s=3.0)
+    random_walk = run_tracker(*args)
+    after = t > 4.0 + 60.0 / 15.0 + 1.5  # the talker crossed 90 deg (head frame) at 8 s
+    rel = world - yaw
+    assert walking[int(3.9 / dt), 3] > 0.95  # the turn said front
+    assert (err_deg(walking[after, 0], rel[after]).abs() < 20).all()
+    assert walking[-1, 3] < 0.05
+    assert (err_deg(random_walk[after, 0], rel[after]).abs() > 20).all()
+
+
 def test_track_metrics_against_hand_counts():
     # 10 frames: speech in 2..6 (truth 30 deg) and 8..9 (truth -150 deg), track as given
     times = torch.arange(10, dtype=torch.float64)
@@ -160,6 +186,44 @@ def test_front_back_after_the_turn_against_hand_counts():
     assert m["front_back_confusion"] == pytest.approx(3 / 8)
     assert math.isnan(track_metrics(*args)["front_back_after_turn"])
     assert math.isnan(track_metrics(*args, after_turn=times > 100)["front_back_after_turn"])
+
+
+def test_evaluate_track_reports_front_back_after_the_turn(tmp_path):
+    """``evaluate --track`` on a dataset with a REC.yaw.csv: the JSON's
+    ``front_back_after_turn`` is the library's for the recording whose head turns and
+    "nan" for the others, and the text table has the column."""
+    import json
+    from dataclasses import replace
+
+    from torchdoa.core.pipeline import Pipeline
+    from torchdoa.core.tracking import recording_track, score_recording_track
+    from torchdoa.io.config import Params
+    from torchdoa.io.dataset import Labels, YawTrack, example_path, load_dataset, write_dataset
+
+    ds = load_dataset(example_path())
+    rec = ds.recordings[0]
+    turn = YawTrack(torch.tensor([0.0, 10.0, 10.8], dtype=torch.float64),
+                    torch.tensor([0.0, 0.0, -40.0], dtype=torch.float64))
+    lab = rec.labels  # the talker stays put in the world while the head turns right
+    lab = Labels(lab.start_s, lab.end_s, lab.azimuth_start_deg - turn.at(lab.start_s),
+                 lab.azimuth_end_deg - turn.at(lab.end_s))
+    turned = replace(rec, yaw=turn, labels=lab)
+    write_dataset(replace(ds, recordings=[turned, ds.recordings[1]]), tmp_path / "ds")
+    cmd = [sys.executable, "-m", "torchdoa", "evaluate", str(tmp_path / "ds"), "--track",
+           "--ear-distance", "0.18"]
+    done = subprocess.run(cmd + ["--json"], capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr
+    report = json.loads(done.stdout)
+    got = [r["track"]["front_back_after_turn"] for r in report["recordings"]]
+    back = load_dataset(tmp_path / "ds").recordings
+    params = Params(ear_distance_m=0.18)
+    tr = Pipeline(params).estimate(back[0].audio)
+    want = score_recording_track(recording_track(tr, back[0], params), tr.times, back[0])
+    assert math.isfinite(want["front_back_after_turn"])
+    assert got[0] == pytest.approx(want["front_back_after_turn"], abs=1e-9)
+    assert got[1] == "nan"  # the JSON reports write non-finite numbers as strings
+    text = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert text.returncode == 0 and "after_turn" in text.stdout
 
 
 def test_scripted_tracker_streams_the_offline_columns_and_loads_without_torchdoa(tmp_path):
