@@ -156,17 +156,16 @@ def test_first_turn_end_and_the_talkers_place_since_by_hand():
     # rows in the world: 100 (through the turn), 100 again, walking 100 -> 130, on from
     # 125 (within 20 deg), then a new place at -40
     start = torch.tensor([1.0, 7.0, 10.0, 14.0, 18.0])
-    end = torch.tensor([6.5, 9.0, 13.0, 16.0, 20.0])
     ws = torch.tensor([100.0, 100.0, 100.0, 125.0, -40.0])
     we = torch.tensor([100.0, 100.0, 130.0, 128.0, -40.0])
     frames = torch.arange(0.0, 21.0, 0.5)
-    got = same_place_since(frames, start, end, ws, we, 6.0)
+    got = same_place_since(frames, start, ws, we, 6.0)
     assert torch.equal(got, (frames >= 6.0) & (frames < 18.0))
     # a jump across the +-180 seam is measured the short way: 170 -> -175 is 15 deg
     ws2, we2 = torch.tensor([170.0, -175.0]), torch.tensor([170.0, -175.0])
-    got = same_place_since(frames, start[:2], end[:2], ws2, we2, 6.0)
+    got = same_place_since(frames, start[:2], ws2, we2, 6.0)
     assert torch.equal(got, frames >= 6.0)
-    assert not same_place_since(frames, start, end, ws, we, math.nan).any()
+    assert not same_place_since(frames, start, ws, we, math.nan).any()
 
 
 def test_front_back_after_the_turn_against_hand_counts():

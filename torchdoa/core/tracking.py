@@ -113,7 +113,7 @@ def track_reference(times: Tensor, rec) -> dict:
         start_yaw = rec.yaw.at(lab.start_s.double().contiguous()).double()
         end_yaw = rec.yaw.at(lab.end_s.double().contiguous()).double()
         ref["row_end_yaw"] = torch.deg2rad(end_yaw)
-        ref["after_turn"] = same_place_since(times, lab.start_s, lab.end_s, lab.azimuth_start_deg + start_yaw,
+        ref["after_turn"] = same_place_since(times, lab.start_s, lab.azimuth_start_deg + start_yaw,
                                              lab.azimuth_end_deg + end_yaw,
                                              first_turn_end_s(rec.yaw.time_s, rec.yaw.yaw_deg))
     return ref

@@ -228,13 +228,14 @@ def first_turn_end_s(knot_t: Tensor, knot_deg: Tensor, min_deg: float = 30.0) ->
     return math.nan
 
 
-def same_place_since(times: Tensor, start_s: Tensor, end_s: Tensor, world_start_deg: Tensor,
-                     world_end_deg: Tensor, since_s: float, jump_deg: float = 20.0) -> Tensor:
+def same_place_since(times: Tensor, start_s: Tensor, world_start_deg: Tensor, world_end_deg: Tensor,
+                     since_s: float, jump_deg: float = 20.0) -> Tensor:
     """Frames from ``since_s`` until the talker first moves to a new place: ``(frames,)``
     bool at frame times ``(frames,)``.
 
-    The label rows ``(rows,)`` give the talker's world azimuth (deg: the row's relative
-    azimuth plus the head's yaw) at each row's start and end. A talker who walks during
+    The label rows ``(rows,)``, sorted by their start times ``start_s``, give the
+    talker's world azimuth (deg: the row's relative azimuth plus the head's yaw) at each
+    row's start and end. A talker who walks during
     a row stays one continuous place; a row that starts more than ``jump_deg`` from
     where the row before it ended is a new place, which no earlier head turn has
     observed, so a two-microphone array cannot tell its front from its back until the
