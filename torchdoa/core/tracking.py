@@ -110,8 +110,8 @@ def track_reference(times: Tensor, rec) -> dict:
            "yaw": None, "row_end_yaw": None, "after_turn": None}
     if getattr(rec, "yaw", None) is not None:
         ref["yaw"] = torch.deg2rad(rec.yaw.at(times.double()).double())
-        start_yaw = rec.yaw.at(lab.start_s.double().contiguous()).double()
-        end_yaw = rec.yaw.at(lab.end_s.double().contiguous()).double()
+        start_yaw = rec.yaw.at(lab.start_s).double()
+        end_yaw = rec.yaw.at(lab.end_s).double()
         ref["row_end_yaw"] = torch.deg2rad(end_yaw)
         ref["after_turn"] = same_place_since(times, lab.start_s, lab.azimuth_start_deg + start_yaw,
                                              lab.azimuth_end_deg + end_yaw,

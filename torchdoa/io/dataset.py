@@ -61,7 +61,7 @@ class Labels:
 
 def _piecewise_linear(knot_t: Tensor, knot_v: Tensor, times: Tensor) -> Tensor:
     """Linear between knots, constant before the first and after the last: ``(n,)``."""
-    t = times.to(torch.float64)
+    t = times.to(torch.float64).contiguous()
     if knot_t.numel() == 1:
         return knot_v.expand(t.shape).clone()
     i = (torch.searchsorted(knot_t.contiguous(), t, right=True) - 1).clamp(0, knot_t.numel() - 2)
