@@ -38,6 +38,7 @@ from torchdoa.core.tracking import (
     score_recording_track,
     weighted_track_metrics,
 )
+from torchdoa.functional.metrics import frontal_azimuth
 from torchdoa.io.config import load_params
 from torchdoa.io.dataset import load_dataset
 from torchdoa.simulation.scene import SceneConfig, load_material, simulate_dataset
@@ -83,8 +84,7 @@ def lateral_errors(recs, config, timings):
         for rec, tr in zip(recs, Pipeline(p).evaluate(recs).tracks, strict=True):
             speech, truth = rec.labels.frames(tr.times)
             g = tr.good & speech & torch.isfinite(tr.azimuth)
-            err = torch.rad2deg((torch.asin(torch.sin(tr.azimuth[g].double()))
-                                 - torch.asin(torch.sin(truth[g]))).abs())
+            err = torch.rad2deg((frontal_azimuth(tr.azimuth[g].double()) - frontal_azimuth(truth[g])).abs())
             rows[rec.id].append(f"{err.median():.1f} / {err.mean():.1f}" if g.any() else "-")
             truth_med[rec.id] = float(torch.rad2deg(truth[g].abs()).median()) if g.any() else float("nan")
     for rec in recs:
@@ -115,7 +115,7 @@ def whitening_diagnostic(rec, config, loadings=(0.018, 1.0)):
     def median_error(noise, loading):
         tau = peak_lag(whitened_gcc(spectra, noise, model.basis, torch.tensor(loading))) / rec.sample_rate
         az = woodworth_azimuth(tau, 0.18)
-        return float(torch.rad2deg((az - torch.asin(torch.sin(truth))).abs())[speech].median())
+        return float(torch.rad2deg((az - frontal_azimuth(truth)).abs())[speech].median())
 
     print(f"\nwhitened GCC in {rec.id}, every speech frame, {p.frame_s:.2f} s: median lateral error (deg)")
     print("| noise matrix | " + " | ".join(f"loading {x:g}" for x in loadings) + " |")

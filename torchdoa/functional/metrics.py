@@ -246,8 +246,7 @@ def same_place_since(times: Tensor, start_s: Tensor, world_start_deg: Tensor, wo
     stop = math.inf
     first = int((start_s < since_s).sum())  # rows from here start after since_s
     for k in range(max(first, 1), start_s.numel()):
-        step = math.radians(float(world_start_deg[k] - world_end_deg[k - 1]))
-        if abs(float(wrap_angle(torch.tensor(step)))) > math.radians(jump_deg):
+        if abs(math.remainder(float(world_start_deg[k] - world_end_deg[k - 1]), 360.0)) > jump_deg:
             stop = float(start_s[k])
             break
     return (t >= since_s) & (t < stop)
@@ -307,10 +306,8 @@ def track_metrics(times: Tensor, track_azimuth_deg: Tensor, active: Tensor, spee
             delays.append(float(times[reach].min() - row_start_s[r]))
     onset = sum(delays) / len(delays) if delays else math.nan
     lo, hi = (math.radians(a) for a in CONFUSION_BAND_DEG)
-    counted = on_sp & ((truth.abs() < lo) | (truth.abs() > hi))
-    mirror = mirror_azimuth(truth)
-    confused = counted & (wrap_angle(est - mirror).abs() < err)
-    outside = sp & ((truth.abs() < lo) | (truth.abs() > hi))
+    outside = sp & ((truth.abs() < lo) | (truth.abs() > hi))  # speech outside the band
+    confused = on & outside & (wrap_angle(est - mirror_azimuth(truth)).abs() < err)
     fb = float(confused.sum()) / max(int(outside.sum()), 1)
     fb_turn = math.nan
     if after_turn is not None and bool((outside & after_turn).any()):

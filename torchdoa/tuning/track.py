@@ -174,7 +174,7 @@ def track_cost(metrics: dict, false_weight: float = 1.0, front_back_weight: floa
     (``front_back_after_turn``, in recordings where the head turns; coverage counts a
     confused track as a miss already, and this term asks for the side a turn told)."""
     cost = (1.0 - metrics["coverage"]) + false_weight * metrics["false_track_frac"]
-    fb = metrics.get("front_back_after_turn", math.nan)
+    fb = metrics["front_back_after_turn"]
     if front_back_weight and math.isfinite(fb):
         cost += front_back_weight * fb
     return cost
