@@ -272,3 +272,41 @@ def test_evaluate_robot_noise_config_on_the_example():
         ref = Pipeline(params, ds.sample_rate).evaluate(ds.split("train"))
         assert [r["f1"] for r in got["recordings"]] == pytest.approx(
             [r.f1 for r in ref.recordings])
+
+
+def numpy_peak_ratio(c: np.ndarray) -> float:
+    """The peak over its strongest rival (a local maximum or an end), clamped to [1, 100]."""
+    peak = c.max()
+    rivals = [c[i] for i in range(len(c)) if i != c.argmax() and (
+        i in (0, len(c) - 1) or (c[i] > c[i - 1] and c[i] >= c[i + 1]))]
+    return float(np.clip(peak / max(max(rivals), peak / 100), 1, 100)) if peak > 0 else 1.0
+
+
+@pytest.mark.parametrize("base", ["whitened_gcc", "snr_weighted_phat"])
+def test_phat_or_a_timing_takes_phat_where_its_peak_ratio_is_high(base):
+    """phat_or_<timing>: each frame's ITD is plain PHAT's where PHAT's peak ratio
+    (recomputed in numpy) exceeds min_confidence, the base timing's run alone
+    elsewhere; on the fan scene the base's noise estimate is the same as alone."""
+    from torchdoa.functional.itd import gcc_phat
+
+    audio = scene(0.0)
+    frames = audio.double().unfold(-1, 3200, 1600).transpose(0, 1).contiguous()
+    max_lag = Pipeline(Params(frame_s=0.2, step=0.5), FS).max_lag
+    ratios = np.array([numpy_peak_ratio(c) for c in gcc_phat(frames, max_lag).numpy()])
+    # The median ratio, so that both branches are taken.
+    options = dict(frame_s=0.2, step=0.5, min_confidence=float(np.median(ratios)))
+    sure = ratios > options["min_confidence"]
+    assert 0 < sure.sum() < len(sure)
+    both = Pipeline(Params(timing=f"phat_or_{base}", **options), FS, torch.float64).estimate(audio)
+    phat = Pipeline(Params(timing="phat", **options), FS, torch.float64).estimate(audio)
+    alone = Pipeline(Params(timing=base, **options), FS, torch.float64).estimate(audio)
+    want = np.where(sure, phat.itd.numpy(), alone.itd.numpy())
+    np.testing.assert_allclose(both.itd.numpy(), want, rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("timing", ["phat_or_whitened_gcc", "phat_or_learned_phat"])
+def test_phat_or_stream_rows_equal_estimate(timing, kemar):
+    rec = kemar.recordings[4]
+    params = Params(timing=timing, frame_s=0.2, step=0.5, ear_distance_m=kemar.ear_distance_m)
+    # As for the bases alone: float32 noise sums, block against frame by frame.
+    assert_stream_rows_equal_estimate(params, rec.audio[:, :8 * FS].float(), FS, 1e-4)

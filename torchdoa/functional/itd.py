@@ -22,6 +22,9 @@ from .framing import check_finite
 
 EPS = 1e-12
 SCOT_WIDTH = 4
+# A peak ratio at least this means one clear peak: the confidence gate's default and
+# where phat_or_<timing> trusts PHAT.
+MIN_CONFIDENCE = 2.0
 
 
 def max_itd(ear_distance_m: float, c: float = 343.0) -> float:

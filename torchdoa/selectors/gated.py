@@ -24,12 +24,11 @@ import torch
 from torch import Tensor, nn
 
 from ..functional.framing import FrameGeometry
-from ..functional.itd import SCOT_WIDTH
+from ..functional.itd import MIN_CONFIDENCE, SCOT_WIDTH
 from .base import Selector, stream_start_ratio
 from .confidence import ConfidenceSelector
 from .silero import SileroSelector
 
-MIN_CONFIDENCE = 2.0
 MIN_SPEECH_PROBABILITY = 0.5
 
 

@@ -2,7 +2,8 @@
 
 >>> sorted(WEIGHTINGS)  # doctest: +NORMALIZE_WHITESPACE
 ['cc', 'learned_phat', 'learned_phat+integrated', 'noise_subtracted_phat',
- 'noise_subtracted_phat+integrated', 'phat', 'phat+integrated', 'phat_beta', 'scot',
+ 'noise_subtracted_phat+integrated', 'phat', 'phat+integrated', 'phat_beta',
+ 'phat_or_learned_phat', 'phat_or_snr_weighted_phat', 'phat_or_whitened_gcc', 'scot',
  'snr_weighted_phat', 'snr_weighted_phat+integrated', 'whitened_gcc',
  'whitened_gcc+integrated', 'xcorr']
 
@@ -21,6 +22,7 @@ from .phat import PHAT
 from .phat_beta import PHATBeta
 from .scot import SCOT
 from .snr_weighted_phat import SNRWeightedPHAT
+from .sure_phat import phat_or
 from .whitened_gcc import WhitenedGCC
 from .xcorr import CrossCorrelation
 
@@ -47,7 +49,8 @@ def get_weighting(name: str) -> Type[Weighting]:
 for _cls in (CrossCorrelation, PlainGCC, PHAT, SCOT, PHATBeta, NoiseSubtractedPHAT,
              SNRWeightedPHAT, WhitenedGCC, LearnedPHAT, integrated(PHAT), integrated(WhitenedGCC),
              integrated(SNRWeightedPHAT), integrated(NoiseSubtractedPHAT),
-             integrated(LearnedPHAT)):
+             integrated(LearnedPHAT), phat_or(LearnedPHAT), phat_or(WhitenedGCC),
+             phat_or(SNRWeightedPHAT)):
     register_weighting(_cls)
 
 __all__ = ["Weighting", "NoiseAware", "WEIGHTINGS", "register_weighting", "get_weighting"]

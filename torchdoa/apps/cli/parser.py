@@ -25,8 +25,10 @@ PARAM_FLAGS = {
                 "silero, confidence, srmr+confidence, learned+confidence, srmr+silero or "
                 "srmr+confidence+silero"),
     "--timing": ("timing", str, "ITD method: xcorr, cc, phat, scot, phat_beta, "
-                 "noise_subtracted_phat, snr_weighted_phat, whitened_gcc, learned_phat, or phat, "
-                 "whitened_gcc... +integrated"),
+                 "noise_subtracted_phat, snr_weighted_phat, whitened_gcc, learned_phat, "
+                 "phat, whitened_gcc... +integrated, or phat_or_learned_phat, "
+                 "phat_or_whitened_gcc, phat_or_snr_weighted_phat (PHAT where its peak "
+                 "ratio exceeds --min-confidence)"),
     "--frame": ("frame_s", float, "frame size in seconds"),
     "--step": ("step", float, "hop as a fraction of the frame"),
     "--low": ("low", float, "low threshold of the ratio"),
@@ -38,7 +40,8 @@ PARAM_FLAGS = {
     "--history": ("history_s", float, "window of srmr_causal and learned in seconds"),
     "--selector-model": ("selector_model", str, "learned selector file (default: packaged)"),
     "--min-confidence": ("min_confidence", float,
-                         "srmr+confidence, learned+confidence: the confidence a frame must exceed"),
+                         "srmr+confidence, learned+confidence: the confidence a frame must exceed; "
+                         "phat_or_<timing>: the PHAT peak ratio above which PHAT is taken"),
     "--min-speech-probability": ("min_speech_probability", float,
                                  "srmr+silero, srmr+confidence+silero: the silero-vad speech "
                                  "probability a frame must exceed (default 0.5)"),

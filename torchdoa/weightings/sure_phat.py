@@ -1,0 +1,65 @@
+"""PHAT where PHAT is sure, another timing elsewhere: ``phat_or_<timing>``.
+
+Per frame, the correlation is plain GCC-PHAT's when PHAT's peak ratio
+(:func:`~torchdoa.functional.itd.peak_ratio`) exceeds ``min_confidence`` (the same
+option and meaning as the confidence gate: one clear peak), and the base timing's
+(e.g. ``learned_phat``, ``whitened_gcc``) otherwise. Why: held out on kemar-dev the
+noise-aware and learned timings fix the frames a louder noise takes from PHAT, but
+they broaden the peak where PHAT was already right (quiet recordings lose 1-4 deg of
+MAE), and behind the confidence gate PHAT's sure frames are its accurate ones. The
+base runs on every frame, so its state (the causal noise estimate) is the same as
+when it runs alone and offline equals streaming frame by frame.
+"""
+from typing import Tuple, Type
+
+import torch
+from torch import Tensor
+
+from ..functional.framing import FrameGeometry
+from ..functional.itd import MIN_CONFIDENCE, gcc_from_spectra, peak_ratio
+from .base import Weighting
+
+
+class SurePHAT(Weighting):
+    """Base of the ``phat_or_<timing>`` methods; :func:`phat_or` makes one per timing."""
+
+    base_class: Type[Weighting] = Weighting
+
+    def __init__(self, geometry: FrameGeometry, min_confidence: float = MIN_CONFIDENCE,
+                 **base_options):
+        super().__init__(geometry)
+        self.base = self.base_class(geometry, **base_options)
+        self.base_stateful = bool(self.base_class.stateful)
+        self.base_width = int(self.base.state_width())
+        self.min_confidence = float(min_confidence)
+
+    def state_width(self) -> int:
+        return self.base_width
+
+    def choose(self, spectra: Tensor, basis: Tensor, other: Tensor) -> Tensor:
+        """``(..., frames, 2K + 1)``: PHAT's correlation where its peak ratio exceeds
+        ``min_confidence``, ``other`` elsewhere."""
+        phat = gcc_from_spectra(spectra, basis, "phat")
+        sure = peak_ratio(phat) > self.min_confidence
+        return torch.where(sure.unsqueeze(-1), phat, other)
+
+    def correlation(self, frames: Tensor, spectra: Tensor, basis: Tensor) -> Tensor:
+        return self.choose(spectra, basis, self.base.correlation(frames, spectra, basis))
+
+    def sequence(self, frames: Tensor, spectra: Tensor, basis: Tensor,
+                 state: Tensor) -> Tuple[Tensor, Tensor]:
+        if self.base_stateful:
+            corr, carried = self.base.sequence(frames, spectra, basis, state)
+        else:
+            corr = self.base.correlation(frames, spectra, basis)
+            carried = corr.new_zeros(corr.shape[:-1] + (0,))
+        return self.choose(spectra, basis, corr), carried
+
+
+def phat_or(base: Type[Weighting]) -> Type[Weighting]:
+    """The timing ``phat_or_<base.name>`` (module docstring)."""
+    attrs = {"name": f"phat_or_{base.name}", "base_class": base, "needs_spectra": True,
+             "stateful": base.stateful, "needs_model": base.needs_model,
+             "options": tuple(dict.fromkeys(base.options + ("min_confidence",))),
+             "__doc__": f"PHAT where PHAT is sure, ``{base.name}`` elsewhere (module docstring)."}
+    return type(f"PHATOr{base.__name__}", (SurePHAT,), attrs)
