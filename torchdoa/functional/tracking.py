@@ -227,13 +227,17 @@ def track_step(state: List[Tensor], time_s: Tensor, head_az: Tensor, weight: Ten
     born = candidate.squeeze(-1) & _agree(cand_head, cand_yaw, cand_s, t, birth_window_s,
                                           torch.deg2rad(birth_gate_deg))
     # a new track: the product of its candidates' likelihoods, each at its own yaw, at
-    # every speed alike
-    fresh = (1.0 - memory.to(dtype)).unsqueeze(-1) / bins + memory.to(dtype).unsqueeze(-1) * belief.sum(-2)
-    for j in range(cand_head.shape[-1]):
-        fresh = fresh * (floor + bins * both_hypotheses(grid, cand_head[..., j], cand_yaw[..., j], kappa))
-        fresh = fresh / fresh.sum(-1, keepdim=True)
-    fresh = fresh.unsqueeze(-2).expand_as(belief) / speeds
-    belief = torch.where(born.unsqueeze(-1).unsqueeze(-1), fresh, belief)
+    # every speed alike. Births are rare, and this is a third of a step's work: a step
+    # skips it when nothing is born (the same result, a shorter worst chunk), except
+    # under torch.export (the pt2 module), which cannot branch on data.
+    if torch.compiler.is_compiling() or bool(born.any()):
+        m = memory.to(dtype).unsqueeze(-1)
+        fresh = (1.0 - m) / bins + m * belief.sum(-2)
+        for j in range(cand_head.shape[-1]):
+            fresh = fresh * (floor + bins * both_hypotheses(grid, cand_head[..., j], cand_yaw[..., j], kappa))
+            fresh = fresh / fresh.sum(-1, keepdim=True)
+        fresh = fresh.unsqueeze(-2).expand_as(belief) / speeds
+        belief = torch.where(born.unsqueeze(-1).unsqueeze(-1), fresh, belief)
     track_id = torch.where(born, track_id + 1, track_id)
     last_s = torch.where(born, t, last_s)
     cand_s = torch.where(born.unsqueeze(-1), torch.full_like(cand_s, -1e9), cand_s)
