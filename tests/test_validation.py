@@ -203,7 +203,7 @@ def test_optimize_validate_none_is_the_in_sample_search(tmp_path, capsys, flags,
     none = run_optimize(tmp_path, capsys, "--validate", "none", *flags)
     assert "validation" not in none
     assert none["threshold_rule"] == {"min_f1": 0.0, "min_recall": rule[0], "smooth_pairs": rule[1],
-                                      "threshold_quantiles": 0}
+                                      "threshold_quantiles": 0, "smooth_framing": 0}
     res = grid_search(load_dataset(example_path()).split("all"),
                       load_space_text(tmp_path), Params(ear_distance_m=load_dataset(
                           example_path()).ear_distance_m), progress=False,
@@ -277,6 +277,8 @@ def test_threshold_rule_errors(tmp_path, capsys):
     for flags in (["--method", "tpe", "--trials", "2"], ["--method", "grid"]):
         assert main(["optimize", *flags, "--threshold-quantiles", "1"]) == 2
         assert "K >= 2" in capsys.readouterr().err
+    assert main(["optimize", "--method", "tpe", "--trials", "2", "--smooth-framing", "1"]) == 2
+    assert "--smooth-framing" in capsys.readouterr().err
 
 
 def test_optimize_threshold_quantiles_reports_its_rule(tmp_path, capsys):
@@ -284,7 +286,7 @@ def test_optimize_threshold_quantiles_reports_its_rule(tmp_path, capsys):
     smoothing is off, and the JSON names the rule."""
     out = run_optimize(tmp_path, capsys, "--threshold-quantiles", "3", "--validate", "none")
     assert out["threshold_rule"] == {"min_f1": 0.0, "min_recall": 0.7, "smooth_pairs": 0,
-                                     "threshold_quantiles": 3}
+                                     "threshold_quantiles": 3, "smooth_framing": 0}
 
 
 def test_smooth_objective_is_the_mean_of_the_neighbours_by_hand():
@@ -306,3 +308,64 @@ def test_smooth_objective_is_the_mean_of_the_neighbours_by_hand():
             assert (math.isinf(want) and math.isinf(have)) or have == pytest.approx(want)
     assert torch.isinf(got[0, 1]).sum() > 1 and bool(torch.isfinite(got[1]).all())
     assert smooth_objective(values.float(), pair_neighbours(pairs, 1)).dtype == torch.float32
+
+
+def test_framing_mean_is_the_mean_of_the_neighbouring_frames_and_steps_by_hand():
+    """Each configuration's value is the mean over the (frame, step) cells within the
+    radius at the same voice and timing (numpy loop), the edges over the cells that
+    exist, +inf where one of them is +inf; trailing dimensions (folds) ride along."""
+    from torchdoa.tuning.validation import framing_mean
+
+    rng = np.random.default_rng(3)
+    values = rng.random((2, 3, 4, 5, 2))
+    values[1, 2, 0, 3, 1] = math.inf
+    want = np.empty_like(values)
+    for f in range(4):
+        for s_ in range(5):
+            cells = [(f2, s2) for f2 in range(4) for s2 in range(5)
+                     if abs(f2 - f) <= 1 and abs(s2 - s_) <= 1]
+            want[:, :, f, s_] = sum(values[:, :, f2, s2] for f2, s2 in cells) / len(cells)
+    got = framing_mean(torch.from_numpy(values), 1).numpy()
+    np.testing.assert_allclose(got, want, rtol=1e-12)
+    assert np.isinf(got[1, 2, :2, 2:5, 1]).all() and np.isfinite(got[1, 2, 2:, :, 1]).all()
+    np.testing.assert_array_equal(framing_mean(torch.from_numpy(values), 0).numpy(), values)
+
+
+def test_smooth_framing_ranks_the_cross_validated_grid_by_the_neighbour_means(example):
+    """grid_search(smooth_framing=1): the held-out ranking and each nested fold's pick
+    are the argmin of the hand-computed neighbour means of the same search's own
+    held-out and inner values; the values reported are the chosen configuration's own."""
+    recs = example.split("all")
+    space = SearchSpace(voice=("srmr",), timing=("phat", "xcorr"), frame_s=(0.2, 0.4, 0.1),
+                        step=(0.5, 1.0, 0.25), low=(1.0, 2.0, 0.5), high=(2.0, 5.0, 1.5))
+    base = Params(ear_distance_m=example.ear_distance_m)
+    folds = parse_validate("loo", len(recs))
+    plain = grid_search(recs, space, base, dtype=torch.float64, progress=False, folds=folds,
+                        nested=True)
+    smooth = grid_search(recs, space, base, dtype=torch.float64, progress=False, folds=folds,
+                         nested=True, smooth_framing=1)
+    held = plain.held_out["joint"].numpy()
+    torch.testing.assert_close(smooth.held_out["joint"], plain.held_out["joint"])
+
+    def neighbour_mean(arr):
+        out = np.empty_like(arr)
+        n_f, n_s = arr.shape[2], arr.shape[3]
+        for f in range(n_f):
+            for s_ in range(n_s):
+                cells = [(f2, s2) for f2 in range(n_f) for s2 in range(n_s)
+                         if abs(f2 - f) <= 1 and abs(s2 - s_) <= 1]
+                out[:, :, f, s_] = sum(arr[:, :, f2, s2] for f2, s2 in cells) / len(cells)
+        return out
+
+    want = np.unravel_index(int(np.argmin(neighbour_mean(held))), held.shape)
+    assert smooth.best_index("joint", held_out=True) == tuple(int(i) for i in want)
+    inner = neighbour_mean(plain.inner["joint"].numpy())
+    nested = smooth.nested("joint")
+    for o in range(len(folds)):
+        cell = np.unravel_index(int(np.argmin(inner[..., o])), held.shape)
+        assert tuple(nested["choice"][o].tolist()) == tuple(int(i) for i in cell)
+    # The smoothing changes the pick somewhere in this small grid, else the test says little.
+    assert (smooth.best_index("joint", held_out=True) != plain.best_index("joint", held_out=True)
+            or not torch.equal(nested["choice"], plain.nested("joint")["choice"]))
+    with pytest.raises(ValueError, match="folds"):
+        grid_search(recs, space, base, progress=False, smooth_framing=1)

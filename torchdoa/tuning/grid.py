@@ -27,6 +27,7 @@ from .lattice import lattice_cache, lattice_step, step_lattice, step_ratio
 from .validation import (
     cross_validate,
     floor_f1,
+    framing_mean,
     nested_values,
     pair_neighbours,
     pick_pairs,
@@ -61,6 +62,9 @@ class GridResult:
     inner: Optional[Dict[str, torch.Tensor]] = None
     outer_counts: Optional[Dict[str, Dict[str, torch.Tensor]]] = None
     weights: Optional[torch.Tensor] = None  # (R,) sigma of the recordings
+    # The cross-validated rankings (held-out and nested) by the mean over the frame sizes
+    # and steps within this many grid steps (validation.framing_mean; 0: each its own).
+    smooth_framing: int = 0
 
     def nested(self, objective: str, lam: float = 0.5) -> Dict[str, torch.Tensor]:
         """Nested cross-validation of the whole search for ``objective``: each outer
@@ -76,7 +80,7 @@ class GridResult:
         from .validation import nested_choice
 
         shape = self.inner[objective].shape[:-1]
-        inner = self.inner[objective].reshape(-1, len(self.folds))
+        inner = framing_mean(self.inner[objective], self.smooth_framing).reshape(-1, len(self.folds))
         outer = {k: v.reshape(-1, v.size(-1)) for k, v in self.outer_counts[objective].items()}
         held = nested_choice(inner, outer, self.folds)
         choice = torch.stack(torch.unravel_index(held["choice"], shape), -1)
@@ -94,8 +98,9 @@ class GridResult:
 
     def best_index(self, objective: str, held_out: bool = False) -> tuple:
         """``(v, t, f, s)`` of the best configuration: by the in-sample value, or by
-        the cross-validated one (``held_out``)."""
-        arr = self.held_out[objective] if held_out else self.best[objective]
+        the cross-validated one (``held_out``; its framing mean with ``smooth_framing``)."""
+        arr = (framing_mean(self.held_out[objective], self.smooth_framing) if held_out
+               else self.best[objective])
         flat = int(torch.argmin(arr.flatten()))
         return tuple(int(i) for i in torch.unravel_index(torch.tensor(flat), arr.shape))
 
@@ -277,7 +282,7 @@ def grid_search(recordings: Sequence[Recording], space: SearchSpace = SearchSpac
                 workers: Optional[int] = None,
                 folds: Optional[List[List[int]]] = None, nested: bool = False,
                 min_f1: float = 0.0, min_recall: float = 0.0, smooth_pairs: int = 0,
-                threshold_quantiles: int = 0) -> GridResult:
+                threshold_quantiles: int = 0, smooth_framing: int = 0) -> GridResult:
     """Every combination of the grid, none sampled or skipped.
 
     ``base`` gives everything the space does not vary: the ear distance, speed of
@@ -304,9 +309,15 @@ def grid_search(recordings: Sequence[Recording], space: SearchSpace = SearchSpac
     ``threshold_quantiles`` K (>= 2; 0: off): only pairs whose low and high are the grid
     values at K-quantiles of the fitting recordings' speech-frame ratios can be chosen
     (:func:`~torchdoa.tuning.validation.quantile_admissible`), in-sample and per fold.
+    ``smooth_framing`` R (with ``folds``): the cross-validated rankings, held out and
+    nested, take each configuration's mean over the frame sizes and steps within R grid
+    steps (:func:`~torchdoa.tuning.validation.framing_mean`; 0, the default: its own).
     """
     if not recordings:
         raise ValueError("no recordings to search on (is the split empty?)")
+    if smooth_framing < 0 or (smooth_framing and not folds):
+        raise ValueError("smooth_framing takes R >= 0 and smooths the cross-validated ranking "
+                         f"(it needs folds), got {smooth_framing}")
     t0 = time.perf_counter()
     fs = recordings[0].sample_rate
     voices, timings = list(space.voice), list(space.timing)
@@ -350,4 +361,4 @@ def grid_search(recordings: Sequence[Recording], space: SearchSpace = SearchSpac
     return GridResult(space, voices, timings, frames_s, steps, pairs, table.best,
                       table.best_pair, table.mean_finite, n_eval, time.perf_counter() - t0,
                       table.all_values, base, folds, table.held_out, table.held_out_pair,
-                      table.inner, table.outer_counts, weights)
+                      table.inner, table.outer_counts, weights, smooth_framing)

@@ -199,6 +199,35 @@ def _summing_matrix(neighbours: torch.Tensor, dtype: torch.dtype) -> Tuple[torch
     return summing, count
 
 
+def framing_mean(values: torch.Tensor, radius: int) -> torch.Tensor:
+    """Each configuration's value replaced by the mean over the frame sizes and steps
+    within ``radius`` grid steps of its own, at the same voice and timing
+    (``--smooth-framing``): ``(V, T, F, S, ...)`` -> the same shape. Beyond the grid's
+    edge there is no neighbour (the mean is over those that exist); a neighbour at
+    ``+inf`` makes the mean ``+inf``, as :func:`smooth_objective` does for pairs.
+
+    Why: the cross-validated ranking of many (frame, step) choices picks, in some folds,
+    one whose neighbours are much worse, and the folds' picks then scatter; a choice
+    whose neighbourhood is good is the steadier one."""
+    if radius < 0:
+        raise ValueError(f"the framing radius must be >= 0, got {radius}")
+    if radius == 0:
+        return values
+    n_f, n_s = values.shape[2], values.shape[3]
+    total = torch.zeros_like(values)
+    count = torch.zeros_like(values)
+    for df in range(-radius, radius + 1):
+        for ds in range(-radius, radius + 1):
+            # the slice of configurations that have a neighbour at (f + df, s + ds)
+            f0, f1 = max(0, -df), min(n_f, n_f - df)
+            s0, s1 = max(0, -ds), min(n_s, n_s - ds)
+            if f0 >= f1 or s0 >= s1:
+                continue
+            total[:, :, f0:f1, s0:s1] += values[:, :, f0 + df:f1 + df, s0 + ds:s1 + ds]
+            count[:, :, f0:f1, s0:s1] += 1
+    return total / count
+
+
 def pick_pairs(values: torch.Tensor, neighbours: Optional[torch.Tensor] = None
                ) -> Tuple[torch.Tensor, torch.Tensor]:
     """The pair chosen from ``(..., P)`` values and its value: the ``argmin`` (the first

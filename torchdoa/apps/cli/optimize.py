@@ -103,6 +103,11 @@ def add_arguments(p) -> None:
                    help="grid: choose a threshold pair by the mean objective of the pairs "
                         "within R grid steps of it in low and high (a pair next to a worse "
                         f"one loses; grid default {ROBUST_SMOOTH_PAIRS}; 0: its own value)")
+    p.add_argument("--smooth-framing", type=int, default=0, metavar="R",
+                   help="grid with --validate: rank the configurations by the mean held-out "
+                        "(and nested) objective over the frame sizes and steps within R grid "
+                        "steps of each (a choice next to worse ones loses, so the folds' "
+                        "choices scatter less; default 0: each its own)")
     p.add_argument("--threshold-quantiles", type=int, default=0, metavar="K",
                    help="grid: only threshold pairs whose low and high are the grid values "
                         "at K-quantiles of the fitting recordings' speech-frame ratios (K = "
@@ -131,7 +136,8 @@ def _grid(args, recs, space, base):
     res = grid_search(recs, space, base, args.lam, progress=not args.no_progress,
                       folds=folds or None, nested=args.nested, min_f1=args.min_f1,
                       min_recall=args.min_recall, smooth_pairs=args.smooth_pairs,
-                      threshold_quantiles=args.threshold_quantiles)
+                      threshold_quantiles=args.threshold_quantiles,
+                      smooth_framing=args.smooth_framing if folds else 0)
     held = bool(folds)
     bests = [(name, res.argbest(name, held)) for name in OBJECTIVE_NAMES]
     if held:
@@ -356,7 +362,9 @@ def run(args) -> int:
                   + (f", at {args.threshold_quantiles}-quantiles of the speech ratios"
                      if args.threshold_quantiles else "")
                   + (" (--paper-thresholds: Eq. 15 as it is)" if args.min_recall or args.smooth_pairs
-                     else "") + "\n")
+                     else "")
+                  + (f"; configurations ranked by the mean over +-{args.smooth_framing} frame "
+                     "and step grid steps" if args.smooth_framing else "") + "\n")
         print(_table(summary))
         if args.validation is not None:
             print(_validation_table(args.validation, args.objective))
@@ -378,6 +386,9 @@ def _threshold_rule(args) -> None:
         args.smooth_pairs = ROBUST_SMOOTH_PAIRS if robust and not args.threshold_quantiles else 0
     if args.smooth_pairs < 0:
         raise ValueError(f"--smooth-pairs must be >= 0, got {args.smooth_pairs}")
+    if args.smooth_framing < 0 or (args.smooth_framing and args.method != "grid"):
+        raise ValueError("--smooth-framing R takes R >= 0 and works with --method grid, got "
+                         f"{args.smooth_framing}")
     if args.threshold_quantiles and (args.method != "grid" or args.threshold_quantiles < 2):
         raise ValueError("--threshold-quantiles K takes K >= 2 and works with --method grid "
                          f"(its threshold pairs), got {args.threshold_quantiles}")
@@ -439,7 +450,8 @@ def _json(args, best, summary, n_eval: int, wall: float) -> dict:
     if args.method == "grid":
         out["threshold_rule"] = {"min_f1": args.min_f1, "min_recall": args.min_recall,
                                  "smooth_pairs": args.smooth_pairs,
-                                 "threshold_quantiles": args.threshold_quantiles}
+                                 "threshold_quantiles": args.threshold_quantiles,
+                                 "smooth_framing": args.smooth_framing}
     return out
 
 
