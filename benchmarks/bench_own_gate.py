@@ -27,12 +27,12 @@ from torchdoa.core.pipeline import Pipeline
 from torchdoa.functional.metrics import frontal_azimuth, objectives_from_counts
 from torchdoa.io.config import Params
 from torchdoa.io.dataset import load_dataset
+from torchdoa.tuning.validation import ROBUST_MIN_RECALL, floor_f1
 from torchdoa.tuning.weighting_training import fit_weighting
 from torchdoa.weightings.learned_phat import load_weighting, save_weighting
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT = ROOT.parent / "shared" / "data" / "kemar-dev"
-MIN_RECALL = 0.7  # the grid's default rule (tuning.validation.ROBUST_MIN_RECALL)
 CONFIDENCE_QUANTILES = (0.05, 0.1, 0.15, 0.2, 0.3, 0.4, 0.5)
 
 
@@ -74,10 +74,9 @@ def fold(tables, weights, i, frame_s, gate):
     lows, highs, cs = (torch.tensor(x, dtype=torch.float64) for x in zip(*cand, strict=True))
     cnt = counts([tables[j] for j in train], lows, highs, cs)
     w = weights[train]
-    obj = objectives_from_counts(cnt["n_good"], cnt["n_speech"], cnt["tp"], cnt["sse"], w, frame_s)
-    recall = (obj["recall"] * w).sum(-1) / w.sum()
-    joint = torch.where(recall >= MIN_RECALL, obj["joint"], torch.full_like(obj["joint"], math.inf))
-    k = int(torch.argmin(joint))
+    obj = floor_f1(objectives_from_counts(cnt["n_good"], cnt["n_speech"], cnt["tp"], cnt["sse"], w, frame_s),
+                   0.0, ROBUST_MIN_RECALL, w)
+    k = int(torch.argmin(obj["joint"]))
     one = counts([tables[i]], lows[k:k + 1], highs[k:k + 1], cs[k:k + 1])
     s = objectives_from_counts(one["n_good"], one["n_speech"], one["tp"], one["sse"],
                                weights[i:i + 1], frame_s)
@@ -121,7 +120,7 @@ def main():
                 rows[(timing, gate)].append(fold(tables, weights, i, args.frame, gate))
             print(f"{timing}: fold {i + 1}/{len(recs)}", flush=True)
     print(f"\nsrmr+silero at {args.frame:g} s, kemar-dev leave-one-recording-out (held out), "
-          f"thresholds fitted for joint with a recall floor of {MIN_RECALL:g}; MAE in deg")
+          f"thresholds fitted for joint with a recall floor of {ROBUST_MIN_RECALL:g}; MAE in deg")
     print("| timing | gate | F1 | MSE (rad^2) | RMSE (deg) | " + " | ".join(r.id for r in recs) + " |")
     print("|" + "---|" * (5 + len(recs)))
     w = weights.numpy()

@@ -239,11 +239,7 @@ def test_integration_sums_the_confident_correlations_before_the_peak():
     s = np.zeros(corr.shape[1])
     ref = []
     for c in corr:
-        peak = c.max()
-        rivals = [c[i] for i in range(len(c)) if i != c.argmax() and (
-            i in (0, len(c) - 1) or (c[i] > c[i - 1] and c[i] >= c[i + 1]))]
-        ratio = np.clip(peak / max(max(rivals), peak / 100), 1, 100) if peak > 0 else 1.0
-        s = a * s + (1 - a) * (1 - 1 / ratio) * c / (np.abs(c).max() + 1e-12)
+        s = a * s + (1 - a) * (1 - 1 / numpy_peak_ratio(c)) * c / (np.abs(c).max() + 1e-12)
         ref.append(float(peak_lag(torch.from_numpy(s))) / FS)
     np.testing.assert_allclose(track.itd.numpy(), ref, rtol=0, atol=1e-9)
 

@@ -12,7 +12,7 @@ A subclass declares whether it needs the two channels' spectra and which
 :class:`~torchdoa.io.config.Params` fields it takes as constructor options;
 :func:`torchdoa.weightings.register_weighting` makes it known by name.
 """
-from typing import List, Tuple
+from typing import Dict, List, Tuple, Type
 
 from torch import Tensor, nn
 
@@ -53,3 +53,39 @@ class Weighting(nn.Module):
         state carried after each frame. A stateless method ignores the state."""
         shape: List[int] = list(frames.shape[:-2])
         return self.correlation(frames, spectra, basis), frames.new_zeros(shape + [0])
+
+
+class Wrapped(Weighting):
+    """A timing built on another (``base_class``, e.g. ``<timing>+integrated``,
+    ``phat_or_<timing>``): the base is built with the options the wrapper does not take
+    itself, and its state is carried first in the wrapper's."""
+
+    base_class: Type[Weighting] = Weighting
+
+    def __init__(self, geometry: FrameGeometry, **base_options):
+        super().__init__(geometry)
+        self.base = self.base_class(geometry, **base_options)
+        self.base_stateful = bool(self.base_class.stateful)
+        self.base_width = int(self.base.state_width())
+
+    def base_sequence(self, frames: Tensor, spectra: Tensor, basis: Tensor,
+                      state: Tensor) -> Tuple[Tensor, Tensor]:
+        """The base's correlations and its carried ``(..., frames, base_width)`` state,
+        from the base's own ``(..., base_width)`` part of the state."""
+        if self.base_stateful:
+            return self.base.sequence(frames, spectra, basis, state)
+        corr = self.base.correlation(frames, spectra, basis)
+        return corr, corr.new_zeros(corr.shape[:-1] + (0,))
+
+
+def wrapped(wrapper: Type[Wrapped], base: Type[Weighting], name: str, option: str,
+            doc: str, class_name: str, **attrs) -> Type[Weighting]:
+    """The class ``class_name`` of ``wrapper`` over ``base``, the timing called ``name``,
+    taking the base's options and ``option``; ``attrs`` override the rest (the base's
+    ``needs_spectra`` and ``needs_model`` by default)."""
+    body: Dict[str, object] = {"name": name, "base_class": base, "needs_spectra": base.needs_spectra,
+                               "needs_model": base.needs_model,
+                               "options": tuple(dict.fromkeys(base.options + (option,))),
+                               "__doc__": doc}
+    body.update(attrs)
+    return type(class_name, (wrapper,), body)

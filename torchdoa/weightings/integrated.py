@@ -18,20 +18,16 @@ from torch import Tensor
 from ..functional.framing import FrameGeometry
 from ..functional.itd import peak_ratio
 from ..functional.noise import decayed_sums
-from .base import Weighting
+from .base import Weighting, Wrapped, wrapped
 
 
-class Integrated(Weighting):
+class Integrated(Wrapped):
     """Base of the integrated timings; :func:`integrated` makes one per timing."""
 
-    base_class: Type[Weighting] = Weighting
     stateful = True
 
     def __init__(self, geometry: FrameGeometry, integrate_tc_s: float = 1.0, **base_options):
-        super().__init__(geometry)
-        self.base = self.base_class(geometry, **base_options)
-        self.base_stateful = bool(self.base_class.stateful)
-        self.base_width = int(self.base.state_width())
+        super().__init__(geometry, **base_options)
         hop_s = geometry.hop / float(geometry.sample_rate)
         self.register_buffer("decay", torch.tensor(math.exp(-hop_s / integrate_tc_s),
                                                    dtype=torch.float64), persistent=False)
@@ -41,12 +37,7 @@ class Integrated(Weighting):
 
     def sequence(self, frames: Tensor, spectra: Tensor, basis: Tensor,
                  state: Tensor) -> Tuple[Tensor, Tensor]:
-        own_state = state.narrow(-1, 0, self.base_width)
-        if self.base_stateful:
-            corr, carried = self.base.sequence(frames, spectra, basis, own_state)
-        else:
-            corr = self.base.correlation(frames, spectra, basis)
-            carried = corr.new_zeros(corr.shape[:-1] + (0,))
+        corr, carried = self.base_sequence(frames, spectra, basis, state.narrow(-1, 0, self.base_width))
         confidence = 1.0 - 1.0 / peak_ratio(corr)
         scale = corr.abs().amax(-1, keepdim=True) + 1e-12
         summed = decayed_sums(corr * (confidence.unsqueeze(-1) / scale),
@@ -57,8 +48,6 @@ class Integrated(Weighting):
 
 def integrated(base: Type[Weighting]) -> Type[Weighting]:
     """The timing ``<base.name>+integrated`` (module docstring)."""
-    attrs = {"name": f"{base.name}+integrated", "base_class": base,
-             "needs_spectra": base.needs_spectra, "needs_model": base.needs_model,
-             "options": tuple(dict.fromkeys(base.options + ("integrate_tc_s",))),
-             "__doc__": f"``{base.name}`` integrated over frames (module docstring)."}
-    return type(f"{base.__name__}Integrated", (Integrated,), attrs)
+    return wrapped(Integrated, base, f"{base.name}+integrated", "integrate_tc_s",
+                   f"``{base.name}`` integrated over frames (module docstring).",
+                   f"{base.__name__}Integrated")

@@ -17,20 +17,15 @@ from torch import Tensor
 
 from ..functional.framing import FrameGeometry
 from ..functional.itd import MIN_CONFIDENCE, gcc_from_spectra, peak_ratio
-from .base import Weighting
+from .base import Weighting, Wrapped, wrapped
 
 
-class SurePHAT(Weighting):
+class SurePHAT(Wrapped):
     """Base of the ``phat_or_<timing>`` methods; :func:`phat_or` makes one per timing."""
-
-    base_class: Type[Weighting] = Weighting
 
     def __init__(self, geometry: FrameGeometry, min_confidence: float = MIN_CONFIDENCE,
                  **base_options):
-        super().__init__(geometry)
-        self.base = self.base_class(geometry, **base_options)
-        self.base_stateful = bool(self.base_class.stateful)
-        self.base_width = int(self.base.state_width())
+        super().__init__(geometry, **base_options)
         self.min_confidence = float(min_confidence)
 
     def state_width(self) -> int:
@@ -48,18 +43,12 @@ class SurePHAT(Weighting):
 
     def sequence(self, frames: Tensor, spectra: Tensor, basis: Tensor,
                  state: Tensor) -> Tuple[Tensor, Tensor]:
-        if self.base_stateful:
-            corr, carried = self.base.sequence(frames, spectra, basis, state)
-        else:
-            corr = self.base.correlation(frames, spectra, basis)
-            carried = corr.new_zeros(corr.shape[:-1] + (0,))
+        corr, carried = self.base_sequence(frames, spectra, basis, state)
         return self.choose(spectra, basis, corr), carried
 
 
 def phat_or(base: Type[Weighting]) -> Type[Weighting]:
     """The timing ``phat_or_<base.name>`` (module docstring)."""
-    attrs = {"name": f"phat_or_{base.name}", "base_class": base, "needs_spectra": True,
-             "stateful": base.stateful, "needs_model": base.needs_model,
-             "options": tuple(dict.fromkeys(base.options + ("min_confidence",))),
-             "__doc__": f"PHAT where PHAT is sure, ``{base.name}`` elsewhere (module docstring)."}
-    return type(f"PHATOr{base.__name__}", (SurePHAT,), attrs)
+    return wrapped(SurePHAT, base, f"phat_or_{base.name}", "min_confidence",
+                   f"PHAT where PHAT is sure, ``{base.name}`` elsewhere (module docstring).",
+                   f"PHATOr{base.__name__}", needs_spectra=True, stateful=base.stateful)
