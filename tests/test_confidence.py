@@ -207,3 +207,141 @@ def test_compare_weightings_cli(capsys):
     out = json.loads(capsys.readouterr().out)
     assert out["selector"] == "srmr" and [r["weighting"] for r in out["rows"]] == ["phat", "cc"]
     assert set(out["rows"][0]["mae_by_recording"]) == {"r01", "r03", "r05"}
+
+
+@pytest.mark.parametrize("timing", ["scot", "xcorr"])
+def test_own_gate_reads_the_timings_own_peak_ratio(example, timing):
+    """confidence_timing "own": the gate is the timing's own correlation's peak ratio
+    (numpy), not PHAT's."""
+    rec = example.recordings[0]
+    p = Params(voice="srmr+confidence", timing=timing, frame_s=0.2, step=0.5,
+               confidence_timing="own", min_confidence=2.0)
+    pipe = Pipeline(p, rec.sample_rate, torch.float64)
+    gated = pipe.estimate(rec.audio)
+    plain = Pipeline(p.replace(voice="srmr"), rec.sample_rate, torch.float64).estimate(rec.audio)
+    frames = frame_signal(rec.audio.double(), pipe.frame_length, pipe.hop)
+    if timing == "xcorr":
+        n = pipe.frame_length
+        corr = np.array([[np.sum(f[0][max(0, -k):n - max(0, k)] * f[1][max(0, k):n - max(0, -k)])
+                          for k in range(-pipe.max_lag, pipe.max_lag + 1)] for f in frames.numpy()])
+    else:
+        corr = gcc(frames, pipe.max_lag, timing).numpy()
+    own = np.array([numpy_peak_ratio(c) for c in corr])
+    phat = np.array([numpy_peak_ratio(c) for c in gcc(frames, pipe.max_lag, "phat").numpy()])
+    expected = np.where(own > 2.0, plain.ratio.numpy(), 0.0)
+    np.testing.assert_allclose(gated.ratio.numpy(), expected, rtol=1e-9, atol=0)
+    # The two gates disagree on some frames, so the test tells them apart.
+    assert int(((own > 2.0) != (phat > 2.0)).sum()) > 0
+    assert 0 < int(gated.good.sum()) < int(plain.good.sum())
+    alone = Pipeline(p.replace(voice="confidence"), rec.sample_rate, torch.float64).estimate(rec.audio)
+    np.testing.assert_allclose(alone.ratio.numpy(), own, rtol=1e-9)
+
+
+@pytest.mark.parametrize("timing", ["whitened_gcc", "learned_phat"])
+def test_stream_rows_of_an_own_gate(example, timing):
+    """A stateful and a learned timing's own confidence gates the stream as offline."""
+    rec = example.recordings[2]
+    p = Params(voice="srmr+confidence", timing=timing, frame_s=0.2, step=0.5, low=0.5, high=20.0,
+               confidence_timing="own", min_confidence=1.05)
+    pipe = Pipeline(p, rec.sample_rate)
+    track = pipe.estimate(rec.audio.float())
+    plain = Pipeline(p.replace(voice="srmr"), rec.sample_rate).estimate(rec.audio.float())
+    ref = torch.where(plain.confidence > 1.05, plain.ratio, torch.zeros_like(plain.ratio))
+    torch.testing.assert_close(track.ratio, ref, rtol=0, atol=0)
+    assert 0 < int(track.good.sum()) < int(plain.good.sum())
+    assert_stream_rows_equal_estimate(p, rec.audio.float(), rec.sample_rate)
+
+
+def test_grid_and_tpe_with_an_own_gate(example, tmp_path):
+    recs = example.split("train")
+    base = Params(ear_distance_m=example.ear_distance_m, confidence_timing="own", min_confidence=1.5)
+    space = SearchSpace(voice=("srmr+confidence", "srmr"), timing=("scot",),
+                        frame_s=(0.2, 0.3, 0.1), step=(0.5, 1.0, 0.5),
+                        low=(1.0, 2.0, 0.5), high=(4.0, 7.0, 3.0))
+    assert assert_grid_equals_pipeline(recs, space, base) > 10
+    # The selection depends on the timing: the grid, which shares it, refuses two.
+    from torchdoa.tuning.grid import grid_search
+
+    with pytest.raises(ValueError, match="own confidence.*one timing at a time"):
+        grid_search(recs, SearchSpace(voice=("srmr+confidence",), timing=("phat", "scot"),
+                                      frame_s=(0.2, 0.2, 0.1), step=(0.5, 0.5, 0.5)), base,
+                    progress=False)
+    # TPE scores each trial with its own timing, on lattice rows shared by the timings.
+    tpe = tpe_search(recs, "joint", SearchSpace(voice=("srmr+confidence",), timing=("phat", "scot")),
+                     base, n_trials=12, seed=0, storage=str(tmp_path / "o.journal"), progress=False)
+    assert {t.params["timing"] for t in tpe.trials} == {"phat", "scot"}
+    assert assert_trials_equal_pipeline(recs, tpe.trials, base, rel=1e-4) > 0
+
+
+def test_gated_fit_is_the_best_gate_and_band_by_hand():
+    """fit_gated_thresholds against a numpy search over the same candidates: masks
+    counted by hand, the gate's levels numpy quantiles of the speech confidences."""
+    from torchdoa.functional.metrics import objectives_from_counts
+    from torchdoa.tuning.thresholds import GATE_QUANTILES, candidate_pairs, fit_gated_thresholds
+
+    rng = np.random.default_rng(3)
+    ratios, gates, speech, sq = [], [], [], []
+    for n in (300, 200, 250):
+        s = rng.random(n) < 0.6
+        g = 1.0 + rng.gamma(2.0, 1.0, n)
+        # Confident speech frames are accurate, the others not: a gate pays off.
+        e = np.where(g > 2.5, rng.normal(0, 0.05, n), rng.normal(0, 0.6, n))
+        ratios.append(torch.tensor(np.where(s, rng.uniform(1, 5, n), rng.uniform(0, 3, n))))
+        gates.append(torch.tensor(g))
+        speech.append(torch.tensor(s))
+        sq.append(torch.tensor(e ** 2))
+    w = torch.tensor([1.0, 2.0, 1.0], dtype=torch.float64)
+    for min_recall in (0.0, 0.5):
+        low, high, c = fit_gated_thresholds(ratios, gates, speech, sq, w, 0.3, "joint",
+                                            min_recall=min_recall)
+        pairs = candidate_pairs(ratios).numpy()
+        r_np, g_np, s_np, e_np = ([x.numpy() for x in xs] for xs in (ratios, gates, speech, sq))
+        pooled = np.concatenate([g[s] for g, s in zip(g_np, s_np, strict=True)])
+        best = (np.inf, None)
+        for level in [1.0] + list(np.quantile(pooled, GATE_QUANTILES)):
+            for lo, hi in pairs:
+                keep = [(r > lo) & (r < hi) & (g > level) for r, g in zip(r_np, g_np, strict=True)]
+                hits = [k & s for k, s in zip(keep, s_np, strict=True)]
+                cnt = [[float(k.sum()) for k in keep], [float(s.sum()) for s in s_np],
+                       [float(h.sum()) for h in hits],
+                       [float(e[h].sum()) for h, e in zip(hits, e_np, strict=True)]]
+                cnt = [torch.tensor(x, dtype=torch.float64) for x in cnt]
+                obj = objectives_from_counts(*cnt, w, 0.3)
+                recall = float((obj["recall"] * w).sum() / w.sum())
+                value = float(obj["joint"]) if recall >= min_recall else np.inf
+                if value < best[0]:
+                    best = (value, (lo, hi, level))
+        assert (low, high, c) == pytest.approx(best[1], rel=1e-12)
+        assert c > 1.0  # the gate was chosen
+
+
+def test_compare_weightings_fits_the_own_gate_per_fold(example):
+    """Each recording's held-out MAE is the pipeline's at its fold's fitted (low, high,
+    min_confidence), the gate reading the timing's own peak ratio."""
+    from torchdoa.experiments.compare import compare_weightings, gate_inputs
+    from torchdoa.tuning.thresholds import fit_gated_without, track_frames
+
+    recs = example.recordings
+    base = Params(ear_distance_m=example.ear_distance_m, step=0.5, voice="srmr+confidence",
+                  confidence_timing="own")
+    (row,) = compare_weightings(recs, base, ["scot"], [0.2], fit_min_confidence=True,
+                                min_recall=0.5)
+    p = base.replace(timing="scot", frame_s=0.2)
+    ratios, gates = gate_inputs(p, recs)
+    weights = torch.tensor([r.weight for r in recs], dtype=torch.float64)
+    frames = [track_frames(Pipeline(p, r.sample_rate).estimate(r.audio), r) for r in recs]
+    speech, sq = [f["speech"] for f in frames], [f["error"].square() for f in frames]
+    for i, rec in enumerate(recs):
+        low, high, c = fit_gated_without(i, ratios, gates, speech, sq, weights, 0.2, "joint",
+                                         min_recall=0.5)
+        assert row.min_confidence_by_recording[rec.id] == c
+        track = Pipeline(p.replace(low=low, high=min(high, 1e9), min_confidence=c),
+                         rec.sample_rate).estimate(rec.audio)
+        speech_i, truth = rec.labels.frames(track.times)
+        kept = track.good & speech_i
+        err = np.degrees((track.azimuth.double()[kept] - truth[kept]).abs().numpy())
+        expected = float(err.mean()) if err.size else math.inf
+        assert row.mae_by_recording[rec.id] == pytest.approx(expected, rel=1e-4)
+    assert any(c > 1.0 for c in row.min_confidence_by_recording.values())
+    with pytest.raises(ValueError, match="confidence-gated selector"):
+        compare_weightings(recs, base.replace(voice="srmr"), ["phat"], [0.2], fit_min_confidence=True)

@@ -91,6 +91,11 @@ class FrameModel(nn.Module):
         self.needs_history = any(c.needs_history for c in s_classes)
         self.stream_level = [bool(c.stream_level) for c in s_classes]
         self.stateful = [bool(c.stateful) for c in w_classes]
+        # Selectors whose rows hold the timing's own peak confidence (confidence_timing
+        # "own"): their selection depends on the timing, computed with one timing at a
+        # time (block() gives them the first's: a stream has one).
+        self.reads_timing = [bool(s.reads_timing_confidence()) for s in self.selectors]
+
         self.row_widths: List[int] = [int(s.width()) for s in self.selectors]
         self.state_widths: List[int] = [int(w.state_width()) for w in self.weightings]
         self.register_buffer("basis", lag_basis(2 * geometry.frame_length, geometry.max_lag,
@@ -172,7 +177,10 @@ class FrameModel(nn.Module):
             carried.append(after)
         rows: List[Tensor] = []
         for s in self.selectors:
-            rows.append(s.scores(frames, spectra, basis, history))
+            row = s.scores(frames, spectra, basis, history)
+            if len(confidences) > 0:
+                row = s.with_timing_confidence(row, confidences[0])
+            rows.append(row)
         return taus, confidences, rows, carried
 
     def ratios(self, rows: List[Tensor], previous: List[Tensor], has_previous: Tensor,
@@ -194,12 +202,15 @@ class FrameModel(nn.Module):
         return history_frames(mono_mix(audio), self.frame_length, self.hop, self.history_length)
 
     def features(self, frames: Tensor, history: Optional[Tensor] = None, block: int = 0,
-                 timings: Optional[List[int]] = None, voices: Optional[List[int]] = None
-                 ) -> Tuple[Tensor, List[Tensor], Tensor]:
+                 timings: Optional[List[int]] = None, voices: Optional[List[int]] = None,
+                 timing_confidence: bool = True) -> Tuple[Tensor, List[Tensor], Tensor]:
         """Every frame's ITDs and rows, ``block`` frames at a time (0: :func:`block_frames`).
 
         ``timings``, ``voices``: indices of the methods to compute (default all), for
-        a lattice that already holds the others.
+        a lattice that already holds the others. A selector that reads the timing's own
+        confidence gets it in its rows (the model's one timing is then computed too);
+        ``timing_confidence=False`` leaves its placeholder, for a lattice that fills it
+        in later (:func:`with_timing_confidence`).
 
         Returns ``(timings, ..., frames)`` ITD in seconds, per selector
         ``(..., frames, S)`` rows, and ``(timings, ..., frames)`` peak confidences.
@@ -212,6 +223,14 @@ class FrameModel(nn.Module):
         check_finite(frames, "frames")
         ti = list(range(len(self.weightings))) if timings is None else list(timings)
         vi = list(range(len(self.selectors))) if voices is None else list(voices)
+        own = timing_confidence and any(self.reads_timing[i] for i in vi)
+        if own and not ti and len(self.weightings) == 1:
+            ti = [0]
+        if own and len(ti) != 1:
+            names = [self.voice_names[i] for i in vi if self.reads_timing[i]]
+            raise ValueError(f"the selectors {names} read the timing method's own confidence "
+                             "(confidence_timing 'own'): they select with one timing at a "
+                             f"time, not {[self.timing_names[i] for i in ti]}")
         weightings = [self.weightings[i] for i in ti]
         selectors = [self.selectors[i] for i in vi]
         if any(s.needs_history for s in selectors) and history is None:
@@ -247,7 +266,21 @@ class FrameModel(nn.Module):
             return torch.stack([torch.cat([p[i] for p in parts], -1) for i in range(len(ti))])
 
         row_out = [torch.cat([r[i] for r in rows], -2) for i in range(len(vi))]
-        return stacked(taus), row_out, stacked(confs)
+        tau_out, conf_out = stacked(taus), stacked(confs)
+        if own:
+            row_out = self.with_timing_confidence(row_out, conf_out[0], vi)
+        if timings is not None and own and not timings:
+            tau_out, conf_out = tau_out[:0], conf_out[:0]
+        return tau_out, row_out, conf_out
+
+    def with_timing_confidence(self, rows: List[Tensor], confidence: Tensor,
+                               voices: Optional[List[int]] = None) -> List[Tensor]:
+        """The rows of the selectors ``voices`` (indices, default all; each
+        ``(..., frames, S)``) with the timing's ``(..., frames)`` peak confidence put in
+        where a selector reads it (``confidence_timing = "own"``)."""
+        vi = list(range(len(self.selectors))) if voices is None else list(voices)
+        return [self.selectors[i].with_timing_confidence(r, confidence) if self.reads_timing[i] else r
+                for r, i in zip(rows, vi, strict=True)]
 
     def sequence_ratio(self, index: int, rows: Tensor, hop: int) -> Tensor:
         """Selector ``index``'s ratio of ``(..., frames, S)`` rows of consecutive frames,

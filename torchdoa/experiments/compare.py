@@ -15,7 +15,7 @@ available at the end of the 10 ms chunk that holds its last sample (the streamin
 module's compute per chunk, a twentieth of a millisecond, is left out).
 """
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from typing import Callable, Dict, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
@@ -28,9 +28,10 @@ from ..io.columns import AZIMUTH, GOOD, ROW_COLUMNS, TIME
 from ..io.config import Params
 from ..io.dataset import Recording
 from ..selectors import get_selector
-from ..selectors.gated import ConfidenceGated
+from ..selectors.confidence import OWN_TIMING
+from ..selectors.gated import ConfidenceGated, SileroGated
 from ..tuning.selector_training import recording_selector_frames, selector_dataset, train_selector
-from ..tuning.thresholds import fit_without, track_frames
+from ..tuning.thresholds import fit_gated_without, fit_without, gated, track_frames
 from ..weightings import get_weighting
 from .latency import CHUNK_S, StreamRun, onset_latencies
 
@@ -76,7 +77,8 @@ def compare_selectors(recordings: Sequence[Recording], params: Params = Params()
                       lam: float = 0.5, tolerance_deg: float = 20.0, chunk_s: float = CHUNK_S,
                       selector_epochs: int = 200, selector_tolerance_deg: float = 5.0,
                       fit_probability_thresholds: bool = False,
-                      reference: Union[bool, Params] = True,
+                      reference: Union[bool, Params] = True, fit_min_confidence: bool = False,
+                      min_recall: float = 0.0,
                       progress: Optional[Callable[[str], None]] = None) -> List[CompareRow]:
     """One :class:`CompareRow` per selector and frame size (see the module docstring),
     after a ``paper`` row: the paper's Table 5 parameters (``Params()`` with the ear
@@ -84,9 +86,14 @@ def compare_selectors(recordings: Sequence[Recording], params: Params = Params()
     are, with nothing fitted.
 
     ``params`` gives the timing method, step, ear distance and history window.
+    ``fit_min_confidence``: a confidence-gated selector's ``min_confidence`` is fitted
+    per fold with its thresholds (:func:`~torchdoa.tuning.thresholds.fit_gated_thresholds`);
+    ``min_recall``: the fits' floor on the training recordings' sigma-weighted recall.
     """
     for sel in selectors:
         get_selector(sel)  # a clear error for an unknown name
+        if fit_min_confidence:
+            check_gate_fit(sel)
     if len(recordings) < 2:
         raise ValueError("leave-one-recording-out needs at least 2 recordings")
     fs = recordings[0].sample_rate
@@ -124,9 +131,15 @@ def compare_selectors(recordings: Sequence[Recording], params: Params = Params()
         speech = [b["speech"] for b in base]
         sq_err = [b["error"].square() for b in base]
         for sel in selectors:
-            fold_ratios = _fold_ratios(sel, p, recordings, base, models, nested)
-            goods = held_out_goods(sel, fold_ratios, speech, sq_err, weights, frame_s, objective,
-                                   lam, fit_probability_thresholds)
+            if fit_min_confidence:
+                ratios, gates = gate_inputs(p.replace(voice=sel), recordings)
+                goods = [fold_decision(sel, i, ratios, speech, sq_err, weights, frame_s, objective,
+                                       lam, gates=gates, min_recall=min_recall)[0]
+                         for i in range(n_rec)]
+            else:
+                fold_ratios = _fold_ratios(sel, p, recordings, base, models, nested)
+                goods = held_out_goods(sel, fold_ratios, speech, sq_err, weights, frame_s,
+                                       objective, lam, fit_probability_thresholds, min_recall)
             rows.append(score_decisions(sel, frame_s, length, recordings, base, goods, weights,
                                         lam, tolerance_deg, chunk_s))
             if progress is not None:
@@ -136,25 +149,86 @@ def compare_selectors(recordings: Sequence[Recording], params: Params = Params()
 
 def held_out_goods(sel: str, fold_ratios: List[List[torch.Tensor]], speech, sq_err,
                    weights: torch.Tensor, frame_s: float, objective: str, lam: float,
-                   fit_probability_thresholds: bool = False) -> List[torch.Tensor]:
+                   fit_probability_thresholds: bool = False,
+                   min_recall: float = 0.0) -> List[torch.Tensor]:
     """Each recording's good flags under its fold's thresholds: fitted on the other
     recordings' ``fold_ratios[i]`` (``[fold][recording]``), or ``p > 0.5`` for a
     probability selector unless ``fit_probability_thresholds``."""
     return [fold_goods(sel, i, ratios, speech, sq_err, weights, frame_s, objective, lam,
-                       fit_probability_thresholds) for i, ratios in enumerate(fold_ratios)]
+                       fit_probability_thresholds, min_recall)
+            for i, ratios in enumerate(fold_ratios)]
 
 
 def fold_goods(sel: str, i: int, ratios: List[torch.Tensor], speech, sq_err,
                weights: torch.Tensor, frame_s: float, objective: str, lam: float,
-               fit_probability_thresholds: bool = False) -> torch.Tensor:
+               fit_probability_thresholds: bool = False, min_recall: float = 0.0) -> torch.Tensor:
     """Recording ``i``'s good flags under thresholds fitted on the other recordings'
     ``ratios``, ``speech`` and ``sq_err`` (each per recording), or ``p > 0.5`` for a
     probability selector unless ``fit_probability_thresholds``."""
     if get_selector(sel).probability and not fit_probability_thresholds:
         low, high = DECISION
     else:
-        low, high = fit_without(i, ratios, speech, sq_err, weights, frame_s, objective, lam)
+        low, high = fit_without(i, ratios, speech, sq_err, weights, frame_s, objective, lam,
+                                min_recall)
     return (ratios[i] > low) & (ratios[i] < high)
+
+
+def fold_decision(sel: str, i: int, ratios: List[torch.Tensor], speech, sq_err,
+                  weights: torch.Tensor, frame_s: float, objective: str, lam: float,
+                  gates: Optional[List[torch.Tensor]] = None,
+                  min_recall: float = 0.0) -> Tuple[torch.Tensor, float]:
+    """Recording ``i``'s good flags and its fold's gate: with ``gates`` (each
+    recording's gate confidence, ``ratios`` then the selector's at the gate's floor)
+    the gate's ``min_confidence`` is fitted with the thresholds on the other
+    recordings; without, :func:`fold_goods` and ``nan``."""
+    if gates is None:
+        return fold_goods(sel, i, ratios, speech, sq_err, weights, frame_s, objective, lam,
+                          min_recall=min_recall), math.nan
+    low, high, c = fit_gated_without(i, ratios, gates, speech, sq_err, weights, frame_s,
+                                     objective, lam, min_recall)
+    r = gated(ratios[i], gates[i], c)
+    return (r > low) & (r < high), c
+
+
+def has_confidence_gate(sel: str) -> bool:
+    """Whether the selector ``sel`` is gated by the confidence (silero's gate around
+    it included)."""
+    cls = get_selector(sel)
+    while issubclass(cls, SileroGated):
+        cls = cls.inner_class
+    return issubclass(cls, ConfidenceGated)
+
+
+def check_gate_fit(sel: str) -> None:
+    """A clear error unless the gate of ``sel`` can be fitted per fold."""
+    if not has_confidence_gate(sel):
+        raise ValueError(f"fitting min_confidence needs a confidence-gated selector "
+                         f"(srmr+confidence, srmr+confidence+silero), not {sel!r}")
+    if get_selector(sel).needs_model:
+        raise ValueError(f"fitting min_confidence of {sel!r} would need its model trained "
+                         "per fold as well: gate a selector without a model")
+
+
+def reads_timing_confidence(p: Params) -> bool:
+    """Whether ``p``'s selector reads the timing method's own confidence."""
+    return p.confidence_timing == OWN_TIMING and (has_confidence_gate(p.voice)
+                                                   or p.voice == "confidence")
+
+
+def gate_inputs(p: Params, recordings: Sequence[Recording],
+                weighting: Optional[torch.nn.Module] = None
+                ) -> Tuple[List[torch.Tensor], List[torch.Tensor]]:
+    """Each recording's ratio of ``p``'s gated selector with the gate at its floor
+    (``min_confidence`` 1) and its gate's confidence (the ``confidence`` selector's
+    ratio, of the same ``confidence_timing``), ``(frames,)`` each, with the timing's
+    model ``weighting`` where it takes one: what :func:`fold_decision` fits from (a
+    gated ratio at ``c >= 1`` is the floor's where the gate exceeds ``c``)."""
+    fs = recordings[0].sample_rate
+    floor = Pipeline(p.replace(min_confidence=1.0), fs, weighting=weighting)
+    gate = Pipeline(p.replace(voice="confidence"), fs, weighting=weighting)
+    with torch.no_grad():
+        return ([floor.features(r.audio)[1].double() for r in recordings],
+                [gate.features(r.audio)[1].double() for r in recordings])
 
 
 def _fold_ratios(sel: str, p: Params, recordings: Sequence[Recording], base: List[Dict],
@@ -232,6 +306,8 @@ class WeightingRow:
     mae_by_recording: Dict[str, float]  # held-out good speech frames of each recording
     compute_median_ms: float  # TorchScript, per 10 ms chunk, one thread
     compute_p99_ms: float
+    # each recording's fold's fitted min_confidence (fit_min_confidence; else empty)
+    min_confidence_by_recording: Dict[str, float] = field(default_factory=dict)
 
     def markdown(self, focus: Sequence[str]) -> str:
         each = " | ".join(f"{self.mae_by_recording.get(r, math.nan):.2f}" for r in focus)
@@ -252,7 +328,9 @@ def compare_weightings(recordings: Sequence[Recording], params: Params, weightin
                        frames: Sequence[float] = (0.34,), objective: str = "joint",
                        lam: float = 0.5, tolerance_deg: float = 20.0, chunk_s: float = CHUNK_S,
                        weighting_steps: int = 400, weighting_extra: Sequence[Recording] = (),
-                       progress: Optional[Callable[[str], None]] = None) -> List[WeightingRow]:
+                       progress: Optional[Callable[[str], None]] = None,
+                       fit_min_confidence: bool = False,
+                       min_recall: float = 0.0) -> List[WeightingRow]:
     """Timing methods side by side with ``params``' selector, leave-one-recording-out:
     the selector's thresholds fitted on the other recordings for each held-out one (a
     probability selector decides ``p > 0.5``), F1, MSE and MAE as in
@@ -265,7 +343,10 @@ def compare_weightings(recordings: Sequence[Recording], params: Params, weightin
     ``weighting_steps`` steps, at the compared frame size), never the packaged model,
     with the ``weighting_extra`` recordings added to every fold's training (never
     scored); the fold's thresholds are fitted on that model's errors of its training
-    recordings."""
+    recordings (and a selector that reads the timing's own confidence, ``confidence_timing
+    = "own"``, reads that model's). ``fit_min_confidence`` and ``min_recall`` as in
+    :func:`compare_selectors`: a confidence gate fitted per fold, a recall floor on the
+    fits."""
     from ..core.streaming import StreamingDOA, script
     from .latency import stream_recording
 
@@ -275,6 +356,8 @@ def compare_weightings(recordings: Sequence[Recording], params: Params, weightin
         raise ValueError(f"compare --weightings fits thresholds per fold; the {params.voice} "
                          "selector's model would need training per fold: pick a selector "
                          "without a model (srmr, po, srmr_causal, confidence...)")
+    if fit_min_confidence:
+        check_gate_fit(params.voice)
     if len(recordings) < 2:
         raise ValueError("leave-one-recording-out needs at least 2 recordings")
     fs = recordings[0].sample_rate
@@ -283,16 +366,21 @@ def compare_weightings(recordings: Sequence[Recording], params: Params, weightin
     for frame_s in frames:
         for w in weightings:
             p = params.replace(timing=w, frame_s=frame_s)
-            ratios = _fold_ratios(p.voice, p, recordings, [], {}, False)
             if get_weighting(w).needs_model:
-                base, goods = _trained_weighting_goods(recordings, p, ratios, weights, objective,
-                                                       lam, weighting_steps, progress,
-                                                       weighting_extra)
+                base, decided = _trained_weighting_goods(recordings, p, weights, objective, lam,
+                                                         weighting_steps, progress,
+                                                         weighting_extra, fit_min_confidence,
+                                                         min_recall)
             else:
                 base = [recording_selector_frames(rec, p) for rec in recordings]
-                goods = held_out_goods(p.voice, ratios, [b["speech"] for b in base],
-                                       [b["error"].square() for b in base], weights, frame_s,
-                                       objective, lam)
+                ratios, gates = _decision_inputs(p, recordings, fit_min_confidence)
+                decided = [fold_decision(p.voice, i, ratios, [b["speech"] for b in base],
+                                         [b["error"].square() for b in base], weights, frame_s,
+                                         objective, lam, gates, min_recall)
+                           for i in range(len(recordings))]
+            goods = [g for g, _ in decided]
+            fitted = ({rec.id: c for rec, (_, c) in zip(recordings, decided, strict=True)}
+                      if fit_min_confidence else {})
             length, _ = frame_geometry(frame_s, p.step, fs)
             r = score_decisions(w, frame_s, length, recordings, base, goods, weights, lam,
                                 tolerance_deg, chunk_s)
@@ -310,32 +398,51 @@ def compare_weightings(recordings: Sequence[Recording], params: Params, weightin
                 torch.set_num_threads(threads)
             rows.append(WeightingRow(w, frame_s, r.f1, r.mse, r.mae_deg, r.latency_mean_s,
                                      r.n_onsets, r.n_detected, mae,
-                                     float(np.median(compute)), float(np.percentile(compute, 99))))
+                                     float(np.median(compute)), float(np.percentile(compute, 99)),
+                                     fitted))
             if progress is not None:
                 progress(f"{w} at {frame_s:.2f} s: F1 {r.f1:.3f}, MSE {r.mse:.4f}")
     return rows
 
 
-def _trained_weighting_goods(recordings: Sequence[Recording], p: Params,
-                             ratios: List[List[torch.Tensor]], weights: torch.Tensor,
+def _decision_inputs(p: Params, recordings: Sequence[Recording], fit_min_confidence: bool,
+                     weighting: Optional[torch.nn.Module] = None
+                     ) -> Tuple[List[torch.Tensor], Optional[List[torch.Tensor]]]:
+    """What :func:`fold_decision` fits from: each recording's ratio of ``p``'s selector
+    (with the timing's model ``weighting``), and with ``fit_min_confidence`` the gate's
+    confidence too (:func:`gate_inputs`)."""
+    if fit_min_confidence:
+        return gate_inputs(p, recordings, weighting)
+    pipe = Pipeline(p, recordings[0].sample_rate, weighting=weighting)
+    with torch.no_grad():
+        return [pipe.features(rec.audio)[1].double() for rec in recordings], None
+
+
+def _trained_weighting_goods(recordings: Sequence[Recording], p: Params, weights: torch.Tensor,
                              objective: str, lam: float, steps: int,
                              progress: Optional[Callable[[str], None]],
-                             extra: Sequence[Recording] = ()
-                             ) -> Tuple[List[Dict], List[torch.Tensor]]:
+                             extra: Sequence[Recording] = (), fit_min_confidence: bool = False,
+                             min_recall: float = 0.0
+                             ) -> Tuple[List[Dict], List[Tuple[torch.Tensor, float]]]:
     """Each recording's frames under the model trained without it, and its good flags
-    under thresholds fitted on the fold's training recordings (their errors under the
-    fold's model)."""
+    and fitted gate (:func:`fold_decision`) under thresholds fitted on the fold's
+    training recordings (their errors under the fold's model; their ratios too where
+    the selector reads the model's own confidence or the gate is fitted)."""
     from ..tuning.weighting_training import fit_weighting
 
-    base, goods = [], []
+    per_fold = fit_min_confidence or reads_timing_confidence(p)
+    shared = None if per_fold else _decision_inputs(p, recordings, False)
+    base, decided = [], []
     for i in range(len(recordings)):
         others = [r for j, r in enumerate(recordings) if j != i]
         net = fit_weighting(others, p, [p.frame_s], steps=steps, extra=extra)
         fold = [recording_selector_frames(r, p, net) for r in recordings]
+        ratios, gates = shared if shared is not None else _decision_inputs(
+            p, recordings, fit_min_confidence, net)
         base.append(fold[i])
-        goods.append(fold_goods(p.voice, i, ratios[i], [b["speech"] for b in fold],
-                                [b["error"].square() for b in fold], weights, p.frame_s,
-                                objective, lam))
+        decided.append(fold_decision(p.voice, i, ratios, [b["speech"] for b in fold],
+                                     [b["error"].square() for b in fold], weights, p.frame_s,
+                                     objective, lam, gates, min_recall))
         if progress is not None:
             progress(f"{p.timing} at {p.frame_s:.2f} s: fold {i + 1}/{len(recordings)} trained")
-    return base, goods
+    return base, decided

@@ -9,7 +9,7 @@ import tomllib
 
 from ..functional.head import MODELS
 from ..selectors import SELECTORS
-from ..selectors.confidence import CONFIDENCE_TIMINGS
+from ..selectors.confidence import check_confidence_timing
 from ..selectors.gated import MIN_CONFIDENCE, MIN_SPEECH_PROBABILITY
 from ..weightings import WEIGHTINGS
 
@@ -34,7 +34,8 @@ class Params:
     selector_model: str = ""
     # phat_beta: the GCC exponent of each of B equal-width frequency bands.
     phat_beta: tuple = ()
-    # confidence: the correlation whose peak ratio the selector reads (xcorr, cc, phat, scot).
+    # confidence: the correlation whose peak ratio the selector reads (xcorr, cc, phat, scot;
+    # own: the timing method's, the track's confidence column).
     confidence_timing: str = "phat"
     # srmr+confidence, learned+confidence: the confidence a kept frame must exceed.
     min_confidence: float = MIN_CONFIDENCE
@@ -127,9 +128,7 @@ class Params:
         if not 0.0 <= self.min_speech_probability < 1.0:
             raise ValueError(f"min_speech_probability must be in [0, 1) (silero-vad's probability), "
                              f"got {self.min_speech_probability!r}")
-        if self.confidence_timing not in CONFIDENCE_TIMINGS:
-            raise ValueError(f"confidence_timing must be one of {CONFIDENCE_TIMINGS}, got "
-                             f"{self.confidence_timing!r}")
+        check_confidence_timing(self.confidence_timing)
         if not (math.isfinite(self.noise_margin) and self.noise_margin >= 1.0):
             raise ValueError(f"noise_margin must be a number >= 1, got {self.noise_margin!r}")
         if not (math.isfinite(self.snr_floor) and 0.0 <= self.snr_floor <= 1.0):

@@ -69,6 +69,17 @@ class Selector(nn.Module):
         """
         return scores[..., 0]
 
+    def reads_timing_confidence(self) -> bool:
+        """Whether a column of its rows is the timing method's own peak confidence
+        (``confidence_timing = "own"``), which the frame model fills in
+        (:meth:`with_timing_confidence`) since the selector does not see that correlation."""
+        return False
+
+    def with_timing_confidence(self, scores: Tensor, confidence: Tensor) -> Tensor:
+        """``(..., frames, S)`` rows with the timing's ``(..., frames)`` peak confidence
+        put in the column that reads it (unchanged where none does)."""
+        return scores
+
     def observe(self, chunk: Tensor) -> None:
         """A stream-level selector's update with each new ``(2, n)`` chunk."""
 

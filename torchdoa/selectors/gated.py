@@ -2,7 +2,8 @@
 silero-vad's speech probability (``srmr+silero``, ``srmr+confidence+silero``).
 
 A frame passes when its selector keeps it and its correlation's confidence
-(:func:`~torchdoa.functional.itd.peak_ratio`, as the ``confidence`` selector reads it)
+(:func:`~torchdoa.functional.itd.peak_ratio`, as the ``confidence`` selector reads it:
+PHAT's by default, the timing method's own with ``confidence_timing = "own"``)
 exceeds ``min_confidence``: the selector says "speech", the confidence says "one clear
 direction". The ratio is the inner selector's where the confidence is above
 ``min_confidence`` and 0 elsewhere, so the thresholds that the grid, TPE and
@@ -54,6 +55,16 @@ class ConfidenceGated(Selector):
     def scores(self, frames: Tensor, spectra: Tensor, basis: Tensor, history: Tensor) -> Tensor:
         return torch.cat([self.inner.scores(frames, spectra, basis, history),
                           self.gate.scores(frames, spectra, basis, history)], -1)
+
+    def reads_timing_confidence(self) -> bool:
+        return self.gate.own
+
+    def with_timing_confidence(self, scores: Tensor, confidence: Tensor) -> Tensor:
+        if not self.gate.own:
+            return scores
+        return torch.cat([scores[..., :self.inner_width],
+                          self.gate.with_timing_confidence(scores[..., self.inner_width:],
+                                                           confidence)], -1)
 
     def ratio(self, scores: Tensor, previous: Tensor, has_previous: Tensor,
               starts: Tensor) -> Tensor:
@@ -107,6 +118,12 @@ class SileroGated(Selector):
 
     def scores(self, frames: Tensor, spectra: Tensor, basis: Tensor, history: Tensor) -> Tensor:
         return self.inner.scores(frames, spectra, basis, history)
+
+    def reads_timing_confidence(self) -> bool:
+        return self.inner.reads_timing_confidence()
+
+    def with_timing_confidence(self, scores: Tensor, confidence: Tensor) -> Tensor:
+        return self.inner.with_timing_confidence(scores, confidence)
 
     def _gated(self, inner_ratio: Tensor, speech: Tensor) -> Tensor:
         speech = speech.to(inner_ratio.dtype)

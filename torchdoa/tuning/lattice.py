@@ -36,7 +36,8 @@ class LatticeCache:
     audio: torch.Tensor  # (2, time)
     # (n, W) windows ending with each lattice frame, built when a selector first needs them
     history: Optional[torch.Tensor] = None
-    # "tau:<t>", "rows:<v>"; a stateful weighting's "tau:<t>@<m>" per step m
+    # "tau:<t>", "conf:<t>" (its peak confidence), "rows:<v>"; a stateful weighting's
+    # "tau:<t>@<m>", "conf:<t>@<m>" per step m
     values: Dict[str, torch.Tensor] = field(default_factory=dict)
     done: Dict[str, torch.Tensor] = field(default_factory=dict)  # same keys -> bool (n,)
 
@@ -82,15 +83,18 @@ def lattice_take(cache: LatticeCache, idx: torch.Tensor, model: FrameModel,
     chunk = chunk or max(1, (1 << 22) // cache.frames.size(-1))
     for start in range(0, todo.numel(), chunk):
         pos = todo[start:start + chunk]
-        tau, rows, _ = model.features(cache.frames[pos], cache.history[pos] if history else None,
-                                   timings=need_t, voices=need_v)
+        # A selector reading the timing's own confidence keeps its placeholder here, so
+        # that its cached rows serve every timing; lattice_step fills it in.
+        tau, rows, conf = model.features(cache.frames[pos], cache.history[pos] if history else None,
+                                         timings=need_t, voices=need_v, timing_confidence=False)
         out = [("tau:" + model.timing_names[i], tau[j]) for j, i in enumerate(need_t)]
+        out += [("conf:" + model.timing_names[i], conf[j]) for j, i in enumerate(need_t)]
         out += [("rows:" + model.voice_names[i], rows[j]) for j, i in enumerate(need_v)]
         for key, value in out:
             if key not in cache.values:
                 cache.values[key] = value.new_zeros((n,) + tuple(value.shape[1:]))
             cache.values[key][pos] = value
-            cache.done[key][pos] = True
+            cache.done[key.replace("conf:", "tau:")][pos] = True
     tau = (torch.stack([cache.values["tau:" + t][idx] for t in timings]) if timings
            else cache.frames.new_zeros(0, idx.numel()))
     return tau, [cache.values["rows:" + v][idx] for v in voices]
@@ -101,26 +105,40 @@ def lattice_step(cache: LatticeCache, m: int, n: int, model: FrameModel,
                  ) -> Tuple[torch.Tensor, List[torch.Tensor]]:
     """The features of the step taking the first ``n`` of every ``m``-th lattice frame:
     ``(T, n)`` ITD and per voice ``(n, S)`` rows, as the ``model`` gives for that
-    step's own frames.
+    step's own frames (a selector that reads the timing's own confidence takes the one
+    timing's of ``timings``).
 
     The stateless methods come from :func:`lattice_take`; a stateful weighting runs
     over the step's frames in order, once per step and option set, built for the
     step's hop (:meth:`FrameModel.at_hop`).
     """
+    vi = [model.voice_names.index(v) for v in voices]
+    own = any(model.reads_timing[i] for i in vi)
+    if own and len(timings) != 1:
+        names = [v for v, i in zip(voices, vi, strict=True) if model.reads_timing[i]]
+        raise ValueError(f"the selectors {names} "
+                         "read the timing method's own confidence (confidence_timing 'own'): "
+                         f"they select with one timing at a time, not {list(timings)}")
     plain = [t for t in timings if not model.stateful[model.timing_names.index(t)]]
-    tau_plain, rows = lattice_take(cache, torch.arange(n) * m, model, plain, voices)
+    idx = torch.arange(n) * m
+    tau_plain, rows = lattice_take(cache, idx, model, plain, voices)
     taus = dict(zip(plain, tau_plain, strict=True))
+    confs = {t: cache.values["conf:" + t][idx] for t in plain if own and idx.numel()}
     for t in timings:
         if t in taus:
             continue
         key = f"tau:{t}@{m}:{model.options}"
         if key not in cache.values:
             frames = cache.frames[::m][:n]
-            tau, _, _ = model.at_hop(cache.lattice * m, t).features(frames, voices=[])
+            tau, _, conf = model.at_hop(cache.lattice * m, t).features(frames, voices=[])
             cache.values[key] = tau[0]
+            cache.values["conf" + key[3:]] = conf[0]
         taus[t] = cache.values[key]
+        confs[t] = cache.values["conf" + key[3:]]
     tau = (torch.stack([taus[t] for t in timings]) if timings
            else cache.frames.new_zeros(0, n))
+    if own and idx.numel():
+        rows = model.with_timing_confidence(rows, confs[timings[0]], vi)
     return tau, rows
 
 

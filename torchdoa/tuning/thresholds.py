@@ -1,5 +1,6 @@
 """Thresholds chosen on some recordings and used on others: the ``(low, high)`` fit
-of leave-one-recording-out (``compare``, ``latency --held-out``)."""
+of leave-one-recording-out (``compare``, ``latency --held-out``), and with a
+confidence gate its ``min_confidence`` fitted beside them."""
 import math
 from typing import Dict, List, Sequence, Tuple
 
@@ -12,6 +13,7 @@ from ..functional.voice import OPEN_HIGH
 from ..io.config import Params
 from ..io.dataset import Recording
 from ..selectors import get_selector
+from .validation import floor_f1
 
 
 def candidate_pairs(ratios: Sequence[torch.Tensor], n: int = 11) -> torch.Tensor:
@@ -31,11 +33,13 @@ def candidate_pairs(ratios: Sequence[torch.Tensor], n: int = 11) -> torch.Tensor
     return torch.stack([lo[keep] - 1e-12 * lo[keep].abs(), hi[keep]], 1)
 
 
-def fit_thresholds(ratios: Sequence[torch.Tensor], speech: Sequence[torch.Tensor],
-                   sq_err: Sequence[torch.Tensor], weights: torch.Tensor, frame_s: float,
-                   objective: str = "joint", lam: float = 0.5, n_quantiles: int = 11) -> tuple:
-    """The candidate (low, high) with the best ``objective`` over the given recordings."""
-    pairs = candidate_pairs(ratios, n_quantiles)
+def pair_objective(ratios: Sequence[torch.Tensor], speech: Sequence[torch.Tensor],
+                   sq_err: Sequence[torch.Tensor], pairs: torch.Tensor, weights: torch.Tensor,
+                   frame_s: float, objective: str = "joint", lam: float = 0.5,
+                   min_recall: float = 0.0) -> torch.Tensor:
+    """``(P,)`` ``objective`` of every ``(P, 2)`` (low, high) pair over the given
+    recordings (each ``(frames,)``), ``+inf`` where the sigma-weighted recall is below
+    ``min_recall`` (:func:`~torchdoa.tuning.validation.floor_f1`)."""
     counts = [pair_counts(r.double(), s, e.double().unsqueeze(0), pairs[:, 0].contiguous(),
                           pairs[:, 1].contiguous())
               for r, s, e in zip(ratios, speech, sq_err, strict=True)]
@@ -43,19 +47,85 @@ def fit_thresholds(ratios: Sequence[torch.Tensor], speech: Sequence[torch.Tensor
                                  torch.stack([c["n_speech"].expand(pairs.size(0)) for c in counts], -1),
                                  torch.stack([c["tp"] for c in counts], -1),
                                  torch.stack([c["sse"][0] for c in counts], -1),
-                                 weights, frame_s, lam)[objective]
+                                 weights, frame_s, lam)
+    return floor_f1(obj, 0.0, min_recall, weights)[objective]
+
+
+def fit_thresholds(ratios: Sequence[torch.Tensor], speech: Sequence[torch.Tensor],
+                   sq_err: Sequence[torch.Tensor], weights: torch.Tensor, frame_s: float,
+                   objective: str = "joint", lam: float = 0.5, n_quantiles: int = 11,
+                   min_recall: float = 0.0) -> tuple:
+    """The candidate (low, high) with the best ``objective`` over the given recordings
+    (none below the recall floor ``min_recall``, while one is above it)."""
+    pairs = candidate_pairs(ratios, n_quantiles)
+    obj = pair_objective(ratios, speech, sq_err, pairs, weights, frame_s, objective, lam, min_recall)
+    if min_recall > 0 and not bool(torch.isfinite(obj).any()):
+        obj = pair_objective(ratios, speech, sq_err, pairs, weights, frame_s, objective, lam)
     best = int(torch.argmin(obj))
     return float(pairs[best, 0]), float(pairs[best, 1])
 
 
+# The gate thresholds a fit tries besides its floor 1 (off): these quantiles of the
+# fitting recordings' speech frames' confidences (a gate drops at most half of them).
+GATE_QUANTILES = (0.05, 0.1, 0.15, 0.2, 0.3, 0.4, 0.5)
+
+
+def gated(ratio: torch.Tensor, gate: torch.Tensor, min_confidence: float) -> torch.Tensor:
+    """A gated selector's ratio: ``ratio`` where ``gate > min_confidence``, 0 elsewhere
+    (:class:`~torchdoa.selectors.gated.ConfidenceGated`), each ``(frames,)``."""
+    return torch.where(gate > min_confidence, ratio, torch.zeros_like(ratio))
+
+
+def fit_gated_thresholds(ratios: Sequence[torch.Tensor], gates: Sequence[torch.Tensor],
+                         speech: Sequence[torch.Tensor], sq_err: Sequence[torch.Tensor],
+                         weights: torch.Tensor, frame_s: float, objective: str = "joint",
+                         lam: float = 0.5, n_quantiles: int = 11, min_recall: float = 0.0,
+                         quantiles: Sequence[float] = GATE_QUANTILES) -> tuple:
+    """``(low, high, min_confidence)`` of a confidence-gated selector, fitted together.
+
+    ``ratios``: the selector's ratio with the gate at its floor (``min_confidence``
+    1), ``gates``: the gate's confidence, each ``(frames,)`` per recording. The
+    gate's candidates are 1 and the ``quantiles`` of the speech frames' confidences;
+    the (low, high) candidates those of :func:`fit_thresholds` on the floor's ratios,
+    the same for every gate, so that the fit compares like with like (ties go to the
+    weaker gate). The recall floor ``min_recall`` holds while some candidate meets it."""
+    pairs = candidate_pairs(ratios, n_quantiles)
+    pooled = torch.cat([g.double()[s] for g, s in zip(gates, speech, strict=True)])
+    levels = [1.0] + (torch.quantile(pooled, torch.tensor(quantiles, dtype=torch.float64)).tolist()
+                      if pooled.numel() else [])
+    best, value = (0.0, math.inf, 1.0), math.inf
+    for floor in (min_recall, 0.0) if min_recall > 0 else (0.0,):
+        for c in levels:
+            kept = [gated(r.double(), g.double(), c) for r, g in zip(ratios, gates, strict=True)]
+            obj = pair_objective(kept, speech, sq_err, pairs, weights, frame_s, objective, lam, floor)
+            k = int(torch.argmin(obj))
+            if float(obj[k]) < value:
+                best, value = (float(pairs[k, 0]), float(pairs[k, 1]), float(c)), float(obj[k])
+        if math.isfinite(value):
+            break
+    return best
+
+
 def fit_without(i: int, ratios: Sequence[torch.Tensor], speech: Sequence[torch.Tensor],
                 sq_err: Sequence[torch.Tensor], weights: torch.Tensor, frame_s: float,
-                objective: str = "joint", lam: float = 0.5) -> tuple:
+                objective: str = "joint", lam: float = 0.5, min_recall: float = 0.0) -> tuple:
     """:func:`fit_thresholds` over every recording but ``i`` (fold ``i`` of
     leave-one-recording-out)."""
     train = [j for j in range(len(ratios)) if j != i]
     return fit_thresholds([ratios[j] for j in train], [speech[j] for j in train],
-                          [sq_err[j] for j in train], weights[train], frame_s, objective, lam)
+                          [sq_err[j] for j in train], weights[train], frame_s, objective, lam,
+                          min_recall=min_recall)
+
+
+def fit_gated_without(i: int, ratios: Sequence[torch.Tensor], gates: Sequence[torch.Tensor],
+                      speech: Sequence[torch.Tensor], sq_err: Sequence[torch.Tensor],
+                      weights: torch.Tensor, frame_s: float, objective: str = "joint",
+                      lam: float = 0.5, min_recall: float = 0.0) -> tuple:
+    """:func:`fit_gated_thresholds` over every recording but ``i``."""
+    train = [j for j in range(len(ratios)) if j != i]
+    return fit_gated_thresholds([ratios[j] for j in train], [gates[j] for j in train],
+                                [speech[j] for j in train], [sq_err[j] for j in train],
+                                weights[train], frame_s, objective, lam, min_recall=min_recall)
 
 
 def held_out_thresholds(recordings: Sequence[Recording], params: Params,

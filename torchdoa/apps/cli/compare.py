@@ -39,6 +39,13 @@ def add_arguments(p) -> None:
                    help="--weightings learned_phat: a dataset (e.g. torchdoa simulate scenes "
                         "of configs/simulate/weighting_training.toml) every fold's network is "
                         "also trained on; never scored, never held out (repeatable)")
+    p.add_argument("--fit-min-confidence", action="store_true",
+                   help="a confidence-gated --voice (srmr+confidence, srmr+confidence+silero): "
+                        "fit its --min-confidence per fold with the thresholds (1, i.e. off, "
+                        "or a 5-50%% quantile of the training speech frames' confidences)")
+    p.add_argument("--min-recall", type=float, default=0.0,
+                   help="the per-fold fits' floor on the training recordings' sigma-weighted "
+                        "recall (default 0: none; the grid's robust rule uses 0.7)")
     p.add_argument("--focus", help="recordings whose held-out MAE --weightings prints on "
                                    "their own (default: those of the highest weight)")
 
@@ -63,7 +70,8 @@ def run(args) -> int:
                              selector_tolerance_deg=args.selector_tolerance,
                              fit_probability_thresholds=args.fit_probability_thresholds,
                              reference=reference if reference is not None else True,
-                             progress=say(args))
+                             progress=say(args), fit_min_confidence=args.fit_min_confidence,
+                             min_recall=args.min_recall)
     if args.json:
         print(json.dumps({"rows": rows_to_json(rows)}))
     else:
@@ -90,7 +98,8 @@ def _weightings(args, ds, base) -> int:
                               args.tolerance, weighting_steps=args.weighting_steps,
                               weighting_extra=extra_recordings(args.weighting_extra, ds,
                                                                "--weighting-extra"),
-                              progress=say(args))
+                              progress=say(args), fit_min_confidence=args.fit_min_confidence,
+                              min_recall=args.min_recall)
     if args.json:
         print(json.dumps({"selector": base.voice, "rows": [jsonable(vars(r)) for r in rows]}))
     else:
@@ -98,4 +107,8 @@ def _weightings(args, ds, base) -> int:
               f"{args.objective})")
         print(weightings_header(focus))
         print("\n".join(r.markdown(focus) for r in rows))
+        for r in rows:
+            if r.min_confidence_by_recording:
+                gates = ", ".join(f"{k} {v:.3g}" for k, v in r.min_confidence_by_recording.items())
+                print(f"{r.weighting} at {r.frame_s:.2f} s: min_confidence fitted per fold: {gates}")
     return 0

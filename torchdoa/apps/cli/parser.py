@@ -46,7 +46,8 @@ PARAM_FLAGS = {
                                  "srmr+silero, srmr+confidence+silero: the silero-vad speech "
                                  "probability a frame must exceed (default 0.5)"),
     "--confidence-timing": ("confidence_timing", str,
-                            "correlation the confidence selector reads: xcorr, cc, phat or scot"),
+                            "correlation the confidence selector reads: xcorr, cc, phat, scot, "
+                            "or own (the --timing method's own, the track's confidence)"),
     "--noise-tc": ("noise_tc_s", float, "noise-aware timings: time constant of the noise "
                    "estimate in seconds of noise frames"),
     "--noise-window": ("noise_window_s", float, "noise-aware timings: minimum-statistics "
