@@ -345,3 +345,41 @@ def test_compare_weightings_fits_the_own_gate_per_fold(example):
     assert any(c > 1.0 for c in row.min_confidence_by_recording.values())
     with pytest.raises(ValueError, match="confidence-gated selector"):
         compare_weightings(recs, base.replace(voice="srmr"), ["phat"], [0.2], fit_min_confidence=True)
+
+
+def test_compare_write_config_fits_the_gate_on_every_recording(example, tmp_path, capsys):
+    """compare --write-config: the thresholds and gate fitted on all recordings by the
+    folds' rule; evaluate --config reads them back."""
+    import json
+
+    from torchdoa.cli import main
+    from torchdoa.experiments.compare import gate_inputs
+    from torchdoa.io.config import load_params
+    from torchdoa.tuning.thresholds import fit_gated_thresholds, track_frames
+
+    out = tmp_path / "own.toml"
+    assert main(["compare", "--weightings", "scot", "--frames", "0.2", "--step", "0.5",
+                 "--voice", "srmr+confidence", "--confidence-timing", "own",
+                 "--fit-min-confidence", "--min-recall", "0.5", "--write-config", str(out),
+                 "--no-progress"]) == 0
+    capsys.readouterr()
+    written = load_params(out)
+    recs = example.recordings
+    p = Params(ear_distance_m=example.ear_distance_m, step=0.5, voice="srmr+confidence",
+               confidence_timing="own", timing="scot", frame_s=0.2)
+    ratios, gates = gate_inputs(p, recs)
+    frames = [track_frames(Pipeline(p, r.sample_rate).estimate(r.audio), r) for r in recs]
+    weights = torch.tensor([r.weight for r in recs], dtype=torch.float64)
+    low, high, c = fit_gated_thresholds(ratios, gates, [f["speech"] for f in frames],
+                                        [f["error"].square() for f in frames], weights, 0.2,
+                                        "joint", min_recall=0.5)
+    assert (written.low, written.high, written.min_confidence) == pytest.approx((low, high, c))
+    assert (written.timing, written.voice, written.confidence_timing) == ("scot", "srmr+confidence", "own")
+    assert "Held out" in out.read_text()
+    assert main(["evaluate", "--config", str(out), "--split", "all", "--json"]) == 0
+    got = json.loads(capsys.readouterr().out)
+    ref = Pipeline(written, recs[0].sample_rate).evaluate(recs)
+    assert got["objectives"]["joint"] == pytest.approx(ref.objectives["joint"], rel=1e-9)
+    assert main(["compare", "--weightings", "scot,phat", "--frames", "0.2",
+                 "--write-config", str(out)]) != 0
+    assert "writes one configuration" in capsys.readouterr().err

@@ -24,6 +24,7 @@ import torch
 from ..core.pipeline import Pipeline
 from ..functional.framing import frame_geometry
 from ..functional.metrics import frame_counts, objectives_from_counts
+from ..functional.voice import OPEN_HIGH
 from ..io.columns import AZIMUTH, GOOD, ROW_COLUMNS, TIME
 from ..io.config import Params
 from ..io.dataset import Recording
@@ -446,3 +447,31 @@ def _trained_weighting_goods(recordings: Sequence[Recording], p: Params, weights
         if progress is not None:
             progress(f"{p.timing} at {p.frame_s:.2f} s: fold {i + 1}/{len(recordings)} trained")
     return base, decided
+
+
+def deployed_params(recordings: Sequence[Recording], p: Params, objective: str = "joint",
+                    lam: float = 0.5, fit_min_confidence: bool = False,
+                    min_recall: float = 0.0) -> Params:
+    """``p`` with its thresholds (and with ``fit_min_confidence`` its gate) fitted on
+    every recording by the rule each fold of :func:`compare_weightings` uses, its timing
+    with the model it names (``weighting_model``, default the packaged one): what a user
+    deploys after the comparison (``compare --write-config``). A probability selector
+    keeps ``p > 0.5``."""
+    from ..tuning.thresholds import fit_gated_thresholds, fit_thresholds
+
+    if fit_min_confidence:
+        check_gate_fit(p.voice)
+    base = [recording_selector_frames(rec, p) for rec in recordings]
+    speech, sq = [b["speech"] for b in base], [b["error"].square() for b in base]
+    weights = torch.tensor([r.weight for r in recordings], dtype=torch.float64)
+    ratios, gates = _decision_inputs(p, recordings, fit_min_confidence)
+    if gates is not None:
+        low, high, c = fit_gated_thresholds(ratios, gates, speech, sq, weights, p.frame_s,
+                                            objective, lam, min_recall=min_recall)
+        p = p.replace(min_confidence=c)
+    elif get_selector(p.voice).probability:
+        low, high = DECISION
+    else:
+        low, high = fit_thresholds(ratios, speech, sq, weights, p.frame_s, objective, lam,
+                                   min_recall=min_recall)
+    return p.replace(low=max(low, 0.0), high=min(high, OPEN_HIGH))

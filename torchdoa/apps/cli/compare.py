@@ -46,6 +46,10 @@ def add_arguments(p) -> None:
     p.add_argument("--min-recall", type=float, default=0.0,
                    help="the per-fold fits' floor on the training recordings' sigma-weighted "
                         "recall (default 0: none; the grid's robust rule uses 0.7)")
+    p.add_argument("--write-config", type=Path,
+                   help="--weightings with one timing and one frame size: write that "
+                        "configuration with its thresholds (and fitted gate) fitted on every "
+                        "recording by the folds' rule, the held-out figures in its header")
     p.add_argument("--focus", help="recordings whose held-out MAE --weightings prints on "
                                    "their own (default: those of the highest weight)")
 
@@ -90,11 +94,15 @@ def _weightings(args, ds, base) -> int:
     from ...io.reports import jsonable
 
     recs = ds.split(args.split)
+    names = [w.strip() for w in args.weightings.split(",")]
+    frames = number_list(args.frames, "--frames")
+    if args.write_config and (len(names) != 1 or len(frames) != 1):
+        raise ValueError("--write-config writes one configuration: give one --weightings "
+                         "timing and one --frames size")
     top = max(r.weight for r in recs)
     focus = ([f.strip() for f in args.focus.split(",")] if args.focus
              else [r.id for r in recs if r.weight == top])
-    rows = compare_weightings(recs, base, [w.strip() for w in args.weightings.split(",")],
-                              number_list(args.frames, "--frames"), args.objective, args.lam,
+    rows = compare_weightings(recs, base, names, frames, args.objective, args.lam,
                               args.tolerance, weighting_steps=args.weighting_steps,
                               weighting_extra=extra_recordings(args.weighting_extra, ds,
                                                                "--weighting-extra"),
@@ -111,4 +119,36 @@ def _weightings(args, ds, base) -> int:
             if r.min_confidence_by_recording:
                 gates = ", ".join(f"{k} {v:.3g}" for k, v in r.min_confidence_by_recording.items())
                 print(f"{r.weighting} at {r.frame_s:.2f} s: min_confidence fitted per fold: {gates}")
+    if args.write_config:
+        _write_config(args, recs, base.replace(timing=names[0], frame_s=frames[0]), rows[0])
     return 0
+
+
+def _write_config(args, recs, p, row) -> None:
+    import math
+
+    from ...experiments.compare import deployed_params
+    from ...io.config import save_params
+
+    deployed = deployed_params(recs, p, args.objective, args.lam, args.fit_min_confidence,
+                               args.min_recall)
+    from ...weightings import get_weighting
+
+    each = ", ".join(f"{k} {v:.2f}" for k, v in row.mae_by_recording.items())
+    flags = (f"--weightings {p.timing} --frames {p.frame_s:g} --voice {p.voice} "
+             f"--confidence-timing {p.confidence_timing} --objective {args.objective}"
+             + (" --fit-min-confidence" if args.fit_min_confidence else "")
+             + (f" --min-recall {args.min_recall:g}" if args.min_recall else "")
+             + "".join(f" --weighting-extra {e}" for e in args.weighting_extra or []))
+    fitted = "thresholds" + (", gate" if args.fit_min_confidence else "") + (
+        " and network" if get_weighting(p.timing).needs_model else "")
+    save_params(deployed, args.write_config, "\n".join([
+        f"torchdoa compare {args.dataset or ''} {flags}",
+        f"Held out (leave-one-recording-out over {len(recs)} recordings, {fitted} fitted per fold):",
+        f"  F1 {row.f1:.3f}, MSE {row.mse:.4f} rad^2 (RMSE {math.degrees(math.sqrt(row.mse)):.1f} "
+        f"deg), MAE {row.mae_deg:.2f} deg; per recording: {each}.",
+        "The thresholds" + (" and min_confidence" if args.fit_min_confidence else "")
+        + " below are fitted on all of them by the same rule"
+        + (" (the timing's own model file)." if get_weighting(p.timing).needs_model else "."),
+    ]))
+    print(f"wrote {args.write_config}", file=sys.stderr)
