@@ -300,7 +300,28 @@ def test_phat_or_a_timing_takes_phat_where_its_peak_ratio_is_high(base):
     np.testing.assert_allclose(both.itd.numpy(), want, rtol=0, atol=1e-12)
 
 
-@pytest.mark.parametrize("timing", ["phat_or_whitened_gcc", "phat_or_learned_phat"])
+def test_agree_phat_takes_phat_where_the_two_peaks_agree():
+    """agree_phat_<timing>: each frame's ITD is plain PHAT's where its peak lag is within
+    agree_lags of the base timing's (run alone), the base's elsewhere. whitened_gcc: on
+    the fan scene it and PHAT agree on the noise alone and part from the talker's onset
+    (the packaged network was not trained on this scene and agrees with PHAT throughout;
+    its agree_phat runs in the stream test below)."""
+    base = "whitened_gcc"
+    audio = scene(0.0)
+    options = dict(frame_s=0.2, step=0.5, agree_lags=1)
+    both = Pipeline(Params(timing=f"agree_phat_{base}", **options), FS, torch.float64).estimate(audio)
+    phat = Pipeline(Params(timing="phat", **options), FS, torch.float64).estimate(audio)
+    alone = Pipeline(Params(timing=base, **options), FS, torch.float64).estimate(audio)
+    agree = np.abs(phat.itd.numpy() - alone.itd.numpy()) * FS <= 1 + 1e-6
+    assert 0 < agree.sum() < len(agree)  # both branches are taken
+    want = np.where(agree, phat.itd.numpy(), alone.itd.numpy())
+    np.testing.assert_allclose(both.itd.numpy(), want, rtol=0, atol=1e-12)
+    with pytest.raises(ValueError, match="agree_lags"):
+        Params(agree_lags=-1)
+
+
+@pytest.mark.parametrize("timing", ["phat_or_whitened_gcc", "phat_or_learned_phat",
+                                    "agree_phat_whitened_gcc", "agree_phat_learned_phat"])
 def test_phat_or_stream_rows_equal_estimate(timing, kemar):
     rec = kemar.recordings[4]
     params = Params(timing=timing, frame_s=0.2, step=0.5, ear_distance_m=kemar.ear_distance_m)

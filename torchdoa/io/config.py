@@ -55,6 +55,9 @@ class Params:
     whiten_loading: float = 0.01
     # learned_phat: path of a saved band-weighting network; empty means the packaged one.
     weighting_model: str = ""
+    # agree_phat_<timing>: PHAT's correlation where its peak lag is within this many lags
+    # of the timing's (1: the same lag or its neighbour, one peak), the timing's elsewhere.
+    agree_lags: int = 1
     # <timing>+integrated: the time constant of the sum of confident frames' correlations.
     integrate_tc_s: float = 1.0
     # The talker tracker (functional/tracking.py): hold through pauses, random walk of a
@@ -116,6 +119,8 @@ class Params:
             raise ValueError(f"track_ego_suppress must be in [0, 1], got {self.track_ego_suppress!r}")
         if not 0.0 <= self.track_min_weight <= 1.0:
             raise ValueError(f"track_min_weight must be in [0, 1], got {self.track_min_weight!r}")
+        if self.agree_lags < 0:
+            raise ValueError(f"agree_lags must be >= 0, got {self.agree_lags}")
         if self.scot_width < 0:
             raise ValueError(f"scot_width must be >= 0, got {self.scot_width}")
         if not (math.isfinite(self.history_s) and self.history_s > 0):

@@ -1,11 +1,11 @@
 """Timing methods (correlation weightings) by name: one file per method and a registry.
 
 >>> sorted(WEIGHTINGS)  # doctest: +NORMALIZE_WHITESPACE
-['cc', 'learned_phat', 'learned_phat+integrated', 'noise_subtracted_phat',
- 'noise_subtracted_phat+integrated', 'phat', 'phat+integrated', 'phat_beta',
- 'phat_or_learned_phat', 'phat_or_snr_weighted_phat', 'phat_or_whitened_gcc', 'scot',
- 'snr_weighted_phat', 'snr_weighted_phat+integrated', 'whitened_gcc',
- 'whitened_gcc+integrated', 'xcorr']
+['agree_phat_learned_phat', 'agree_phat_whitened_gcc', 'cc', 'learned_phat',
+ 'learned_phat+integrated', 'noise_subtracted_phat', 'noise_subtracted_phat+integrated',
+ 'phat', 'phat+integrated', 'phat_beta', 'phat_or_learned_phat',
+ 'phat_or_snr_weighted_phat', 'phat_or_whitened_gcc', 'scot', 'snr_weighted_phat',
+ 'snr_weighted_phat+integrated', 'whitened_gcc', 'whitened_gcc+integrated', 'xcorr']
 
 A new weighting is a :class:`Weighting` subclass and one :func:`register_weighting`
 call; the pipeline, the searches and the streaming module then take it by name.
@@ -22,7 +22,7 @@ from .phat import PHAT
 from .phat_beta import PHATBeta
 from .scot import SCOT
 from .snr_weighted_phat import SNRWeightedPHAT
-from .sure_phat import phat_or
+from .sure_phat import agree_phat, phat_or
 from .whitened_gcc import WhitenedGCC
 from .xcorr import CrossCorrelation
 
@@ -50,7 +50,7 @@ for _cls in (CrossCorrelation, PlainGCC, PHAT, SCOT, PHATBeta, NoiseSubtractedPH
              SNRWeightedPHAT, WhitenedGCC, LearnedPHAT, integrated(PHAT), integrated(WhitenedGCC),
              integrated(SNRWeightedPHAT), integrated(NoiseSubtractedPHAT),
              integrated(LearnedPHAT), phat_or(LearnedPHAT), phat_or(WhitenedGCC),
-             phat_or(SNRWeightedPHAT)):
+             phat_or(SNRWeightedPHAT), agree_phat(LearnedPHAT), agree_phat(WhitenedGCC)):
     register_weighting(_cls)
 
 __all__ = ["Weighting", "NoiseAware", "WEIGHTINGS", "register_weighting", "get_weighting"]

@@ -1,4 +1,5 @@
-"""PHAT where PHAT is sure, another timing elsewhere: ``phat_or_<timing>``.
+"""PHAT where PHAT is sure, another timing elsewhere: ``phat_or_<timing>``; PHAT where
+it agrees with the other timing: ``agree_phat_<timing>``.
 
 Per frame, the correlation is plain GCC-PHAT's when PHAT's peak ratio
 (:func:`~torchdoa.functional.itd.peak_ratio`) exceeds ``min_confidence`` (the same
@@ -9,6 +10,13 @@ they broaden the peak where PHAT was already right (quiet recordings lose 1-4 de
 MAE), and behind the confidence gate PHAT's sure frames are its accurate ones. The
 base runs on every frame, so its state (the causal noise estimate) is the same as
 when it runs alone and offline equals streaming frame by frame.
+
+``agree_phat_<timing>`` asks the other timing instead of PHAT's peak shape: where the
+two peaks lie within ``agree_lags`` lags of each other they found the same source, and
+PHAT's correlation (the sharper peak, the finer sub-sample refinement) is taken; where
+they disagree the other timing's, which is the one trained or built against the
+robot's noise. PHAT's clear peak on the noise (the case ``phat_or`` trusts) is a
+disagreement, so it goes to the other timing.
 """
 from typing import Tuple, Type
 
@@ -16,27 +24,19 @@ import torch
 from torch import Tensor
 
 from ..functional.framing import FrameGeometry
-from ..functional.itd import MIN_CONFIDENCE, gcc_from_spectra, peak_ratio
+from ..functional.itd import MIN_CONFIDENCE, gcc_from_spectra, peak_lag, peak_ratio
 from .base import Weighting, Wrapped, wrapped
 
 
-class SurePHAT(Wrapped):
-    """Base of the ``phat_or_<timing>`` methods; :func:`phat_or` makes one per timing."""
-
-    def __init__(self, geometry: FrameGeometry, min_confidence: float = MIN_CONFIDENCE,
-                 **base_options):
-        super().__init__(geometry, **base_options)
-        self.min_confidence = float(min_confidence)
+class PHATSwitch(Wrapped):
+    """PHAT's correlation or the base timing's per frame, by :meth:`choose`."""
 
     def state_width(self) -> int:
         return self.base_width
 
     def choose(self, spectra: Tensor, basis: Tensor, other: Tensor) -> Tensor:
-        """``(..., frames, 2K + 1)``: PHAT's correlation where its peak ratio exceeds
-        ``min_confidence``, ``other`` elsewhere."""
-        phat = gcc_from_spectra(spectra, basis, "phat")
-        sure = peak_ratio(phat) > self.min_confidence
-        return torch.where(sure.unsqueeze(-1), phat, other)
+        """``(..., frames, 2K + 1)``: PHAT's correlation or ``other``, per frame."""
+        raise NotImplementedError
 
     def correlation(self, frames: Tensor, spectra: Tensor, basis: Tensor) -> Tensor:
         return self.choose(spectra, basis, self.base.correlation(frames, spectra, basis))
@@ -47,8 +47,47 @@ class SurePHAT(Wrapped):
         return self.choose(spectra, basis, corr), carried
 
 
+class SurePHAT(PHATSwitch):
+    """Base of the ``phat_or_<timing>`` methods; :func:`phat_or` makes one per timing."""
+
+    def __init__(self, geometry: FrameGeometry, min_confidence: float = MIN_CONFIDENCE,
+                 **base_options):
+        super().__init__(geometry, **base_options)
+        self.min_confidence = float(min_confidence)
+
+    def choose(self, spectra: Tensor, basis: Tensor, other: Tensor) -> Tensor:
+        """PHAT's correlation where its peak ratio exceeds ``min_confidence``, ``other``
+        elsewhere."""
+        phat = gcc_from_spectra(spectra, basis, "phat")
+        sure = peak_ratio(phat) > self.min_confidence
+        return torch.where(sure.unsqueeze(-1), phat, other)
+
+
 def phat_or(base: Type[Weighting]) -> Type[Weighting]:
     """The timing ``phat_or_<base.name>`` (module docstring)."""
     return wrapped(SurePHAT, base, f"phat_or_{base.name}", "min_confidence",
                    f"PHAT where PHAT is sure, ``{base.name}`` elsewhere (module docstring).",
                    f"PHATOr{base.__name__}", needs_spectra=True, stateful=base.stateful)
+
+
+class AgreePHAT(PHATSwitch):
+    """Base of the ``agree_phat_<timing>`` methods; :func:`agree_phat` makes one per timing."""
+
+    def __init__(self, geometry: FrameGeometry, agree_lags: int = 1, **base_options):
+        super().__init__(geometry, **base_options)
+        self.agree_lags = float(agree_lags)
+
+    def choose(self, spectra: Tensor, basis: Tensor, other: Tensor) -> Tensor:
+        """PHAT's correlation where its refined peak lag is within ``agree_lags`` of
+        ``other``'s, ``other`` elsewhere."""
+        phat = gcc_from_spectra(spectra, basis, "phat")
+        agree = (peak_lag(phat) - peak_lag(other)).abs() <= self.agree_lags + 1e-6
+        return torch.where(agree.unsqueeze(-1), phat, other)
+
+
+def agree_phat(base: Type[Weighting]) -> Type[Weighting]:
+    """The timing ``agree_phat_<base.name>`` (module docstring)."""
+    return wrapped(AgreePHAT, base, f"agree_phat_{base.name}", "agree_lags",
+                   f"PHAT where it agrees with ``{base.name}``, ``{base.name}`` elsewhere "
+                   "(module docstring).", f"AgreePHAT{base.__name__}", needs_spectra=True,
+                   stateful=base.stateful)

@@ -42,6 +42,9 @@ PARAM_FLAGS = {
     "--min-confidence": ("min_confidence", float,
                          "srmr+confidence, learned+confidence: the confidence a frame must exceed; "
                          "phat_or_<timing>: the PHAT peak ratio above which PHAT is taken"),
+    "--agree-lags": ("agree_lags", int,
+                     "agree_phat_<timing>: PHAT is taken where its peak lag is within this many "
+                     "lags of the timing's (default 1)"),
     "--min-speech-probability": ("min_speech_probability", float,
                                  "srmr+silero, srmr+confidence+silero: the silero-vad speech "
                                  "probability a frame must exceed (default 0.5)"),
