@@ -20,7 +20,7 @@
    (seed 100, heads turning too), its choice run on the seed-200 scenes (held out).
 
     python benchmarks/bench_track.py [--dataset ../shared/data/kemar-dev] [--scenes 8] \
-        [--candidates 256] [--bases configs/paper_best.toml,configs/robot_noise.toml] \
+        [--candidates 256] [--bases configs/paper_best.toml,configs/robot_noise_whitened.toml] \
         [--space configs/track_space_gates.toml]
 """
 import argparse
@@ -221,7 +221,7 @@ def main():
     ap.add_argument("--dataset", type=Path, default=DEFAULT)
     ap.add_argument("--scenes", type=int, default=8)
     ap.add_argument("--candidates", type=int, default=0, help="run the track search with this many")
-    ap.add_argument("--bases", default="configs/paper_best.toml,configs/robot_noise.toml")
+    ap.add_argument("--bases", default="configs/paper_best.toml,configs/robot_noise_whitened.toml")
     ap.add_argument("--space", type=Path, default=None,
                     help="the search's [track] space (default configs/track_space.toml's; "
                          "configs/track_space_gates.toml searches the selector too)")

@@ -345,6 +345,8 @@ def test_compare_weightings_fits_the_own_gate_per_fold(example):
     assert any(c > 1.0 for c in row.min_confidence_by_recording.values())
     with pytest.raises(ValueError, match="confidence-gated selector"):
         compare_weightings(recs, base.replace(voice="srmr"), ["phat"], [0.2], fit_min_confidence=True)
+    with pytest.raises(ValueError, match="reads min_confidence itself"):
+        compare_weightings(recs, base, ["phat_or_whitened_gcc"], [0.2], fit_min_confidence=True)
 
 
 def test_compare_write_config_fits_the_gate_on_every_recording(example, tmp_path, capsys):

@@ -264,7 +264,7 @@ def test_evaluate_robot_noise_config_on_the_example():
         assert out.returncode == 0, out.stderr
         got = json.loads(out.stdout)
         params = load_params(CONFIGS / "robot_noise.toml").replace(ear_distance_m=d)
-        assert params.timing == "whitened_gcc"
+        assert (params.timing, params.confidence_timing) == ("learned_phat", "own")
         ref = Pipeline(params, ds.sample_rate).evaluate(ds.split("train"))
         assert [r["f1"] for r in got["recordings"]] == pytest.approx(
             [r.f1 for r in ref.recordings])

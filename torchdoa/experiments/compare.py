@@ -200,8 +200,13 @@ def has_confidence_gate(sel: str) -> bool:
     return issubclass(cls, ConfidenceGated)
 
 
-def check_gate_fit(sel: str) -> None:
-    """A clear error unless the gate of ``sel`` can be fitted per fold."""
+def check_gate_fit(sel: str, timings: Sequence[str] = ()) -> None:
+    """A clear error unless the gate of ``sel`` can be fitted per fold (with each of
+    ``timings``)."""
+    for t in timings:
+        if "min_confidence" in get_weighting(t).options:
+            raise ValueError(f"the timing {t!r} reads min_confidence itself (PHAT where PHAT is "
+                             "sure), so fitting the gate's would move its switch too")
     if not has_confidence_gate(sel):
         raise ValueError(f"fitting min_confidence needs a confidence-gated selector "
                          f"(srmr+confidence, srmr+confidence+silero), not {sel!r}")
@@ -358,7 +363,7 @@ def compare_weightings(recordings: Sequence[Recording], params: Params, weightin
                          "selector's model would need training per fold: pick a selector "
                          "without a model (srmr, po, srmr_causal, confidence...)")
     if fit_min_confidence:
-        check_gate_fit(params.voice)
+        check_gate_fit(params.voice, weightings)
     if len(recordings) < 2:
         raise ValueError("leave-one-recording-out needs at least 2 recordings")
     fs = recordings[0].sample_rate
@@ -460,7 +465,7 @@ def deployed_params(recordings: Sequence[Recording], p: Params, objective: str =
     from ..tuning.thresholds import fit_gated_thresholds, fit_thresholds
 
     if fit_min_confidence:
-        check_gate_fit(p.voice)
+        check_gate_fit(p.voice, [p.timing])
     base = [recording_selector_frames(rec, p) for rec in recordings]
     speech, sq = [b["speech"] for b in base], [b["error"].square() for b in base]
     weights = torch.tensor([r.weight for r in recordings], dtype=torch.float64)
