@@ -279,6 +279,8 @@ def test_threshold_rule_errors(tmp_path, capsys):
         assert "K >= 2" in capsys.readouterr().err
     assert main(["optimize", "--method", "tpe", "--trials", "2", "--smooth-framing", "1"]) == 2
     assert "--smooth-framing" in capsys.readouterr().err
+    assert main(["optimize", "--method", "grid", "--validate", "none", "--smooth-framing", "1"]) == 2
+    assert "needs --validate" in capsys.readouterr().err
 
 
 def test_optimize_threshold_quantiles_reports_its_rule(tmp_path, capsys):

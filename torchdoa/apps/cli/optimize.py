@@ -389,6 +389,9 @@ def _threshold_rule(args) -> None:
     if args.smooth_framing < 0 or (args.smooth_framing and args.method != "grid"):
         raise ValueError("--smooth-framing R takes R >= 0 and works with --method grid, got "
                          f"{args.smooth_framing}")
+    if args.smooth_framing and args.validate == "none":
+        raise ValueError("--smooth-framing smooths the cross-validated ranking: it needs "
+                         "--validate loo, kfold:K or split, not none")
     if args.threshold_quantiles and (args.method != "grid" or args.threshold_quantiles < 2):
         raise ValueError("--threshold-quantiles K takes K >= 2 and works with --method grid "
                          f"(its threshold pairs), got {args.threshold_quantiles}")
