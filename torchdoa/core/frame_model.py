@@ -208,7 +208,7 @@ class FrameModel(nn.Module):
 
         ``timings``, ``voices``: indices of the methods to compute (default all), for
         a lattice that already holds the others. A selector that reads the timing's own
-        confidence gets it in its rows (the model's one timing is then computed too);
+        confidence gets it in its rows (exactly one timing must then be computed);
         ``timing_confidence=False`` leaves its placeholder, for a lattice that fills it
         in later (:func:`with_timing_confidence`).
 
@@ -224,8 +224,6 @@ class FrameModel(nn.Module):
         ti = list(range(len(self.weightings))) if timings is None else list(timings)
         vi = list(range(len(self.selectors))) if voices is None else list(voices)
         own = timing_confidence and any(self.reads_timing[i] for i in vi)
-        if own and not ti and len(self.weightings) == 1:
-            ti = [0]
         if own and len(ti) != 1:
             names = [self.voice_names[i] for i in vi if self.reads_timing[i]]
             raise ValueError(f"the selectors {names} read the timing method's own confidence "
@@ -269,8 +267,6 @@ class FrameModel(nn.Module):
         tau_out, conf_out = stacked(taus), stacked(confs)
         if own:
             row_out = self.with_timing_confidence(row_out, conf_out[0], vi)
-        if timings is not None and own and not timings:
-            tau_out, conf_out = tau_out[:0], conf_out[:0]
         return tau_out, row_out, conf_out
 
     def with_timing_confidence(self, rows: List[Tensor], confidence: Tensor,

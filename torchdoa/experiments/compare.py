@@ -228,11 +228,15 @@ def gate_inputs(p: Params, recordings: Sequence[Recording],
     (``min_confidence`` 1) and its gate's confidence (the ``confidence`` selector's
     ratio, of the same ``confidence_timing``), ``(frames,)`` each, with the timing's
     model ``weighting`` where it takes one: what :func:`fold_decision` fits from (a
-    gated ratio at ``c >= 1`` is the floor's where the gate exceeds ``c``)."""
+    gated ratio at ``c >= 1`` is the floor's where the gate exceeds ``c``). An own gate
+    is the track's ``confidence``, so one run of the timing gives both."""
     fs = recordings[0].sample_rate
     floor = Pipeline(p.replace(min_confidence=1.0), fs, weighting=weighting)
-    gate = Pipeline(p.replace(voice="confidence"), fs, weighting=weighting)
     with torch.no_grad():
+        if p.confidence_timing == OWN_TIMING:
+            tracks = [floor.estimate(r.audio) for r in recordings]
+            return [t.ratio.double() for t in tracks], [t.confidence.double() for t in tracks]
+        gate = Pipeline(p.replace(voice="confidence"), fs, weighting=weighting)
         return ([floor.features(r.audio)[1].double() for r in recordings],
                 [gate.features(r.audio)[1].double() for r in recordings])
 

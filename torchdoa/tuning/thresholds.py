@@ -33,13 +33,11 @@ def candidate_pairs(ratios: Sequence[torch.Tensor], n: int = 11) -> torch.Tensor
     return torch.stack([lo[keep] - 1e-12 * lo[keep].abs(), hi[keep]], 1)
 
 
-def pair_objective(ratios: Sequence[torch.Tensor], speech: Sequence[torch.Tensor],
-                   sq_err: Sequence[torch.Tensor], pairs: torch.Tensor, weights: torch.Tensor,
-                   frame_s: float, objective: str = "joint", lam: float = 0.5,
-                   min_recall: float = 0.0) -> torch.Tensor:
-    """``(P,)`` ``objective`` of every ``(P, 2)`` (low, high) pair over the given
-    recordings (each ``(frames,)``), ``+inf`` where the sigma-weighted recall is below
-    ``min_recall`` (:func:`~torchdoa.tuning.validation.floor_f1`)."""
+def pair_objectives(ratios: Sequence[torch.Tensor], speech: Sequence[torch.Tensor],
+                    sq_err: Sequence[torch.Tensor], pairs: torch.Tensor, weights: torch.Tensor,
+                    frame_s: float, lam: float = 0.5) -> Dict[str, torch.Tensor]:
+    """The objectives (:func:`~torchdoa.functional.metrics.objectives_from_counts`) of
+    every ``(P, 2)`` (low, high) pair over the given recordings (each ``(frames,)``)."""
     counts = [pair_counts(r.double(), s, e.double().unsqueeze(0), pairs[:, 0].contiguous(),
                           pairs[:, 1].contiguous())
               for r, s, e in zip(ratios, speech, sq_err, strict=True)]
@@ -48,7 +46,16 @@ def pair_objective(ratios: Sequence[torch.Tensor], speech: Sequence[torch.Tensor
                                  torch.stack([c["tp"] for c in counts], -1),
                                  torch.stack([c["sse"][0] for c in counts], -1),
                                  weights, frame_s, lam)
-    return floor_f1(obj, 0.0, min_recall, weights)[objective]
+    return obj
+
+
+def floored(obj: Dict[str, torch.Tensor], objective: str, min_recall: float,
+            weights: torch.Tensor) -> torch.Tensor:
+    """``(P,)`` ``objective`` of :func:`pair_objectives`, ``+inf`` where the
+    sigma-weighted recall is below ``min_recall`` while some pair meets it
+    (:func:`~torchdoa.tuning.validation.floor_f1`; no pair meeting it: unfloored)."""
+    value = floor_f1(obj, 0.0, min_recall, weights)[objective]
+    return value if bool(torch.isfinite(value).any()) else obj[objective]
 
 
 def fit_thresholds(ratios: Sequence[torch.Tensor], speech: Sequence[torch.Tensor],
@@ -58,9 +65,8 @@ def fit_thresholds(ratios: Sequence[torch.Tensor], speech: Sequence[torch.Tensor
     """The candidate (low, high) with the best ``objective`` over the given recordings
     (none below the recall floor ``min_recall``, while one is above it)."""
     pairs = candidate_pairs(ratios, n_quantiles)
-    obj = pair_objective(ratios, speech, sq_err, pairs, weights, frame_s, objective, lam, min_recall)
-    if min_recall > 0 and not bool(torch.isfinite(obj).any()):
-        obj = pair_objective(ratios, speech, sq_err, pairs, weights, frame_s, objective, lam)
+    obj = floored(pair_objectives(ratios, speech, sq_err, pairs, weights, frame_s, lam),
+                  objective, min_recall, weights)
     best = int(torch.argmin(obj))
     return float(pairs[best, 0]), float(pairs[best, 1])
 
@@ -93,17 +99,14 @@ def fit_gated_thresholds(ratios: Sequence[torch.Tensor], gates: Sequence[torch.T
     pooled = torch.cat([g.double()[s] for g, s in zip(gates, speech, strict=True)])
     levels = [1.0] + (torch.quantile(pooled, torch.tensor(quantiles, dtype=torch.float64)).tolist()
                       if pooled.numel() else [])
-    best, value = (0.0, math.inf, 1.0), math.inf
-    for floor in (min_recall, 0.0) if min_recall > 0 else (0.0,):
-        for c in levels:
-            kept = [gated(r.double(), g.double(), c) for r, g in zip(ratios, gates, strict=True)]
-            obj = pair_objective(kept, speech, sq_err, pairs, weights, frame_s, objective, lam, floor)
-            k = int(torch.argmin(obj))
-            if float(obj[k]) < value:
-                best, value = (float(pairs[k, 0]), float(pairs[k, 1]), float(c)), float(obj[k])
-        if math.isfinite(value):
-            break
-    return best
+    objs = [pair_objectives([gated(r.double(), g.double(), c)
+                             for r, g in zip(ratios, gates, strict=True)],
+                            speech, sq_err, pairs, weights, frame_s, lam) for c in levels]
+    # The recall floor over every (gate, pair) candidate at once, as fit_thresholds' over pairs.
+    stacked = {k: torch.stack([o[k] for o in objs]) for k in objs[0]}
+    value = floored(stacked, objective, min_recall, weights)  # (gates, P)
+    g, k = divmod(int(torch.argmin(value)), pairs.size(0))
+    return float(pairs[k, 0]), float(pairs[k, 1]), float(levels[g])
 
 
 def fit_without(i: int, ratios: Sequence[torch.Tensor], speech: Sequence[torch.Tensor],

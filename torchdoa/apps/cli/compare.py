@@ -129,11 +129,11 @@ def _write_config(args, recs, p, row) -> None:
 
     from ...experiments.compare import deployed_params
     from ...io.config import save_params
+    from ...weightings import get_weighting
 
     deployed = deployed_params(recs, p, args.objective, args.lam, args.fit_min_confidence,
                                args.min_recall)
-    from ...weightings import get_weighting
-
+    trained = get_weighting(p.timing).needs_model
     each = ", ".join(f"{k} {v:.2f}" for k, v in row.mae_by_recording.items())
     flags = (f"--weightings {p.timing} --frames {p.frame_s:g} --voice {p.voice} "
              f"--confidence-timing {p.confidence_timing} --objective {args.objective}"
@@ -141,7 +141,7 @@ def _write_config(args, recs, p, row) -> None:
              + (f" --min-recall {args.min_recall:g}" if args.min_recall else "")
              + "".join(f" --weighting-extra {e}" for e in args.weighting_extra or []))
     fitted = "thresholds" + (", gate" if args.fit_min_confidence else "") + (
-        " and network" if get_weighting(p.timing).needs_model else "")
+        " and network" if trained else "")
     save_params(deployed, args.write_config, "\n".join([
         f"torchdoa compare {args.dataset or ''} {flags}",
         f"Held out (leave-one-recording-out over {len(recs)} recordings, {fitted} fitted per fold):",
@@ -149,6 +149,6 @@ def _write_config(args, recs, p, row) -> None:
         f"deg), MAE {row.mae_deg:.2f} deg; per recording: {each}.",
         "The thresholds" + (" and min_confidence" if args.fit_min_confidence else "")
         + " below are fitted on all of them by the same rule"
-        + (" (the timing's own model file)." if get_weighting(p.timing).needs_model else "."),
+        + (" (the timing's own model file)." if trained else "."),
     ]))
     print(f"wrote {args.write_config}", file=sys.stderr)
