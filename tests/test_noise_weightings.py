@@ -318,12 +318,25 @@ def test_agree_phat_takes_phat_where_the_two_peaks_agree():
     np.testing.assert_allclose(both.itd.numpy(), want, rtol=0, atol=1e-12)
     with pytest.raises(ValueError, match="agree_lags"):
         Params(agree_lags=-1)
+    # Its confidence: the chosen correlation's peak ratio, or the base's on every frame.
+    chosen = np.where(agree, phat.confidence.numpy(), alone.confidence.numpy())
+    np.testing.assert_allclose(both.confidence.numpy(), chosen, rtol=1e-12)
+    assert not np.allclose(chosen, alone.confidence.numpy())
+    based = Pipeline(Params(timing=f"agree_phat_{base}", switch_confidence="base", **options), FS,
+                     torch.float64).estimate(audio)
+    np.testing.assert_allclose(based.itd.numpy(), both.itd.numpy(), rtol=0, atol=0)
+    np.testing.assert_allclose(based.confidence.numpy(), alone.confidence.numpy(), rtol=1e-12)
+    with pytest.raises(ValueError, match="switch_confidence"):
+        Params(switch_confidence="phat")
 
 
-@pytest.mark.parametrize("timing", ["phat_or_whitened_gcc", "phat_or_learned_phat",
-                                    "agree_phat_whitened_gcc", "agree_phat_learned_phat"])
-def test_phat_or_stream_rows_equal_estimate(timing, kemar):
+@pytest.mark.parametrize("timing,switch_confidence", [
+    ("phat_or_whitened_gcc", "chosen"), ("phat_or_learned_phat", "base"),
+    ("agree_phat_whitened_gcc", "chosen"), ("agree_phat_learned_phat", "chosen"),
+    ("agree_phat_learned_phat", "base")])
+def test_phat_or_stream_rows_equal_estimate(timing, switch_confidence, kemar):
     rec = kemar.recordings[4]
-    params = Params(timing=timing, frame_s=0.2, step=0.5, ear_distance_m=kemar.ear_distance_m)
+    params = Params(timing=timing, frame_s=0.2, step=0.5, ear_distance_m=kemar.ear_distance_m,
+                    switch_confidence=switch_confidence)
     # As for the bases alone: float32 noise sums, block against frame by frame.
     assert_stream_rows_equal_estimate(params, rec.audio[:, :8 * FS].float(), FS, 1e-4)

@@ -26,7 +26,7 @@ import torch
 from torch import Tensor, nn
 
 from ..functional.framing import FrameGeometry, check_finite, frame_signal, history_frames
-from ..functional.itd import frame_spectra, lag_basis, max_lag, peak_lag, peak_ratio
+from ..functional.itd import frame_spectra, lag_basis, max_lag, peak_lag
 from ..functional.voice import mono_mix
 from ..io.config import Params
 from ..selectors import get_selector
@@ -171,9 +171,9 @@ class FrameModel(nn.Module):
         confidences: List[Tensor] = []
         carried: List[Tensor] = []
         for i, w in enumerate(self.weightings):
-            corr, after = w.sequence(frames, spectra, basis, states[i])
+            corr, confidence, after = w.scored_sequence(frames, spectra, basis, states[i])
             taus.append(peak_lag(corr) / float(self.sample_rate))
-            confidences.append(peak_ratio(corr))
+            confidences.append(confidence)
             carried.append(after)
         rows: List[Tensor] = []
         for s in self.selectors:
@@ -252,11 +252,12 @@ class FrameModel(nn.Module):
             hist = empty if history is None else history[..., start:start + block, :].to(
                 frames.dtype).contiguous()
             spectra = frame_spectra(blk) if spectra_needed else empty
-            out = [w.sequence(blk, spectra, basis, st) for w, st in zip(weightings, states, strict=True)]
+            out = [w.scored_sequence(blk, spectra, basis, st)
+                   for w, st in zip(weightings, states, strict=True)]
             if blk.size(-3):
-                states = [after[..., -1, :] for _, after in out]
-            taus.append([peak_lag(corr) / float(self.sample_rate) for corr, _ in out])
-            confs.append([peak_ratio(corr) for corr, _ in out])
+                states = [after[..., -1, :] for _, _, after in out]
+            taus.append([peak_lag(corr) / float(self.sample_rate) for corr, _, _ in out])
+            confs.append([conf for _, conf, _ in out])
             rows.append([s.scores(blk, spectra, basis, hist) for s in selectors])
         def stacked(parts: List[List[Tensor]]) -> Tensor:
             if not ti:

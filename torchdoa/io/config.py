@@ -12,6 +12,7 @@ from ..selectors import SELECTORS
 from ..selectors.confidence import check_confidence_timing
 from ..selectors.gated import MIN_CONFIDENCE, MIN_SPEECH_PROBABILITY
 from ..weightings import WEIGHTINGS
+from ..weightings.sure_phat import check_switch_confidence
 
 
 @dataclass(frozen=True)
@@ -58,6 +59,10 @@ class Params:
     # agree_phat_<timing>: PHAT's correlation where its peak lag is within this many lags
     # of the timing's (1: the same lag or its neighbour, one peak), the timing's elsewhere.
     agree_lags: int = 1
+    # phat_or_<timing>, agree_phat_<timing>: the confidence they report (the track's column,
+    # what an own gate reads): "chosen", the peak ratio of the correlation taken; "base", the
+    # timing's own on every frame.
+    switch_confidence: str = "chosen"
     # <timing>+integrated: the time constant of the sum of confident frames' correlations.
     integrate_tc_s: float = 1.0
     # The talker tracker (functional/tracking.py): hold through pauses, random walk of a
@@ -134,6 +139,7 @@ class Params:
             raise ValueError(f"min_speech_probability must be in [0, 1) (silero-vad's probability), "
                              f"got {self.min_speech_probability!r}")
         check_confidence_timing(self.confidence_timing)
+        check_switch_confidence(self.switch_confidence)
         if not (math.isfinite(self.noise_margin) and self.noise_margin >= 1.0):
             raise ValueError(f"noise_margin must be a number >= 1, got {self.noise_margin!r}")
         if not (math.isfinite(self.snr_floor) and 0.0 <= self.snr_floor <= 1.0):

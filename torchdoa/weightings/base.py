@@ -17,6 +17,7 @@ from typing import Dict, List, Tuple, Type
 from torch import Tensor, nn
 
 from ..functional.framing import FrameGeometry
+from ..functional.itd import peak_ratio
 
 
 class Weighting(nn.Module):
@@ -54,6 +55,16 @@ class Weighting(nn.Module):
         shape: List[int] = list(frames.shape[:-2])
         return self.correlation(frames, spectra, basis), frames.new_zeros(shape + [0])
 
+    def scored_sequence(self, frames: Tensor, spectra: Tensor, basis: Tensor,
+                        state: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
+        """:meth:`sequence` and each frame's ``(..., frames)`` confidence, the track's
+        ``confidence`` column: the peak ratio
+        (:func:`~torchdoa.functional.itd.peak_ratio`) of the correlation, unless the
+        method reads it elsewhere (a switch between two correlations may report the
+        ratio of one of them on every frame)."""
+        corr, carried = self.sequence(frames, spectra, basis, state)
+        return corr, peak_ratio(corr), carried
+
 
 class Wrapped(Weighting):
     """A timing built on another (``base_class``, e.g. ``<timing>+integrated``,
@@ -78,14 +89,14 @@ class Wrapped(Weighting):
         return corr, corr.new_zeros(corr.shape[:-1] + (0,))
 
 
-def wrapped(wrapper: Type[Wrapped], base: Type[Weighting], name: str, option: str,
+def wrapped(wrapper: Type[Wrapped], base: Type[Weighting], name: str, options: Tuple[str, ...],
             doc: str, class_name: str, **attrs) -> Type[Weighting]:
     """The class ``class_name`` of ``wrapper`` over ``base``, the timing called ``name``,
-    taking the base's options and ``option``; ``attrs`` override the rest (the base's
+    taking the base's options and ``options``; ``attrs`` override the rest (the base's
     ``needs_spectra`` and ``needs_model`` by default)."""
     body: Dict[str, object] = {"name": name, "base_class": base, "needs_spectra": base.needs_spectra,
                                "needs_model": base.needs_model,
-                               "options": tuple(dict.fromkeys(base.options + (option,))),
+                               "options": tuple(dict.fromkeys(base.options + tuple(options))),
                                "__doc__": doc}
     body.update(attrs)
     return type(class_name, (wrapper,), body)

@@ -48,6 +48,6 @@ class Integrated(Wrapped):
 
 def integrated(base: Type[Weighting]) -> Type[Weighting]:
     """The timing ``<base.name>+integrated`` (module docstring)."""
-    return wrapped(Integrated, base, f"{base.name}+integrated", "integrate_tc_s",
+    return wrapped(Integrated, base, f"{base.name}+integrated", ("integrate_tc_s",),
                    f"``{base.name}`` integrated over frames (module docstring).",
                    f"{base.__name__}Integrated")

@@ -17,6 +17,14 @@ PHAT's correlation (the sharper peak, the finer sub-sample refinement) is taken;
 they disagree the other timing's, which is the one trained or built against the
 robot's noise. PHAT's clear peak on the noise (the case ``phat_or`` trusts) is a
 disagreement, so it goes to the other timing.
+
+Either switch's confidence (the track's ``confidence`` column, what a gate with
+``confidence_timing = "own"`` reads) is by default the peak ratio of the correlation
+it chose, so one frame's is PHAT's and the next the other timing's, two scales (held
+out on kemar-dev PHAT's peak ratios run far above the network's). With
+``switch_confidence = "base"`` it is the other timing's peak ratio on every frame, as
+when that timing runs alone: the gate then keeps the frames the timing alone would
+keep, and the switch only sharpens their estimate.
 """
 from typing import Tuple, Type
 
@@ -27,9 +35,25 @@ from ..functional.framing import FrameGeometry
 from ..functional.itd import MIN_CONFIDENCE, gcc_from_spectra, peak_lag, peak_ratio
 from .base import Weighting, Wrapped, wrapped
 
+SWITCH_CONFIDENCES = ("chosen", "base")
+
+
+def check_switch_confidence(name: str) -> None:
+    """A clear error unless ``name`` is one of :data:`SWITCH_CONFIDENCES`."""
+    if name not in SWITCH_CONFIDENCES:
+        raise ValueError(f"switch_confidence must be one of {SWITCH_CONFIDENCES} ('chosen': the "
+                         "peak ratio of the correlation the switch took; 'base': the other "
+                         f"timing's on every frame), got {name!r}")
+
 
 class PHATSwitch(Wrapped):
-    """PHAT's correlation or the base timing's per frame, by :meth:`choose`."""
+    """PHAT's correlation or the base timing's per frame, by :meth:`choose`; its
+    confidence that of the chosen correlation or the base's (``switch_confidence``)."""
+
+    def __init__(self, geometry: FrameGeometry, switch_confidence: str = "chosen", **base_options):
+        super().__init__(geometry, **base_options)
+        check_switch_confidence(switch_confidence)
+        self.base_confidence = switch_confidence == "base"
 
     def state_width(self) -> int:
         return self.base_width
@@ -46,13 +70,19 @@ class PHATSwitch(Wrapped):
         corr, carried = self.base_sequence(frames, spectra, basis, state)
         return self.choose(spectra, basis, corr), carried
 
+    def scored_sequence(self, frames: Tensor, spectra: Tensor, basis: Tensor,
+                        state: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
+        corr, carried = self.base_sequence(frames, spectra, basis, state)
+        chosen = self.choose(spectra, basis, corr)
+        return chosen, peak_ratio(corr if self.base_confidence else chosen), carried
+
 
 class SurePHAT(PHATSwitch):
     """Base of the ``phat_or_<timing>`` methods; :func:`phat_or` makes one per timing."""
 
     def __init__(self, geometry: FrameGeometry, min_confidence: float = MIN_CONFIDENCE,
-                 **base_options):
-        super().__init__(geometry, **base_options)
+                 switch_confidence: str = "chosen", **base_options):
+        super().__init__(geometry, switch_confidence, **base_options)
         self.min_confidence = float(min_confidence)
 
     def choose(self, spectra: Tensor, basis: Tensor, other: Tensor) -> Tensor:
@@ -65,7 +95,8 @@ class SurePHAT(PHATSwitch):
 
 def phat_or(base: Type[Weighting]) -> Type[Weighting]:
     """The timing ``phat_or_<base.name>`` (module docstring)."""
-    return wrapped(SurePHAT, base, f"phat_or_{base.name}", "min_confidence",
+    return wrapped(SurePHAT, base, f"phat_or_{base.name}",
+                   ("min_confidence", "switch_confidence"),
                    f"PHAT where PHAT is sure, ``{base.name}`` elsewhere (module docstring).",
                    f"PHATOr{base.__name__}", needs_spectra=True, stateful=base.stateful)
 
@@ -73,8 +104,9 @@ def phat_or(base: Type[Weighting]) -> Type[Weighting]:
 class AgreePHAT(PHATSwitch):
     """Base of the ``agree_phat_<timing>`` methods; :func:`agree_phat` makes one per timing."""
 
-    def __init__(self, geometry: FrameGeometry, agree_lags: int = 1, **base_options):
-        super().__init__(geometry, **base_options)
+    def __init__(self, geometry: FrameGeometry, agree_lags: int = 1,
+                 switch_confidence: str = "chosen", **base_options):
+        super().__init__(geometry, switch_confidence, **base_options)
         self.agree_lags = float(agree_lags)
 
     def choose(self, spectra: Tensor, basis: Tensor, other: Tensor) -> Tensor:
@@ -87,7 +119,8 @@ class AgreePHAT(PHATSwitch):
 
 def agree_phat(base: Type[Weighting]) -> Type[Weighting]:
     """The timing ``agree_phat_<base.name>`` (module docstring)."""
-    return wrapped(AgreePHAT, base, f"agree_phat_{base.name}", "agree_lags",
+    return wrapped(AgreePHAT, base, f"agree_phat_{base.name}",
+                   ("agree_lags", "switch_confidence"),
                    f"PHAT where it agrees with ``{base.name}``, ``{base.name}`` elsewhere "
                    "(module docstring).", f"AgreePHAT{base.__name__}", needs_spectra=True,
                    stateful=base.stateful)

@@ -45,6 +45,10 @@ PARAM_FLAGS = {
     "--agree-lags": ("agree_lags", int,
                      "agree_phat_<timing>: PHAT is taken where its peak lag is within this many "
                      "lags of the timing's (default 1)"),
+    "--switch-confidence": ("switch_confidence", str,
+                            "phat_or_<timing>, agree_phat_<timing>: the confidence they report "
+                            "(what --confidence-timing own reads): chosen (the peak ratio of the "
+                            "correlation taken, default) or base (the timing's own on every frame)"),
     "--min-speech-probability": ("min_speech_probability", float,
                                  "srmr+silero, srmr+confidence+silero: the silero-vad speech "
                                  "probability a frame must exceed (default 0.5)"),
