@@ -317,15 +317,18 @@ def test_gated_fit_is_the_best_gate_and_band_by_hand():
 
 def test_compare_weightings_fits_the_own_gate_per_fold(example):
     """Each recording's held-out MAE is the pipeline's at its fold's fitted (low, high,
-    min_confidence), the gate reading the timing's own peak ratio."""
+    min_confidence), the gate reading the timing's own peak ratio; with ``track`` its
+    track metrics are ``evaluate --track``'s of that pipeline."""
+    from torchdoa.core.tracking import recording_track, score_recording_track, weighted_track_metrics
     from torchdoa.experiments.compare import compare_weightings, gate_inputs
     from torchdoa.tuning.thresholds import fit_gated_without, track_frames
 
     recs = example.recordings
     base = Params(ear_distance_m=example.ear_distance_m, step=0.5, voice="srmr+confidence",
-                  confidence_timing="own")
+                  confidence_timing="own", track_min_weight=0.0)
     (row,) = compare_weightings(recs, base, ["scot"], [0.2], fit_min_confidence=True,
-                                min_recall=0.5)
+                                min_recall=0.5, track=True)
+    per = []
     p = base.replace(timing="scot", frame_s=0.2)
     ratios, gates = gate_inputs(p, recs)
     weights = torch.tensor([r.weight for r in recs], dtype=torch.float64)
@@ -342,6 +345,11 @@ def test_compare_weightings_fits_the_own_gate_per_fold(example):
         err = np.degrees((track.azimuth.double()[kept] - truth[kept]).abs().numpy())
         expected = float(err.mean()) if err.size else math.inf
         assert row.mae_by_recording[rec.id] == pytest.approx(expected, rel=1e-4)
+        per.append(score_recording_track(recording_track(track, rec, p), track.times, rec))
+        assert row.track_by_recording[rec.id] == pytest.approx(per[-1], rel=1e-4, nan_ok=True)
+    assert row.track == pytest.approx(weighted_track_metrics(per, [r.weight for r in recs]),
+                                      rel=1e-4, nan_ok=True)
+    assert 0.0 < row.track["coverage"] <= 1.0  # a track was born and followed the talker
     assert any(c > 1.0 for c in row.min_confidence_by_recording.values())
     with pytest.raises(ValueError, match="confidence-gated selector"):
         compare_weightings(recs, base.replace(voice="srmr"), ["phat"], [0.2], fit_min_confidence=True)

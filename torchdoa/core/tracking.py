@@ -81,10 +81,14 @@ def track_confidence_and_yaw(track, rec) -> Tuple[Tensor, Tensor]:
     where the track has none) and the head's yaw in degrees at the frame times (from
     ``rec``'s ``REC.yaw.csv``, 0 without one), each ``(frames,)``."""
     conf = track.confidence if track.confidence is not None else torch.full_like(track.times, 100.0)
+    return conf, recording_yaw_deg(rec, track.times)
+
+
+def recording_yaw_deg(rec, times: Tensor) -> Tensor:
+    """The head's yaw in degrees at ``times`` ``(frames,)``, from ``rec``'s
+    ``REC.yaw.csv`` (0 without one): ``(frames,)`` float64."""
     yaw = getattr(rec, "yaw", None) if rec is not None else None
-    yaw_deg = yaw.at(track.times).double() if yaw is not None \
-        else torch.zeros_like(track.times, dtype=torch.float64)
-    return conf, yaw_deg
+    return yaw.at(times).double() if yaw is not None else torch.zeros_like(times, dtype=torch.float64)
 
 
 def recording_track(track, rec, params: Params = Params(), yaw_deg: Optional[Tensor] = None) -> Tensor:

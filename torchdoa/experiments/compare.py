@@ -22,6 +22,7 @@ import numpy as np
 import torch
 
 from ..core.pipeline import Pipeline
+from ..core.tracking import recording_yaw_deg, score_recording_track, track_columns, weighted_track_metrics
 from ..functional.framing import frame_geometry
 from ..functional.metrics import frame_counts, objectives_from_counts
 from ..functional.voice import OPEN_HIGH
@@ -318,6 +319,10 @@ class WeightingRow:
     compute_p99_ms: float
     # each recording's fold's fitted min_confidence (fit_min_confidence; else empty)
     min_confidence_by_recording: Dict[str, float] = field(default_factory=dict)
+    # track=True: the talker tracker over each held-out recording's frames and its
+    # fold's decisions (core/tracking.py's metrics), and their sigma-weighted means
+    track_by_recording: Dict[str, dict] = field(default_factory=dict)
+    track: Dict[str, float] = field(default_factory=dict)
 
     def markdown(self, focus: Sequence[str]) -> str:
         each = " | ".join(f"{self.mae_by_recording.get(r, math.nan):.2f}" for r in focus)
@@ -340,7 +345,7 @@ def compare_weightings(recordings: Sequence[Recording], params: Params, weightin
                        weighting_steps: int = 400, weighting_extra: Sequence[Recording] = (),
                        progress: Optional[Callable[[str], None]] = None,
                        fit_min_confidence: bool = False,
-                       min_recall: float = 0.0) -> List[WeightingRow]:
+                       min_recall: float = 0.0, track: bool = False) -> List[WeightingRow]:
     """Timing methods side by side with ``params``' selector, leave-one-recording-out:
     the selector's thresholds fitted on the other recordings for each held-out one (a
     probability selector decides ``p > 0.5``), F1, MSE and MAE as in
@@ -356,7 +361,9 @@ def compare_weightings(recordings: Sequence[Recording], params: Params, weightin
     recordings (and a selector that reads the timing's own confidence, ``confidence_timing
     = "own"``, reads that model's). ``fit_min_confidence`` and ``min_recall`` as in
     :func:`compare_selectors`: a confidence gate fitted per fold, a recall floor on the
-    fits."""
+    fits. ``track``: the talker tracker (``params``' options) runs over each held-out
+    recording's frames, with its fold's model and decisions, and is scored as
+    ``evaluate --track`` scores it."""
     from ..core.streaming import StreamingDOA, script
     from .latency import stream_recording
 
@@ -406,13 +413,28 @@ def compare_weightings(recordings: Sequence[Recording], params: Params, weightin
                                            chunk_s).chunk_compute_s * 1e3
             finally:
                 torch.set_num_threads(threads)
+            tracked = held_out_tracks(recordings, p, base, goods) if track else ({}, {})
             rows.append(WeightingRow(w, frame_s, r.f1, r.mse, r.mae_deg, r.latency_mean_s,
                                      r.n_onsets, r.n_detected, mae,
                                      float(np.median(compute)), float(np.percentile(compute, 99)),
-                                     fitted))
+                                     fitted, *tracked))
             if progress is not None:
                 progress(f"{w} at {frame_s:.2f} s: F1 {r.f1:.3f}, MSE {r.mse:.4f}")
     return rows
+
+
+def held_out_tracks(recordings: Sequence[Recording], p: Params, base: Sequence[Dict],
+                    goods: Sequence[torch.Tensor]) -> Tuple[Dict[str, dict], Dict[str, float]]:
+    """The tracker's metrics of each recording (its held-out frames ``base``, of
+    :func:`~torchdoa.tuning.selector_training.recording_selector_frames`, and good flags
+    ``goods``) and their sigma-weighted means."""
+    per = []
+    for rec, b, good in zip(recordings, base, goods, strict=True):
+        columns = track_columns(b["times"], b["azimuth"], good, b["confidence"], p,
+                                recording_yaw_deg(rec, b["times"]))
+        per.append(score_recording_track(columns, b["times"], rec))
+    return ({rec.id: m for rec, m in zip(recordings, per, strict=True)},
+            weighted_track_metrics(per, [r.weight for r in recordings]))
 
 
 def _decision_inputs(p: Params, recordings: Sequence[Recording], fit_min_confidence: bool,

@@ -36,7 +36,8 @@ def recording_selector_frames(rec: Recording, params: Params,
                               weighting: Optional[torch.nn.Module] = None) -> Dict[str, Tensor]:
     """One recording's selector features with the ITD, speech flags and azimuth error
     of each frame of ``params``' framing (its voice is ignored): ``features (frames,
-    14)``, ``error`` (rad), ``speech``, ``times``, ``azimuth`` ``(frames,)``.
+    14)``, ``error`` (rad), ``speech``, ``times``, ``azimuth``, ``confidence`` (the
+    timing's peak confidence, the track's column) ``(frames,)``.
     ``weighting``: the model of a timing method that takes one (e.g. a fold's)."""
     fs = rec.sample_rate
     # The learned selector's rows: its 13 raw features and the frame power.
@@ -45,13 +46,13 @@ def recording_selector_frames(rec: Recording, params: Params,
     audio = rec.audio.to(torch.float32)
     frames = frame_signal(audio, model.frame_length, model.hop)
     with torch.no_grad():
-        tau, rows, _ = model.features(frames, model.history(audio))
+        tau, rows, confidence = model.features(frames, model.history(audio))
     feats = selector_features(rows[0][:, :N_RAW], onset_ratio(rows[0][:, N_RAW]))
     times = frame_times(frames.size(0), model.frame_length, model.hop, fs)
     speech, truth = rec.labels.frames(times)
     az = azimuth_from_itd(tau[0], params.ear_distance_m, params.c, params.head)
     return {"features": feats, "error": (az.double() - frontal_azimuth(truth)), "speech": speech,
-            "times": times, "azimuth": az}
+            "times": times, "azimuth": az, "confidence": confidence[0]}
 
 
 def selector_dataset(recordings: Sequence[Recording], params: Params,

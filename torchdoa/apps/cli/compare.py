@@ -50,6 +50,10 @@ def add_arguments(p) -> None:
                    help="--weightings with one timing and one frame size: write that "
                         "configuration with its thresholds (and fitted gate) fitted on every "
                         "recording by the folds' rule, the held-out figures in its header")
+    p.add_argument("--track", action="store_true",
+                   help="--weightings: also run the talker tracker (the --track-* options) "
+                        "over each held-out recording with its fold's model and decisions, and "
+                        "score it as evaluate --track does (on too where the --config says track)")
     p.add_argument("--focus", help="recordings whose held-out MAE --weightings prints on "
                                    "their own (default: those of the highest weight)")
 
@@ -61,6 +65,8 @@ def run(args) -> int:
     base = resolve_params(args, ds)
     if args.weightings:
         return _weightings(args, ds, base)
+    if args.track:
+        raise ValueError("--track scores the tracker of --weightings rows: give --weightings")
     reference = None
     if args.reference:
         table = params_table(args.reference)
@@ -92,6 +98,7 @@ def run(args) -> int:
 def _weightings(args, ds, base) -> int:
     from ...experiments.compare import compare_weightings, weightings_header
     from ...io.reports import jsonable
+    from .evaluate import track_table
 
     recs = ds.split(args.split)
     names = [w.strip() for w in args.weightings.split(",")]
@@ -107,7 +114,7 @@ def _weightings(args, ds, base) -> int:
                               weighting_extra=extra_recordings(args.weighting_extra, ds,
                                                                "--weighting-extra"),
                               progress=say(args), fit_min_confidence=args.fit_min_confidence,
-                              min_recall=args.min_recall)
+                              min_recall=args.min_recall, track=args.track or base.track)
     if args.json:
         print(json.dumps({"selector": base.voice, "rows": [jsonable(vars(r)) for r in rows]}))
     else:
@@ -119,6 +126,9 @@ def _weightings(args, ds, base) -> int:
             if r.min_confidence_by_recording:
                 gates = ", ".join(f"{k} {v:.3g}" for k, v in r.min_confidence_by_recording.items())
                 print(f"{r.weighting} at {r.frame_s:.2f} s: min_confidence fitted per fold: {gates}")
+            if r.track:
+                print(f"\n{r.weighting} at {r.frame_s:.2f} s, held out:"
+                      + track_table(recs, [r.track_by_recording[x.id] for x in recs], r.track))
     if args.write_config:
         _write_config(args, recs, base.replace(timing=names[0], frame_s=frames[0]), rows[0])
     return 0
