@@ -222,3 +222,45 @@ def test_the_functional_defaults_are_the_params_defaults():
 
     assert set(DEFAULT_OPTIONS) == set(TRACK_OPTIONS)
     assert DEFAULT_OPTIONS == {k: getattr(Params(), "track_" + k) for k in TRACK_OPTIONS}
+
+
+def test_compare_searches_the_tracker_inside_each_fold():
+    """compare --track-candidates: fold i scores every candidate on the training
+    recordings selected by fold i's own thresholds and gate (fitted by hand here, the
+    frames through the pipeline, each candidate through the single-stream module), takes
+    the lowest sigma-weighted cost, and reports recording i under it."""
+    from torchdoa import Params, Pipeline, load_dataset
+    from torchdoa.core.tracking import recording_track, score_recording_track
+    from torchdoa.dataset import example_path
+    from torchdoa.experiments.compare import compare_weightings, gate_inputs
+    from torchdoa.tuning.thresholds import fit_gated_without, track_frames
+    from torchdoa.tuning.track import TRACKER_SPACE, sample_candidates, weighted_cost
+
+    ds = load_dataset(example_path())
+    recs = ds.recordings
+    base = Params(ear_distance_m=ds.ear_distance_m, step=0.5, voice="srmr+confidence",
+                  confidence_timing="own", timing="scot", frame_s=0.2, track_min_weight=0.0)
+    n = 4
+    (row,) = compare_weightings(recs, base, ["scot"], [0.2], fit_min_confidence=True,
+                                track=True, track_candidates=n, track_seed=3)
+    candidates = sample_candidates(TRACKER_SPACE, n, base, 3)
+    assert candidates[0] == base
+    ratios, gates = gate_inputs(base, recs)
+    weights = torch.tensor([r.weight for r in recs], dtype=torch.float64)
+    frames = [track_frames(Pipeline(base, r.sample_rate).estimate(r.audio), r) for r in recs]
+    speech, sq = [f["speech"] for f in frames], [f["error"].square() for f in frames]
+    picks = set()
+    for i, held in enumerate(recs):
+        low, high, c = fit_gated_without(i, ratios, gates, speech, sq, weights, 0.2, "joint")
+        fold = base.replace(low=low, high=min(high, 1e9), min_confidence=c)
+        tracks = [Pipeline(fold, r.sample_rate).estimate(r.audio) for r in recs]
+        metrics = [[score_recording_track(recording_track(tr, r, cand), tr.times, r)
+                    for tr, r in zip(tracks, recs, strict=True)] for cand in candidates]
+        others = [j for j in range(len(recs)) if j != i]
+        costs = [weighted_cost(m, [r.weight for r in recs], others) for m in metrics]
+        pick = min(range(n), key=costs.__getitem__)
+        picks.add(pick)
+        assert row.track_options_by_recording[held.id]["track_hold_s"] == candidates[pick].track_hold_s
+        assert row.track_by_recording[held.id] == pytest.approx(metrics[pick][i], rel=1e-4, abs=1e-9,
+                                                                nan_ok=True)
+    assert picks != {0}  # the search moved off the given options somewhere

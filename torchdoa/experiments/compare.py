@@ -183,13 +183,29 @@ def fold_decision(sel: str, i: int, ratios: List[torch.Tensor], speech, sq_err,
     recording's gate confidence, ``ratios`` then the selector's at the gate's floor)
     the gate's ``min_confidence`` is fitted with the thresholds on the other
     recordings; without, :func:`fold_goods` and ``nan``."""
+    goods, c = fold_decisions(sel, i, ratios, speech, sq_err, weights, frame_s, objective, lam,
+                              gates, min_recall)
+    return goods[i], c
+
+
+def fold_decisions(sel: str, i: int, ratios: List[torch.Tensor], speech, sq_err,
+                   weights: torch.Tensor, frame_s: float, objective: str, lam: float,
+                   gates: Optional[List[torch.Tensor]] = None,
+                   min_recall: float = 0.0) -> Tuple[List[torch.Tensor], float]:
+    """As :func:`fold_decision`, the good flags of every recording under fold ``i``'s
+    rule (fitted without recording ``i``): the training recordings' selection that a
+    search nested in the fold sees."""
     if gates is None:
-        return fold_goods(sel, i, ratios, speech, sq_err, weights, frame_s, objective, lam,
-                          min_recall=min_recall), math.nan
+        if get_selector(sel).probability:
+            low, high = DECISION
+        else:
+            low, high = fit_without(i, ratios, speech, sq_err, weights, frame_s, objective, lam,
+                                    min_recall)
+        return [(r > low) & (r < high) for r in ratios], math.nan
     low, high, c = fit_gated_without(i, ratios, gates, speech, sq_err, weights, frame_s,
                                      objective, lam, min_recall)
-    r = gated(ratios[i], gates[i], c)
-    return (r > low) & (r < high), c
+    rs = [gated(r, g, c) for r, g in zip(ratios, gates, strict=True)]
+    return [(r > low) & (r < high) for r in rs], c
 
 
 def has_confidence_gate(sel: str) -> bool:
@@ -323,6 +339,8 @@ class WeightingRow:
     # fold's decisions (core/tracking.py's metrics), and their sigma-weighted means
     track_by_recording: Dict[str, dict] = field(default_factory=dict)
     track: Dict[str, float] = field(default_factory=dict)
+    # track_candidates > 1: the tracker options each recording's fold chose
+    track_options_by_recording: Dict[str, dict] = field(default_factory=dict)
 
     def markdown(self, focus: Sequence[str]) -> str:
         each = " | ".join(f"{self.mae_by_recording.get(r, math.nan):.2f}" for r in focus)
@@ -345,7 +363,8 @@ def compare_weightings(recordings: Sequence[Recording], params: Params, weightin
                        weighting_steps: int = 400, weighting_extra: Sequence[Recording] = (),
                        progress: Optional[Callable[[str], None]] = None,
                        fit_min_confidence: bool = False,
-                       min_recall: float = 0.0, track: bool = False) -> List[WeightingRow]:
+                       min_recall: float = 0.0, track: bool = False,
+                       track_candidates: int = 0, track_seed: int = 0) -> List[WeightingRow]:
     """Timing methods side by side with ``params``' selector, leave-one-recording-out:
     the selector's thresholds fitted on the other recordings for each held-out one (a
     probability selector decides ``p > 0.5``), F1, MSE and MAE as in
@@ -363,7 +382,11 @@ def compare_weightings(recordings: Sequence[Recording], params: Params, weightin
     :func:`compare_selectors`: a confidence gate fitted per fold, a recall floor on the
     fits. ``track``: the talker tracker (``params``' options) runs over each held-out
     recording's frames, with its fold's model and decisions, and is scored as
-    ``evaluate --track`` scores it."""
+    ``evaluate --track`` scores it; with ``track_candidates`` N > 1 its options are
+    searched per fold (:func:`nested_tracker_search`: N candidates of
+    :data:`~torchdoa.tuning.track.TRACKER_SPACE`, ``params``' first, drawn with
+    ``track_seed``), chosen on the fold's training recordings under the fold's model
+    and thresholds."""
     from ..core.streaming import StreamingDOA, script
     from .latency import stream_recording
 
@@ -384,17 +407,18 @@ def compare_weightings(recordings: Sequence[Recording], params: Params, weightin
         for w in weightings:
             p = params.replace(timing=w, frame_s=frame_s)
             if get_weighting(w).needs_model:
-                base, decided = _trained_weighting_goods(recordings, p, weights, objective, lam,
-                                                         weighting_steps, progress,
-                                                         weighting_extra, fit_min_confidence,
-                                                         min_recall)
+                base, decided, folds = _trained_weighting_goods(
+                    recordings, p, weights, objective, lam, weighting_steps, progress,
+                    weighting_extra, fit_min_confidence, min_recall)
             else:
                 base = [recording_selector_frames(rec, p) for rec in recordings]
                 ratios, gates = _decision_inputs(p, recordings, fit_min_confidence)
-                decided = [fold_decision(p.voice, i, ratios, [b["speech"] for b in base],
-                                         [b["error"].square() for b in base], weights, frame_s,
-                                         objective, lam, gates, min_recall)
-                           for i in range(len(recordings))]
+                every = [fold_decisions(p.voice, i, ratios, [b["speech"] for b in base],
+                                        [b["error"].square() for b in base], weights, frame_s,
+                                        objective, lam, gates, min_recall)
+                         for i in range(len(recordings))]
+                decided = [(g[i], c) for i, (g, c) in enumerate(every)]
+                folds = [(base, g) for g, _ in every]
             goods = [g for g, _ in decided]
             fitted = ({rec.id: c for rec, (_, c) in zip(recordings, decided, strict=True)}
                       if fit_min_confidence else {})
@@ -413,7 +437,11 @@ def compare_weightings(recordings: Sequence[Recording], params: Params, weightin
                                            chunk_s).chunk_compute_s * 1e3
             finally:
                 torch.set_num_threads(threads)
-            tracked = held_out_tracks(recordings, p, base, goods) if track else ({}, {})
+            tracked = ({}, {}, {})
+            if track and track_candidates > 1:
+                tracked = nested_tracker_search(recordings, p, folds, track_candidates, track_seed)
+            elif track:
+                tracked = held_out_tracks(recordings, p, base, goods) + ({},)
             rows.append(WeightingRow(w, frame_s, r.f1, r.mse, r.mae_deg, r.latency_mean_s,
                                      r.n_onsets, r.n_detected, mae,
                                      float(np.median(compute)), float(np.percentile(compute, 99)),
@@ -437,6 +465,37 @@ def held_out_tracks(recordings: Sequence[Recording], p: Params, base: Sequence[D
             weighted_track_metrics(per, [r.weight for r in recordings]))
 
 
+def nested_tracker_search(recordings: Sequence[Recording], p: Params,
+                          folds: Sequence[Tuple[List[Dict], List[torch.Tensor]]], n: int,
+                          seed: int = 0) -> Tuple[Dict[str, dict], Dict[str, float], Dict[str, dict]]:
+    """The tracker's options searched inside each fold: ``folds[i]`` holds every
+    recording's frames (:func:`~torchdoa.tuning.selector_training.recording_selector_frames`)
+    and good flags under fold ``i``'s model and rule; ``n`` candidates of
+    :data:`~torchdoa.tuning.track.TRACKER_SPACE` (``p``'s options first) are scored on
+    them, fold ``i`` takes the lowest sigma-weighted
+    :func:`~torchdoa.tuning.track.track_cost` on its training recordings, and recording
+    ``i`` is scored under it. Returns each recording's held-out metrics, their
+    sigma-weighted means, and each fold's chosen options."""
+    from ..functional.tracking import TRACK_OPTIONS
+    from ..tuning.track import TRACKER_SPACE, candidates_on_frames, sample_candidates, weighted_cost
+
+    candidates = sample_candidates(TRACKER_SPACE, n, p, seed)
+    weights = [r.weight for r in recordings]
+    per, chosen = {}, {}
+    for i, (frames, goods) in enumerate(folds):
+        metrics = candidates_on_frames(candidates, recordings, [b["times"] for b in frames],
+                                       [b["azimuth"] for b in frames],
+                                       [b["confidence"] for b in frames], goods)
+        others = [j for j in range(len(recordings)) if j != i]
+        pick = min(range(len(candidates)), key=lambda c: weighted_cost(metrics[c], weights, others))
+        rec = recordings[i]
+        per[rec.id] = metrics[pick][i]
+        chosen[rec.id] = {f"track_{k}": getattr(candidates[pick], f"track_{k}")
+                          for k in list(TRACK_OPTIONS) + ["birth_count"]}
+    held = [per[r.id] for r in recordings]
+    return per, weighted_track_metrics(held, weights), chosen
+
+
 def _decision_inputs(p: Params, recordings: Sequence[Recording], fit_min_confidence: bool,
                      weighting: Optional[torch.nn.Module] = None
                      ) -> Tuple[List[torch.Tensor], Optional[List[torch.Tensor]]]:
@@ -455,16 +514,18 @@ def _trained_weighting_goods(recordings: Sequence[Recording], p: Params, weights
                              progress: Optional[Callable[[str], None]],
                              extra: Sequence[Recording] = (), fit_min_confidence: bool = False,
                              min_recall: float = 0.0
-                             ) -> Tuple[List[Dict], List[Tuple[torch.Tensor, float]]]:
+                             ) -> Tuple[List[Dict], List[Tuple[torch.Tensor, float]],
+                                        List[Tuple[List[Dict], List[torch.Tensor]]]]:
     """Each recording's frames under the model trained without it, and its good flags
     and fitted gate (:func:`fold_decision`) under thresholds fitted on the fold's
     training recordings (their errors under the fold's model; their ratios too where
-    the selector reads the model's own confidence or the gate is fitted)."""
+    the selector reads the model's own confidence or the gate is fitted); and per fold
+    every recording's frames under its model and good flags under its rule."""
     from ..tuning.weighting_training import fit_weighting
 
     per_fold = fit_min_confidence or reads_timing_confidence(p)
     shared = None if per_fold else _decision_inputs(p, recordings, False)
-    base, decided = [], []
+    base, decided, folds = [], [], []
     for i in range(len(recordings)):
         others = [r for j, r in enumerate(recordings) if j != i]
         net = fit_weighting(others, p, [p.frame_s], steps=steps, extra=extra)
@@ -472,12 +533,14 @@ def _trained_weighting_goods(recordings: Sequence[Recording], p: Params, weights
         ratios, gates = shared if shared is not None else _decision_inputs(
             p, recordings, fit_min_confidence, net)
         base.append(fold[i])
-        decided.append(fold_decision(p.voice, i, ratios, [b["speech"] for b in fold],
-                                     [b["error"].square() for b in fold], weights, p.frame_s,
-                                     objective, lam, gates, min_recall))
+        goods, c = fold_decisions(p.voice, i, ratios, [b["speech"] for b in fold],
+                                  [b["error"].square() for b in fold], weights, p.frame_s,
+                                  objective, lam, gates, min_recall)
+        decided.append((goods[i], c))
+        folds.append((fold, goods))
         if progress is not None:
             progress(f"{p.timing} at {p.frame_s:.2f} s: fold {i + 1}/{len(recordings)} trained")
-    return base, decided
+    return base, decided, folds
 
 
 def deployed_params(recordings: Sequence[Recording], p: Params, objective: str = "joint",

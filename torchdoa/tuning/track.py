@@ -122,6 +122,11 @@ DEFAULT_SPACE = TrackSpace(dict(DEFAULT_RANGES), DEFAULT_BIRTH_COUNTS, (0.15, 0.
                            (0.5, 0.9), (0.5, 8.0, "log"), (1.5, 30.0, "log"))
 
 
+#: The tracker's options alone (framing and thresholds fixed), as ``compare --track-candidates``
+#: searches them per fold on frames that a fold's model and thresholds already selected.
+TRACKER_SPACE = TrackSpace(dict(DEFAULT_RANGES), DEFAULT_BIRTH_COUNTS)
+
+
 def load_track_space(path) -> TrackSpace:
     """The ``[track]`` table of a TOML file."""
     import tomllib
@@ -180,28 +185,58 @@ def track_cost(metrics: dict, false_weight: float = 1.0, front_back_weight: floa
     return cost
 
 
-def _inputs(tracks, recs):
-    """The recordings' frame inputs padded to the longest, ``(recordings, frames)``
-    each; padded frames have a NaN ratio, so no threshold selects them, and are never
-    scored."""
-    from ..core.tracking import measurement_weight, track_confidence_and_yaw
+def _inputs(times, azimuth, confidence, ratio, recs):
+    """The recordings' frame inputs (per recording ``(frames,)`` times, azimuths,
+    confidences and ratios) padded to the longest, ``(recordings, frames)`` each; padded
+    frames have a NaN ratio, so no threshold selects them, and are never scored."""
+    from ..core.tracking import measurement_weight, recording_yaw_deg
 
-    n = max(int(tr.times.numel()) for tr in tracks)
+    n = max(int(t.numel()) for t in times)
     rows = {k: [] for k in ("t", "az", "w", "ratio", "yaw")}
-    for tr, rec in zip(tracks, recs, strict=True):
-        m = int(tr.times.numel())
+    for tm, az, conf, rt, rec in zip(times, azimuth, confidence, ratio, recs, strict=True):
+        m = int(tm.numel())
         pad = n - m
-        step = float(tr.times[1] - tr.times[0]) if m > 1 else 1.0
-        t = torch.cat([tr.times.double(), tr.times[-1].double() + step * torch.arange(1, pad + 1)])
-        conf, yaw_deg = track_confidence_and_yaw(tr, rec)
-        yaw = torch.deg2rad(yaw_deg)
+        step = float(tm[1] - tm[0]) if m > 1 else 1.0
+        t = torch.cat([tm.double(), tm[-1].double() + step * torch.arange(1, pad + 1)])
+        yaw = torch.deg2rad(recording_yaw_deg(rec, tm))
         zeros = torch.zeros(pad, dtype=torch.float64)
         rows["t"].append(t)
-        rows["az"].append(torch.cat([tr.azimuth.double(), zeros]))
+        rows["az"].append(torch.cat([az.double(), zeros]))
         rows["w"].append(torch.cat([measurement_weight(conf), zeros]))
-        rows["ratio"].append(torch.cat([tr.ratio.double(), zeros + math.nan]))
+        rows["ratio"].append(torch.cat([rt.double(), zeros + math.nan]))
         rows["yaw"].append(torch.cat([yaw, yaw[-1:].expand(pad) if m else zeros]))
     return {k: torch.stack(v) for k, v in rows.items()}
+
+
+def _track_inputs(tracks, recs):
+    """:func:`_inputs` of pipeline tracks (a track without confidences: 100, one clear peak)."""
+    conf = [tr.confidence if tr.confidence is not None else torch.full_like(tr.times, 100.0)
+            for tr in tracks]
+    return _inputs([tr.times for tr in tracks], [tr.azimuth for tr in tracks], conf,
+                   [tr.ratio for tr in tracks], recs)
+
+
+def _groups(candidates: Sequence[Params], batch: int, by_framing: bool = True):
+    """The candidates' indices in chunks of ``batch`` that step together: one selector
+    and framing (``by_framing``), birth count and number of speeds each."""
+    groups: Dict[tuple, List[int]] = {}
+    for i, p in enumerate(candidates):
+        speeds = p.track_speeds if p.track_max_speed_deg_s > 0 else 1
+        key = ((p.voice, p.frame_s, p.step) if by_framing else ()) + (p.track_birth_count, speeds)
+        groups.setdefault(key, []).append(i)
+    return [(key, idx[j:j + batch]) for key, idx in sorted(groups.items())
+            for j in range(0, len(idx), batch)]
+
+
+def _step_candidates(candidates: Sequence[Params], idx: List[int], x: Dict, valid, birth: int,
+                     speeds: int):
+    """The tracker of the candidates ``idx`` over the inputs ``x`` (:func:`_inputs`) and
+    ``valid`` ``(candidates or 1, recordings, frames)``: ``(candidates, recordings,
+    frames, 6)``."""
+    opts = {k: torch.tensor([float(getattr(candidates[i], "track_" + k)) for i in idx],
+                            dtype=torch.float64).unsqueeze(-1) for k in TRACK_OPTIONS}
+    return run_tracker(x["t"], x["az"], x["w"], valid, x["yaw"], birth_count=birth,
+                       speeds=speeds, **opts)
 
 
 def evaluate_candidates(candidates: Sequence[Params], recs, batch: int = 32,
@@ -215,32 +250,23 @@ def evaluate_candidates(candidates: Sequence[Params], recs, batch: int = 32,
     from ..core.tracking import score_recording_track, track_reference
 
     out: List[Optional[List[dict]]] = [None] * len(candidates)
-    groups: Dict[Tuple[str, float, float, int, int], List[int]] = {}
-    for i, p in enumerate(candidates):
-        speeds = p.track_speeds if p.track_max_speed_deg_s > 0 else 1
-        groups.setdefault((p.voice, p.frame_s, p.step, p.track_birth_count, speeds), []).append(i)
-    chunks = [(key, idx[j:j + batch]) for key, idx in sorted(groups.items())
-              for j in range(0, len(idx), batch)]
     frames: Dict[Tuple[str, float, float], tuple] = {}
     bar = None
     if progress:
         from tqdm import tqdm
 
         bar = tqdm(total=len(candidates), desc="tracker candidates", unit="set")
-    for (voice, frame_s, step, birth, speeds), idx in chunks:
+    for (voice, frame_s, step, birth, speeds), idx in _groups(candidates, batch):
         if (voice, frame_s, step) not in frames:
             p0 = candidates[idx[0]]
             tracks = Pipeline(p0, recs[0].sample_rate).evaluate(recs).tracks
             refs = [track_reference(tr.times, rec) for tr, rec in zip(tracks, recs, strict=True)]
             # one selector and framing at a time
-            frames = {(voice, frame_s, step): (tracks, _inputs(tracks, recs), refs)}
+            frames = {(voice, frame_s, step): (tracks, _track_inputs(tracks, recs), refs)}
         tracks, x, refs = frames[(voice, frame_s, step)]
-        opts = {k: torch.tensor([float(getattr(candidates[i], "track_" + k)) for i in idx],
-                                dtype=torch.float64).unsqueeze(-1) for k in TRACK_OPTIONS}
         valid = select_frames(x["ratio"], torch.tensor([candidates[i].low for i in idx]),
                               torch.tensor([candidates[i].high for i in idx]))  # (C, R, F)
-        cols = run_tracker(x["t"], x["az"], x["w"], valid, x["yaw"], birth_count=birth,
-                           speeds=speeds, **opts)  # (candidates, recordings, frames, 6)
+        cols = _step_candidates(candidates, idx, x, valid, birth, speeds)
         for c, i in enumerate(idx):
             out[i] = [score_recording_track(cols[c, r, :tr.times.numel()], tr.times, rec, refs[r])
                       for r, (tr, rec) in enumerate(zip(tracks, recs, strict=True))]
@@ -248,6 +274,29 @@ def evaluate_candidates(candidates: Sequence[Params], recs, batch: int = 32,
             bar.update(len(idx))
     if bar is not None:
         bar.close()
+    return out  # type: ignore[return-value]
+
+
+def candidates_on_frames(candidates: Sequence[Params], recs, times: Sequence[torch.Tensor],
+                         azimuth: Sequence[torch.Tensor], confidence: Sequence[torch.Tensor],
+                         good: Sequence[torch.Tensor], batch: int = 32) -> List[List[dict]]:
+    """The track metrics of every candidate's tracker options on frames already
+    estimated and selected (per recording ``(frames,)`` times, azimuths in rad, peak
+    confidences and good flags; e.g. a fold's network and thresholds), ``[candidate]
+    [recording]`` as :func:`evaluate_candidates`; the candidates' framings and
+    thresholds are not read."""
+    from ..core.tracking import score_recording_track, track_reference
+
+    ratio = [torch.where(g.bool(), 1.0, math.nan).double() for g in good]
+    x = _inputs(times, azimuth, confidence, ratio, recs)
+    valid = (x["ratio"] == 1.0).unsqueeze(0)  # padded frames are NaN: never valid
+    refs = [track_reference(t, rec) for t, rec in zip(times, recs, strict=True)]
+    out: List[Optional[List[dict]]] = [None] * len(candidates)
+    for (birth, speeds), idx in _groups(candidates, batch, by_framing=False):
+        cols = _step_candidates(candidates, idx, x, valid, birth, speeds)
+        for c, i in enumerate(idx):
+            out[i] = [score_recording_track(cols[c, r, :t.numel()], t, rec, refs[r])
+                      for r, (t, rec) in enumerate(zip(times, recs, strict=True))]
     return out  # type: ignore[return-value]
 
 

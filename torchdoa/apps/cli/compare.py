@@ -54,6 +54,11 @@ def add_arguments(p) -> None:
                    help="--weightings: also run the talker tracker (the --track-* options) "
                         "over each held-out recording with its fold's model and decisions, and "
                         "score it as evaluate --track does (on too where the --config says track)")
+    p.add_argument("--track-candidates", type=int, default=0, metavar="N",
+                   help="--track (implied): search the tracker's options in each fold, N candidates "
+                        "(the given options first, then a Sobol draw of the tracker space), "
+                        "chosen on the fold's training recordings (default 0: as given)")
+    p.add_argument("--track-seed", type=int, default=0, help="--track-candidates: the draw's seed")
     p.add_argument("--focus", help="recordings whose held-out MAE --weightings prints on "
                                    "their own (default: those of the highest weight)")
 
@@ -63,9 +68,11 @@ def run(args) -> int:
 
     ds = load_dataset_arg(args)
     base = resolve_params(args, ds)
+    if args.track_candidates < 0:
+        raise ValueError(f"--track-candidates must be >= 0, got {args.track_candidates}")
     if args.weightings:
         return _weightings(args, ds, base)
-    if args.track:
+    if args.track or args.track_candidates:
         raise ValueError("--track scores the tracker of --weightings rows: give --weightings")
     reference = None
     if args.reference:
@@ -114,7 +121,9 @@ def _weightings(args, ds, base) -> int:
                               weighting_extra=extra_recordings(args.weighting_extra, ds,
                                                                "--weighting-extra"),
                               progress=say(args), fit_min_confidence=args.fit_min_confidence,
-                              min_recall=args.min_recall, track=args.track or base.track)
+                              min_recall=args.min_recall,
+                              track=args.track or base.track or args.track_candidates > 0,
+                              track_candidates=args.track_candidates, track_seed=args.track_seed)
     if args.json:
         print(json.dumps({"selector": base.voice, "rows": [jsonable(vars(r)) for r in rows]}))
     else:
@@ -129,6 +138,9 @@ def _weightings(args, ds, base) -> int:
             if r.track:
                 print(f"\n{r.weighting} at {r.frame_s:.2f} s, held out:"
                       + track_table(recs, [r.track_by_recording[x.id] for x in recs], r.track))
+            for rec_id, options in r.track_options_by_recording.items():
+                chosen = ", ".join(f"{k[6:]} {v:.3g}" for k, v in options.items())
+                print(f"  tracker chosen without {rec_id}: {chosen}")
     if args.write_config:
         _write_config(args, recs, base.replace(timing=names[0], frame_s=frames[0]), rows[0])
     return 0
