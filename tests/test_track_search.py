@@ -264,3 +264,38 @@ def test_compare_searches_the_tracker_inside_each_fold():
         assert row.track_by_recording[held.id] == pytest.approx(metrics[pick][i], rel=1e-4, abs=1e-9,
                                                                 nan_ok=True)
     assert picks != {0}  # the search moved off the given options somewhere
+
+
+def test_compare_track_flags_on_the_command_line(capsys):
+    """compare --track-candidates writes each fold's chosen options and held-out track
+    metrics in --json; --track without --weightings, or a negative count, is refused."""
+    from torchdoa.cli import main
+
+    args = ["compare", "--weightings", "scot", "--frames", "0.2", "--step", "0.5", "--no-progress"]
+    assert main(args + ["--track-candidates", "2", "--json"]) == 0
+    (row,) = json.loads(capsys.readouterr().out)["rows"]
+    assert sorted(row["track_options_by_recording"]) == sorted(row["track_by_recording"]) == [
+        "r01", "r03", "r05"]
+    assert set(row["track"]) >= {"coverage", "false_track_frac", "rmse_deg"}
+    assert main(["compare", "--track", "--no-progress"]) == 2
+    assert "give --weightings" in capsys.readouterr().err
+    assert main(args + ["--track-candidates", "-1"]) == 2
+    assert "--track-candidates must be >= 0" in capsys.readouterr().err
+
+
+def test_the_weight_power_is_the_weight_read_as_one_minus_confidence_to_the_minus_power():
+    """track_weight_power P: a run over weights w equals the run with P = 1 over
+    1 - (1 - w)^P (the confidence c's 1 - c^-P), and with P = 1 the tracker is as before
+    the option existed (the batched defaults)."""
+    truth = torch.cat([torch.full((40,), 30.0), torch.full((40,), -50.0)]).double()
+    t, az, _, ok, yaw = sparse_stream(truth, 2, 3.0)
+    confidence = 1.0 + 0.1 * torch.rand(t.numel(), generator=torch.Generator().manual_seed(1),
+                                        dtype=torch.float64)
+    w = 1.0 - 1.0 / confidence
+    for power in (4.0, 12.0):
+        got = run_tracker(t, az, w, ok, yaw, weight_power=power, min_weight=0.2)
+        want = run_tracker(t, az, 1.0 - (1.0 - w) ** power, ok, yaw, min_weight=0.2)
+        torch.testing.assert_close(got, want, rtol=0, atol=1e-12, equal_nan=True)
+    # with weights under min_weight no track is born; the power lifts them over it
+    assert not run_tracker(t, az, w, ok, yaw, min_weight=0.2)[:, 4].any()
+    assert run_tracker(t, az, w, ok, yaw, weight_power=12.0, min_weight=0.2)[:, 4].any()

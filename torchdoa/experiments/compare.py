@@ -439,7 +439,8 @@ def compare_weightings(recordings: Sequence[Recording], params: Params, weightin
                 torch.set_num_threads(threads)
             tracked = ({}, {}, {})
             if track and track_candidates > 1:
-                tracked = nested_tracker_search(recordings, p, folds, track_candidates, track_seed)
+                tracked = nested_tracker_search(recordings, p, folds, track_candidates, track_seed,
+                                                progress)
             elif track:
                 tracked = held_out_tracks(recordings, p, base, goods) + ({},)
             rows.append(WeightingRow(w, frame_s, r.f1, r.mse, r.mae_deg, r.latency_mean_s,
@@ -467,7 +468,8 @@ def held_out_tracks(recordings: Sequence[Recording], p: Params, base: Sequence[D
 
 def nested_tracker_search(recordings: Sequence[Recording], p: Params,
                           folds: Sequence[Tuple[List[Dict], List[torch.Tensor]]], n: int,
-                          seed: int = 0) -> Tuple[Dict[str, dict], Dict[str, float], Dict[str, dict]]:
+                          seed: int = 0, progress: Optional[Callable[[str], None]] = None
+                          ) -> Tuple[Dict[str, dict], Dict[str, float], Dict[str, dict]]:
     """The tracker's options searched inside each fold: ``folds[i]`` holds every
     recording's frames (:func:`~torchdoa.tuning.selector_training.recording_selector_frames`)
     and good flags under fold ``i``'s model and rule; ``n`` candidates of
@@ -492,6 +494,10 @@ def nested_tracker_search(recordings: Sequence[Recording], p: Params,
         per[rec.id] = metrics[pick][i]
         chosen[rec.id] = {f"track_{k}": getattr(candidates[pick], f"track_{k}")
                           for k in list(TRACK_OPTIONS) + ["birth_count"]}
+        if progress is not None:
+            progress(f"{p.timing} at {p.frame_s:.2f} s: tracker of fold {i + 1}/{len(folds)} "
+                     f"searched ({n} candidates; {rec.id} held out: coverage "
+                     f"{per[rec.id]['coverage']:.3f})")
     held = [per[r.id] for r in recordings]
     return per, weighted_track_metrics(held, weights), chosen
 

@@ -147,14 +147,14 @@ def _agree(head: Tensor, yaw: Tensor, times: Tensor, now_s: Tensor, window_s: Te
 #: ``grid``, with their :class:`~torchdoa.io.config.Params` fields (``track_`` + name).
 TRACK_OPTIONS = ["walk_deg_s", "meas_std_deg", "gate", "birth_window_s", "birth_gate_deg",
                  "min_weight", "hold_s", "max_speed_deg_s", "speed_tc_s", "ego_tc_s", "ego_suppress",
-                 "memory"]
+                 "memory", "weight_power"]
 
 
 def track_step(state: List[Tensor], time_s: Tensor, head_az: Tensor, weight: Tensor, valid: Tensor,
                yaw: Tensor, grid: Tensor, walk_deg_s: Tensor, meas_std_deg: Tensor, gate: Tensor,
                birth_window_s: Tensor, birth_gate_deg: Tensor, min_weight: Tensor, hold_s: Tensor,
                max_speed_deg_s: Tensor, speed_tc_s: Tensor, ego_tc_s: Tensor, ego_suppress: Tensor,
-               memory: Tensor, floor: float = 0.02,
+               memory: Tensor, weight_power: Tensor, floor: float = 0.02,
                ambiguous: float = 0.2, turn_deg: float = 20.0) -> Tuple[List[Tensor], Tensor]:
     """One frame of the tracker.
 
@@ -180,6 +180,11 @@ def track_step(state: List[Tensor], time_s: Tensor, head_az: Tensor, weight: Ten
             ``memory``: a new track's prior is ``1 - memory`` of the uniform and ``memory``
             of the belief before it (world frame), so a talker who comes back to where a
             head turn had placed them keeps the side the turn told apart.
+            ``weight_power``: the weight read is ``1 - (1 - weight)^weight_power``, with
+            ``weight = 1 - 1 / confidence`` that is ``1 - confidence^-weight_power``: 1
+            for PHAT's peak ratios (2-10 on a clear peak), more for a timing whose
+            ratios sit near 1 (the learned weighting's, 1.0-1.1), so its clear peaks
+            weigh as PHAT's do.
 
     Returns:
         The new state, and ``(..., 6)`` outputs in :data:`TRACK_COLUMNS` order (degrees;
@@ -205,7 +210,7 @@ def track_step(state: List[Tensor], time_s: Tensor, head_az: Tensor, weight: Ten
     meas = both_hypotheses(grid, a, y, kappa)
     # predicted likelihood over the uniform's
     expected = (belief.sum(-2) * meas).sum(-1) * bins
-    w_frame = weight.to(dtype).clamp(0.0, 1.0)
+    w_frame = 1.0 - (1.0 - weight.to(dtype).clamp(0.0, 1.0)) ** weight_power.to(dtype)
     # the ego-noise map, in the head frame: what the rejected frames pointed at
     head_meas = both_hypotheses(grid, a, torch.zeros_like(a), kappa)
     peak = ego.amax(-1).clamp(min=1e-300)
@@ -259,7 +264,7 @@ def track_step(state: List[Tensor], time_s: Tensor, head_az: Tensor, weight: Ten
 DEFAULT_OPTIONS = {"walk_deg_s": 12.0, "meas_std_deg": 8.0, "gate": 3.0, "birth_window_s": 1.5,
                    "birth_gate_deg": 15.0, "min_weight": 0.3, "hold_s": 5.0,
                    "max_speed_deg_s": 0.0, "speed_tc_s": 2.0, "ego_tc_s": 30.0, "ego_suppress": 0.0,
-                   "memory": 0.0}
+                   "memory": 0.0, "weight_power": 1.0}
 
 
 def run_tracker(times: Tensor, head_az: Tensor, weight: Tensor, valid: Tensor, yaw: Tensor,

@@ -89,6 +89,9 @@ class Params:
     # A new track's prior: this share of the belief before it (a head turn's front-back
     # evidence outlives the track), the rest uniform.
     track_memory: float = 0.0
+    # A measurement's weight in the tracker is 1 - confidence^-track_weight_power (1: PHAT's
+    # peak ratios; more for a timing whose ratios sit near 1, such as learned_phat's).
+    track_weight_power: float = 1.0
 
     def __post_init__(self):
         object.__setattr__(self, "phat_beta", tuple(float(b) for b in self.phat_beta))
@@ -102,7 +105,7 @@ class Params:
         for name in ("frame_s", "step", "ear_distance_m", "c", "noise_tc_s", "noise_window_s",
                      "whiten_loading", "snr_oversubtraction", "integrate_tc_s", "track_hold_s",
                      "track_walk_deg_s", "track_meas_std_deg", "track_gate", "track_birth_window_s",
-                     "track_birth_gate_deg", "track_speed_tc_s", "track_ego_tc_s"):
+                     "track_birth_gate_deg", "track_speed_tc_s", "track_ego_tc_s", "track_weight_power"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be a positive number, got {v!r}")

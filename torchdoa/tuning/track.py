@@ -124,7 +124,9 @@ DEFAULT_SPACE = TrackSpace(dict(DEFAULT_RANGES), DEFAULT_BIRTH_COUNTS, (0.15, 0.
 
 #: The tracker's options alone (framing and thresholds fixed), as ``compare --track-candidates``
 #: searches them per fold on frames that a fold's model and thresholds already selected.
-TRACKER_SPACE = TrackSpace(dict(DEFAULT_RANGES), DEFAULT_BIRTH_COUNTS)
+#: Beside the default ranges it draws ``weight_power`` (1-30, log): the frames' confidence
+#: scale is the fold's timing's (the learned weighting's peak ratios sit at 1.0-1.1).
+TRACKER_SPACE = TrackSpace(dict(DEFAULT_RANGES, weight_power=(1.0, 30.0, "log")), DEFAULT_BIRTH_COUNTS)
 
 
 def load_track_space(path) -> TrackSpace:

@@ -88,6 +88,9 @@ PARAM_FLAGS = {
                              "measurement where the rejected frames point (the robot's own "
                              "noise, fixed to the head) loses of its weight (0: off)"),
     "--track-ego-tc": ("track_ego_tc_s", float, "--track: seconds the ego-noise map remembers"),
+    "--track-weight-power": ("track_weight_power", float, "--track: a measurement weighs 1 - "
+                             "confidence^-P (default 1; more for a timing whose peak ratios sit "
+                             "near 1, e.g. learned_phat)"),
     "--track-memory": ("track_memory", float, "--track: in [0, 1), the share of a new track's "
                        "prior taken from the belief before it (keeps a head turn's front-back)"),
 }
