@@ -224,7 +224,8 @@ def test_the_functional_defaults_are_the_params_defaults():
     assert DEFAULT_OPTIONS == {k: getattr(Params(), "track_" + k) for k in TRACK_OPTIONS}
 
 
-def test_compare_searches_the_tracker_inside_each_fold():
+@pytest.mark.parametrize("false_weight", [1.0, 4.0])
+def test_compare_searches_the_tracker_inside_each_fold(false_weight):
     """compare --track-candidates: fold i scores every candidate on the training
     recordings selected by fold i's own thresholds and gate (fitted by hand here, the
     frames through the pipeline, each candidate through the single-stream module), takes
@@ -242,7 +243,8 @@ def test_compare_searches_the_tracker_inside_each_fold():
                   confidence_timing="own", timing="scot", frame_s=0.2, track_min_weight=0.0)
     n = 4
     (row,) = compare_weightings(recs, base, ["scot"], [0.2], fit_min_confidence=True,
-                                track=True, track_candidates=n, track_seed=3)
+                                track=True, track_candidates=n, track_seed=3,
+                                false_weight=false_weight)
     candidates = sample_candidates(TRACKER_SPACE, n, base, 3)
     assert candidates[0] == base
     ratios, gates = gate_inputs(base, recs)
@@ -257,7 +259,7 @@ def test_compare_searches_the_tracker_inside_each_fold():
         metrics = [[score_recording_track(recording_track(tr, r, cand), tr.times, r)
                     for tr, r in zip(tracks, recs, strict=True)] for cand in candidates]
         others = [j for j in range(len(recs)) if j != i]
-        costs = [weighted_cost(m, [r.weight for r in recs], others) for m in metrics]
+        costs = [weighted_cost(m, [r.weight for r in recs], others, false_weight) for m in metrics]
         pick = min(range(n), key=costs.__getitem__)
         picks.add(pick)
         assert row.track_options_by_recording[held.id]["track_hold_s"] == candidates[pick].track_hold_s

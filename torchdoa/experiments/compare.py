@@ -364,7 +364,8 @@ def compare_weightings(recordings: Sequence[Recording], params: Params, weightin
                        progress: Optional[Callable[[str], None]] = None,
                        fit_min_confidence: bool = False,
                        min_recall: float = 0.0, track: bool = False,
-                       track_candidates: int = 0, track_seed: int = 0) -> List[WeightingRow]:
+                       track_candidates: int = 0, track_seed: int = 0,
+                       false_weight: float = 1.0) -> List[WeightingRow]:
     """Timing methods side by side with ``params``' selector, leave-one-recording-out:
     the selector's thresholds fitted on the other recordings for each held-out one (a
     probability selector decides ``p > 0.5``), F1, MSE and MAE as in
@@ -386,7 +387,7 @@ def compare_weightings(recordings: Sequence[Recording], params: Params, weightin
     searched per fold (:func:`nested_tracker_search`: N candidates of
     :data:`~torchdoa.tuning.track.TRACKER_SPACE`, ``params``' first, drawn with
     ``track_seed``), chosen on the fold's training recordings under the fold's model
-    and thresholds."""
+    and thresholds by the track cost with ``false_weight``."""
     from ..core.streaming import StreamingDOA, script
     from .latency import stream_recording
 
@@ -440,7 +441,7 @@ def compare_weightings(recordings: Sequence[Recording], params: Params, weightin
             tracked = ({}, {}, {})
             if track and track_candidates > 1:
                 tracked = nested_tracker_search(recordings, p, folds, track_candidates, track_seed,
-                                                progress)
+                                                progress, false_weight)
             elif track:
                 tracked = held_out_tracks(recordings, p, base, goods) + ({},)
             rows.append(WeightingRow(w, frame_s, r.f1, r.mse, r.mae_deg, r.latency_mean_s,
@@ -468,14 +469,16 @@ def held_out_tracks(recordings: Sequence[Recording], p: Params, base: Sequence[D
 
 def nested_tracker_search(recordings: Sequence[Recording], p: Params,
                           folds: Sequence[Tuple[List[Dict], List[torch.Tensor]]], n: int,
-                          seed: int = 0, progress: Optional[Callable[[str], None]] = None
+                          seed: int = 0, progress: Optional[Callable[[str], None]] = None,
+                          false_weight: float = 1.0
                           ) -> Tuple[Dict[str, dict], Dict[str, float], Dict[str, dict]]:
     """The tracker's options searched inside each fold: ``folds[i]`` holds every
     recording's frames (:func:`~torchdoa.tuning.selector_training.recording_selector_frames`)
     and good flags under fold ``i``'s model and rule; ``n`` candidates of
     :data:`~torchdoa.tuning.track.TRACKER_SPACE` (``p``'s options first) are scored on
     them, fold ``i`` takes the lowest sigma-weighted
-    :func:`~torchdoa.tuning.track.track_cost` on its training recordings, and recording
+    :func:`~torchdoa.tuning.track.track_cost` (with ``false_weight``) on its training
+    recordings, and recording
     ``i`` is scored under it. Returns each recording's held-out metrics, their
     sigma-weighted means, and each fold's chosen options."""
     from ..functional.tracking import TRACK_OPTIONS
@@ -489,7 +492,8 @@ def nested_tracker_search(recordings: Sequence[Recording], p: Params,
                                        [b["azimuth"] for b in frames],
                                        [b["confidence"] for b in frames], goods)
         others = [j for j in range(len(recordings)) if j != i]
-        pick = min(range(len(candidates)), key=lambda c: weighted_cost(metrics[c], weights, others))
+        pick = min(range(len(candidates)), key=lambda c: weighted_cost(metrics[c], weights, others,
+                                                                  false_weight))
         rec = recordings[i]
         per[rec.id] = metrics[pick][i]
         chosen[rec.id] = {f"track_{k}": getattr(candidates[pick], f"track_{k}")

@@ -59,6 +59,9 @@ def add_arguments(p) -> None:
                         "(the given options first, then a Sobol draw of the tracker space), "
                         "chosen on the fold's training recordings (default 0: as given)")
     p.add_argument("--track-seed", type=int, default=0, help="--track-candidates: the draw's seed")
+    p.add_argument("--false-weight", type=float, default=1.0,
+                   help="--track-candidates: the folds minimise 1 - coverage + W * the false-track "
+                        "share (default 1, as optimize --method track)")
     p.add_argument("--focus", help="recordings whose held-out MAE --weightings prints on "
                                    "their own (default: those of the highest weight)")
 
@@ -123,7 +126,8 @@ def _weightings(args, ds, base) -> int:
                               progress=say(args), fit_min_confidence=args.fit_min_confidence,
                               min_recall=args.min_recall,
                               track=args.track or base.track or args.track_candidates > 0,
-                              track_candidates=args.track_candidates, track_seed=args.track_seed)
+                              track_candidates=args.track_candidates, track_seed=args.track_seed,
+                              false_weight=args.false_weight)
     if args.json:
         print(json.dumps({"selector": base.voice, "rows": [jsonable(vars(r)) for r in rows]}))
     else:
