@@ -12,7 +12,8 @@ from ..io.columns import AZIMUTH, CONFIDENCE, GOOD, TIME
 from ..io.config import Params
 
 __all__ = ["TalkerTracker", "ExportedTrackStep", "track_columns", "measurement_weight", "tracker_options",
-           "track_confidence_and_yaw", "track_reference", "score_recording_track",
+           "track_confidence_and_yaw", "track_confidence", "recording_yaw_deg", "track_reference",
+           "score_recording_track",
            "save_tracker_program", "save_tracking_stream", "TRACK_COLUMNS", "STATE_NAMES"]
 
 
@@ -81,8 +82,12 @@ def track_confidence_and_yaw(track, rec) -> Tuple[Tensor, Tensor]:
     its times, azimuths and good flags: each frame's confidence (100, one clear peak,
     where the track has none) and the head's yaw in degrees at the frame times (from
     ``rec``'s ``REC.yaw.csv``, 0 without one), each ``(frames,)``."""
-    conf = track.confidence if track.confidence is not None else torch.full_like(track.times, 100.0)
-    return conf, recording_yaw_deg(rec, track.times)
+    return track_confidence(track), recording_yaw_deg(rec, track.times)
+
+
+def track_confidence(track) -> Tensor:
+    """A pipeline track's ``(frames,)`` confidences, 100 (one clear peak) where it has none."""
+    return track.confidence if track.confidence is not None else torch.full_like(track.times, 100.0)
 
 
 def recording_yaw_deg(rec, times: Tensor) -> Tensor:

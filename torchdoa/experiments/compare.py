@@ -22,9 +22,10 @@ import numpy as np
 import torch
 
 from ..core.pipeline import Pipeline
-from ..core.tracking import recording_yaw_deg, score_recording_track, track_columns, weighted_track_metrics
+from ..core.tracking import weighted_track_metrics
 from ..functional.framing import frame_geometry
 from ..functional.metrics import frame_counts, objectives_from_counts
+from ..functional.tracking import TRACK_OPTIONS
 from ..functional.voice import OPEN_HIGH
 from ..io.columns import AZIMUTH, GOOD, ROW_COLUMNS, TIME
 from ..io.config import Params
@@ -34,6 +35,7 @@ from ..selectors.confidence import OWN_TIMING
 from ..selectors.gated import ConfidenceGated, SileroGated
 from ..tuning.selector_training import recording_selector_frames, selector_dataset, train_selector
 from ..tuning.thresholds import fit_gated_without, fit_without, gated, track_frames
+from ..tuning.track import TRACKER_SPACE, candidates_on_frames, sample_candidates, weighted_cost
 from ..weightings import get_weighting
 from .latency import CHUNK_S, StreamRun, onset_latencies
 
@@ -167,12 +169,20 @@ def fold_goods(sel: str, i: int, ratios: List[torch.Tensor], speech, sq_err,
     """Recording ``i``'s good flags under thresholds fitted on the other recordings'
     ``ratios``, ``speech`` and ``sq_err`` (each per recording), or ``p > 0.5`` for a
     probability selector unless ``fit_probability_thresholds``."""
-    if get_selector(sel).probability and not fit_probability_thresholds:
-        low, high = DECISION
-    else:
-        low, high = fit_without(i, ratios, speech, sq_err, weights, frame_s, objective, lam,
-                                min_recall)
+    low, high = fold_thresholds(sel, i, ratios, speech, sq_err, weights, frame_s, objective, lam,
+                                fit_probability_thresholds, min_recall)
     return (ratios[i] > low) & (ratios[i] < high)
+
+
+def fold_thresholds(sel: str, i: int, ratios: List[torch.Tensor], speech, sq_err,
+                    weights: torch.Tensor, frame_s: float, objective: str, lam: float,
+                    fit_probability_thresholds: bool = False,
+                    min_recall: float = 0.0) -> Tuple[float, float]:
+    """Fold ``i``'s (low, high): fitted on the other recordings, or ``p > 0.5`` for a
+    probability selector unless ``fit_probability_thresholds``."""
+    if get_selector(sel).probability and not fit_probability_thresholds:
+        return DECISION
+    return fit_without(i, ratios, speech, sq_err, weights, frame_s, objective, lam, min_recall)
 
 
 def fold_decision(sel: str, i: int, ratios: List[torch.Tensor], speech, sq_err,
@@ -196,11 +206,8 @@ def fold_decisions(sel: str, i: int, ratios: List[torch.Tensor], speech, sq_err,
     rule (fitted without recording ``i``): the training recordings' selection that a
     search nested in the fold sees."""
     if gates is None:
-        if get_selector(sel).probability:
-            low, high = DECISION
-        else:
-            low, high = fit_without(i, ratios, speech, sq_err, weights, frame_s, objective, lam,
-                                    min_recall)
+        low, high = fold_thresholds(sel, i, ratios, speech, sq_err, weights, frame_s, objective,
+                                    lam, min_recall=min_recall)
         return [(r > low) & (r < high) for r in ratios], math.nan
     low, high, c = fit_gated_without(i, ratios, gates, speech, sq_err, weights, frame_s,
                                      objective, lam, min_recall)
@@ -457,12 +464,10 @@ def held_out_tracks(recordings: Sequence[Recording], p: Params, base: Sequence[D
                     goods: Sequence[torch.Tensor]) -> Tuple[Dict[str, dict], Dict[str, float]]:
     """The tracker's metrics of each recording (its held-out frames ``base``, of
     :func:`~torchdoa.tuning.selector_training.recording_selector_frames`, and good flags
-    ``goods``) and their sigma-weighted means."""
-    per = []
-    for rec, b, good in zip(recordings, base, goods, strict=True):
-        columns = track_columns(b["times"], b["azimuth"], good, b["confidence"], p,
-                                recording_yaw_deg(rec, b["times"]))
-        per.append(score_recording_track(columns, b["times"], rec))
+    ``goods``) and their sigma-weighted means: :func:`nested_tracker_search`'s scoring
+    with ``p``'s options alone."""
+    (per,) = candidates_on_frames([p], recordings, [b["times"] for b in base],
+                                  [b["azimuth"] for b in base], [b["confidence"] for b in base], goods)
     return ({rec.id: m for rec, m in zip(recordings, per, strict=True)},
             weighted_track_metrics(per, [r.weight for r in recordings]))
 
@@ -481,9 +486,6 @@ def nested_tracker_search(recordings: Sequence[Recording], p: Params,
     recordings, and recording
     ``i`` is scored under it. Returns each recording's held-out metrics, their
     sigma-weighted means, and each fold's chosen options."""
-    from ..functional.tracking import TRACK_OPTIONS
-    from ..tuning.track import TRACKER_SPACE, candidates_on_frames, sample_candidates, weighted_cost
-
     candidates = sample_candidates(TRACKER_SPACE, n, p, seed)
     weights = [r.weight for r in recordings]
     per, chosen = {}, {}

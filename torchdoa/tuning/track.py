@@ -211,11 +211,11 @@ def _inputs(times, azimuth, confidence, ratio, recs):
 
 
 def _track_inputs(tracks, recs):
-    """:func:`_inputs` of pipeline tracks (a track without confidences: 100, one clear peak)."""
-    conf = [tr.confidence if tr.confidence is not None else torch.full_like(tr.times, 100.0)
-            for tr in tracks]
-    return _inputs([tr.times for tr in tracks], [tr.azimuth for tr in tracks], conf,
-                   [tr.ratio for tr in tracks], recs)
+    """:func:`_inputs` of pipeline tracks (:func:`~torchdoa.core.tracking.track_confidence`)."""
+    from ..core.tracking import track_confidence
+
+    return _inputs([tr.times for tr in tracks], [tr.azimuth for tr in tracks],
+                   [track_confidence(tr) for tr in tracks], [tr.ratio for tr in tracks], recs)
 
 
 def _groups(candidates: Sequence[Params], batch: int, by_framing: bool = True):
