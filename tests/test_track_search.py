@@ -283,6 +283,45 @@ def test_compare_track_flags_on_the_command_line(capsys):
     assert "give --weightings" in capsys.readouterr().err
     assert main(args + ["--track-candidates", "-1"]) == 2
     assert "--track-candidates must be >= 0" in capsys.readouterr().err
+    space = str(Path(__file__).parents[1] / "configs" / "track_space_consistent.toml")
+    assert main(args + ["--track-space", space]) == 2
+    assert "give --track-candidates N" in capsys.readouterr().err
+    framed = str(Path(__file__).parents[1] / "configs" / "track_space.toml")
+    assert main(args + ["--track-candidates", "2", "--track-space", framed]) == 2
+    assert "leave out frame_s, step, low, width" in capsys.readouterr().err
+
+
+def test_compare_draws_the_tracker_candidates_from_the_given_space(monkeypatch):
+    """compare's per-fold tracker search scores exactly the candidates of its
+    track_space (configs/track_space_consistent.toml: births after two or more
+    measurements), the given options first, and each fold picks one of them."""
+    from torchdoa import Params, load_dataset
+    from torchdoa.dataset import example_path
+    from torchdoa.experiments import compare
+    from torchdoa.tuning.track import load_track_space, sample_candidates
+
+    space = load_track_space(Path(__file__).parents[1] / "configs" / "track_space_consistent.toml")
+    assert space.birth_counts == (2, 3, 4) and "weight_power" in space.ranges
+    seen = []
+    scored = compare.candidates_on_frames
+
+    def spy(candidates, *rest):
+        seen.append(list(candidates))
+        return scored(candidates, *rest)
+
+    monkeypatch.setattr(compare, "candidates_on_frames", spy)
+    ds = load_dataset(example_path())
+    base = Params(ear_distance_m=ds.ear_distance_m, step=0.5, timing="scot", frame_s=0.2)
+    n = 6
+    (row,) = compare.compare_weightings(ds.recordings, base, ["scot"], [0.2], track=True,
+                                        track_candidates=n, track_seed=5, track_space=space)
+    want = sample_candidates(space, n, base.replace(timing="scot", frame_s=0.2), 5)
+    assert len(seen) == len(ds.recordings) and all(c == want for c in seen)
+    assert all(c.track_birth_count in (2, 3, 4) for c in want[1:])
+    assert len({c.track_birth_count for c in want[1:]}) > 1
+    for rec in ds.recordings:
+        chosen = row.track_options_by_recording[rec.id]
+        assert any(all(getattr(c, k) == v for k, v in chosen.items()) for c in want)
 
 
 def test_the_weight_power_is_the_weight_read_as_one_minus_confidence_to_the_minus_power():

@@ -35,7 +35,13 @@ from ..selectors.confidence import OWN_TIMING
 from ..selectors.gated import ConfidenceGated, SileroGated
 from ..tuning.selector_training import recording_selector_frames, selector_dataset, train_selector
 from ..tuning.thresholds import fit_gated_without, fit_without, gated, track_frames
-from ..tuning.track import TRACKER_SPACE, candidates_on_frames, sample_candidates, weighted_cost
+from ..tuning.track import (
+    TRACKER_SPACE,
+    TrackSpace,
+    candidates_on_frames,
+    sample_candidates,
+    weighted_cost,
+)
 from ..weightings import get_weighting
 from .latency import CHUNK_S, StreamRun, onset_latencies
 
@@ -372,7 +378,8 @@ def compare_weightings(recordings: Sequence[Recording], params: Params, weightin
                        fit_min_confidence: bool = False,
                        min_recall: float = 0.0, track: bool = False,
                        track_candidates: int = 0, track_seed: int = 0,
-                       false_weight: float = 1.0) -> List[WeightingRow]:
+                       false_weight: float = 1.0,
+                       track_space: TrackSpace = TRACKER_SPACE) -> List[WeightingRow]:
     """Timing methods side by side with ``params``' selector, leave-one-recording-out:
     the selector's thresholds fitted on the other recordings for each held-out one (a
     probability selector decides ``p > 0.5``), F1, MSE and MAE as in
@@ -391,8 +398,8 @@ def compare_weightings(recordings: Sequence[Recording], params: Params, weightin
     fits. ``track``: the talker tracker (``params``' options) runs over each held-out
     recording's frames, with its fold's model and decisions, and is scored as
     ``evaluate --track`` scores it; with ``track_candidates`` N > 1 its options are
-    searched per fold (:func:`nested_tracker_search`: N candidates of
-    :data:`~torchdoa.tuning.track.TRACKER_SPACE`, ``params``' first, drawn with
+    searched per fold (:func:`nested_tracker_search`: N candidates of ``track_space``,
+    default :data:`~torchdoa.tuning.track.TRACKER_SPACE`, ``params``' first, drawn with
     ``track_seed``), chosen on the fold's training recordings under the fold's model
     and thresholds by the track cost with ``false_weight``."""
     from ..core.streaming import StreamingDOA, script
@@ -408,6 +415,7 @@ def compare_weightings(recordings: Sequence[Recording], params: Params, weightin
         check_gate_fit(params.voice, weightings)
     if len(recordings) < 2:
         raise ValueError("leave-one-recording-out needs at least 2 recordings")
+    check_tracker_space(track_space)
     fs = recordings[0].sample_rate
     weights = torch.tensor([r.weight for r in recordings], dtype=torch.float64)
     rows = []
@@ -448,7 +456,7 @@ def compare_weightings(recordings: Sequence[Recording], params: Params, weightin
             tracked = ({}, {}, {})
             if track and track_candidates > 1:
                 tracked = nested_tracker_search(recordings, p, folds, track_candidates, track_seed,
-                                                progress, false_weight)
+                                                progress, false_weight, track_space)
             elif track:
                 tracked = held_out_tracks(recordings, p, base, goods) + ({},)
             rows.append(WeightingRow(w, frame_s, r.f1, r.mse, r.mae_deg, r.latency_mean_s,
@@ -472,21 +480,34 @@ def held_out_tracks(recordings: Sequence[Recording], p: Params, base: Sequence[D
             weighted_track_metrics(per, [r.weight for r in recordings]))
 
 
+def check_tracker_space(space: TrackSpace) -> None:
+    """A space of the tracker's own options: the folds fit the thresholds and the gate,
+    and the model is trained at one framing, so a ``[track]`` table that also searches
+    the framing, the thresholds or the selector is refused."""
+    extra = [k for k, v in (("frame_s", space.frame_s), ("step", space.step), ("low", space.low),
+                            ("width", space.width), ("voice", space.voice)) if v]
+    if extra:
+        raise ValueError(f"the tracker space of compare holds the tracker's options alone (the "
+                         f"folds fit the thresholds and the gate at the compared framing); "
+                         f"leave out {', '.join(extra)}")
+
+
 def nested_tracker_search(recordings: Sequence[Recording], p: Params,
                           folds: Sequence[Tuple[List[Dict], List[torch.Tensor]]], n: int,
                           seed: int = 0, progress: Optional[Callable[[str], None]] = None,
-                          false_weight: float = 1.0
+                          false_weight: float = 1.0, space: TrackSpace = TRACKER_SPACE
                           ) -> Tuple[Dict[str, dict], Dict[str, float], Dict[str, dict]]:
     """The tracker's options searched inside each fold: ``folds[i]`` holds every
     recording's frames (:func:`~torchdoa.tuning.selector_training.recording_selector_frames`)
-    and good flags under fold ``i``'s model and rule; ``n`` candidates of
-    :data:`~torchdoa.tuning.track.TRACKER_SPACE` (``p``'s options first) are scored on
+    and good flags under fold ``i``'s model and rule; ``n`` candidates of ``space``
+    (:func:`check_tracker_space`; ``p``'s options first) are scored on
     them, fold ``i`` takes the lowest sigma-weighted
     :func:`~torchdoa.tuning.track.track_cost` (with ``false_weight``) on its training
     recordings, and recording
     ``i`` is scored under it. Returns each recording's held-out metrics, their
     sigma-weighted means, and each fold's chosen options."""
-    candidates = sample_candidates(TRACKER_SPACE, n, p, seed)
+    check_tracker_space(space)
+    candidates = sample_candidates(space, n, p, seed)
     weights = [r.weight for r in recordings]
     per, chosen = {}, {}
     for i, (frames, goods) in enumerate(folds):

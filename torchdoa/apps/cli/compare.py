@@ -62,6 +62,12 @@ def add_arguments(p) -> None:
     p.add_argument("--false-weight", type=float, default=1.0,
                    help="--track-candidates: the folds minimise 1 - coverage + W * the false-track "
                         "share (default 1, as optimize --method track)")
+    p.add_argument("--track-space", metavar="FILE",
+                   help="--track-candidates: a [track] TOML table of the tracker's options to "
+                        "search (ranges and birth_count, as configs/track_space.toml without "
+                        "the framing, thresholds and selector; default: every option over "
+                        "configs/track_space.toml's ranges, with weight_power 1-30 on a log "
+                        "scale)")
     p.add_argument("--focus", help="recordings whose held-out MAE --weightings prints on "
                                    "their own (default: those of the highest weight)")
 
@@ -75,7 +81,7 @@ def run(args) -> int:
         raise ValueError(f"--track-candidates must be >= 0, got {args.track_candidates}")
     if args.weightings:
         return _weightings(args, ds, base)
-    if args.track or args.track_candidates:
+    if args.track or args.track_candidates or args.track_space:
         raise ValueError("--track scores the tracker of --weightings rows: give --weightings")
     reference = None
     if args.reference:
@@ -116,6 +122,14 @@ def _weightings(args, ds, base) -> int:
     if args.write_config and (len(names) != 1 or len(frames) != 1):
         raise ValueError("--write-config writes one configuration: give one --weightings "
                          "timing and one --frames size")
+    space = {}
+    if args.track_space:
+        if args.track_candidates < 2:
+            raise ValueError("--track-space is the space of the per-fold tracker search: give "
+                             "--track-candidates N (N >= 2)")
+        from ...tuning.track import load_track_space
+
+        space = {"track_space": load_track_space(args.track_space)}
     top = max(r.weight for r in recs)
     focus = ([f.strip() for f in args.focus.split(",")] if args.focus
              else [r.id for r in recs if r.weight == top])
@@ -127,7 +141,7 @@ def _weightings(args, ds, base) -> int:
                               min_recall=args.min_recall,
                               track=args.track or base.track or args.track_candidates > 0,
                               track_candidates=args.track_candidates, track_seed=args.track_seed,
-                              false_weight=args.false_weight)
+                              false_weight=args.false_weight, **space)
     if args.json:
         print(json.dumps({"selector": base.voice, "rows": [jsonable(vars(r)) for r in rows]}))
     else:
