@@ -181,10 +181,49 @@ def test_noise_only_leaves_out_the_speech_and_its_margin():
     assert t.size == pytest.approx((16.0 - 4.0 - 2.0) * FS, abs=4)
 
 
-@pytest.mark.parametrize("timing", ["learned_phat", "learned_phat+integrated"])
-def test_stream_rows_equal_estimate(kemar, timing):
+def test_band_floor_lifts_every_band_between_the_network_and_phat():
+    """band_floor f: the correlation is band_weighted_phat with weights f + (1 - f) w of
+    the network's w (by hand here), f = 1 is plain PHAT, and the pipeline passes the
+    option through; a floor outside [0, 1] is refused."""
+    from torchdoa.core.frame_model import geometry_of
+    from torchdoa.functional.framing import frame_signal
+    from torchdoa.functional.itd import gcc_from_spectra
+    from torchdoa.weightings.learned_phat import LearnedPHAT
+
+    net = load_weighting()  # the packaged network: most bands near 0, a few near 1
+    params = Params(timing="learned_phat", frame_s=0.1, step=0.5)
+    geometry = geometry_of(params, FS)
+    audio = fan_scene(0.0, 3.0, -2.0)
+    frames = frame_signal(audio, geometry.frame_length, geometry.hop)
+    spectra = frame_spectra(frames)
+    basis = lag_basis(2 * geometry.frame_length, geometry.max_lag, torch.float64)
+    plain = LearnedPHAT(geometry, model=net).double()
+    state = frames.new_zeros(plain.state_width())
+    noise, _ = plain.estimate(frames, spectra, state)
+    w = plain.band_weights(spectra, noise)
+    assert float(w.min()) < 0.01 < 0.5 < float(w.max())
+    for floor in (0.0, 0.3, 1.0):
+        lifted = LearnedPHAT(geometry, model=net, band_floor=floor).double()
+        got, _ = lifted.sequence(frames, spectra, basis, state)
+        want = band_weighted_phat(spectra, floor + (1 - floor) * w, band_index(spectra.size(-1), net.bands),
+                                  basis)
+        torch.testing.assert_close(got, want, rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(got, gcc_from_spectra(spectra, basis, "phat"), rtol=1e-9, atol=1e-12)
+    # The pipeline builds its weighting with the option.
+    pipe = Pipeline(params.replace(band_floor=0.3), FS, weighting=net)
+    assert pipe.model.weightings[0].band_floor == 0.3
+    with pytest.raises(ValueError, match="band_floor must be in"):
+        Params(band_floor=1.5)
+    with pytest.raises(ValueError, match="band_floor must be in"):
+        LearnedPHAT(geometry, model=net, band_floor=-0.1)
+
+
+@pytest.mark.parametrize("timing,floor", [("learned_phat", 0.0), ("learned_phat+integrated", 0.0),
+                                          ("learned_phat", 0.01)])
+def test_stream_rows_equal_estimate(kemar, timing, floor):
     rec = kemar.recordings[4]  # r05: robot motion noise
-    params = Params(timing=timing, frame_s=0.2, step=0.5, ear_distance_m=kemar.ear_distance_m)
+    params = Params(timing=timing, frame_s=0.2, step=0.5, ear_distance_m=kemar.ear_distance_m,
+                    band_floor=floor)
     # The network reads logs and ratios of the float32 noise sums (a block's matrix
     # product against frame by frame): its weights move by ~1e-6, the peak by ~5e-5.
     assert_stream_rows_equal_estimate(params, rec.audio[:, :8 * FS].float(), FS, 1e-4)

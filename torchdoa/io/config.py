@@ -56,6 +56,9 @@ class Params:
     whiten_loading: float = 0.01
     # learned_phat: path of a saved band-weighting network; empty means the packaged one.
     weighting_model: str = ""
+    # learned_phat: the least weight of a band, w' = band_floor + (1 - band_floor) w (0: the
+    # network's weights; 1: plain PHAT), applied to the network's output, not in training.
+    band_floor: float = 0.0
     # agree_phat_<timing>: PHAT's correlation where its peak lag is within this many lags
     # of the timing's (1: the same lag or its neighbour, one peak), the timing's elsewhere.
     agree_lags: int = 1
@@ -125,6 +128,8 @@ class Params:
             raise ValueError(f"track_memory must be in [0, 1), got {self.track_memory!r}")
         if not 0.0 <= self.track_ego_suppress <= 1.0:
             raise ValueError(f"track_ego_suppress must be in [0, 1], got {self.track_ego_suppress!r}")
+        if not 0.0 <= self.band_floor <= 1.0:
+            raise ValueError(f"band_floor must be in [0, 1], got {self.band_floor!r}")
         if not 0.0 <= self.track_min_weight <= 1.0:
             raise ValueError(f"track_min_weight must be in [0, 1], got {self.track_min_weight!r}")
         if self.agree_lags < 0:

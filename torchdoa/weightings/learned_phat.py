@@ -74,16 +74,21 @@ def weighting_meta(path: Union[str, Path, None] = None) -> dict:
 
 class LearnedPHAT(NoiseAware):
     """``learned_phat`` (module docstring). ``model``: a :class:`BandWeightNet` (default:
-    ``weighting_model``'s file, or the packaged one); the noise options are
-    :class:`NoiseAware`'s, and should be the ones the model was trained with."""
+    ``weighting_model``'s file, or the packaged one); ``band_floor``: every band's weight
+    is ``band_floor + (1 - band_floor) w`` of the network's ``w`` (0: the network's, 1:
+    plain PHAT), at inference only; the noise options are :class:`NoiseAware`'s, and
+    should be the ones the model was trained with."""
 
     name = "learned_phat"
     needs_model = True
-    options = NOISE_OPTIONS + ("weighting_model",)
+    options = NOISE_OPTIONS + ("weighting_model", "band_floor")
 
     def __init__(self, geometry: FrameGeometry, weighting_model: str = "",
-                 model: Optional[BandWeightNet] = None, **noise_options):
+                 model: Optional[BandWeightNet] = None, band_floor: float = 0.0, **noise_options):
         super().__init__(geometry, **noise_options)
+        if not 0.0 <= band_floor <= 1.0:
+            raise ValueError(f"band_floor must be in [0, 1], got {band_floor!r}")
+        self.band_floor = float(band_floor)
         # A frozen copy: the weighting runs inference (train_weighting fits the network).
         net = copy.deepcopy(model) if model is not None else load_weighting(weighting_model)
         self.net = net.eval().requires_grad_(False)
@@ -92,7 +97,10 @@ class LearnedPHAT(NoiseAware):
 
     def band_weights(self, spectra: Tensor, noise: Tensor) -> Tensor:
         """``(..., 2, 2, bins)`` spectra and ``(..., 4 bins)`` noise -> ``(..., B)``."""
-        return self.net(band_features(spectra, noise, self.band_of_bin, self.bands))
+        w = self.net(band_features(spectra, noise, self.band_of_bin, self.bands))
+        # The network keeps a few bands and sends the rest near 0; a floor lets every band
+        # speak a little, so a clear peak outside the network's bands still counts.
+        return self.band_floor + (1.0 - self.band_floor) * w
 
     def weigh(self, spectra: Tensor, noise: Tensor, basis: Tensor) -> Tensor:
         return band_weighted_phat(spectra, self.band_weights(spectra, noise), self.band_of_bin,

@@ -68,6 +68,8 @@ PARAM_FLAGS = {
                          "fraction of the frame's power"),
     "--weighting-model": ("weighting_model", str, "learned_phat: band-weighting network file "
                           "(default: packaged; torchdoa train-weighting makes one)"),
+    "--band-floor": ("band_floor", float, "learned_phat: the least weight of a band, "
+                     "floor + (1 - floor) * the network's (0: the network; 1: PHAT)"),
     "--integrate-tc": ("integrate_tc_s", float, "<timing>+integrated: time constant of "
                        "the sum over frames in seconds"),
     "--track-hold": ("track_hold_s", float, "--track: seconds a track is held without a measurement"),
