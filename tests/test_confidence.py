@@ -386,6 +386,9 @@ def test_compare_write_config_fits_the_gate_on_every_recording(example, tmp_path
     assert (written.low, written.high, written.min_confidence) == pytest.approx((low, high, c))
     assert (written.timing, written.voice, written.confidence_timing) == ("scot", "srmr+confidence", "own")
     assert "Held out" in out.read_text()
+    # The header's command gives the options that differ from the defaults, not the fits.
+    command = out.read_text().splitlines()[0]
+    assert "--step 0.5" in command and "--min-recall 0.5" in command and "--low" not in command
     assert main(["evaluate", "--config", str(out), "--split", "all", "--json"]) == 0
     got = json.loads(capsys.readouterr().out)
     ref = Pipeline(written, recs[0].sample_rate).evaluate(recs)

@@ -164,6 +164,27 @@ def _weightings(args, ds, base) -> int:
     return 0
 
 
+def _option_flags(p) -> str:
+    """The flags of ``p``'s options that differ from the defaults, for the written
+    config's command line; the fitted ones (thresholds, gate, ear distance) and those
+    the line already gives are left out."""
+    from ...io.config import Params
+    from .parser import PARAM_FLAGS
+
+    skip = {"voice", "timing", "frame_s", "confidence_timing", "low", "high", "min_confidence",
+            "ear_distance_m"}
+    default = Params()
+    out = []
+    for flag, (field, _, _) in PARAM_FLAGS.items():
+        value = getattr(p, field)
+        if field in skip or value == getattr(default, field):
+            continue
+        if isinstance(value, tuple):
+            value = ",".join(f"{v:g}" for v in value)
+        out.append(f" {flag} {value:g}" if isinstance(value, float) else f" {flag} {value}")
+    return "".join(out)
+
+
 def _write_config(args, recs, p, row) -> None:
     import math
 
@@ -177,6 +198,7 @@ def _write_config(args, recs, p, row) -> None:
     each = ", ".join(f"{k} {v:.2f}" for k, v in row.mae_by_recording.items())
     flags = (f"--weightings {p.timing} --frames {p.frame_s:g} --voice {p.voice} "
              f"--confidence-timing {p.confidence_timing} --objective {args.objective}"
+             + _option_flags(p)
              + (" --fit-min-confidence" if args.fit_min_confidence else "")
              + (f" --min-recall {args.min_recall:g}" if args.min_recall else "")
              + "".join(f" --weighting-extra {e}" for e in args.weighting_extra or []))
