@@ -244,9 +244,11 @@ def test_integration_sums_the_confident_correlations_before_the_peak():
     np.testing.assert_allclose(track.itd.numpy(), ref, rtol=0, atol=1e-9)
 
 
-def test_evaluate_robot_noise_config_on_the_example():
-    """configs/robot_noise.toml runs on the packaged example, the ear distance from the
-    dataset or --ear-distance, and gives what the pipeline gives."""
+@pytest.mark.parametrize("name,floor", [("robot_noise.toml", 0.0), ("robot_noise_floor.toml", 0.03)])
+def test_evaluate_robot_noise_config_on_the_example(name, floor):
+    """configs/robot_noise.toml (and its band-floored sibling) runs on the packaged
+    example, the ear distance from the dataset or --ear-distance, and gives what the
+    pipeline gives."""
     import json
     import subprocess
     import sys
@@ -259,12 +261,12 @@ def test_evaluate_robot_noise_config_on_the_example():
     ds = load_dataset(example_path())
     for extra, d in (([], ds.ear_distance_m), (["--ear-distance", "0.16"], 0.16)):
         out = subprocess.run([sys.executable, "-m", "torchdoa", "evaluate", "--config",
-                              str(CONFIGS / "robot_noise.toml"), "--json", *extra],
+                              str(CONFIGS / name), "--json", *extra],
                              capture_output=True, text=True, timeout=300)
         assert out.returncode == 0, out.stderr
         got = json.loads(out.stdout)
-        params = load_params(CONFIGS / "robot_noise.toml").replace(ear_distance_m=d)
-        assert (params.timing, params.confidence_timing) == ("learned_phat", "own")
+        params = load_params(CONFIGS / name).replace(ear_distance_m=d)
+        assert (params.timing, params.confidence_timing, params.band_floor) == ("learned_phat", "own", floor)
         ref = Pipeline(params, ds.sample_rate).evaluate(ds.split("train"))
         assert [r["f1"] for r in got["recordings"]] == pytest.approx(
             [r.f1 for r in ref.recordings])
