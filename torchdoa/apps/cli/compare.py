@@ -179,8 +179,6 @@ def _option_flags(p) -> str:
         value = getattr(p, field)
         if field in skip or value == getattr(default, field):
             continue
-        if isinstance(value, tuple):
-            value = ",".join(f"{v:g}" for v in value)
         out.append(f" {flag} {value:g}" if isinstance(value, float) else f" {flag} {value}")
     return "".join(out)
 
