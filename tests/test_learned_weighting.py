@@ -18,10 +18,12 @@ from torchdoa.functional.tf_weighting import (
     band_index,
     band_partials,
     band_weighted_phat,
+    floored_weights,
 )
 from torchdoa.io.config import Params, load_params
 from torchdoa.io.dataset import Labels, Recording, example_path, load_dataset
 from torchdoa.tuning.weighting_training import (
+    frame_correlations,
     frame_errors,
     noise_only,
     train_weighting,
@@ -218,6 +220,34 @@ def test_band_floor_lifts_every_band_between_the_network_and_phat():
         LearnedPHAT(geometry, model=net, band_floor=-0.1)
 
 
+def test_training_runs_the_network_under_its_band_floor():
+    """train_weighting(band_floor=f): the training correlation is the partials weighted
+    by f + (1 - f) w (by hand: the same frames through band_weighted_phat), so at f = 1
+    the loss does not depend on the network and Adam (no weight decay) leaves it where it
+    started, while at f = 0.3 the same fit moves it."""
+    train = [scene_recording(f"s{i}", 0.0, t, n, seed=30 + i)
+             for i, (t, n) in enumerate([(3.0, -5.0), (-4.0, 6.0)])]
+    params = Params(frame_s=0.2, step=0.5)
+    data = weighting_dataset(train, params, [0.2], ())
+    net = BandWeightNet(bands=data.features.size(1))
+    w = net(data.features).detach()
+    got = frame_correlations(net, data, 0.3).detach()
+    want = ((0.3 + 0.7 * w).unsqueeze(-2) @ data.partials).squeeze(-2)
+    torch.testing.assert_close(got, want)
+    torch.testing.assert_close(floored_weights(w, 0.3), 0.3 + 0.7 * w)
+    torch.testing.assert_close(frame_correlations(net, data, 1.0).detach(),
+                               frame_correlations(None, data), rtol=1e-5, atol=1e-6)
+
+    def moved(floor):
+        start = train_weighting(data, steps=0, seed=3)
+        fit = train_weighting(data, steps=20, seed=3, weight_decay=0.0, band_floor=floor)
+        return max(float((a - b).abs().max()) for a, b in
+                   zip(start.state_dict().values(), fit.state_dict().values(), strict=True))
+
+    assert moved(1.0) == 0.0
+    assert moved(0.3) > 1e-4
+
+
 @pytest.mark.parametrize("timing,floor", [("learned_phat", 0.0), ("learned_phat+integrated", 0.0),
                                           ("learned_phat", 0.01)])
 def test_stream_rows_equal_estimate(kemar, timing, floor):
@@ -251,16 +281,17 @@ def test_model_files(tmp_path):
 def test_cli_trains_reports_held_out_and_writes_a_config(tmp_path, capsys):
     model, config = tmp_path / "w.pt", tmp_path / "learned.toml"
     assert main(["train-weighting", "-o", str(model), "--frames", "0.2", "--steps", "30",
-                 "--holdout", "r05", "--write-config", str(config), "--json",
+                 "--holdout", "r05", "--write-config", str(config), "--json", "--band-floor", "0.05",
                  "--no-progress", "--plot", str(tmp_path / "bands.png")]) == 0
     assert (tmp_path / "bands.png").stat().st_size > 10_000
     out = json.loads(capsys.readouterr().out)
     assert out["meta"]["recordings"] == ["r01", "r03"]
-    assert weighting_meta(model) == out["meta"]
+    assert weighting_meta(model) == out["meta"] and out["meta"]["band_floor"] == 0.05
     assert {r["recording"]: r["split"] for r in out["recordings"]} == {
         "r01": "in sample", "r03": "in sample", "r05": "held out"}
     params = load_params(config)
     assert params.timing == "learned_phat" and params.weighting_model == str(model.resolve())
+    assert params.band_floor == 0.05
     # The config's model is the file's: estimate's ITDs equal a pipeline built with it.
     ds = load_dataset(example_path())
     audio = ds.recordings[2].audio
@@ -278,18 +309,34 @@ def test_compare_trains_each_fold_without_its_recording(monkeypatch):
     import torchdoa.tuning.weighting_training as wt
     from torchdoa.experiments.compare import compare_weightings
 
-    seen = []
+    seen, floors = [], []
     real = wt.fit_weighting
 
     def watched(recordings, *args, **kwargs):
         seen.append([r.id for r in recordings])
+        floors.append(kwargs["band_floor"])
         return real(recordings, *args, **kwargs)
 
     monkeypatch.setattr(wt, "fit_weighting", watched)
     recs = load_dataset(example_path()).recordings
-    rows = compare_weightings(recs, Params(), ["learned_phat", "learned_phat+integrated"],
+    rows = compare_weightings(recs, Params(band_floor=0.2), ["learned_phat", "learned_phat+integrated"],
                               frames=(0.2,), weighting_steps=5)
     assert seen == [["r03", "r05"], ["r01", "r05"], ["r01", "r03"]] * 2
+    # The floor comes at inference only unless floor_in_training puts it under the fit.
+    assert floors == [0.0] * 6
+
+    class Stop(Exception):
+        pass
+
+    def first_fold(recordings, *args, **kwargs):
+        floors.append(kwargs["band_floor"])
+        raise Stop
+
+    monkeypatch.setattr(wt, "fit_weighting", first_fold)
+    with pytest.raises(Stop):
+        compare_weightings(recs, Params(band_floor=0.2), ["learned_phat"], frames=(0.2,),
+                           weighting_steps=5, floor_in_training=True)
+    assert floors[-1] == 0.2
     for row in rows:
         assert 0 < row.f1 <= 1 and math.isfinite(row.mse)
     # The integrated timing runs the network it is given: its first frame (a sum of one

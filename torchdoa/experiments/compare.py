@@ -375,7 +375,7 @@ def compare_weightings(recordings: Sequence[Recording], params: Params, weightin
                        lam: float = 0.5, tolerance_deg: float = 20.0, chunk_s: float = CHUNK_S,
                        weighting_steps: int = 400, weighting_extra: Sequence[Recording] = (),
                        progress: Optional[Callable[[str], None]] = None,
-                       fit_min_confidence: bool = False,
+                       fit_min_confidence: bool = False, floor_in_training: bool = False,
                        min_recall: float = 0.0, track: bool = False,
                        track_candidates: int = 0, track_seed: int = 0,
                        false_weight: float = 1.0,
@@ -389,19 +389,20 @@ def compare_weightings(recordings: Sequence[Recording], params: Params, weightin
 
     A timing method with a model (``learned_phat``) is trained per fold on the other
     recordings alone (:func:`~torchdoa.tuning.weighting_training.fit_weighting`,
-    ``weighting_steps`` steps, at the compared frame size), never the packaged model,
-    with the ``weighting_extra`` recordings added to every fold's training (never
-    scored); the fold's thresholds are fitted on that model's errors of its training
-    recordings (and a selector that reads the timing's own confidence, ``confidence_timing
-    = "own"``, reads that model's). ``fit_min_confidence`` and ``min_recall`` as in
-    :func:`compare_selectors`: a confidence gate fitted per fold, a recall floor on the
-    fits. ``track``: the talker tracker (``params``' options) runs over each held-out
-    recording's frames, with its fold's model and decisions, and is scored as
-    ``evaluate --track`` scores it; with ``track_candidates`` N > 1 its options are
-    searched per fold (:func:`nested_tracker_search`: N candidates of ``track_space``,
-    default :data:`~torchdoa.tuning.track.TRACKER_SPACE`, ``params``' first, drawn with
-    ``track_seed``), chosen on the fold's training recordings under the fold's model
-    and thresholds by the track cost with ``false_weight``."""
+    ``weighting_steps`` steps, at the compared frame size), never the packaged model, with
+    the ``weighting_extra`` recordings added to every fold's training (never scored), under
+    ``params.band_floor`` while it trains where ``floor_in_training`` (otherwise the floor
+    comes at inference only); the fold's thresholds are fitted on that model's errors of its
+    training recordings (and a selector that reads the timing's own confidence,
+    ``confidence_timing = "own"``, reads that model's). ``fit_min_confidence`` and
+    ``min_recall`` as in :func:`compare_selectors`: a confidence gate fitted per fold, a
+    recall floor on the fits. ``track``: the talker tracker (``params``' options) runs over
+    each held-out recording's frames, with its fold's model and decisions, and is scored as
+    ``evaluate --track`` scores it; with ``track_candidates`` N > 1 its options are searched
+    per fold (:func:`nested_tracker_search`: N candidates of ``track_space``, default
+    :data:`~torchdoa.tuning.track.TRACKER_SPACE`, ``params``' first, drawn with
+    ``track_seed``), chosen on the fold's training recordings under the fold's model and
+    thresholds by the track cost with ``false_weight``."""
     from ..core.streaming import StreamingDOA, script
     from .latency import stream_recording
 
@@ -425,7 +426,7 @@ def compare_weightings(recordings: Sequence[Recording], params: Params, weightin
             if get_weighting(w).needs_model:
                 base, decided, folds = _trained_weighting_goods(
                     recordings, p, weights, objective, lam, weighting_steps, progress,
-                    weighting_extra, fit_min_confidence, min_recall)
+                    weighting_extra, fit_min_confidence, min_recall, floor_in_training)
             else:
                 base = [recording_selector_frames(rec, p) for rec in recordings]
                 ratios, gates = _decision_inputs(p, recordings, fit_min_confidence)
@@ -546,7 +547,7 @@ def _trained_weighting_goods(recordings: Sequence[Recording], p: Params, weights
                              objective: str, lam: float, steps: int,
                              progress: Optional[Callable[[str], None]],
                              extra: Sequence[Recording] = (), fit_min_confidence: bool = False,
-                             min_recall: float = 0.0
+                             min_recall: float = 0.0, floor_in_training: bool = False
                              ) -> Tuple[List[Dict], List[Tuple[torch.Tensor, float]],
                                         List[Tuple[List[Dict], List[torch.Tensor]]]]:
     """Each recording's frames under the model trained without it, and its good flags
@@ -561,7 +562,8 @@ def _trained_weighting_goods(recordings: Sequence[Recording], p: Params, weights
     base, decided, folds = [], [], []
     for i in range(len(recordings)):
         others = [r for j, r in enumerate(recordings) if j != i]
-        net = fit_weighting(others, p, [p.frame_s], steps=steps, extra=extra)
+        net = fit_weighting(others, p, [p.frame_s], steps=steps, extra=extra,
+                            band_floor=p.band_floor if floor_in_training else 0.0)
         fold = [recording_selector_frames(r, p, net) for r in recordings]
         ratios, gates = shared if shared is not None else _decision_inputs(
             p, recordings, fit_min_confidence, net)

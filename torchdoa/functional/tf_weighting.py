@@ -103,6 +103,12 @@ def phat_cross_spectrum(spectra: Tensor, eps: float = EPS) -> Tuple[Tensor, Tens
     return gr * inv, gi * inv
 
 
+def floored_weights(weights: Tensor, floor: float) -> Tensor:
+    """``(..., B)`` -> ``(..., B)``: ``floor + (1 - floor) w``, every band lifted toward
+    PHAT's 1 (``floor`` 0: the weights as they are; 1: plain PHAT)."""
+    return floor + (1.0 - floor) * weights
+
+
 def band_weighted_phat(spectra: Tensor, weights: Tensor, index: Tensor, basis: Tensor,
                        eps: float = EPS) -> Tensor:
     """GCC-PHAT with each bin weighted by its band's weight (module docstring).

@@ -33,7 +33,7 @@ from ..functional.framing import frame_signal, frame_times
 from ..functional.head import azimuth_from_itd
 from ..functional.itd import frame_spectra, lag_basis, peak_lag
 from ..functional.metrics import frontal_azimuth
-from ..functional.tf_weighting import BANDS, band_features, band_index, band_partials
+from ..functional.tf_weighting import BANDS, band_features, band_index, band_partials, floored_weights
 from ..io.config import Params
 from ..io.dataset import Recording
 from ..weightings.learned_phat import START_BIAS, BandWeightNet
@@ -177,17 +177,21 @@ def weighting_dataset(recordings: Sequence[Recording], params: Params,
     return WeightingFrames.cat(parts)
 
 
-def frame_correlations(net: Optional[BandWeightNet], data: WeightingFrames) -> Tensor:
-    """``(N, 2K + 1)`` each frame's weighted correlation (``net`` None: plain PHAT)."""
+def frame_correlations(net: Optional[BandWeightNet], data: WeightingFrames,
+                       band_floor: float = 0.0) -> Tensor:
+    """``(N, 2K + 1)`` each frame's weighted correlation (``net`` None: plain PHAT), the
+    network's band weights lifted by ``band_floor`` as ``learned_phat`` lifts them."""
     if net is None:
         return data.partials.sum(-2)
-    return (net(data.features).unsqueeze(-2) @ data.partials).squeeze(-2)
+    w = floored_weights(net(data.features), band_floor)
+    return (w.unsqueeze(-2) @ data.partials).squeeze(-2)
 
 
 def weighting_loss(net: Optional[BandWeightNet], data: WeightingFrames,
-                   temperature: float = 0.05, spread_deg: float = 5.0) -> Tensor:
+                   temperature: float = 0.05, spread_deg: float = 5.0,
+                   band_floor: float = 0.0) -> Tensor:
     """The sigma-weighted mean cross-entropy of ``data``'s frames (module docstring)."""
-    corr = frame_correlations(net, data)
+    corr = frame_correlations(net, data, band_floor)
     scale = corr.abs().amax(-1, keepdim=True).clamp(min=1e-12)
     log_p = torch.log_softmax(corr / (temperature * scale), -1)
     err = (data.lag_azimuth.unsqueeze(0) - data.truth.unsqueeze(-1)) / math.radians(spread_deg)
@@ -198,9 +202,10 @@ def weighting_loss(net: Optional[BandWeightNet], data: WeightingFrames,
 
 def frame_errors(net: Optional[BandWeightNet], data: WeightingFrames, params: Params,
                  sample_rate: int) -> Tensor:
-    """``(N,)`` absolute azimuth error (rad) of each frame's refined peak."""
+    """``(N,)`` absolute azimuth error (rad) of each frame's refined peak, the network's
+    weights under ``params.band_floor``."""
     with torch.no_grad():
-        lag = peak_lag(frame_correlations(net, data).double())
+        lag = peak_lag(frame_correlations(net, data, params.band_floor).double())
     az = azimuth_from_itd(lag / sample_rate, params.ear_distance_m, params.c, params.head)
     return (az - data.truth.double()).abs()
 
@@ -226,10 +231,13 @@ def new_network(data: WeightingFrames, hidden: int, seed: int) -> BandWeightNet:
 def train_weighting(data: WeightingFrames, validation: Optional[WeightingFrames] = None,
                     hidden: int = 48, steps: int = 400, batch: int = 256, lr: float = 3e-3,
                     weight_decay: float = 1e-4, temperature: float = 0.05, seed: int = 0,
-                    check_every: int = 20, progress: bool = False) -> BandWeightNet:
+                    check_every: int = 20, band_floor: float = 0.0,
+                    progress: bool = False) -> BandWeightNet:
     """Fit a :class:`BandWeightNet` by Adam on minibatches of ``data`` (module docstring);
     with ``validation`` frames, the network of the lowest validation loss (checked every
-    ``check_every`` steps, the start included) is returned."""
+    ``check_every`` steps, the start included) is returned. ``band_floor``: the floor
+    the network will run under (``learned_phat``'s option), in place during the fit, so
+    it learns the weights that work with the floor rather than without it."""
     if len(data) == 0:
         raise ValueError("no speech frames to train the weighting on")
     net = new_network(data, hidden, seed)
@@ -240,18 +248,18 @@ def train_weighting(data: WeightingFrames, validation: Optional[WeightingFrames]
     for step in bar:
         if validation is not None and step % check_every == 0:
             with torch.no_grad():
-                loss = float(weighting_loss(net, validation, temperature))
+                loss = float(weighting_loss(net, validation, temperature, band_floor=band_floor))
             if loss < best:
                 best, best_state = loss, {k: v.clone() for k, v in net.state_dict().items()}
             bar.set_postfix(validation=f"{loss:.4f}")
         pick = torch.randint(0, len(data), (min(batch, len(data)),), generator=gen)
         opt.zero_grad()
-        loss = weighting_loss(net, data.subset(pick), temperature)
+        loss = weighting_loss(net, data.subset(pick), temperature, band_floor=band_floor)
         loss.backward()
         opt.step()
     if validation is not None:
         with torch.no_grad():
-            if float(weighting_loss(net, validation, temperature)) >= best:
+            if float(weighting_loss(net, validation, temperature, band_floor=band_floor)) >= best:
                 net.load_state_dict(best_state)
     return net.eval()
 
@@ -260,14 +268,15 @@ def fit_weighting(recordings: Sequence[Recording], params: Params,
                   frame_sizes: Sequence[float], snrs_db: Sequence[float] = SNRS_DB,
                   steps: int = 400, hidden: int = 48, seed: int = 0,
                   early_stopping: bool = True, extra: Sequence[Recording] = (),
-                  progress: bool = False) -> BandWeightNet:
+                  band_floor: float = 0.0, progress: bool = False) -> BandWeightNet:
     """A network trained on ``recordings`` (and their mixtures): with
     ``early_stopping``, every third recording's frames (:func:`early_stopping_split`)
     choose the checkpoint and the others are trained on.
 
     ``extra`` recordings (e.g. ``torchdoa simulate`` scenes of the same head) are
     always trained on, their noise joins the mixtures' bank, and they never choose the
-    checkpoint: early stopping stays on ``recordings``, the kind the model is for."""
+    checkpoint: early stopping stays on ``recordings``, the kind the model is for.
+    ``band_floor``: :func:`train_weighting`'s."""
     rates = sorted({r.sample_rate for r in [*recordings, *extra]})
     if len(rates) > 1:
         raise ValueError(f"the training and extra recordings must share one sample rate, got "
@@ -275,8 +284,9 @@ def fit_weighting(recordings: Sequence[Recording], params: Params,
     data = weighting_dataset([*recordings, *extra], params, frame_sizes, snrs_db, seed=seed,
                              progress=progress)
     if not early_stopping:
-        return train_weighting(data, hidden=hidden, steps=steps, seed=seed, progress=progress)
+        return train_weighting(data, hidden=hidden, steps=steps, seed=seed,
+                               band_floor=band_floor, progress=progress)
     _, val = early_stopping_split(range(len(recordings)))
     held = torch.isin(data.recording, torch.tensor(val))
     return train_weighting(data.subset(~held), data.subset(held), hidden=hidden, steps=steps,
-                           seed=seed, progress=progress)
+                           seed=seed, band_floor=band_floor, progress=progress)

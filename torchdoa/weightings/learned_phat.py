@@ -18,7 +18,14 @@ import torch
 from torch import Tensor, nn
 
 from ..functional.framing import FrameGeometry
-from ..functional.tf_weighting import BANDS, FEATURES, band_features, band_index, band_weighted_phat
+from ..functional.tf_weighting import (
+    BANDS,
+    FEATURES,
+    band_features,
+    band_index,
+    band_weighted_phat,
+    floored_weights,
+)
 from .noise import NOISE_OPTIONS, NoiseAware
 
 DEFAULT_MODEL = Path(__file__).parents[1] / "models" / "weighting.pt"
@@ -100,7 +107,7 @@ class LearnedPHAT(NoiseAware):
         w = self.net(band_features(spectra, noise, self.band_of_bin, self.bands))
         # The network keeps a few bands and sends the rest near 0; a floor lets every band
         # speak a little, so a clear peak outside the network's bands still counts.
-        return self.band_floor + (1.0 - self.band_floor) * w
+        return floored_weights(w, self.band_floor)
 
     def weigh(self, spectra: Tensor, noise: Tensor, basis: Tensor) -> Tensor:
         return band_weighted_phat(spectra, self.band_weights(spectra, noise), self.band_of_bin,

@@ -39,6 +39,10 @@ def add_arguments(p) -> None:
                    help="--weightings learned_phat: a dataset (e.g. torchdoa simulate scenes "
                         "of configs/simulate/weighting_training.toml) every fold's network is "
                         "also trained on; never scored, never held out (repeatable)")
+    p.add_argument("--floor-in-training", action="store_true",
+                   help="--weightings learned_phat with --band-floor F: train each fold's network "
+                        "with the floor in place (default: a network trained without it, the "
+                        "floor added at inference)")
     p.add_argument("--fit-min-confidence", action="store_true",
                    help="a confidence-gated --voice (srmr+confidence, srmr+confidence+silero): "
                         "fit its --min-confidence per fold with the thresholds (1, i.e. off, "
@@ -138,6 +142,7 @@ def _weightings(args, ds, base) -> int:
                               weighting_extra=extra_recordings(args.weighting_extra, ds,
                                                                "--weighting-extra"),
                               progress=say(args), fit_min_confidence=args.fit_min_confidence,
+                              floor_in_training=args.floor_in_training,
                               min_recall=args.min_recall,
                               track=args.track or base.track or args.track_candidates > 0,
                               track_candidates=args.track_candidates, track_seed=args.track_seed,

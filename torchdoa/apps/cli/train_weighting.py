@@ -1,5 +1,7 @@
 """``torchdoa train-weighting``: train learned_phat's band-weighting network on
-labelled recordings (and their mixtures with each other's noise)."""
+labelled recordings (and their mixtures with each other's noise). With ``--band-floor F``
+the network is trained with the floor in place, the floor it will run under (the
+written config keeps it)."""
 import json
 import math
 import sys
@@ -39,6 +41,7 @@ def add_arguments(p) -> None:
 def run(args) -> int:
     import torch
 
+    from ...functional.tf_weighting import floored_weights
     from ...io.config import save_params
     from ...tuning.weighting_training import fit_weighting, frame_errors, weighting_dataset
     from ...weightings.learned_phat import save_weighting
@@ -60,14 +63,15 @@ def run(args) -> int:
     net = fit_weighting(train, base, frames, snrs,
                         steps=args.steps, hidden=args.hidden, seed=args.seed,
                         early_stopping=not args.no_early_stopping, extra=extra,
-                        progress=not args.no_progress)
+                        band_floor=base.band_floor, progress=not args.no_progress)
     meta = {"dataset": ds.name, "split": args.split, "recordings": [r.id for r in train],
             "extra": [str(e) for e in args.extra or []],
             "extra_recordings": len(extra),
             "frames_s": frames, "snrs_db": snrs, "steps": args.steps, "hidden": args.hidden,
             "seed": args.seed, "early_stopping": not args.no_early_stopping,
             "noise_tc_s": base.noise_tc_s, "noise_window_s": base.noise_window_s,
-            "noise_margin": base.noise_margin, "ear_distance_m": base.ear_distance_m}
+            "noise_margin": base.noise_margin, "band_floor": base.band_floor,
+            "ear_distance_m": base.ear_distance_m}
     save_weighting(net, args.output, meta)
     rows, curves = [], {}
     for rec in recs:
@@ -79,7 +83,7 @@ def run(args) -> int:
             if frame_s == frames[0]:
                 with torch.no_grad():
                     curves[f"{rec.id}" + (" (held out)" if rec.id in held else "")] = \
-                        net(data.features).mean(0).numpy()
+                        floored_weights(net(data.features), base.band_floor).mean(0).numpy()
             phat = frame_errors(None, data, base, fs)
             learned = frame_errors(net, data, base, fs)
             rows.append({"recording": rec.id, "frame_s": frame_s,
