@@ -142,6 +142,20 @@ def test_track_metrics_against_hand_counts():
     assert m["onset_to_track_s"] == pytest.approx((1.0 + 1.0) / 2)  # rows reached at 3 and 9
     # frame 8: truth -150, track -30 is its mirror: 1 of the 7 speech frames
     assert m["front_back_confusion"] == pytest.approx(1 / 7)
+    # the 3 speech frames not covered: 2 and 8 come before their rows' first hits (3, 9),
+    # 5 is after it with a track 15 deg off
+    assert m["uncovered_onset"] == pytest.approx(2 / 7)
+    assert (m["uncovered_inactive"], m["uncovered_off_target"]) == (0.0, pytest.approx(1 / 7))
+    # frame 5 without a track is inactive instead; a row never reached is all onset
+    active[5] = False
+    m = track_metrics(times, track, active, speech, truth, row, torch.tensor([2.0, 8.0]),
+                      torch.deg2rad(torch.tensor([30.0, -150.0])))
+    assert (m["uncovered_inactive"], m["uncovered_off_target"]) == (pytest.approx(1 / 7), 0.0)
+    track[9] = 0.0
+    m = track_metrics(times, track, active, speech, truth, row, torch.tensor([2.0, 8.0]),
+                      torch.deg2rad(torch.tensor([30.0, -150.0])))
+    assert m["uncovered_onset"] == pytest.approx(3 / 7)
+    assert m["coverage"] + m["uncovered_onset"] + m["uncovered_inactive"] == pytest.approx(1.0)
 
 
 def test_first_turn_end_and_the_talkers_place_since_by_hand():

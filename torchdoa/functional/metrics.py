@@ -210,7 +210,7 @@ def objectives_from_counts(n_good: Tensor, n_speech: Tensor, tp: Tensor, sse: Te
 
 #: The per-recording metrics of a talker track (``evaluate --track``).
 TRACK_METRICS = ("rmse_deg", "coverage", "false_track_frac", "onset_to_track_s", "front_back_confusion",
-                 "front_back_after_turn")
+                 "front_back_after_turn", "uncovered_onset", "uncovered_inactive", "uncovered_off_target")
 
 
 def first_turn_end_s(knot_t: Tensor, knot_deg: Tensor, min_deg: float = 30.0) -> float:
@@ -282,7 +282,12 @@ def track_metrics(times: Tensor, track_azimuth_deg: Tensor, active: Tensor, spee
       ``after_turn (frames,)`` bool (those a head turn has told front from back: after
       the first turn, while the talker stays where the turn saw them,
       :func:`first_turn_end_s` and :func:`same_place_since`); NaN when not given or
-      when it holds no counted frame.
+      when it holds no counted frame;
+    - where the speech time not covered goes, as shares of the speech frames that add up
+      to ``1 - coverage``: ``uncovered_onset``, a row's frames before its first frame
+      with a track within ``hit_deg`` (the whole row where none is); after that,
+      ``uncovered_inactive``, no active track, and ``uncovered_off_target``, an active
+      track more than ``hit_deg`` away.
     """
     est = torch.deg2rad(track_azimuth_deg.double())
     on = active.bool() & torch.isfinite(est)
@@ -300,11 +305,19 @@ def track_metrics(times: Tensor, track_azimuth_deg: Tensor, active: Tensor, spee
                        torch.ones_like(on))
     false_frac = float((quiet & on & away).sum()) / max(int(quiet.sum()), 1)
     delays = []
+    before = sp & (row < 0)  # speech frames before their row's first hit
     for r in range(row_start_s.numel()):
-        reach = hit & (row == r)
+        in_row = row == r
+        reach = hit & in_row
         if bool(reach.any()):
-            delays.append(float(times[reach].min() - row_start_s[r]))
+            first = times[reach].min()
+            delays.append(float(first - row_start_s[r]))
+            before = before | (sp & in_row & (times < first))
+        else:
+            before = before | (sp & in_row)
     onset = sum(delays) / len(delays) if delays else math.nan
+    n_sp = max(int(sp.sum()), 1)
+    missed = sp & ~hit & ~before
     lo, hi = (math.radians(a) for a in CONFUSION_BAND_DEG)
     outside = sp & ((truth.abs() < lo) | (truth.abs() > hi))  # speech outside the band
     confused = on & outside & (wrap_angle(est - mirror_azimuth(truth)).abs() < err)
@@ -313,4 +326,7 @@ def track_metrics(times: Tensor, track_azimuth_deg: Tensor, active: Tensor, spee
     if after_turn is not None and bool((outside & after_turn).any()):
         fb_turn = float((confused & after_turn).sum()) / int((outside & after_turn).sum())
     return {"rmse_deg": rmse, "coverage": coverage, "false_track_frac": false_frac,
-            "onset_to_track_s": onset, "front_back_confusion": fb, "front_back_after_turn": fb_turn}
+            "onset_to_track_s": onset, "front_back_confusion": fb, "front_back_after_turn": fb_turn,
+            "uncovered_onset": float(before.sum()) / n_sp,
+            "uncovered_inactive": float((missed & ~on).sum()) / n_sp,
+            "uncovered_off_target": float((missed & on).sum()) / n_sp}
