@@ -345,7 +345,8 @@ def test_compare_weightings_fits_the_own_gate_per_fold(example):
         err = np.degrees((track.azimuth.double()[kept] - truth[kept]).abs().numpy())
         expected = float(err.mean()) if err.size else math.inf
         assert row.mae_by_recording[rec.id] == pytest.approx(expected, rel=1e-4)
-        per.append(score_recording_track(recording_track(track, rec, p), track.times, rec))
+        per.append(score_recording_track(recording_track(track, rec, p), track.times, rec,
+                                          good=track.good, azimuth=track.azimuth))
         assert row.track_by_recording[rec.id] == pytest.approx(per[-1], rel=1e-4, nan_ok=True)
     assert row.track == pytest.approx(weighted_track_metrics(per, [r.weight for r in recs]),
                                       rel=1e-4, nan_ok=True)

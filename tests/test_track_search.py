@@ -128,7 +128,9 @@ def test_the_search_draws_the_selector_and_scores_each_with_its_own_frames():
     for cand, got in zip(cands, metrics, strict=True):
         tracks = Pipeline(cand).evaluate(recs).tracks
         for tr, rec, m in zip(tracks, recs, got, strict=True):
-            ref = score_recording_track(recording_track(tr, rec, cand), tr.times, rec)
+            ref = score_recording_track(recording_track(tr, rec, cand), tr.times, rec,
+                                        good=tr.good, azimuth=tr.azimuth)
+            assert math.isfinite(ref["uncovered_before_measurement"])
             for k, v in ref.items():
                 assert (math.isnan(v) and math.isnan(m[k])) or m[k] == pytest.approx(v, abs=1e-9)
 
@@ -170,7 +172,8 @@ def test_each_fold_takes_the_candidate_best_on_its_training_recordings(false_wei
     recount = []
     for cand in res.candidates:
         tracks = Pipeline(cand).evaluate(everything).tracks
-        per = [score_recording_track(recording_track(tr, rec, cand), tr.times, rec)
+        per = [score_recording_track(recording_track(tr, rec, cand), tr.times, rec, good=tr.good,
+                                     azimuth=tr.azimuth)
                for tr, rec in zip(tracks, everything, strict=True)]
         recount.append(per)
     for c in range(len(res.candidates)):
@@ -256,7 +259,8 @@ def test_compare_searches_the_tracker_inside_each_fold(false_weight):
         low, high, c = fit_gated_without(i, ratios, gates, speech, sq, weights, 0.2, "joint")
         fold = base.replace(low=low, high=min(high, 1e9), min_confidence=c)
         tracks = [Pipeline(fold, r.sample_rate).estimate(r.audio) for r in recs]
-        metrics = [[score_recording_track(recording_track(tr, r, cand), tr.times, r)
+        metrics = [[score_recording_track(recording_track(tr, r, cand), tr.times, r, good=tr.good,
+                                          azimuth=tr.azimuth)
                     for tr, r in zip(tracks, recs, strict=True)] for cand in candidates]
         others = [j for j in range(len(recs)) if j != i]
         costs = [weighted_cost(m, [r.weight for r in recs], others, false_weight) for m in metrics]

@@ -156,6 +156,19 @@ def test_track_metrics_against_hand_counts():
                       torch.deg2rad(torch.tensor([30.0, -150.0])))
     assert m["uncovered_onset"] == pytest.approx(3 / 7)
     assert m["coverage"] + m["uncovered_onset"] + m["uncovered_inactive"] == pytest.approx(1.0)
+    assert math.isnan(m["uncovered_before_measurement"])
+    # the measurements: selected frames 3 (32 deg, on target), 5 (10 deg, off), 8 (-30,
+    # the frontal image of -150: on target), 9 (not selected): row 0's first is frame 3,
+    # row 1's frame 8, so only frame 2 comes before them
+    good = torch.tensor([0, 0, 0, 1, 0, 1, 0, 0, 1, 0], dtype=torch.bool)
+    az = torch.deg2rad(torch.tensor([0, 0, 30, 32, 30, 10, 30, 0, -30, -40], dtype=torch.float64))
+    m = track_metrics(times, track, active, speech, truth, row, torch.tensor([2.0, 8.0]),
+                      torch.deg2rad(torch.tensor([30.0, -150.0])), measured=good, measured_azimuth=az)
+    assert m["uncovered_before_measurement"] == pytest.approx(1 / 7)
+    good[3] = False  # row 0 then first meets the talker nowhere: its 5 speech frames
+    m = track_metrics(times, track, active, speech, truth, row, torch.tensor([2.0, 8.0]),
+                      torch.deg2rad(torch.tensor([30.0, -150.0])), measured=good, measured_azimuth=az)
+    assert m["uncovered_before_measurement"] == pytest.approx(5 / 7)
 
 
 def test_first_turn_end_and_the_talkers_place_since_by_hand():

@@ -129,16 +129,19 @@ def track_reference(times: Tensor, rec) -> dict:
     return ref
 
 
-def score_recording_track(columns: Tensor, times: Tensor, rec, reference: Optional[dict] = None) -> dict:
+def score_recording_track(columns: Tensor, times: Tensor, rec, reference: Optional[dict] = None,
+                          good: Optional[Tensor] = None, azimuth: Optional[Tensor] = None) -> dict:
     """:func:`~torchdoa.functional.metrics.track_metrics` of tracker ``columns``
     ``(frames, 6)`` at ``times`` against ``rec``'s labels (``reference``: their
-    :func:`track_reference`, when already at hand)."""
+    :func:`track_reference`, when already at hand); ``good`` and ``azimuth`` ``(frames,)``,
+    the tracker's measurements (selected frames and their azimuths in rad), give
+    ``uncovered_before_measurement``."""
     from ..functional.metrics import track_metrics
 
     r = track_reference(times, rec) if reference is None else reference
     return track_metrics(times, columns[:, 0], columns[:, 4] > 0, r["speech"], r["truth"], r["row"],
                          r["row_start_s"], r["row_end_az"], yaw=r["yaw"], row_end_yaw=r["row_end_yaw"],
-                         after_turn=r["after_turn"])
+                         after_turn=r["after_turn"], measured=good, measured_azimuth=azimuth)
 
 
 def weighted_track_metrics(per_recording: List[dict], weights: List[float]) -> dict:

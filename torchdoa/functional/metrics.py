@@ -210,7 +210,8 @@ def objectives_from_counts(n_good: Tensor, n_speech: Tensor, tp: Tensor, sse: Te
 
 #: The per-recording metrics of a talker track (``evaluate --track``).
 TRACK_METRICS = ("rmse_deg", "coverage", "false_track_frac", "onset_to_track_s", "front_back_confusion",
-                 "front_back_after_turn", "uncovered_onset", "uncovered_inactive", "uncovered_off_target")
+                 "front_back_after_turn", "uncovered_onset", "uncovered_inactive", "uncovered_off_target",
+                 "uncovered_before_measurement")
 
 
 def first_turn_end_s(knot_t: Tensor, knot_deg: Tensor, min_deg: float = 30.0) -> float:
@@ -252,11 +253,24 @@ def same_place_since(times: Tensor, start_s: Tensor, world_start_deg: Tensor, wo
     return (t >= since_s) & (t < stop)
 
 
+def _before_first(hit: Tensor, speech: Tensor, row: Tensor, rows: int, times: Tensor) -> Tensor:
+    """``(frames,)`` bool: the speech frames before their row's first ``hit`` frame (the
+    whole row where it has none; speech before the first row too)."""
+    before = speech & (row < 0)
+    for r in range(rows):
+        in_row = row == r
+        reach = hit & in_row
+        first = times[reach].min() if bool(reach.any()) else math.inf
+        before = before | (speech & in_row & (times < first))
+    return before
+
+
 def track_metrics(times: Tensor, track_azimuth_deg: Tensor, active: Tensor, speech: Tensor,
                   truth: Tensor, row: Tensor, row_start_s: Tensor, row_end_az: Tensor,
                   hit_deg: float = 10.0, false_deg: float = 20.0, yaw: Optional[Tensor] = None,
                   row_end_yaw: Optional[Tensor] = None,
-                  after_turn: Optional[Tensor] = None) -> Dict[str, float]:
+                  after_turn: Optional[Tensor] = None, measured: Optional[Tensor] = None,
+                  measured_azimuth: Optional[Tensor] = None) -> Dict[str, float]:
     """Metrics of a track against full-circle labels, over frame times ``(frames,)``.
 
     ``track_azimuth_deg`` and ``active``: the tracker's output; ``speech`` and ``truth``
@@ -287,7 +301,12 @@ def track_metrics(times: Tensor, track_azimuth_deg: Tensor, active: Tensor, spee
       to ``1 - coverage``: ``uncovered_onset``, a row's frames before its first frame
       with a track within ``hit_deg`` (the whole row where none is); after that,
       ``uncovered_inactive``, no active track, and ``uncovered_off_target``, an active
-      track more than ``hit_deg`` away.
+      track more than ``hit_deg`` away;
+    - ``uncovered_before_measurement``: the share of speech frames before each row's
+      first selected frame (``measured (frames,)`` bool) whose own frontal azimuth
+      (``measured_azimuth``, rad) is within ``hit_deg`` of the truth's frontal image: the
+      part of ``uncovered_onset`` no tracker fed these frames can win back, so ``1 -
+      uncovered_before_measurement`` bounds the coverage; NaN when not given.
     """
     est = torch.deg2rad(track_azimuth_deg.double())
     on = active.bool() & torch.isfinite(est)
@@ -305,18 +324,18 @@ def track_metrics(times: Tensor, track_azimuth_deg: Tensor, active: Tensor, spee
                        torch.ones_like(on))
     false_frac = float((quiet & on & away).sum()) / max(int(quiet.sum()), 1)
     delays = []
-    before = sp & (row < 0)  # speech frames before their row's first hit
     for r in range(row_start_s.numel()):
-        in_row = row == r
-        reach = hit & in_row
+        reach = hit & (row == r)
         if bool(reach.any()):
-            first = times[reach].min()
-            delays.append(float(first - row_start_s[r]))
-            before = before | (sp & in_row & (times < first))
-        else:
-            before = before | (sp & in_row)
+            delays.append(float(times[reach].min() - row_start_s[r]))
     onset = sum(delays) / len(delays) if delays else math.nan
+    before = _before_first(hit, sp, row, row_start_s.numel(), times)
     n_sp = max(int(sp.sum()), 1)
+    before_measurement = math.nan
+    if measured is not None and measured_azimuth is not None:
+        near = (frontal_azimuth(truth) - measured_azimuth.double()).abs() <= math.radians(hit_deg)
+        before_measurement = float(_before_first(sp & measured.bool() & near, sp, row,
+                                                 row_start_s.numel(), times).sum()) / n_sp
     missed = sp & ~hit & ~before
     lo, hi = (math.radians(a) for a in CONFUSION_BAND_DEG)
     outside = sp & ((truth.abs() < lo) | (truth.abs() > hi))  # speech outside the band
@@ -329,4 +348,5 @@ def track_metrics(times: Tensor, track_azimuth_deg: Tensor, active: Tensor, spee
             "onset_to_track_s": onset, "front_back_confusion": fb, "front_back_after_turn": fb_turn,
             "uncovered_onset": float(before.sum()) / n_sp,
             "uncovered_inactive": float((missed & ~on).sum()) / n_sp,
-            "uncovered_off_target": float((missed & on).sum()) / n_sp}
+            "uncovered_off_target": float((missed & on).sum()) / n_sp,
+            "uncovered_before_measurement": before_measurement}

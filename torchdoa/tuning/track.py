@@ -270,8 +270,10 @@ def evaluate_candidates(candidates: Sequence[Params], recs, batch: int = 32,
                               torch.tensor([candidates[i].high for i in idx]))  # (C, R, F)
         cols = _step_candidates(candidates, idx, x, valid, birth, speeds)
         for c, i in enumerate(idx):
-            out[i] = [score_recording_track(cols[c, r, :tr.times.numel()], tr.times, rec, refs[r])
-                      for r, (tr, rec) in enumerate(zip(tracks, recs, strict=True))]
+            out[i] = [score_recording_track(cols[c, r, :n], tr.times, rec, refs[r], valid[c, r, :n],
+                                            tr.azimuth)
+                      for r, (tr, rec) in enumerate(zip(tracks, recs, strict=True))
+                      for n in [tr.times.numel()]]
         if bar is not None:
             bar.update(len(idx))
     if bar is not None:
@@ -297,7 +299,7 @@ def candidates_on_frames(candidates: Sequence[Params], recs, times: Sequence[tor
     for (birth, speeds), idx in _groups(candidates, batch, by_framing=False):
         cols = _step_candidates(candidates, idx, x, valid, birth, speeds)
         for c, i in enumerate(idx):
-            out[i] = [score_recording_track(cols[c, r, :t.numel()], t, rec, refs[r])
+            out[i] = [score_recording_track(cols[c, r, :t.numel()], t, rec, refs[r], good[r], azimuth[r])
                       for r, (t, rec) in enumerate(zip(times, recs, strict=True))]
     return out  # type: ignore[return-value]
 

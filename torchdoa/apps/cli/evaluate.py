@@ -39,7 +39,7 @@ def run(args) -> int:
         from ...core.tracking import recording_track, score_recording_track, weighted_track_metrics
 
         columns = [recording_track(tr, rec, params) for rec, tr in zip(recs, ev.tracks, strict=True)]
-        per = [score_recording_track(c, tr.times, rec)
+        per = [score_recording_track(c, tr.times, rec, good=tr.good, azimuth=tr.azimuth)
                for c, tr, rec in zip(columns, ev.tracks, recs, strict=True)]
         tracked = (columns, per, weighted_track_metrics(per, [r.weight for r in recs]))
     if args.json:
