@@ -304,9 +304,10 @@ def track_metrics(times: Tensor, track_azimuth_deg: Tensor, active: Tensor, spee
       track more than ``hit_deg`` away;
     - ``uncovered_before_measurement``: the share of speech frames before each row's
       first selected frame (``measured (frames,)`` bool) whose own frontal azimuth
-      (``measured_azimuth``, rad) is within ``hit_deg`` of the truth's frontal image: the
-      part of ``uncovered_onset`` no tracker fed these frames can win back, so ``1 -
-      uncovered_before_measurement`` bounds the coverage; NaN when not given.
+      (``measured_azimuth``, rad) is within ``hit_deg`` of the truth's frontal image:
+      time a tracker fed these frames can cover only by holding the place of an earlier
+      turn, so where the talker has moved between turns it is onset time no tracker
+      can win back; NaN when not given.
     """
     est = torch.deg2rad(track_azimuth_deg.double())
     on = active.bool() & torch.isfinite(est)

@@ -74,7 +74,7 @@ def track_table(recs, per, weighted) -> str:
     lines = ["", "talker track (after_turn: front-back after the first 30 deg head turn, "
              "while the talker stays put, nan without one; lost_onset: speech time before each "
              "turn's first track on target; lost_meas: before its first selected frame on target, "
-             "what no tracker can win back)", head]
+             "which a tracker covers only by holding the place of an earlier turn)", head]
 
     def row(name, w, m):
         return (f"{name:8} {w:>6} {m['rmse_deg']:9.2f} {m['coverage']:9.3f} {m['false_track_frac']:7.3f} "
