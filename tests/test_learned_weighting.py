@@ -222,7 +222,7 @@ def test_band_floor_lifts_every_band_between_the_network_and_phat():
 
 def test_training_runs_the_network_under_its_band_floor():
     """train_weighting(band_floor=f): the training correlation is the partials weighted
-    by f + (1 - f) w (by hand: the same frames through band_weighted_phat), so at f = 1
+    by f + (1 - f) w (by hand), PHAT's at f = 1, so at f = 1
     the loss does not depend on the network and Adam (no weight decay) leaves it where it
     started, while at f = 0.3 the same fit moves it."""
     train = [scene_recording(f"s{i}", 0.0, t, n, seed=30 + i)

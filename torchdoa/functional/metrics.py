@@ -253,16 +253,19 @@ def same_place_since(times: Tensor, start_s: Tensor, world_start_deg: Tensor, wo
     return (t >= since_s) & (t < stop)
 
 
-def _before_first(hit: Tensor, speech: Tensor, row: Tensor, rows: int, times: Tensor) -> Tensor:
-    """``(frames,)`` bool: the speech frames before their row's first ``hit`` frame (the
-    whole row where it has none; speech before the first row too)."""
-    before = speech & (row < 0)
-    for r in range(rows):
-        in_row = row == r
-        reach = hit & in_row
-        first = times[reach].min() if bool(reach.any()) else math.inf
-        before = before | (speech & in_row & (times < first))
-    return before
+def _first_times(hit: Tensor, row: Tensor, rows: int, times: Tensor) -> Tensor:
+    """``(rows,)`` float64: the time of each row's first ``hit`` frame, ``inf`` where the
+    row has none (frames ``(frames,)``: hit flags, rows, times)."""
+    mine = hit & (row >= 0)
+    first = torch.full((rows,), math.inf, dtype=torch.float64)
+    return first.scatter_reduce(0, row[mine], times.double()[mine], "amin")
+
+
+def _before_first(first: Tensor, speech: Tensor, row: Tensor, times: Tensor) -> Tensor:
+    """``(frames,)`` bool: the speech frames before their row's ``first`` time
+    (:func:`_first_times`; the whole row where it is ``inf``), and speech before the
+    first row."""
+    return speech & ((row < 0) | (times.double() < first[row.clamp(min=0)]))
 
 
 def track_metrics(times: Tensor, track_azimuth_deg: Tensor, active: Tensor, speech: Tensor,
@@ -316,7 +319,8 @@ def track_metrics(times: Tensor, track_azimuth_deg: Tensor, active: Tensor, spee
     on_sp = on & sp
     rmse = math.degrees(float(err[on_sp].square().mean().sqrt())) if bool(on_sp.any()) else math.nan
     hit = on_sp & (err <= math.radians(hit_deg))
-    coverage = float(hit.sum()) / max(int(sp.sum()), 1)
+    n_sp = max(int(sp.sum()), 1)
+    coverage = float(hit.sum()) / n_sp
     quiet = ~sp
     last = torch.where(row >= 0, row_end_az[row.clamp(min=0)], torch.full_like(truth, math.nan))
     if yaw is not None and row_end_yaw is not None:
@@ -324,19 +328,16 @@ def track_metrics(times: Tensor, track_azimuth_deg: Tensor, active: Tensor, spee
     away = torch.where(torch.isfinite(last), wrap_angle(est - last).abs() > math.radians(false_deg),
                        torch.ones_like(on))
     false_frac = float((quiet & on & away).sum()) / max(int(quiet.sum()), 1)
-    delays = []
-    for r in range(row_start_s.numel()):
-        reach = hit & (row == r)
-        if bool(reach.any()):
-            delays.append(float(times[reach].min() - row_start_s[r]))
-    onset = sum(delays) / len(delays) if delays else math.nan
-    before = _before_first(hit, sp, row, row_start_s.numel(), times)
-    n_sp = max(int(sp.sum()), 1)
+    rows = row_start_s.numel()
+    first = _first_times(hit, row, rows, times)
+    reached = torch.isfinite(first)
+    onset = float((first - row_start_s.double())[reached].mean()) if bool(reached.any()) else math.nan
+    before = _before_first(first, sp, row, times)
     before_measurement = math.nan
     if measured is not None and measured_azimuth is not None:
         near = (frontal_azimuth(truth) - measured_azimuth.double()).abs() <= math.radians(hit_deg)
-        before_measurement = float(_before_first(sp & measured.bool() & near, sp, row,
-                                                 row_start_s.numel(), times).sum()) / n_sp
+        first_measured = _first_times(sp & measured.bool() & near, row, rows, times)
+        before_measurement = float(_before_first(first_measured, sp, row, times).sum()) / n_sp
     missed = sp & ~hit & ~before
     lo, hi = (math.radians(a) for a in CONFUSION_BAND_DEG)
     outside = sp & ((truth.abs() < lo) | (truth.abs() > hi))  # speech outside the band
