@@ -443,3 +443,57 @@ def test_memory_keeps_the_side_a_turn_told_apart_for_the_talkers_next_track(memo
         assert abs(err_deg(out[-1, 0], 150.0 - 30.0)) < 5.0
     else:
         assert out[-1, 3] == pytest.approx(0.5, abs=0.05)  # nothing tells them apart
+
+
+def pause_stream():
+    """A talker at 30 deg (0-1.9 s) with one stray frame at -60 deg mid-turn (1.0 s) and
+    one at 80 deg at the turn's end (1.9 s); 2 s without a measurement; then the talker
+    speaks from -40 deg (4.0-5.9 s). Frames every 0.1 s, weight 0.8."""
+    truth = torch.cat([torch.full((40,), 30.0), torch.full((20,), -40.0)]).double()
+    truth[10], truth[19] = -60.0, 80.0
+    valid = torch.ones(60, dtype=torch.bool)
+    valid[20:40] = False
+    g = torch.Generator().manual_seed(3)
+    t = torch.arange(60, dtype=torch.float64) * DT
+    meas = frontal(truth + 1.0 * torch.randn(60, generator=g, dtype=torch.float64))
+    return t, meas, torch.full((60,), 0.8, dtype=torch.float64), valid, torch.zeros(60, dtype=torch.float64)
+
+
+def test_pause_birth_starts_a_new_turns_track_at_its_first_frame():
+    t, meas, w, valid, yaw = pause_stream()
+    off = run_tracker(t, meas, w, valid, yaw)
+    on = run_tracker(t, meas, w, valid, yaw, pause_birth_s=1.0)
+    # without it, the track holds 30 deg until three frames at -40 agree
+    assert off[40, 2] == 1 and abs(err_deg(off[40, 0], 30.0)) < 5.0 and off[42, 2] == 2
+    # with it, the first frame after the 2 s pause is the new track, its likelihood alone
+    # (the stray candidate at 80 deg before the pause is not multiplied in)
+    assert on[40, 2] == 2 and on[40, 4] == 1 and abs(err_deg(on[40, 0], -40.0)) < 3.0
+    assert on[40:, 2].unique().tolist() == [2.0]
+    # a stray frame inside a turn (0.1 s after the last measurement) is no pause: no birth
+    assert on[:40, 2].unique().tolist() == off[2:40, 2].unique().tolist() == [1.0]
+    assert err_deg(on[10:40, 0], 30.0).abs().max() < 3.0
+    # the first frame of all births alone too (nothing came before it)
+    assert on[0, 4] == 1 and off[0, 4] == 0
+    # the pause is measured from the last candidate as well as the last accepted frame:
+    # a threshold longer than the 2.1 s since the stray frame at 1.9 s waits for three
+    late = run_tracker(t, meas, w, valid, yaw, pause_birth_s=2.15)
+    assert late[40, 2] == 1 and late[42, 2] == 2
+
+
+def test_scripted_tracker_with_pause_birth_equals_the_offline_run():
+    from dataclasses import replace
+
+    from torchdoa.core.tracking import TalkerTracker
+    from torchdoa.io.config import Params
+
+    t, meas, w, valid, yaw = pause_stream()
+    m = torch.jit.script(TalkerTracker(replace(Params(), track_pause_birth_s=1.0)))
+    state = m.initial_state()
+    rows = []
+    for i in range(t.numel()):
+        o, state = m(t[i], meas[i], w[i], valid[i], yaw[i], state)
+        rows.append(o)
+    assert torch.allclose(torch.stack(rows), run_tracker(t, meas, w, valid, yaw, pause_birth_s=1.0),
+                          equal_nan=True)
+    with pytest.raises(ValueError, match="track_pause_birth_s"):
+        replace(Params(), track_pause_birth_s=-1.0)

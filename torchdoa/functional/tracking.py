@@ -20,6 +20,9 @@ Track management, per stream: a track is born when ``birth_count`` candidates wi
 ``birth_window_s`` agree within ``birth_gate_deg`` (either hypothesis), and takes a new
 id; it is held through pauses (no accepted measurement) up to ``hold_s`` seconds and dies
 after that. A track whose candidates for a new talker agree replaces it with a new id.
+With ``pause_birth_s`` > 0, a candidate that comes after at least that long without a
+measurement (none accepted, none a candidate) is born alone: a talker who starts a turn
+somewhere new is followed from the turn's first frame instead of its ``birth_count``-th.
 
 State (all tensors, batched over ``(...)``): ``belief (..., speeds, bins)``, ``active``,
 ``track_id``, ``last_s`` (time of the last accepted measurement), ``now_s`` (time of
@@ -147,14 +150,14 @@ def _agree(head: Tensor, yaw: Tensor, times: Tensor, now_s: Tensor, window_s: Te
 #: ``grid``, with their :class:`~torchdoa.io.config.Params` fields (``track_`` + name).
 TRACK_OPTIONS = ["walk_deg_s", "meas_std_deg", "gate", "birth_window_s", "birth_gate_deg",
                  "min_weight", "hold_s", "max_speed_deg_s", "speed_tc_s", "ego_tc_s", "ego_suppress",
-                 "memory", "weight_power"]
+                 "memory", "weight_power", "pause_birth_s"]
 
 
 def track_step(state: List[Tensor], time_s: Tensor, head_az: Tensor, weight: Tensor, valid: Tensor,
                yaw: Tensor, grid: Tensor, walk_deg_s: Tensor, meas_std_deg: Tensor, gate: Tensor,
                birth_window_s: Tensor, birth_gate_deg: Tensor, min_weight: Tensor, hold_s: Tensor,
                max_speed_deg_s: Tensor, speed_tc_s: Tensor, ego_tc_s: Tensor, ego_suppress: Tensor,
-               memory: Tensor, weight_power: Tensor, floor: float = 0.02,
+               memory: Tensor, weight_power: Tensor, pause_birth_s: Tensor, floor: float = 0.02,
                ambiguous: float = 0.2, turn_deg: float = 20.0) -> Tuple[List[Tensor], Tensor]:
     """One frame of the tracker.
 
@@ -185,6 +188,10 @@ def track_step(state: List[Tensor], time_s: Tensor, head_az: Tensor, weight: Ten
             for PHAT's peak ratios (2-10 on a clear peak), more for a timing whose
             ratios sit near 1 (the learned weighting's, 1.0-1.1), so its clear peaks
             weigh as PHAT's do.
+            ``pause_birth_s``: where > 0, a candidate after at least this many seconds
+            without an accepted measurement or a candidate is born alone (its own
+            likelihood the new track's), not after ``birth_count`` agreeing ones: a turn
+            follows a pause, and the robot's own noise rarely passes the selection there.
 
     Returns:
         The new state, and ``(..., 6)`` outputs in :data:`TRACK_COLUMNS` order (degrees;
@@ -220,6 +227,9 @@ def track_step(state: List[Tensor], time_s: Tensor, head_az: Tensor, weight: Ten
     rejected = (~valid).to(dtype) * w_frame
     ego = forget * ego + (1.0 - forget) * rejected.unsqueeze(-1) * head_meas * bins
     accept = valid & active & (expected >= gate)
+    # the pause before this frame, read before this frame's measurement is kept
+    quiet = t - torch.maximum(last_s, cand_s[..., -1])
+    after_pause = (pause_birth_s > 0) & (quiet >= pause_birth_s)
     updated = belief * (floor + w.unsqueeze(-1) * meas * bins).unsqueeze(-2)
     updated = updated / updated.sum((-2, -1), keepdim=True).clamp(min=1e-300)
     belief = torch.where(accept.unsqueeze(-1).unsqueeze(-1), updated, belief)
@@ -229,8 +239,10 @@ def track_step(state: List[Tensor], time_s: Tensor, head_az: Tensor, weight: Ten
     cand_head = torch.where(candidate, torch.cat([cand_head[..., 1:], a.unsqueeze(-1)], -1), cand_head)
     cand_yaw = torch.where(candidate, torch.cat([cand_yaw[..., 1:], y.unsqueeze(-1)], -1), cand_yaw)
     cand_s = torch.where(candidate, torch.cat([cand_s[..., 1:], t.unsqueeze(-1)], -1), cand_s)
-    born = candidate.squeeze(-1) & _agree(cand_head, cand_yaw, cand_s, t, birth_window_s,
-                                          torch.deg2rad(birth_gate_deg))
+    agreed = _agree(cand_head, cand_yaw, cand_s, t, birth_window_s, torch.deg2rad(birth_gate_deg))
+    born = candidate.squeeze(-1) & (agreed | after_pause)
+    # born alone: the older candidates (from before the pause) are not its evidence
+    alone = (born & ~agreed).unsqueeze(-1)
     # a new track: the product of its candidates' likelihoods, each at its own yaw, at
     # every speed alike. Births are rare, and this is a third of a step's work: a step
     # skips it when nothing is born (the same result, a shorter worst chunk), except
@@ -238,8 +250,12 @@ def track_step(state: List[Tensor], time_s: Tensor, head_az: Tensor, weight: Ten
     if torch.compiler.is_compiling() or bool(born.any()):
         m = memory.to(dtype).unsqueeze(-1)
         fresh = (1.0 - m) / bins + m * belief.sum(-2)
-        for j in range(cand_head.shape[-1]):
-            fresh = fresh * (floor + bins * both_hypotheses(grid, cand_head[..., j], cand_yaw[..., j], kappa))
+        n = cand_head.shape[-1]
+        for j in range(n):
+            lik = floor + bins * both_hypotheses(grid, cand_head[..., j], cand_yaw[..., j], kappa)
+            if j < n - 1:
+                lik = torch.where(alone, torch.ones_like(lik), lik)
+            fresh = fresh * lik
             fresh = fresh / fresh.sum(-1, keepdim=True)
         fresh = fresh.unsqueeze(-2).expand_as(belief) / speeds
         belief = torch.where(born.unsqueeze(-1).unsqueeze(-1), fresh, belief)
@@ -264,7 +280,7 @@ def track_step(state: List[Tensor], time_s: Tensor, head_az: Tensor, weight: Ten
 DEFAULT_OPTIONS = {"walk_deg_s": 12.0, "meas_std_deg": 8.0, "gate": 3.0, "birth_window_s": 1.5,
                    "birth_gate_deg": 15.0, "min_weight": 0.3, "hold_s": 5.0,
                    "max_speed_deg_s": 0.0, "speed_tc_s": 2.0, "ego_tc_s": 30.0, "ego_suppress": 0.0,
-                   "memory": 0.0, "weight_power": 1.0}
+                   "memory": 0.0, "weight_power": 1.0, "pause_birth_s": 0.0}
 
 
 def run_tracker(times: Tensor, head_az: Tensor, weight: Tensor, valid: Tensor, yaw: Tensor,

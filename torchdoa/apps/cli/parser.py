@@ -93,6 +93,9 @@ PARAM_FLAGS = {
     "--track-weight-power": ("track_weight_power", float, "--track: a measurement weighs 1 - "
                              "confidence^-P (default 1; more for a timing whose peak ratios sit "
                              "near 1, e.g. learned_phat)"),
+    "--track-pause-birth": ("track_pause_birth_s", float, "--track: where > 0, a candidate "
+                            "after this many seconds without a measurement starts a track alone "
+                            "(a new turn's first frame; default 0: off)"),
     "--track-memory": ("track_memory", float, "--track: in [0, 1), the share of a new track's "
                        "prior taken from the belief before it (keeps a head turn's front-back)"),
 }
