@@ -497,3 +497,44 @@ def test_scripted_tracker_with_pause_birth_equals_the_offline_run():
                           equal_nan=True)
     with pytest.raises(ValueError, match="track_pause_birth_s"):
         replace(Params(), track_pause_birth_s=-1.0)
+
+
+@pytest.mark.parametrize("keep_side", [0.0, 0.9])
+def test_keep_side_carries_a_turns_front_back_to_a_talker_who_moved(keep_side):
+    # a talker behind at 150 deg (world); the head turns 30 deg toward them at 3-4 s; 2 s
+    # of silence (the track is held); then they speak from -160 deg (world), a place
+    # whose frontal reading (10 deg) the old track does not explain: a pause birth. The
+    # new place's two hypotheses are symmetric about the head's axis, so only the side
+    # kept from the old track can tell them apart (no later turn does).
+    n = 160
+    t = torch.arange(n, dtype=torch.float64) * DT
+    yaw = torch.clamp(30.0 * (t - 3.0), 0.0, 30.0)
+    world = torch.where(t < 6.0, torch.full_like(t, 150.0), torch.full_like(t, -160.0))
+    valid = torch.ones(n, dtype=torch.bool)
+    valid[60:80] = False
+    g = torch.Generator().manual_seed(0)
+    meas = frontal(world - yaw + 2.0 * torch.randn(n, generator=g, dtype=torch.float64))
+    out = run_tracker(t, meas, torch.full((n,), 0.8, dtype=torch.float64), valid, torch.deg2rad(yaw),
+                      pause_birth_s=1.0, keep_side=keep_side)
+    assert out[59, 3] < 0.05 and out[59, 2] == 1  # the turn resolved it: behind
+    assert out[80, 2] == 2 and (out[80:, 2] == 2).all()  # born at the first frame after the pause
+    if keep_side > 0:
+        # prior odds 0.05 : 0.95 of the old belief, mixed 0.9 with 1: 0.14 : 1.86 = 0.07
+        assert (out[80:, 3] < 0.1).all()
+        assert err_deg(out[80:, 0], -160.0 - 30.0).abs().max() < 5.0
+    else:
+        assert out[80:, 3].sub(0.5).abs().max() < 0.05  # nothing tells them apart
+    # the scripted module (the streaming path) gives the same rows
+    from dataclasses import replace
+
+    from torchdoa.core.tracking import TalkerTracker
+    from torchdoa.io.config import Params
+
+    m = torch.jit.script(TalkerTracker(replace(Params(), track_pause_birth_s=1.0, track_keep_side=keep_side)))
+    state = m.initial_state()
+    rows = []
+    for i in range(n):
+        o, state = m(t[i], meas[i], torch.tensor(0.8, dtype=torch.float64), valid[i],
+                     torch.deg2rad(yaw[i]), state)
+        rows.append(o)
+    assert torch.allclose(torch.stack(rows), out, equal_nan=True)

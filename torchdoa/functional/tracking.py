@@ -150,14 +150,15 @@ def _agree(head: Tensor, yaw: Tensor, times: Tensor, now_s: Tensor, window_s: Te
 #: ``grid``, with their :class:`~torchdoa.io.config.Params` fields (``track_`` + name).
 TRACK_OPTIONS = ["walk_deg_s", "meas_std_deg", "gate", "birth_window_s", "birth_gate_deg",
                  "min_weight", "hold_s", "max_speed_deg_s", "speed_tc_s", "ego_tc_s", "ego_suppress",
-                 "memory", "weight_power", "pause_birth_s"]
+                 "memory", "weight_power", "pause_birth_s", "keep_side"]
 
 
 def track_step(state: List[Tensor], time_s: Tensor, head_az: Tensor, weight: Tensor, valid: Tensor,
                yaw: Tensor, grid: Tensor, walk_deg_s: Tensor, meas_std_deg: Tensor, gate: Tensor,
                birth_window_s: Tensor, birth_gate_deg: Tensor, min_weight: Tensor, hold_s: Tensor,
                max_speed_deg_s: Tensor, speed_tc_s: Tensor, ego_tc_s: Tensor, ego_suppress: Tensor,
-               memory: Tensor, weight_power: Tensor, pause_birth_s: Tensor, floor: float = 0.02,
+               memory: Tensor, weight_power: Tensor, pause_birth_s: Tensor, keep_side: Tensor,
+               floor: float = 0.02,
                ambiguous: float = 0.2, turn_deg: float = 20.0) -> Tuple[List[Tensor], Tensor]:
     """One frame of the tracker.
 
@@ -192,6 +193,11 @@ def track_step(state: List[Tensor], time_s: Tensor, head_az: Tensor, weight: Ten
             without an accepted measurement or a candidate is born alone (its own
             likelihood the new track's), not after ``birth_count`` agreeing ones: a turn
             follows a pause, and the robot's own noise rarely passes the selection there.
+            ``keep_side``: in ``[0, 1)``, the share of a new track's prior that keeps the
+            belief before it's front/back odds at the current yaw (front bins weighted by
+            its ``p_front``, back bins by ``1 - p_front``): a talker who moves between
+            turns, far from the old track's place, keeps the side a head turn had told
+            apart, where ``memory`` keeps only the old place itself.
 
     Returns:
         The new state, and ``(..., 6)`` outputs in :data:`TRACK_COLUMNS` order (degrees;
@@ -250,6 +256,11 @@ def track_step(state: List[Tensor], time_s: Tensor, head_az: Tensor, weight: Ten
     if torch.compiler.is_compiling() or bool(born.any()):
         m = memory.to(dtype).unsqueeze(-1)
         fresh = (1.0 - m) / bins + m * belief.sum(-2)
+        in_front = wrap_angle(grid - y.unsqueeze(-1)).abs() < math.pi / 2
+        p_old = (belief.sum(-2) * in_front).sum(-1)
+        k = keep_side.to(dtype).unsqueeze(-1)
+        side = torch.where(in_front, p_old.unsqueeze(-1), 1.0 - p_old.unsqueeze(-1))
+        fresh = fresh * (1.0 - k + 2.0 * k * side)
         n = cand_head.shape[-1]
         for j in range(n):
             lik = floor + bins * both_hypotheses(grid, cand_head[..., j], cand_yaw[..., j], kappa)
@@ -280,7 +291,8 @@ def track_step(state: List[Tensor], time_s: Tensor, head_az: Tensor, weight: Ten
 DEFAULT_OPTIONS = {"walk_deg_s": 12.0, "meas_std_deg": 8.0, "gate": 3.0, "birth_window_s": 1.5,
                    "birth_gate_deg": 15.0, "min_weight": 0.3, "hold_s": 5.0,
                    "max_speed_deg_s": 0.0, "speed_tc_s": 2.0, "ego_tc_s": 30.0, "ego_suppress": 0.0,
-                   "memory": 0.0, "weight_power": 1.0, "pause_birth_s": 0.0}
+                   "memory": 0.0, "weight_power": 1.0, "pause_birth_s": 0.0,
+                   "keep_side": 0.0}
 
 
 def run_tracker(times: Tensor, head_az: Tensor, weight: Tensor, valid: Tensor, yaw: Tensor,

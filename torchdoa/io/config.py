@@ -98,6 +98,8 @@ class Params:
     # Where > 0: a tracker candidate after at least this many seconds without a measurement
     # is born alone (a turn's first frame), not after track_birth_count agreeing ones.
     track_pause_birth_s: float = 0.0
+    # In [0, 1): the share of a new track's prior that keeps the old track's front/back odds.
+    track_keep_side: float = 0.0
 
     def __post_init__(self):
         object.__setattr__(self, "phat_beta", tuple(float(b) for b in self.phat_beta))
@@ -129,6 +131,8 @@ class Params:
             raise ValueError(f"track_max_speed_deg_s must be >= 0, got {self.track_max_speed_deg_s!r}")
         if not (math.isfinite(self.track_pause_birth_s) and self.track_pause_birth_s >= 0.0):
             raise ValueError(f"track_pause_birth_s must be >= 0 (0: off), got {self.track_pause_birth_s!r}")
+        if not 0.0 <= self.track_keep_side < 1.0:
+            raise ValueError(f"track_keep_side must be in [0, 1), got {self.track_keep_side!r}")
         if not 0.0 <= self.track_memory < 1.0:
             raise ValueError(f"track_memory must be in [0, 1), got {self.track_memory!r}")
         if not 0.0 <= self.track_ego_suppress <= 1.0:

@@ -96,6 +96,9 @@ PARAM_FLAGS = {
     "--track-pause-birth": ("track_pause_birth_s", float, "--track: where > 0, a candidate "
                             "after this many seconds without a measurement starts a track alone "
                             "(a new turn's first frame; default 0: off)"),
+    "--track-keep-side": ("track_keep_side", float, "--track: in [0, 1), the share of a new "
+                          "track's prior that keeps the old track's front/back odds (a talker "
+                          "who moves between turns keeps the side a head turn told apart)"),
     "--track-memory": ("track_memory", float, "--track: in [0, 1), the share of a new track's "
                        "prior taken from the belief before it (keeps a head turn's front-back)"),
 }
