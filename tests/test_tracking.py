@@ -335,9 +335,10 @@ torch.save((torch.cat(rows), torch.cat(tracks), meta["track_columns"]), {str(tmp
 
 
 def test_pt2_tracker_step_loads_without_torchdoa_and_gives_the_offline_track(tmp_path):
-    """``torchdoa export --track --format pt2`` (the constant-velocity model on): the
-    per-frame program, with its state built from ``torchdoa.json`` alone in a process
-    that never imports torchdoa, reproduces the offline tracker over a recording."""
+    """``torchdoa export --track --format pt2`` (the constant-velocity model on, births
+    after a pause and the side kept): the per-frame program, with its state built from
+    ``torchdoa.json`` alone in a process that never imports torchdoa, reproduces the
+    offline tracker over a recording."""
     from dataclasses import replace
 
     from torchdoa.core.pipeline import Pipeline
@@ -346,15 +347,19 @@ def test_pt2_tracker_step_loads_without_torchdoa_and_gives_the_offline_track(tmp
     from torchdoa.io.dataset import example_path, load_dataset
 
     rec = load_dataset(example_path()).recordings[2]
-    params = replace(Params(), track_max_speed_deg_s=30.0, track_walk_deg_s=6.0)
+    plain = replace(Params(), track_max_speed_deg_s=30.0, track_walk_deg_s=6.0)
+    params = replace(plain, track_pause_birth_s=1.0, track_keep_side=0.5)
     path = tmp_path / "track.pt2"
     done = subprocess.run([sys.executable, "-m", "torchdoa", "export", "--track", "--format", "pt2",
-                           "--track-max-speed", "30", "--track-walk", "6", "-o", str(path)],
+                           "--track-max-speed", "30", "--track-walk", "6", "--track-pause-birth", "1",
+                           "--track-keep-side", "0.5", "-o", str(path)],
                           capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
     track = Pipeline(params).estimate(rec.audio)
     offline = recording_track(track, rec, params)
     assert offline[:, 4].sum() > 0
+    # the two options change this recording's track, so the program is checked on them
+    assert not torch.allclose(offline, recording_track(track, rec, plain), equal_nan=True)
     save_frames(track, tmp_path / "frames.pt")
     code = f"""
 import json, sys, torch
