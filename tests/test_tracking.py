@@ -450,6 +450,20 @@ def test_memory_keeps_the_side_a_turn_told_apart_for_the_talkers_next_track(memo
         assert out[-1, 3] == pytest.approx(0.5, abs=0.05)  # nothing tells them apart
 
 
+def scripted_rows(params, t, meas, w, valid, yaw):
+    """The scripted single-stream tracker of ``params`` stepped frame by frame over a
+    stream: its ``(frames, 6)`` output rows."""
+    from torchdoa.core.tracking import TalkerTracker
+
+    m = torch.jit.script(TalkerTracker(params))
+    state = m.initial_state()
+    rows = []
+    for i in range(t.numel()):
+        o, state = m(t[i], meas[i], w[i], valid[i], yaw[i], state)
+        rows.append(o)
+    return torch.stack(rows)
+
+
 def pause_stream():
     """A talker at 30 deg (0-1.9 s) with one stray frame at -60 deg mid-turn (1.0 s) and
     one at 80 deg at the turn's end (1.9 s); 2 s without a measurement; then the talker
@@ -488,18 +502,11 @@ def test_pause_birth_starts_a_new_turns_track_at_its_first_frame():
 def test_scripted_tracker_with_pause_birth_equals_the_offline_run():
     from dataclasses import replace
 
-    from torchdoa.core.tracking import TalkerTracker
     from torchdoa.io.config import Params
 
     t, meas, w, valid, yaw = pause_stream()
-    m = torch.jit.script(TalkerTracker(replace(Params(), track_pause_birth_s=1.0)))
-    state = m.initial_state()
-    rows = []
-    for i in range(t.numel()):
-        o, state = m(t[i], meas[i], w[i], valid[i], yaw[i], state)
-        rows.append(o)
-    assert torch.allclose(torch.stack(rows), run_tracker(t, meas, w, valid, yaw, pause_birth_s=1.0),
-                          equal_nan=True)
+    rows = scripted_rows(replace(Params(), track_pause_birth_s=1.0), t, meas, w, valid, yaw)
+    assert torch.allclose(rows, run_tracker(t, meas, w, valid, yaw, pause_birth_s=1.0), equal_nan=True)
     with pytest.raises(ValueError, match="track_pause_birth_s"):
         replace(Params(), track_pause_birth_s=-1.0)
 
@@ -532,14 +539,8 @@ def test_keep_side_carries_a_turns_front_back_to_a_talker_who_moved(keep_side):
     # the scripted module (the streaming path) gives the same rows
     from dataclasses import replace
 
-    from torchdoa.core.tracking import TalkerTracker
     from torchdoa.io.config import Params
 
-    m = torch.jit.script(TalkerTracker(replace(Params(), track_pause_birth_s=1.0, track_keep_side=keep_side)))
-    state = m.initial_state()
-    rows = []
-    for i in range(n):
-        o, state = m(t[i], meas[i], torch.tensor(0.8, dtype=torch.float64), valid[i],
-                     torch.deg2rad(yaw[i]), state)
-        rows.append(o)
-    assert torch.allclose(torch.stack(rows), out, equal_nan=True)
+    rows = scripted_rows(replace(Params(), track_pause_birth_s=1.0, track_keep_side=keep_side), t, meas,
+                         torch.full((n,), 0.8, dtype=torch.float64), valid, torch.deg2rad(yaw))
+    assert torch.allclose(rows, out, equal_nan=True)

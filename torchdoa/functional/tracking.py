@@ -91,6 +91,12 @@ def speed_grid(speeds: int, max_speed_deg_s: Tensor) -> Tensor:
     return torch.deg2rad(max_speed_deg_s).unsqueeze(-1) * unit
 
 
+def front_bins(grid: Tensor, yaw: Tensor) -> Tensor:
+    """Which world-azimuth bins ``grid (bins,)`` lie in front of the head at yaw
+    ``yaw (...)`` rad: ``(..., bins)`` bool."""
+    return wrap_angle(grid - yaw.unsqueeze(-1)).abs() < math.pi / 2
+
+
 def track_summary(belief: Tensor, grid: Tensor, yaw: Tensor,
                   window: float = math.pi / 9) -> Tuple[Tensor, Tensor, Tensor]:
     """Head-frame azimuth (rad, full circle), its standard deviation (rad) and the front
@@ -100,8 +106,7 @@ def track_summary(belief: Tensor, grid: Tensor, yaw: Tensor,
     a frontal-only estimate would say) and only on that side, so that a talker near 90
     degrees, whose two hypotheses touch, is not averaged with its mirror; and the
     belief's mass in front of the head."""
-    rel = wrap_angle(grid - yaw.unsqueeze(-1))
-    in_front = rel.abs() < math.pi / 2
+    in_front = front_bins(grid, yaw)
     p_front = (belief * in_front).sum(-1)
     side = torch.where((p_front >= 0.5 - 1e-9).unsqueeze(-1), in_front, ~in_front)
     peak = grid[(belief * side).argmax(-1)]
@@ -254,10 +259,11 @@ def track_step(state: List[Tensor], time_s: Tensor, head_az: Tensor, weight: Ten
     # skips it when nothing is born (the same result, a shorter worst chunk), except
     # under torch.export (the pt2 module), which cannot branch on data.
     if torch.compiler.is_compiling() or bool(born.any()):
+        before = belief.sum(-2)
         m = memory.to(dtype).unsqueeze(-1)
-        fresh = (1.0 - m) / bins + m * belief.sum(-2)
-        in_front = wrap_angle(grid - y.unsqueeze(-1)).abs() < math.pi / 2
-        p_old = (belief.sum(-2) * in_front).sum(-1)
+        fresh = (1.0 - m) / bins + m * before
+        in_front = front_bins(grid, y)
+        p_old = (before * in_front).sum(-1)
         k = keep_side.to(dtype).unsqueeze(-1)
         side = torch.where(in_front, p_old.unsqueeze(-1), 1.0 - p_old.unsqueeze(-1))
         fresh = fresh * (1.0 - k + 2.0 * k * side)
