@@ -227,12 +227,27 @@ def test_the_functional_defaults_are_the_params_defaults():
     assert DEFAULT_OPTIONS == {k: getattr(Params(), "track_" + k) for k in TRACK_OPTIONS}
 
 
-@pytest.mark.parametrize("false_weight", [1.0, 4.0])
-def test_compare_searches_the_tracker_inside_each_fold(false_weight):
+def _turning_scene(rec):
+    """A training scene for the tracker search: ``rec``'s audio under labels mirrored
+    behind the head (an ITD cannot tell them apart) and a 30 deg head turn at 8-10 s, so
+    its front-back share after the turn is finite and enters the cost."""
+    from torchdoa.io.dataset import Labels, Recording, YawTrack
+
+    rows = [[s, e, 180.0 - a if a > 0 else -180.0 - a, 180.0 - b if b > 0 else -180.0 - b]
+            for s, e, a, b in rec.labels.rows()]
+    yaw = YawTrack(torch.tensor([8.0, 10.0], dtype=torch.float64),
+                   torch.tensor([0.0, 30.0], dtype=torch.float64))
+    return Recording("turn", rec.audio, rec.sample_rate, Labels.from_rows(rows), weight=2.0, yaw=yaw)
+
+
+@pytest.mark.parametrize("false_weight,with_extra", [(1.0, False), (4.0, True)])
+def test_compare_searches_the_tracker_inside_each_fold(false_weight, with_extra):
     """compare --track-candidates: fold i scores every candidate on the training
     recordings selected by fold i's own thresholds and gate (fitted by hand here, the
     frames through the pipeline, each candidate through the single-stream module), takes
-    the lowest sigma-weighted cost, and reports recording i under it."""
+    the lowest sigma-weighted cost, and reports recording i under it. With a training
+    scene (--track-extra) the fold's rule selects its frames too, never fitted on it, and
+    its front-back share after the turn enters the cost with --front-back-weight."""
     from torchdoa import Params, Pipeline, load_dataset
     from torchdoa.core.tracking import recording_track, score_recording_track
     from torchdoa.dataset import example_path
@@ -242,28 +257,35 @@ def test_compare_searches_the_tracker_inside_each_fold(false_weight):
 
     ds = load_dataset(example_path())
     recs = ds.recordings
+    extra = [_turning_scene(recs[2])] if with_extra else []
+    fb_weight = 2.0 if with_extra else 0.0
     base = Params(ear_distance_m=ds.ear_distance_m, step=0.5, voice="srmr+confidence",
                   confidence_timing="own", timing="scot", frame_s=0.2, track_min_weight=0.0)
     n = 4
     (row,) = compare_weightings(recs, base, ["scot"], [0.2], fit_min_confidence=True,
                                 track=True, track_candidates=n, track_seed=3,
-                                false_weight=false_weight)
+                                false_weight=false_weight, track_extra=extra,
+                                front_back_weight=fb_weight)
     candidates = sample_candidates(TRACKER_SPACE, n, base, 3)
     assert candidates[0] == base
     ratios, gates = gate_inputs(base, recs)
     weights = torch.tensor([r.weight for r in recs], dtype=torch.float64)
     frames = [track_frames(Pipeline(base, r.sample_rate).estimate(r.audio), r) for r in recs]
     speech, sq = [f["speech"] for f in frames], [f["error"].square() for f in frames]
+    everything = recs + extra
     picks = set()
     for i, held in enumerate(recs):
         low, high, c = fit_gated_without(i, ratios, gates, speech, sq, weights, 0.2, "joint")
         fold = base.replace(low=low, high=min(high, 1e9), min_confidence=c)
-        tracks = [Pipeline(fold, r.sample_rate).estimate(r.audio) for r in recs]
+        tracks = [Pipeline(fold, r.sample_rate).estimate(r.audio) for r in everything]
         metrics = [[score_recording_track(recording_track(tr, r, cand), tr.times, r, good=tr.good,
                                           azimuth=tr.azimuth)
-                    for tr, r in zip(tracks, recs, strict=True)] for cand in candidates]
-        others = [j for j in range(len(recs)) if j != i]
-        costs = [weighted_cost(m, [r.weight for r in recs], others, false_weight) for m in metrics]
+                    for tr, r in zip(tracks, everything, strict=True)] for cand in candidates]
+        if with_extra:
+            assert all(math.isfinite(m[-1]["front_back_after_turn"]) for m in metrics)
+        others = [j for j in range(len(everything)) if j != i]
+        costs = [weighted_cost(m, [r.weight for r in everything], others, false_weight, fb_weight)
+                 for m in metrics]
         pick = min(range(n), key=costs.__getitem__)
         picks.add(pick)
         assert row.track_options_by_recording[held.id]["track_hold_s"] == candidates[pick].track_hold_s
@@ -287,6 +309,10 @@ def test_compare_track_flags_on_the_command_line(capsys):
     assert "give --weightings" in capsys.readouterr().err
     assert main(args + ["--track-candidates", "-1"]) == 2
     assert "--track-candidates must be >= 0" in capsys.readouterr().err
+    assert main(args + ["--front-back-weight", "1"]) == 2
+    assert "--front-back-weight shape the per-fold tracker search" in capsys.readouterr().err
+    assert main(args + ["--track-candidates", "2", "--front-back-weight", "-1"]) == 2
+    assert "--front-back-weight must be >= 0" in capsys.readouterr().err
     space = str(Path(__file__).parents[1] / "configs" / "track_space_consistent.toml")
     assert main(args + ["--track-space", space]) == 2
     assert "give --track-candidates N" in capsys.readouterr().err

@@ -211,14 +211,35 @@ def fold_decisions(sel: str, i: int, ratios: List[torch.Tensor], speech, sq_err,
     """As :func:`fold_decision`, the good flags of every recording under fold ``i``'s
     rule (fitted without recording ``i``): the training recordings' selection that a
     search nested in the fold sees."""
+    rule = fold_rule(sel, i, ratios, speech, sq_err, weights, frame_s, objective, lam, gates,
+                     min_recall)
+    return apply_rule(rule, ratios, gates), rule[2]
+
+
+def fold_rule(sel: str, i: int, ratios: List[torch.Tensor], speech, sq_err,
+              weights: torch.Tensor, frame_s: float, objective: str, lam: float,
+              gates: Optional[List[torch.Tensor]] = None,
+              min_recall: float = 0.0) -> Tuple[float, float, float]:
+    """Fold ``i``'s ``(low, high, min_confidence)``, fitted on the recordings but ``i``
+    (:func:`fold_decision`'s rule); ``min_confidence`` is ``nan`` without ``gates``."""
     if gates is None:
         low, high = fold_thresholds(sel, i, ratios, speech, sq_err, weights, frame_s, objective,
                                     lam, min_recall=min_recall)
-        return [(r > low) & (r < high) for r in ratios], math.nan
-    low, high, c = fit_gated_without(i, ratios, gates, speech, sq_err, weights, frame_s,
-                                     objective, lam, min_recall)
-    rs = [gated(r, g, c) for r, g in zip(ratios, gates, strict=True)]
-    return [(r > low) & (r < high) for r in rs], c
+        return low, high, math.nan
+    return fit_gated_without(i, ratios, gates, speech, sq_err, weights, frame_s, objective, lam,
+                             min_recall)
+
+
+def apply_rule(rule: Tuple[float, float, float], ratios: List[torch.Tensor],
+               gates: Optional[List[torch.Tensor]] = None) -> List[torch.Tensor]:
+    """The good flags ``(frames,)`` of recordings with ``ratios`` (and the gate's
+    confidences ``gates``, read where the rule has one) under a :func:`fold_rule`: a
+    fold's selection applied to recordings it was not fitted on, e.g. training scenes
+    of a nested search."""
+    low, high, c = rule
+    if gates is not None:
+        ratios = [gated(r, g, c) for r, g in zip(ratios, gates, strict=True)]
+    return [(r > low) & (r < high) for r in ratios]
 
 
 def has_confidence_gate(sel: str) -> bool:
@@ -379,7 +400,9 @@ def compare_weightings(recordings: Sequence[Recording], params: Params, weightin
                        min_recall: float = 0.0, track: bool = False,
                        track_candidates: int = 0, track_seed: int = 0,
                        false_weight: float = 1.0,
-                       track_space: TrackSpace = TRACKER_SPACE) -> List[WeightingRow]:
+                       track_space: TrackSpace = TRACKER_SPACE,
+                       track_extra: Sequence[Recording] = (),
+                       front_back_weight: float = 0.0) -> List[WeightingRow]:
     """Timing methods side by side with ``params``' selector, leave-one-recording-out:
     the selector's thresholds fitted on the other recordings for each held-out one (a
     probability selector decides ``p > 0.5``), F1, MSE and MAE as in
@@ -402,7 +425,9 @@ def compare_weightings(recordings: Sequence[Recording], params: Params, weightin
     per fold (:func:`nested_tracker_search`: N candidates of ``track_space``, default
     :data:`~torchdoa.tuning.track.TRACKER_SPACE`, ``params``' first, drawn with
     ``track_seed``), chosen on the fold's training recordings under the fold's model and
-    thresholds by the track cost with ``false_weight``."""
+    thresholds by the track cost with ``false_weight`` (and ``front_back_weight``), with
+    the ``track_extra`` recordings (e.g. simulated scenes with head turns) in every fold's
+    training: their frames under the fold's model, selected by its rule, never scored."""
     from ..core.streaming import StreamingDOA, script
     from .latency import stream_recording
 
@@ -417,6 +442,11 @@ def compare_weightings(recordings: Sequence[Recording], params: Params, weightin
     if len(recordings) < 2:
         raise ValueError("leave-one-recording-out needs at least 2 recordings")
     check_tracker_space(track_space)
+    if track_extra and track_candidates < 2:
+        raise ValueError("training scenes for the tracker need its per-fold search: give "
+                         "track_candidates N >= 2")
+    if not front_back_weight >= 0:
+        raise ValueError(f"front_back_weight must be >= 0, got {front_back_weight}")
     fs = recordings[0].sample_rate
     weights = torch.tensor([r.weight for r in recordings], dtype=torch.float64)
     rows = []
@@ -426,16 +456,22 @@ def compare_weightings(recordings: Sequence[Recording], params: Params, weightin
             if get_weighting(w).needs_model:
                 base, decided, folds = _trained_weighting_goods(
                     recordings, p, weights, objective, lam, weighting_steps, progress,
-                    weighting_extra, fit_min_confidence, min_recall, floor_in_training)
+                    weighting_extra, fit_min_confidence, min_recall, floor_in_training,
+                    track_extra)
             else:
                 base = [recording_selector_frames(rec, p) for rec in recordings]
                 ratios, gates = _decision_inputs(p, recordings, fit_min_confidence)
-                every = [fold_decisions(p.voice, i, ratios, [b["speech"] for b in base],
-                                        [b["error"].square() for b in base], weights, frame_s,
-                                        objective, lam, gates, min_recall)
+                ex_base = [recording_selector_frames(rec, p) for rec in track_extra]
+                ex_ratios, ex_gates = (_decision_inputs(p, track_extra, fit_min_confidence)
+                                       if track_extra else ([], None))
+                rules = [fold_rule(p.voice, i, ratios, [b["speech"] for b in base],
+                                   [b["error"].square() for b in base], weights, frame_s,
+                                   objective, lam, gates, min_recall)
                          for i in range(len(recordings))]
-                decided = [(g[i], c) for i, (g, c) in enumerate(every)]
-                folds = [(base, g) for g, _ in every]
+                every = [apply_rule(rule, ratios, gates) for rule in rules]
+                decided = [(g[i], rule[2]) for i, (g, rule) in enumerate(zip(every, rules, strict=True))]
+                folds = [(base + ex_base, g + apply_rule(rule, ex_ratios, ex_gates))
+                         for g, rule in zip(every, rules, strict=True)]
             goods = [g for g, _ in decided]
             fitted = ({rec.id: c for rec, (_, c) in zip(recordings, decided, strict=True)}
                       if fit_min_confidence else {})
@@ -457,7 +493,8 @@ def compare_weightings(recordings: Sequence[Recording], params: Params, weightin
             tracked = ({}, {}, {})
             if track and track_candidates > 1:
                 tracked = nested_tracker_search(recordings, p, folds, track_candidates, track_seed,
-                                                progress, false_weight, track_space)
+                                                progress, false_weight, track_space, track_extra,
+                                                front_back_weight)
             elif track:
                 tracked = held_out_tracks(recordings, p, base, goods) + ({},)
             rows.append(WeightingRow(w, frame_s, r.f1, r.mse, r.mae_deg, r.latency_mean_s,
@@ -496,28 +533,34 @@ def check_tracker_space(space: TrackSpace) -> None:
 def nested_tracker_search(recordings: Sequence[Recording], p: Params,
                           folds: Sequence[Tuple[List[Dict], List[torch.Tensor]]], n: int,
                           seed: int = 0, progress: Optional[Callable[[str], None]] = None,
-                          false_weight: float = 1.0, space: TrackSpace = TRACKER_SPACE
+                          false_weight: float = 1.0, space: TrackSpace = TRACKER_SPACE,
+                          extra: Sequence[Recording] = (), front_back_weight: float = 0.0
                           ) -> Tuple[Dict[str, dict], Dict[str, float], Dict[str, dict]]:
-    """The tracker's options searched inside each fold: ``folds[i]`` holds every
-    recording's frames (:func:`~torchdoa.tuning.selector_training.recording_selector_frames`)
-    and good flags under fold ``i``'s model and rule; ``n`` candidates of ``space``
+    """The tracker's options searched inside each fold: ``folds[i]`` holds the frames
+    (:func:`~torchdoa.tuning.selector_training.recording_selector_frames`) and good flags
+    under fold ``i``'s model and rule of every recording, then of each ``extra`` one
+    (training scenes, never held out); ``n`` candidates of ``space``
     (:func:`check_tracker_space`; ``p``'s options first) are scored on
     them, fold ``i`` takes the lowest sigma-weighted
-    :func:`~torchdoa.tuning.track.track_cost` (with ``false_weight``) on its training
-    recordings, and recording
+    :func:`~torchdoa.tuning.track.track_cost` (with ``false_weight`` and
+    ``front_back_weight``) on its training recordings and the extra ones, and recording
     ``i`` is scored under it. Returns each recording's held-out metrics, their
     sigma-weighted means, and each fold's chosen options."""
     check_tracker_space(space)
     candidates = sample_candidates(space, n, p, seed)
-    weights = [r.weight for r in recordings]
+    everything = list(recordings) + list(extra)
+    weights = [r.weight for r in everything]
     per, chosen = {}, {}
     for i, (frames, goods) in enumerate(folds):
-        metrics = candidates_on_frames(candidates, recordings, [b["times"] for b in frames],
+        if len(frames) != len(everything) or len(goods) != len(everything):
+            raise ValueError(f"fold {i} holds {len(frames)} recordings' frames, expected "
+                             f"{len(everything)} (the recordings, then the extra ones)")
+        metrics = candidates_on_frames(candidates, everything, [b["times"] for b in frames],
                                        [b["azimuth"] for b in frames],
                                        [b["confidence"] for b in frames], goods)
-        others = [j for j in range(len(recordings)) if j != i]
+        others = [j for j in range(len(everything)) if j != i]
         pick = min(range(len(candidates)), key=lambda c: weighted_cost(metrics[c], weights, others,
-                                                                  false_weight))
+                                                                  false_weight, front_back_weight))
         rec = recordings[i]
         per[rec.id] = metrics[pick][i]
         chosen[rec.id] = {f"track_{k}": getattr(candidates[pick], f"track_{k}")
@@ -527,7 +570,7 @@ def nested_tracker_search(recordings: Sequence[Recording], p: Params,
                      f"searched ({n} candidates; {rec.id} held out: coverage "
                      f"{per[rec.id]['coverage']:.3f})")
     held = [per[r.id] for r in recordings]
-    return per, weighted_track_metrics(held, weights), chosen
+    return per, weighted_track_metrics(held, weights[:len(recordings)]), chosen
 
 
 def _decision_inputs(p: Params, recordings: Sequence[Recording], fit_min_confidence: bool,
@@ -547,18 +590,22 @@ def _trained_weighting_goods(recordings: Sequence[Recording], p: Params, weights
                              objective: str, lam: float, steps: int,
                              progress: Optional[Callable[[str], None]],
                              extra: Sequence[Recording] = (), fit_min_confidence: bool = False,
-                             min_recall: float = 0.0, floor_in_training: bool = False
+                             min_recall: float = 0.0, floor_in_training: bool = False,
+                             track_extra: Sequence[Recording] = ()
                              ) -> Tuple[List[Dict], List[Tuple[torch.Tensor, float]],
                                         List[Tuple[List[Dict], List[torch.Tensor]]]]:
     """Each recording's frames under the model trained without it, and its good flags
     and fitted gate (:func:`fold_decision`) under thresholds fitted on the fold's
     training recordings (their errors under the fold's model; their ratios too where
     the selector reads the model's own confidence or the gate is fitted); and per fold
-    every recording's frames under its model and good flags under its rule."""
+    every recording's frames under its model and good flags under its rule, then those of
+    each ``track_extra`` recording (the fold's rule applied to them, never fitted on them)."""
     from ..tuning.weighting_training import fit_weighting
 
     per_fold = fit_min_confidence or reads_timing_confidence(p)
     shared = None if per_fold else _decision_inputs(p, recordings, False)
+    ex_shared = (None if per_fold or not track_extra
+                 else _decision_inputs(p, track_extra, False))
     base, decided, folds = [], [], []
     for i in range(len(recordings)):
         others = [r for j, r in enumerate(recordings) if j != i]
@@ -568,10 +615,16 @@ def _trained_weighting_goods(recordings: Sequence[Recording], p: Params, weights
         ratios, gates = shared if shared is not None else _decision_inputs(
             p, recordings, fit_min_confidence, net)
         base.append(fold[i])
-        goods, c = fold_decisions(p.voice, i, ratios, [b["speech"] for b in fold],
-                                  [b["error"].square() for b in fold], weights, p.frame_s,
-                                  objective, lam, gates, min_recall)
-        decided.append((goods[i], c))
+        rule = fold_rule(p.voice, i, ratios, [b["speech"] for b in fold],
+                         [b["error"].square() for b in fold], weights, p.frame_s, objective, lam,
+                         gates, min_recall)
+        goods = apply_rule(rule, ratios, gates)
+        decided.append((goods[i], rule[2]))
+        if track_extra:
+            ex_ratios, ex_gates = ex_shared if ex_shared is not None else _decision_inputs(
+                p, track_extra, fit_min_confidence, net)
+            fold = fold + [recording_selector_frames(r, p, net) for r in track_extra]
+            goods = goods + apply_rule(rule, ex_ratios, ex_gates)
         folds.append((fold, goods))
         if progress is not None:
             progress(f"{p.timing} at {p.frame_s:.2f} s: fold {i + 1}/{len(recordings)} trained")

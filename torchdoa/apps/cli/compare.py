@@ -66,6 +66,15 @@ def add_arguments(p) -> None:
     p.add_argument("--false-weight", type=float, default=1.0,
                    help="--track-candidates: the folds minimise 1 - coverage + W * the false-track "
                         "share (default 1, as optimize --method track)")
+    p.add_argument("--track-extra", action="append", type=Path, metavar="DATASET",
+                   help="--track-candidates: a dataset (e.g. torchdoa simulate scenes of "
+                        "configs/simulate/front_back.toml, with head turns) in every fold's "
+                        "tracker search, its frames under the fold's model and rule; never "
+                        "scored, never held out (repeatable)")
+    p.add_argument("--front-back-weight", type=float, default=0.0,
+                   help="--track-candidates: + this times the front-back confusion share after "
+                        "the first head turn in the folds' cost (recordings with REC.yaw.csv, "
+                        "e.g. --track-extra scenes; default 0, off, as optimize --method track)")
     p.add_argument("--track-space", metavar="FILE",
                    help="--track-candidates: a [track] TOML table of the tracker's options to "
                         "search (ranges and birth_count, as configs/track_space.toml without "
@@ -127,6 +136,11 @@ def _weightings(args, ds, base) -> int:
         raise ValueError("--write-config writes one configuration: give one --weightings "
                          "timing and one --frames size")
     space = {}
+    if (args.track_extra or args.front_back_weight) and args.track_candidates < 2:
+        raise ValueError("--track-extra and --front-back-weight shape the per-fold tracker "
+                         "search: give --track-candidates N (N >= 2)")
+    if not args.front_back_weight >= 0:
+        raise ValueError(f"--front-back-weight must be >= 0, got {args.front_back_weight}")
     if args.track_space:
         if args.track_candidates < 2:
             raise ValueError("--track-space is the space of the per-fold tracker search: give "
@@ -146,7 +160,9 @@ def _weightings(args, ds, base) -> int:
                               min_recall=args.min_recall,
                               track=args.track or base.track or args.track_candidates > 0,
                               track_candidates=args.track_candidates, track_seed=args.track_seed,
-                              false_weight=args.false_weight, **space)
+                              false_weight=args.false_weight,
+                              track_extra=extra_recordings(args.track_extra, ds, "--track-extra"),
+                              front_back_weight=args.front_back_weight, **space)
     if args.json:
         print(json.dumps({"selector": base.voice, "rows": [jsonable(vars(r)) for r in rows]}))
     else:
