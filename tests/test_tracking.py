@@ -169,6 +169,25 @@ def test_track_metrics_against_hand_counts():
     m = track_metrics(times, track, active, speech, truth, row, torch.tensor([2.0, 8.0]),
                       torch.deg2rad(torch.tensor([30.0, -150.0])), measured=good, measured_azimuth=az)
     assert m["uncovered_before_measurement"] == pytest.approx(5 / 7)
+    # the false directions fed to the tracker: of the non-speech frames 0, 1, 7 none is
+    # selected; frame 7 selected at 25 deg lies 5 deg from where the talker last was
+    # (30), at 0 deg 30 off (false), and frame 0 before any row is false when selected
+    assert m["false_measured_frac"] == 0.0
+    good[7], az[7] = True, math.radians(25.0)
+
+    def fed():
+        return track_metrics(times, track, active, speech, truth, row, torch.tensor([2.0, 8.0]),
+                             torch.deg2rad(torch.tensor([30.0, -150.0])), measured=good,
+                             measured_azimuth=az)["false_measured_frac"]
+
+    assert fed() == 0.0
+    az[7] = 0.0
+    assert fed() == pytest.approx(1 / 3)
+    good[0] = True
+    assert fed() == pytest.approx(2 / 3)
+    # a talker last behind the head (-150) is compared by its frontal image (-30)
+    row[7], az[7] = 1, math.radians(-35.0)
+    assert fed() == pytest.approx(1 / 3)
 
 
 def test_first_turn_end_and_the_talkers_place_since_by_hand():

@@ -211,7 +211,7 @@ def objectives_from_counts(n_good: Tensor, n_speech: Tensor, tp: Tensor, sse: Te
 #: The per-recording metrics of a talker track (``evaluate --track``).
 TRACK_METRICS = ("rmse_deg", "coverage", "false_track_frac", "onset_to_track_s", "front_back_confusion",
                  "front_back_after_turn", "uncovered_onset", "uncovered_inactive", "uncovered_off_target",
-                 "uncovered_before_measurement")
+                 "uncovered_before_measurement", "false_measured_frac")
 
 
 def first_turn_end_s(knot_t: Tensor, knot_deg: Tensor, min_deg: float = 30.0) -> float:
@@ -310,7 +310,12 @@ def track_metrics(times: Tensor, track_azimuth_deg: Tensor, active: Tensor, spee
       (``measured_azimuth``, rad) is within ``hit_deg`` of the truth's frontal image:
       time a tracker fed these frames can cover only by holding the place of an earlier
       turn, so where the talker has moved between turns it is onset time no tracker
-      can win back; NaN when not given.
+      can win back; NaN when not given;
+    - ``false_measured_frac``: the share of non-speech frames that are selected
+      (``measured``) with a frontal azimuth more than ``false_deg`` from the frontal image
+      of where the talker last was (every selected one before the first row): the false
+      directions the selection feeds a tracker, whatever the tracker does with them, to
+      read beside ``false_track_frac``; NaN when not given.
     """
     est = torch.deg2rad(track_azimuth_deg.double())
     on = active.bool() & torch.isfinite(est)
@@ -333,11 +338,16 @@ def track_metrics(times: Tensor, track_azimuth_deg: Tensor, active: Tensor, spee
     reached = torch.isfinite(first)
     onset = float((first - row_start_s.double())[reached].mean()) if bool(reached.any()) else math.nan
     before = _before_first(first, sp, row, times)
-    before_measurement = math.nan
+    before_measurement = false_measured = math.nan
     if measured is not None and measured_azimuth is not None:
         near = (frontal_azimuth(truth) - measured_azimuth.double()).abs() <= math.radians(hit_deg)
         first_measured = _first_times(sp & measured.bool() & near, row, rows, times)
         before_measurement = float(_before_first(first_measured, sp, row, times).sum()) / n_sp
+        # frontal images: a measurement cannot tell the talker's place from its mirror
+        wrong = torch.where(torch.isfinite(last),
+                            (frontal_azimuth(last) - measured_azimuth.double()).abs()
+                            > math.radians(false_deg), torch.ones_like(sp))
+        false_measured = float((quiet & measured.bool() & wrong).sum()) / max(int(quiet.sum()), 1)
     missed = sp & ~hit & ~before
     lo, hi = (math.radians(a) for a in CONFUSION_BAND_DEG)
     outside = sp & ((truth.abs() < lo) | (truth.abs() > hi))  # speech outside the band
@@ -351,4 +361,5 @@ def track_metrics(times: Tensor, track_azimuth_deg: Tensor, active: Tensor, spee
             "uncovered_onset": float(before.sum()) / n_sp,
             "uncovered_inactive": float((missed & ~on).sum()) / n_sp,
             "uncovered_off_target": float((missed & on).sum()) / n_sp,
-            "uncovered_before_measurement": before_measurement}
+            "uncovered_before_measurement": before_measurement,
+            "false_measured_frac": false_measured}
