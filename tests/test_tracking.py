@@ -367,11 +367,13 @@ def test_pt2_tracker_step_loads_without_torchdoa_and_gives_the_offline_track(tmp
 
     rec = load_dataset(example_path()).recordings[2]
     plain = replace(Params(), track_max_speed_deg_s=30.0, track_walk_deg_s=6.0)
-    params = replace(plain, track_pause_birth_s=1.0, track_keep_side=0.5)
+    params = replace(plain, track_pause_birth_s=1.0, track_keep_side=0.5, track_confirm_s=2.0,
+                     track_young_hold_s=0.5)
     path = tmp_path / "track.pt2"
     done = subprocess.run([sys.executable, "-m", "torchdoa", "export", "--track", "--format", "pt2",
                            "--track-max-speed", "30", "--track-walk", "6", "--track-pause-birth", "1",
-                           "--track-keep-side", "0.5", "-o", str(path)],
+                           "--track-keep-side", "0.5", "--track-confirm", "2",
+                           "--track-young-hold", "0.5", "-o", str(path)],
                           capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
     track = Pipeline(params).estimate(rec.audio)
@@ -563,3 +565,40 @@ def test_keep_side_carries_a_turns_front_back_to_a_talker_who_moved(keep_side):
     rows = scripted_rows(replace(Params(), track_pause_birth_s=1.0, track_keep_side=keep_side), t, meas,
                          torch.full((n,), 0.8, dtype=torch.float64), valid, torch.deg2rad(yaw))
     assert torch.allclose(rows, out, equal_nan=True)
+
+
+def test_a_young_track_is_held_for_the_young_hold_and_a_confirmed_one_for_the_hold():
+    # a talker at 30 deg followed for 3 s (0-3 s), 3 s of silence; then a burst of four
+    # frames at -50 deg (a knock that passes the selection, 0.3 s) and silence to the end
+    n = 120
+    t = torch.arange(n, dtype=torch.float64) * DT
+    truth = torch.where(t < 3.0, torch.full_like(t, 30.0), torch.full_like(t, -50.0))
+    valid = (t < 3.0) | ((t >= 6.0) & (t < 6.35))
+    g = torch.Generator().manual_seed(0)
+    meas = frontal(truth + 2.0 * torch.randn(n, generator=g, dtype=torch.float64))
+    w = torch.full((n,), 0.8, dtype=torch.float64)
+    yaw = torch.zeros(n, dtype=torch.float64)
+    opts = dict(birth_count=3, hold_s=5.0)
+    off = run_tracker(t, meas, w, valid, yaw, **opts)
+    on = run_tracker(t, meas, w, valid, yaw, confirm_s=1.5, young_hold_s=0.45, **opts)
+    last_burst = 63  # t = 6.3 s
+    # the talker's track was followed for 3 s: confirmed, held through the 3 s pause in both
+    assert (off[2:60, 4] == 1).all() and (on[2:60, 4] == 1).all() and (on[2:60, 2] == 1).all()
+    # the burst starts a second track in both; without confirm_s it is held 5 s
+    assert on[last_burst, 2] == off[last_burst, 2] == 2
+    assert (off[last_burst:110, 4] == 1).all()  # to 11 s
+    # young (followed 0.1 s of the 1.5 it needs) it is dropped 0.45 s after its last frame
+    assert (on[last_burst:last_burst + 5, 4] == 1).all() and (on[last_burst + 5:, 4] == 0).all()
+    # young_hold_s above hold_s holds for hold_s, as a confirmed track is
+    long = run_tracker(t, meas, w, valid, yaw, confirm_s=1.5, young_hold_s=9.0, **opts)
+    assert torch.allclose(long, off, equal_nan=True)
+    # the scripted module (the streaming path) gives the same rows
+    from dataclasses import replace
+
+    from torchdoa.io.config import Params
+
+    p = replace(Params(), track_birth_count=3, track_hold_s=5.0, track_confirm_s=1.5,
+                track_young_hold_s=0.45)
+    assert torch.allclose(scripted_rows(p, t, meas, w, valid, yaw), on, equal_nan=True)
+    with pytest.raises(ValueError, match="track_young_hold_s"):
+        replace(Params(), track_young_hold_s=-1.0)

@@ -48,7 +48,7 @@ class TalkerTracker(nn.Module):
         o = self.options
         state, out = track_step(state, time_s, head_az, weight, valid, yaw, self.grid,
                                 o[0], o[1], o[2], o[3], o[4], o[5], o[6], o[7], o[8], o[9], o[10], o[11],
-                                o[12], o[13], o[14])
+                                o[12], o[13], o[14], o[15], o[16])
         return out, state
 
 
@@ -183,10 +183,11 @@ class TrackingDOA(nn.Module):
         self.register_buffer("t_yaw", state[6])
         self.register_buffer("t_cand", state[7])
         self.register_buffer("t_ego", state[8])
+        self.register_buffer("t_born", state[9])
 
     def _state(self) -> List[Tensor]:
         return [self.t_belief, self.t_active, self.t_id, self.t_last, self.t_now, self.t_head,
-                self.t_yaw, self.t_cand, self.t_ego]
+                self.t_yaw, self.t_cand, self.t_ego, self.t_born]
 
     def _keep(self, state: List[Tensor]) -> None:
         bufs = self._state()
@@ -235,7 +236,8 @@ def save_tracking_stream(params: Params, path, sample_rate: int = 16000):
 
 
 #: The tracker's state, in the order of :func:`~torchdoa.functional.tracking.initial_state`.
-STATE_NAMES = ["belief", "active", "track_id", "last_s", "now_s", "cand_head", "cand_yaw", "cand_s", "ego"]
+STATE_NAMES = ["belief", "active", "track_id", "last_s", "now_s", "cand_head", "cand_yaw", "cand_s", "ego",
+               "born_s"]
 
 
 class ExportedTrackStep(nn.Module):
@@ -249,9 +251,11 @@ class ExportedTrackStep(nn.Module):
 
     def forward(self, time_s: Tensor, head_az: Tensor, weight: Tensor, valid: Tensor, yaw: Tensor,
                 belief: Tensor, active: Tensor, track_id: Tensor, last_s: Tensor, now_s: Tensor,
-                cand_head: Tensor, cand_yaw: Tensor, cand_s: Tensor, ego: Tensor) -> Tuple[Tensor, ...]:
+                cand_head: Tensor, cand_yaw: Tensor, cand_s: Tensor, ego: Tensor,
+                born_s: Tensor) -> Tuple[Tensor, ...]:
         out, state = self.tracker(time_s, head_az, weight, valid, yaw,
-                                  [belief, active, track_id, last_s, now_s, cand_head, cand_yaw, cand_s, ego])
+                                  [belief, active, track_id, last_s, now_s, cand_head, cand_yaw, cand_s, ego,
+                                   born_s])
         return (out,) + tuple(state)
 
 

@@ -124,8 +124,9 @@ def track_summary(belief: Tensor, grid: Tensor, yaw: Tensor,
 def initial_state(batch: List[int], bins: int = 360, birth_count: int = 3, speeds: int = 1,
                   dtype: torch.dtype = torch.float64) -> List[Tensor]:
     """A stream with no track yet: ``[belief (..., speeds, bins), active, track_id,
-    last_s, now_s, cand_head, cand_yaw, cand_s, ego (..., bins)]``; ``ego`` is the map of
-    the robot's own noise over head-frame azimuth, empty at the start."""
+    last_s, now_s, cand_head, cand_yaw, cand_s, ego (..., bins), born_s]``; ``ego`` is the
+    map of the robot's own noise over head-frame azimuth, empty at the start; ``born_s``
+    the time the track was born."""
     shape = list(batch)
     return [torch.full(shape + [speeds, bins], 1.0 / (bins * speeds), dtype=dtype),
             torch.zeros(shape, dtype=torch.bool),
@@ -135,7 +136,8 @@ def initial_state(batch: List[int], bins: int = 360, birth_count: int = 3, speed
             torch.zeros(shape + [birth_count], dtype=dtype),
             torch.zeros(shape + [birth_count], dtype=dtype),
             torch.full(shape + [birth_count], -1e9, dtype=dtype),
-            torch.zeros(shape + [bins], dtype=dtype)]
+            torch.zeros(shape + [bins], dtype=dtype),
+            torch.zeros(shape, dtype=dtype)]
 
 
 def _agree(head: Tensor, yaw: Tensor, times: Tensor, now_s: Tensor, window_s: Tensor,
@@ -155,7 +157,7 @@ def _agree(head: Tensor, yaw: Tensor, times: Tensor, now_s: Tensor, window_s: Te
 #: ``grid``, with their :class:`~torchdoa.io.config.Params` fields (``track_`` + name).
 TRACK_OPTIONS = ["walk_deg_s", "meas_std_deg", "gate", "birth_window_s", "birth_gate_deg",
                  "min_weight", "hold_s", "max_speed_deg_s", "speed_tc_s", "ego_tc_s", "ego_suppress",
-                 "memory", "weight_power", "pause_birth_s", "keep_side"]
+                 "memory", "weight_power", "pause_birth_s", "keep_side", "confirm_s", "young_hold_s"]
 
 
 def track_step(state: List[Tensor], time_s: Tensor, head_az: Tensor, weight: Tensor, valid: Tensor,
@@ -163,7 +165,7 @@ def track_step(state: List[Tensor], time_s: Tensor, head_az: Tensor, weight: Ten
                birth_window_s: Tensor, birth_gate_deg: Tensor, min_weight: Tensor, hold_s: Tensor,
                max_speed_deg_s: Tensor, speed_tc_s: Tensor, ego_tc_s: Tensor, ego_suppress: Tensor,
                memory: Tensor, weight_power: Tensor, pause_birth_s: Tensor, keep_side: Tensor,
-               floor: float = 0.02,
+               confirm_s: Tensor, young_hold_s: Tensor, floor: float = 0.02,
                ambiguous: float = 0.2, turn_deg: float = 20.0) -> Tuple[List[Tensor], Tensor]:
     """One frame of the tracker.
 
@@ -203,6 +205,12 @@ def track_step(state: List[Tensor], time_s: Tensor, head_az: Tensor, weight: Ten
             its ``p_front``, back bins by ``1 - p_front``): a talker who moves between
             turns, far from the old track's place, keeps the side a head turn had told
             apart, where ``memory`` keeps only the old place itself.
+            ``confirm_s``, ``young_hold_s``: a track is young until it has been followed
+            for ``confirm_s`` (its last accepted measurement at least that long after its
+            birth), and a young track is held ``min(young_hold_s, hold_s)`` after its last
+            measurement instead of ``hold_s``: a short burst of a foley sound that passes
+            the selection starts a track, and without this it is held as long as a
+            talker's; ``confirm_s = 0`` (the default) confirms every track at its birth.
 
     Returns:
         The new state, and ``(..., 6)`` outputs in :data:`TRACK_COLUMNS` order (degrees;
@@ -212,7 +220,7 @@ def track_step(state: List[Tensor], time_s: Tensor, head_az: Tensor, weight: Ten
         to turn the head to tell them apart: ``turn_deg`` (Two!Ears turns about 20)
         toward the talker's side, positive to the left, else 0.
     """
-    belief, active, track_id, last_s, now_s, cand_head, cand_yaw, cand_s, ego = state
+    belief, active, track_id, last_s, now_s, cand_head, cand_yaw, cand_s, ego, born_s = state
     dtype = belief.dtype
     speeds, bins = belief.shape[-2], belief.shape[-1]
     t = time_s.to(dtype)
@@ -279,7 +287,10 @@ def track_step(state: List[Tensor], time_s: Tensor, head_az: Tensor, weight: Ten
     track_id = torch.where(born, track_id + 1, track_id)
     last_s = torch.where(born, t, last_s)
     cand_s = torch.where(born.unsqueeze(-1), torch.full_like(cand_s, -1e9), cand_s)
-    active = (active | born) & ((t - last_s) <= hold_s)
+    born_s = torch.where(born, t, born_s)
+    confirmed = (last_s - born_s) >= confirm_s
+    hold = torch.where(confirmed, hold_s.to(dtype), torch.minimum(young_hold_s, hold_s).to(dtype))
+    active = (active | born) & ((t - last_s) <= hold)
     az, std, p_front = track_summary(belief.sum(-2), grid, y)
     nan = torch.full_like(az, math.nan)
     unsure = active & (p_front > ambiguous) & (p_front < 1.0 - ambiguous)
@@ -290,7 +301,7 @@ def track_step(state: List[Tensor], time_s: Tensor, head_az: Tensor, weight: Ten
                        torch.where(active, p_front, torch.full_like(p_front, 0.5)),
                        active.to(dtype),
                        torch.where(unsure, turn_deg * side, torch.zeros_like(az))], -1)
-    return [belief, active, track_id, last_s, t, cand_head, cand_yaw, cand_s, ego], out
+    return [belief, active, track_id, last_s, t, cand_head, cand_yaw, cand_s, ego, born_s], out
 
 
 #: The options' values when none is given (the :class:`~torchdoa.io.config.Params` defaults).
@@ -298,7 +309,7 @@ DEFAULT_OPTIONS = {"walk_deg_s": 12.0, "meas_std_deg": 8.0, "gate": 3.0, "birth_
                    "birth_gate_deg": 15.0, "min_weight": 0.3, "hold_s": 5.0,
                    "max_speed_deg_s": 0.0, "speed_tc_s": 2.0, "ego_tc_s": 30.0, "ego_suppress": 0.0,
                    "memory": 0.0, "weight_power": 1.0, "pause_birth_s": 0.0,
-                   "keep_side": 0.0}
+                   "keep_side": 0.0, "confirm_s": 0.0, "young_hold_s": 1.0}
 
 
 def run_tracker(times: Tensor, head_az: Tensor, weight: Tensor, valid: Tensor, yaw: Tensor,

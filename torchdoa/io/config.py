@@ -100,6 +100,10 @@ class Params:
     track_pause_birth_s: float = 0.0
     # In [0, 1): the share of a new track's prior that keeps the old track's front/back odds.
     track_keep_side: float = 0.0
+    # A track followed for less than track_confirm_s is young and held track_young_hold_s
+    # (at most track_hold_s) after its last measurement (0: every track confirmed at birth).
+    track_confirm_s: float = 0.0
+    track_young_hold_s: float = 1.0
 
     def __post_init__(self):
         object.__setattr__(self, "phat_beta", tuple(float(b) for b in self.phat_beta))
@@ -131,6 +135,10 @@ class Params:
             raise ValueError(f"track_max_speed_deg_s must be >= 0, got {self.track_max_speed_deg_s!r}")
         if not (math.isfinite(self.track_pause_birth_s) and self.track_pause_birth_s >= 0.0):
             raise ValueError(f"track_pause_birth_s must be >= 0 (0: off), got {self.track_pause_birth_s!r}")
+        for name in ("track_confirm_s", "track_young_hold_s"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0.0):
+                raise ValueError(f"{name} must be a number >= 0, got {v!r}")
         if not 0.0 <= self.track_keep_side < 1.0:
             raise ValueError(f"track_keep_side must be in [0, 1), got {self.track_keep_side!r}")
         if not 0.0 <= self.track_memory < 1.0:

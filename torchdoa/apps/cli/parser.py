@@ -96,6 +96,11 @@ PARAM_FLAGS = {
     "--track-pause-birth": ("track_pause_birth_s", float, "--track: where > 0, a candidate "
                             "after this many seconds without a measurement starts a track alone "
                             "(a new turn's first frame; default 0: off)"),
+    "--track-confirm": ("track_confirm_s", float, "--track: a track followed for less than this "
+                        "many seconds is young and held only --track-young-hold after its last "
+                        "measurement (a foley burst that passes the selection; default 0: off)"),
+    "--track-young-hold": ("track_young_hold_s", float, "--track: seconds a young track (see "
+                           "--track-confirm) is held, at most --track-hold (default 1)"),
     "--track-keep-side": ("track_keep_side", float, "--track: in [0, 1), the share of a new "
                           "track's prior that keeps the old track's front/back odds (a talker "
                           "who moves between turns keeps the side a head turn told apart)"),
