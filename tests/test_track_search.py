@@ -231,13 +231,15 @@ def _turning_scene(rec):
     """A training scene for the tracker search: ``rec``'s audio under labels mirrored
     behind the head (an ITD cannot tell them apart) and a 30 deg head turn at 8-10 s, so
     its front-back share after the turn is finite and enters the cost."""
+    from torchdoa.functional.metrics import mirror_azimuth
     from torchdoa.io.dataset import Labels, Recording, YawTrack
 
-    rows = [[s, e, 180.0 - a if a > 0 else -180.0 - a, 180.0 - b if b > 0 else -180.0 - b]
-            for s, e, a, b in rec.labels.rows()]
+    rows = torch.tensor(rec.labels.rows(), dtype=torch.float64)
+    rows[:, 2:] = torch.rad2deg(mirror_azimuth(torch.deg2rad(rows[:, 2:])))
     yaw = YawTrack(torch.tensor([8.0, 10.0], dtype=torch.float64),
                    torch.tensor([0.0, 30.0], dtype=torch.float64))
-    return Recording("turn", rec.audio, rec.sample_rate, Labels.from_rows(rows), weight=2.0, yaw=yaw)
+    return Recording("turn", rec.audio, rec.sample_rate, Labels.from_rows(rows.tolist()), weight=2.0,
+                     yaw=yaw)
 
 
 @pytest.mark.parametrize("false_weight,with_extra", [(1.0, False), (4.0, True)])
