@@ -32,18 +32,27 @@ def ros_env(tmp_path, monkeypatch):
     return {**os.environ, **env}
 
 
-def test_node_publishes_the_offline_good_frames_and_track(ros_env):
+@pytest.mark.parametrize("stages", [1, 3])
+def test_node_publishes_the_offline_good_frames_and_track(ros_env, stages, tmp_path):
+    """The node's direction and track messages are the offline ones, in order; with
+    ``stream_stages = 3`` (a frame's timing, selection and track in consecutive audio
+    messages) too, the last frames coming out with the messages after the recording (a
+    second of quiet noise, whose own frames come after the compared ones)."""
     from torchdoa.core.tracking import recording_track
-    from torchdoa.io.config import load_params
+    from torchdoa.io.config import load_params, save_params
 
     rec = load_dataset(example_path()).recordings[0]
     track = Pipeline(Params()).estimate(rec.audio)
     expected = track.azimuth.numpy()[track.good.numpy()]
     params = load_params(CONFIG)
+    config = CONFIG
+    if stages > 1:
+        config = str(tmp_path / "staged.toml")
+        save_params(params.replace(stream_stages=stages), config)
     talker = recording_track(Pipeline(params).estimate(rec.audio), rec, params).numpy()
     talker = talker[talker[:, 4] > 0]
     node_proc = subprocess.Popen(
-        [sys.executable, "-m", "torchdoa.apps.ros", "--ros-args", "-p", f"config:={CONFIG}",
+        [sys.executable, "-m", "torchdoa.apps.ros", "--ros-args", "-p", f"config:={config}",
          "-p", "audio_topic:=/test/audio", "-p", "doa_topic:=/test/doa", "-p", "frame_id:=head",
          "-p", "track_topic:=/test/track"],
         env=ros_env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
@@ -64,6 +73,9 @@ def test_node_publishes_the_offline_good_frames_and_track(ros_env):
             assert time.monotonic() < deadline, "the node never came up"
             executor.spin_once(timeout_sec=0.1)
         audio = rec.audio.numpy()
+        if stages > 1:
+            quiet = 1e-3 * np.random.default_rng(0).standard_normal((2, rec.sample_rate))
+            audio = np.concatenate([audio, quiet.astype(audio.dtype)], 1)
         block = 1600  # 0.1 s
         for i in range(0, audio.shape[1], block):
             pub.publish(audio_message(audio[:, i:i + block]))
@@ -85,6 +97,8 @@ def test_node_publishes_the_offline_good_frames_and_track(ros_env):
         executor.shutdown()
         node.destroy_node()
         rclpy.shutdown(context=context)
+    if stages > 1:
+        got, tracks = got[:len(expected)], tracks[:len(talker)]
     assert len(got) == len(expected) > 10
     az = np.array([math.atan2(m.vector.y, m.vector.x) for m in got])
     np.testing.assert_allclose(az, expected, atol=1e-4)

@@ -209,3 +209,81 @@ def test_exported_module_in_plain_torch(fmt, name, recording, wav_path, tmp_path
                           capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert_rows_equal(np.load(out), ref, ITD_RTOL.get(name, 0.0), ITD_ATOL.get(name, 1e-8))
+
+
+def call_rows(module, audio: torch.Tensor, sizes):
+    """Each call's rows and then the flush's, as ``(rows, call index)`` with index -1 for
+    the flush."""
+    module.reset()
+    out, calls, i = [], [], 0
+    for j, n in enumerate(sizes):
+        if i >= audio.size(1):
+            break
+        rows = module(audio[:, i:i + n].contiguous())
+        out.append(rows)
+        calls += [j] * rows.size(0)
+        i += n
+    rows = module.flush()
+    out.append(rows)
+    calls += [-1] * rows.size(0)
+    return torch.cat(out), calls
+
+
+@pytest.mark.parametrize("name", ["po", "causal", "srmr+silero", "learned_phat"])
+def test_two_stages_give_the_same_rows_one_chunk_later(name, recording):
+    """``stream_stages = 2``: the frames' selection runs in the chunk after the one that
+    completes them, so each row comes one call later (the last ones from ``flush``), and
+    the rows are the one-stage stream's to the bit, with chunks shorter and longer than
+    the hop (several frames in one chunk, frames completed while others wait)."""
+    audio = recording.audio.float()
+    rng = np.random.default_rng(1)
+    one = StreamingDOA(params_of(name), recording.sample_rate)
+    two = StreamingDOA(params_of(name).replace(stream_stages=2), recording.sample_rate)
+    for kind in (160, "random"):
+        sizes = sizes_for(kind, audio.size(1), rng)
+        ref, ref_calls = call_rows(one, audio, sizes)
+        rows, calls = call_rows(two, audio, sizes)
+        assert len(ref) > 20
+        assert torch.equal(rows, ref)
+        assert ref_calls[-1] >= 0  # the one-stage stream leaves nothing to flush
+        assert calls == [c + 1 if c + 1 < len(sizes) and sum(sizes[:c + 1]) < audio.size(1) else -1
+                         for c in ref_calls]
+    scripted = script(StreamingDOA(params_of(name).replace(stream_stages=2), recording.sample_rate))
+    sizes = sizes_for(160, audio.size(1), rng)
+    assert torch.equal(call_rows(scripted, audio, sizes)[0], call_rows(one, audio, sizes)[0])
+
+
+def test_two_stages_run_one_stage_per_chunk(recording, monkeypatch):
+    """With frames more than a chunk apart, no 10 ms chunk runs both a frame's timing and
+    a frame's selection: the work that made the frame's chunk the slowest is split."""
+    from torchdoa.core.frame_model import FrameModel
+
+    audio = recording.audio.float()
+    calls = []
+    for method in ("timings", "selector_rows"):
+        original = getattr(FrameModel, method)
+
+        def counted(self, *args, _original=original, _method=method):
+            calls.append(_method)
+            return _original(self, *args)
+
+        monkeypatch.setattr(FrameModel, method, counted)
+    for stages, most in ((1, 2), (2, 1)):
+        module = StreamingDOA(Params(voice="po", stream_stages=stages), recording.sample_rate)
+        per_chunk, rows = [], 0
+        for i in range(0, audio.size(1), 160):
+            calls.clear()
+            rows += module(audio[:, i:i + 160].contiguous()).size(0)
+            per_chunk.append(len(calls))
+        assert rows > 20 and max(per_chunk) == most
+        assert per_chunk.count(0) > 0.9 * len(per_chunk)
+
+
+def test_stages_are_validated_and_not_exported_with_torch_export():
+    from torchdoa.streaming import export_program
+
+    for bad in (0, 4, 1.5):
+        with pytest.raises(ValueError, match="stream_stages"):
+            Params(stream_stages=bad)
+    with pytest.raises(ValueError, match="stream_stages"):
+        export_program(StreamingDOA(Params(stream_stages=2)))

@@ -302,11 +302,12 @@ torch.save(torch.stack(rows), {str(tmp_path / 'streamed.pt')!r})
     assert torch.allclose(streamed, offline, equal_nan=True)
 
 
-@pytest.mark.parametrize("config", [None, "robot_track_silero.toml"])
-def test_exported_tracking_stream_gives_the_offline_rows_and_track(tmp_path, config):
-    """``torchdoa export --track`` (the defaults, and the robot configuration with the
-    confidence and silero-vad gates): loaded in a process that never imports torchdoa
-    and fed 10 ms chunks, its rows are the offline estimate's and its track rows the
+@pytest.mark.parametrize("config,stages", [(None, None), ("robot_track_silero.toml", None), (None, 3)])
+def test_exported_tracking_stream_gives_the_offline_rows_and_track(tmp_path, config, stages):
+    """``torchdoa export --track`` (the defaults, the robot configuration with the
+    confidence and silero-vad gates and its three stages, and the defaults spread over
+    three chunks, ``--stream-stages 3``): loaded in a process that never imports torchdoa and fed 10
+    ms chunks, then flushed, its rows are the offline estimate's and its track rows the
     offline tracker's."""
     from pathlib import Path
 
@@ -317,12 +318,13 @@ def test_exported_tracking_stream_gives_the_offline_rows_and_track(tmp_path, con
 
     rec = load_dataset(example_path()).recordings[1]
     path = tmp_path / "doa_track.ts"
-    extra_args = []
+    extra_args = [] if stages is None else ["--stream-stages", str(stages)]
     params = Params()
     if config is not None:
         file = Path(__file__).resolve().parents[1] / "configs" / config
-        extra_args = ["--config", str(file)]
+        extra_args += ["--config", str(file)]
         params = load_params(file)
+    params = params.replace(stream_stages=stages or params.stream_stages)
     done = subprocess.run([sys.executable, "-m", "torchdoa", "export", "--track", "-o", str(path),
                            *extra_args], capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
@@ -339,6 +341,10 @@ for i in range(0, audio.shape[1], 160):
     r, t = m(audio[:, i:i + 160].contiguous(), yaw)
     rows.append(r)
     tracks.append(t)
+assert meta["stream_stages"] == {params.stream_stages}
+r, t = m.flush()  # the last frames' rows and track rows, waiting for their later stages
+rows.append(r)
+tracks.append(t)
 torch.save((torch.cat(rows), torch.cat(tracks), meta["track_columns"]), {str(tmp_path / 'out.pt')!r})
 """
     run_without_torchdoa(code)
@@ -351,6 +357,49 @@ torch.save((torch.cat(rows), torch.cat(tracks), meta["track_columns"]), {str(tmp
     offline = recording_track(track, rec, params)
     assert offline[:, 4].sum() > 0
     assert torch.allclose(tracks, offline, atol=1e-4, equal_nan=True)
+
+
+def test_three_stages_give_the_same_rows_and_track_two_chunks_later():
+    """``stream_stages = 3`` (the frame's timing, its selection and the tracker in three
+    consecutive chunks) with the head turning every chunk: the rows and the track rows
+    are the one-stage module's to the bit, each two calls later, and the tracker reads the
+    yaw of the chunk that completed the frame; scripted too. Two stages give them one
+    call later."""
+    from torchdoa.core.streaming import script
+    from torchdoa.core.tracking import TrackingDOA
+    from torchdoa.io.config import Params
+    from torchdoa.io.dataset import example_path, load_dataset
+
+    rec = load_dataset(example_path()).recordings[1]
+    audio = rec.audio.float()
+    params = Params(ear_distance_m=0.18)
+
+    def run(module):
+        rows, tracks, calls = [], [], []
+        for j, i in enumerate(range(0, audio.size(1), 160)):
+            yaw = torch.tensor(0.4 * math.sin(j / 40.0), dtype=torch.float64)
+            r, t = module(audio[:, i:i + 160].contiguous(), yaw)
+            rows.append(r)
+            tracks.append(t)
+            calls += [j] * r.size(0)
+        r, t = module.flush()
+        return torch.cat(rows + [r]), torch.cat(tracks + [t]), calls + [-1] * r.size(0)
+
+    rows, tracks, calls = run(TrackingDOA(params, rec.sample_rate))
+    assert tracks[:, 4].sum() > 10 and calls[-1] >= 0
+    # the yaw matters: the track in the head frame moves with it
+    still = TrackingDOA(params, rec.sample_rate)
+    still_tracks = torch.cat([still(audio[:, i:i + 160].contiguous(), torch.zeros((), dtype=torch.float64))[1]
+                              for i in range(0, audio.size(1), 160)])
+    assert not torch.allclose(still_tracks.nan_to_num(), tracks.nan_to_num())
+    last = (audio.size(1) - 1) // 160
+    for stages, module in ((2, TrackingDOA(params.replace(stream_stages=2), rec.sample_rate)),
+                           (3, TrackingDOA(params.replace(stream_stages=3), rec.sample_rate)),
+                           (3, script(TrackingDOA(params.replace(stream_stages=3), rec.sample_rate)))):
+        r, t, c = run(module)
+        assert torch.equal(r, rows)
+        assert torch.equal(t.nan_to_num(-99.0), tracks.nan_to_num(-99.0))
+        assert c == [k + stages - 1 if k + stages - 1 <= last else -1 for k in calls]
 
 
 def test_pt2_tracker_step_loads_without_torchdoa_and_gives_the_offline_track(tmp_path):

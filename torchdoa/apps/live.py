@@ -127,6 +127,14 @@ def format_row(row, wall: float, jsonl: bool) -> str:
             f"confidence {conf:6.2f}")
 
 
+def _emit_rows(rows: torch.Tensor, stats: "ListenStats", emit: Callable[[str], None], jsonl: bool) -> None:
+    wall = time.time()
+    stats.frames += rows.size(0)
+    for row in rows[rows[:, GOOD] > 0]:
+        stats.good += 1
+        emit(format_row(row.tolist(), wall, jsonl))
+
+
 def run_loop(module: StreamingDOA, blocks: BlockQueue, emit: Callable[[str], None],
              jsonl: bool = False, duration_s: Optional[float] = None) -> ListenStats:
     """Take blocks until the source ends, ``duration_s`` of audio passed, or Ctrl-C."""
@@ -141,15 +149,13 @@ def run_loop(module: StreamingDOA, blocks: BlockQueue, emit: Callable[[str], Non
             if block is None:
                 break
             rows = module(torch.from_numpy(block))
-            wall = time.time()
             stats.blocks += 1
             stats.samples += block.shape[1]
-            stats.frames += rows.size(0)
-            for row in rows[rows[:, GOOD] > 0]:
-                stats.good += 1
-                emit(format_row(row.tolist(), wall, jsonl))
+            _emit_rows(rows, stats, emit, jsonl)
     except KeyboardInterrupt:
         pass
+    # The frames still waiting for their later stages (stream_stages >= 2).
+    _emit_rows(module.flush(), stats, emit, jsonl)
     stats.dropped = blocks.dropped
     stats.status_flags = blocks.status_flags
     return stats

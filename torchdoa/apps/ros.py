@@ -110,6 +110,7 @@ class DoaNode(Node):
         yaw_topic = self.declare_parameter("yaw_topic", "").value
         params = load_params(config) if config else Params()
         self.module = StreamingDOA(params, rate)
+        self.waiting = []
         qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
         self.publisher = self.create_publisher(Vector3Stamped, doa_topic, qos)
         self.tracker = None
@@ -165,14 +166,24 @@ class DoaNode(Node):
             # The stream's sample 0, on the node's clock: the first block ended now.
             seconds = block.shape[1] / self.module.sample_rate
             self.start = self.get_clock().now() - Duration(nanoseconds=int(seconds * 1e9))
-        rows = self.module(torch.from_numpy(block))
+        self.publish_rows(self.module(torch.from_numpy(block)))
+
+    def publish_rows(self, rows: torch.Tensor) -> None:
+        # stream_stages 3: the tracker steps on a block's rows with the next block, so no
+        # block pays for the frame's timing, selection and tracker at once.
+        waiting, self.waiting = self.waiting, []
+        for row, stamp in waiting:
+            self.publish_track(row, stamp)
         for row in rows.tolist():
             t, az, good = row[TIME], row[AZIMUTH], row[GOOD]
             stamp = self.start + Duration(nanoseconds=int(t * 1e9))
             if good:
                 self.publisher.publish(direction_message(az, stamp.to_msg(), self.frame_id))
             if self.tracker is not None:
-                self.publish_track(row, stamp)
+                if self.module.stages >= 3:
+                    self.waiting.append((row, stamp))
+                else:
+                    self.publish_track(row, stamp)
 
     def publish_track(self, row, stamp) -> None:
         from ..core.tracking import measurement_weight
@@ -193,6 +204,11 @@ class DoaNode(Node):
         if self.stream is not None:
             self.stream.abort()
             self.stream.close()
+        if self.start is not None:
+            # the frames and tracks still waiting for their later stages
+            self.publish_rows(self.module.flush())
+            for row, stamp in self.waiting:
+                self.publish_track(row, stamp)
         super().destroy_node()
 
 

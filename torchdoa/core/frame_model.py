@@ -9,7 +9,9 @@ and model weights as buffers). Everything else calls it:
 - :meth:`FrameModel.block`: per block of frames, the two channels' spectra once
   (when any method needs them), every timing method's ITD and the confidence of its
   peak (:func:`~torchdoa.functional.itd.peak_ratio`; and the state a stateful one
-  carries after each frame) and every selector's rows;
+  carries after each frame) and every selector's rows; in two halves,
+  :meth:`FrameModel.timings` and :meth:`FrameModel.selector_rows`, which a stream may
+  run in consecutive chunks;
 - :meth:`FrameModel.ratios`: each selector's ratio of consecutive frames from their
   rows and the previous frame's row (the only place the onset, learned and silero
   rules run);
@@ -164,7 +166,15 @@ class FrameModel(nn.Module):
         ``(..., frames)`` peak confidence and ``(..., frames, R)`` carried states
         (continuing from ``states``, each ``(..., R)``); per selector
         ``(..., frames, S)`` rows. ``history``: ``(..., frames, W)`` (an empty tensor
-        unless a selector needs it)."""
+        unless a selector needs it). :meth:`timings` then :meth:`selector_rows`."""
+        spectra, taus, confidences, carried = self.timings(frames, states)
+        return taus, confidences, self.selector_rows(frames, spectra, history, confidences), carried
+
+    def timings(self, frames: Tensor, states: List[Tensor]
+                ) -> Tuple[Tensor, List[Tensor], List[Tensor], List[Tensor]]:
+        """The first half of :meth:`block`: ``(..., frames, 2, L)`` -> the frames'
+        ``(..., frames, 2, 2, bins)`` spectra (empty when no method needs them) and, per
+        timing method, ITDs, confidences and carried states as :meth:`block`'s."""
         spectra = frame_spectra(frames) if self.needs_spectra else frames.new_empty(0)
         basis = self.basis.to(frames.dtype)
         taus: List[Tensor] = []
@@ -175,13 +185,20 @@ class FrameModel(nn.Module):
             taus.append(peak_lag(corr) / float(self.sample_rate))
             confidences.append(confidence)
             carried.append(after)
+        return spectra, taus, confidences, carried
+
+    def selector_rows(self, frames: Tensor, spectra: Tensor, history: Tensor,
+                      confidences: List[Tensor]) -> List[Tensor]:
+        """The second half of :meth:`block`: per selector ``(..., frames, S)`` rows of the
+        frames, their :meth:`timings` spectra and the first timing's confidences."""
+        basis = self.basis.to(frames.dtype)
         rows: List[Tensor] = []
         for s in self.selectors:
             row = s.scores(frames, spectra, basis, history)
             if len(confidences) > 0:
                 row = s.with_timing_confidence(row, confidences[0])
             rows.append(row)
-        return taus, confidences, rows, carried
+        return rows
 
     def ratios(self, rows: List[Tensor], previous: List[Tensor], has_previous: Tensor,
                starts: Tensor) -> List[Tensor]:

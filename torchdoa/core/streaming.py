@@ -13,6 +13,13 @@ fed the mono mix in whole 512-sample chunks as they arrive (as offline), and the
 recent chunk probabilities; that model keeps its state inside, so this selector is
 exported with TorchScript only.
 
+A chunk that completes a frame pays for the frame's timing and selection, so it is the
+slowest of the stream (the p99 of the compute per chunk). With ``stream_stages = 2``
+the chunk that completes a frame computes its timing (spectra, weighting, peak) and the
+next chunk its selection, before that chunk reaches the selectors' stream state: the
+same rows, each one chunk later, and :meth:`StreamingDOA.flush` returns the rows still
+waiting at the end of a stream.
+
 :meth:`StreamingDOA.step` is the same computation as a pure function of the state,
 with shapes that depend on the chunk length only (candidate rows and a validity
 mask), which is what ``torch.export`` needs; :class:`ExportedStep` wraps it for
@@ -58,6 +65,8 @@ class StreamingDOA(nn.Module):
     offline pipeline's own; this module only keeps the stream's state and says which
     frames a chunk completes. ``selector``: the learned selector's weights for
     ``voice = "learned"`` (the package's, or ``params.selector_model``'s, when None).
+    ``params.stream_stages >= 2``: each frame's row comes one call later (module
+    docstring); :meth:`flush` gives the last ones.
     """
 
     def __init__(self, params: Params = Params(), sample_rate: int = 16000,
@@ -84,6 +93,17 @@ class StreamingDOA(nn.Module):
         self.register_buffer("tail", tail)
         self.register_buffer("previous", previous)
         self.register_buffer("counters", counters)
+        # stream_stages >= 2: the frames whose timing is done and whose selection waits
+        # for the next chunk, with what the selection reads of them.
+        self.stages = int(params.stream_stages)
+        self.register_buffer("p_frames", torch.zeros(0, 2, self.frame_length), persistent=False)
+        self.register_buffer("p_history", torch.zeros(0), persistent=False)
+        self.register_buffer("p_starts", torch.zeros(0, dtype=torch.int64), persistent=False)
+        self.register_buffer("p_spectra", torch.zeros(0), persistent=False)
+        self.register_buffer("p_tau", torch.zeros(0), persistent=False)
+        self.register_buffer("p_confidence", torch.zeros(0), persistent=False)
+        self.register_buffer("p_carried", torch.zeros(0), persistent=False)
+        self.register_buffer("p_has_previous", torch.zeros((), dtype=torch.bool), persistent=False)
 
     @torch.jit.export
     def reset(self) -> None:
@@ -91,6 +111,7 @@ class StreamingDOA(nn.Module):
         self.tail.zero_()
         self.previous.zero_()
         self.counters.zero_()
+        self._clear_pending()
         for s in self.model.selectors:
             s.reset()
 
@@ -134,17 +155,60 @@ class StreamingDOA(nn.Module):
               counters: Tensor) -> Tuple[Tensor, Tensor]:
         """Rows of consecutive frames that follow the frame whose state is ``previous``:
         ``(k, 2, L) -> (k, 6)``, and each frame's state ``(k, P)``."""
-        previous_rows, states = self.model.split_state(previous)
-        taus, confidences, scores, carried = self.model.block(frames.contiguous(), history.contiguous(),
-                                                 states)
-        tau = taus[0]
-        ratio = self.model.ratios(scores, previous_rows, counters[2] > 0, starts)[0].to(tau.dtype)
+        spectra, tau, confidence, carried = self._timings(frames, previous)
+        return self._selection(frames, history, starts, previous, counters[2] > 0, spectra, tau,
+                               confidence, carried)
+
+    def _timings(self, frames: Tensor, previous: Tensor) -> Tuple[Tensor, Tensor, Tensor, Tensor]:
+        """The first stage of :meth:`_rows`: ``(k, 2, L)`` frames -> their spectra, ITDs
+        ``(k,)``, confidences ``(k,)`` and the weighting's carried states ``(k, R)``."""
+        _, states = self.model.split_state(previous)
+        spectra, taus, confidences, carried = self.model.timings(frames.contiguous(), states)
+        return spectra, taus[0], confidences[0], carried[0]
+
+    def _selection(self, frames: Tensor, history: Tensor, starts: Tensor, previous: Tensor,
+                   has_previous: Tensor, spectra: Tensor, tau: Tensor, confidence: Tensor,
+                   carried: Tensor) -> Tuple[Tensor, Tensor]:
+        """The second stage of :meth:`_rows`: the selection of the frames whose
+        :meth:`_timings` are given, their ``(k, 6)`` rows and states ``(k, P)``."""
+        previous_rows, _ = self.model.split_state(previous)
+        scores = self.model.selector_rows(frames.contiguous(), spectra, history.contiguous(),
+                                          [confidence])
+        ratio = self.model.ratios(scores, previous_rows, has_previous, starts)[0].to(tau.dtype)
         azimuth = azimuth_from_itd(tau, self.ear_distance_m, self.c, self.head)
         good = select_frames(ratio, self.low, self.high)
         times = (starts.to(torch.float64) + self.frame_length / 2.0) / float(self.sample_rate)
         rows = torch.stack([times.to(tau.dtype), tau, azimuth, ratio, good.to(tau.dtype),
-                            confidences[0]], -1)
-        return rows, self.model.frame_state(scores, carried).to(tau.dtype)
+                            confidence], -1)
+        return rows, self.model.frame_state(scores, [carried]).to(tau.dtype)
+
+    def _finish_pending(self) -> Tensor:
+        """The selection of the frames whose timing an earlier chunk computed
+        (``stream_stages >= 2``): their ``(k, 6)`` rows, ``(0, 6)`` when none wait."""
+        k = self.p_starts.size(0)
+        if k == 0:
+            return torch.zeros(0, self.n_columns)
+        rows, scores = self._selection(self.p_frames, self.p_history, self.p_starts, self.previous,
+                                       self.p_has_previous, self.p_spectra, self.p_tau,
+                                       self.p_confidence, self.p_carried)
+        self.previous.copy_(scores[k - 1])
+        self._clear_pending()
+        return rows
+
+    def _clear_pending(self) -> None:
+        self.p_frames = torch.zeros(0, 2, self.frame_length)
+        self.p_history = torch.zeros(0)
+        self.p_starts = torch.zeros(0, dtype=torch.int64)
+        self.p_spectra = torch.zeros(0)
+        self.p_tau = torch.zeros(0)
+        self.p_confidence = torch.zeros(0)
+        self.p_carried = torch.zeros(0)
+
+    @torch.jit.export
+    def flush(self) -> Tensor:
+        """The rows of the frames still waiting for their selection (``stream_stages >=
+        2``: those the last chunk completed), ``(k, 6)``; call it at the end of a stream."""
+        return self._finish_pending()
 
     def _check(self, chunk: Tensor) -> None:
         if chunk.dim() != 2 or chunk.size(0) != 2 or chunk.size(1) < 1:
@@ -154,8 +218,12 @@ class StreamingDOA(nn.Module):
         check_finite(chunk, "chunk")
 
     def forward(self, chunk: Tensor) -> Tensor:
-        """``(2, n) -> (k, 6)`` rows of the frames this chunk completes."""
+        """``(2, n) -> (k, 6)`` rows of the frames this chunk completes (with
+        ``stream_stages >= 2``, of those the chunk before completed)."""
         self._check(chunk)
+        # Before this chunk reaches the selectors' stream state: the waiting frames read
+        # what the chunk that completed them left there, as they would have then.
+        waiting = self._finish_pending()
         if self.stream_level:
             for s in self.model.selectors:
                 s.observe(chunk)
@@ -166,17 +234,26 @@ class StreamingDOA(nn.Module):
         buf = torch.cat([self.tail, chunk], -1)
         end = seen + n
         k = (end - length - start) // self.hop + 1 if end >= start + length else 0
+        rows = waiting
         if k > 0:
             offset = start - (seen - self.buffer_length)
             span = buf[:, offset: offset + (k - 1) * self.hop + length]
-            frames = span.unfold(-1, length, self.hop).transpose(0, 1)
+            frames = span.unfold(-1, length, self.hop).transpose(0, 1).contiguous()
             starts = start + torch.arange(k, dtype=torch.int64) * self.hop
             offsets = offset + torch.arange(k, dtype=torch.int64) * self.hop
-            rows, scores = self._rows(frames, self._history(buf, offsets), starts,
-                                      self.previous, self.counters)
-            self.previous.copy_(scores[k - 1])
-        else:
-            rows = torch.zeros(0, self.n_columns)
+            history = self._history(buf, offsets)
+            if self.stages >= 2:
+                spectra, tau, confidence, carried = self._timings(frames, self.previous)
+                self.p_frames, self.p_history, self.p_starts = frames, history, starts
+                self.p_spectra, self.p_tau, self.p_confidence = spectra, tau, confidence
+                self.p_carried = carried
+                self.p_has_previous = self.counters[2] > 0
+                # The next frame's timing continues from these frames' carried state.
+                width = self.previous_width - carried.size(-1)
+                self.previous[width:] = carried[k - 1].to(self.previous.dtype)
+            else:
+                rows, scores = self._rows(frames, history, starts, self.previous, self.counters)
+                self.previous.copy_(scores[k - 1])
         self.tail.copy_(buf[:, n:])
         self.counters[0] += n
         self.counters[1] += k * self.hop
@@ -245,6 +322,10 @@ def export_program(stream: StreamingDOA) -> "torch.export.ExportedProgram":
     if stream.stream_level:
         raise ValueError(f"the {stream.voice} selector keeps its model's state inside the model: "
                          "export it with --format torchscript")
+    if stream.stages > 1:
+        # step() is one pure function per chunk; a caller of the program spreads its work.
+        raise ValueError(f"stream_stages = {stream.stages} is the TorchScript module's: export "
+                         "it with --format torchscript, or with --stream-stages 1 for pt2")
     n = torch.export.Dim("n", min=1, max=1 << 24)
     example = (torch.zeros(2, 3 * stream.hop + 7),) + stream.initial_state()
     # Size-oblivious reasoning keeps one candidate frame (n <= H) inside the range.
@@ -263,6 +344,8 @@ def stream_metadata(stream: StreamingDOA, params: Params) -> Dict:
         "hop": stream.hop,
         "params": params.to_dict(),
         "columns": list(ROW_COLUMNS),
+        # each stage delays a frame's row by a chunk; flush() returns the rows still waiting
+        "stream_stages": stream.stages,
         "state": {"tail": [2, stream.buffer_length], "previous": [stream.previous_width],
                   "counters": [3]},
     }

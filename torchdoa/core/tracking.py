@@ -162,7 +162,14 @@ class TrackingDOA(nn.Module):
     the stream's ``(k, 6)`` rows (:class:`~torchdoa.core.streaming.StreamingDOA`, unchanged)
     and, in a second output, the ``(k, 6)`` track rows of the same frames
     (:data:`TRACK_COLUMNS`), ``yaw`` the head's yaw in rad (a 0-dim tensor) while the
-    chunk was recorded. The tracker's state lives in buffers beside the stream's."""
+    chunk was recorded. The tracker's state lives in buffers beside the stream's.
+
+    ``params.stream_stages``: 2, the stream's selection one call after the chunk that
+    completes a frame (the rows and track rows come one call later); 3, the tracker one
+    call after that too (two calls later), so no chunk pays for a frame's timing,
+    selection and tracker at once. The tracker reads the yaw of the chunk that completed
+    the frame whatever the stages, so the outputs are the same; :meth:`flush` gives those
+    still waiting at the end of a stream."""
 
     def __init__(self, params: Params = Params(), sample_rate: int = 16000):
         super().__init__()
@@ -184,6 +191,11 @@ class TrackingDOA(nn.Module):
         self.register_buffer("t_cand", state[7])
         self.register_buffer("t_ego", state[8])
         self.register_buffer("t_born", state[9])
+        # stream_stages 3: the stream's rows of the last call, tracked in the next, and the
+        # yaw of the chunk that completed them; the yaw of the last call.
+        self.register_buffer("p_rows", torch.zeros(0, self.stream.n_columns), persistent=False)
+        self.register_buffer("p_yaw", torch.zeros((), dtype=torch.float64), persistent=False)
+        self.register_buffer("last_yaw", torch.zeros((), dtype=torch.float64), persistent=False)
 
     def _state(self) -> List[Tensor]:
         return [self.t_belief, self.t_active, self.t_id, self.t_last, self.t_now, self.t_head,
@@ -198,21 +210,49 @@ class TrackingDOA(nn.Module):
     def reset(self) -> None:
         self.stream.reset()
         self._keep(self.tracker.initial_state())
+        self.p_rows = torch.zeros(0, self.stream.n_columns)
+        self.p_yaw.zero_()
+        self.last_yaw.zero_()
 
-    def forward(self, chunk: Tensor, yaw: Tensor) -> Tuple[Tensor, Tensor]:
-        rows = self.stream(chunk)
+    def _track(self, rows: Tensor, yaw: Tensor) -> Tensor:
+        """The tracker over ``(k, 6)`` stream rows, ``yaw`` the head's while the chunk
+        that completed them was recorded: ``(k, 6)`` track rows."""
         state = self._state()
-        out = []
-        y = yaw.to(torch.float64)
+        out: List[Tensor] = []
         for i in range(rows.size(0)):
             r = rows[i].to(torch.float64)
             o, state = self.tracker(r[self.i_time], r[self.i_azimuth],
-                                    measurement_weight(r[self.i_confidence]), r[self.i_good] > 0, y, state)
+                                    measurement_weight(r[self.i_confidence]), r[self.i_good] > 0, yaw, state)
             out.append(o)
         self._keep(state)
         if len(out) == 0:
-            return rows, torch.zeros(0, self.n_track_columns, dtype=torch.float64)
-        return rows, torch.stack(out)
+            return torch.zeros(0, self.n_track_columns, dtype=torch.float64)
+        return torch.stack(out)
+
+    def forward(self, chunk: Tensor, yaw: Tensor) -> Tuple[Tensor, Tensor]:
+        y = yaw.to(torch.float64)
+        rows = self.stream(chunk)
+        # With stream_stages >= 2 the stream's rows are of the frames the chunk before
+        # completed, and the tracker reads the head's yaw of that chunk.
+        row_yaw = self.last_yaw.clone() if self.stream.stages >= 2 else y
+        self.last_yaw.copy_(y)
+        if self.stream.stages >= 3:
+            # The rows of the call before get their track now, these the next call.
+            done, done_yaw = self.p_rows, self.p_yaw.clone()
+            self.p_rows = rows
+            self.p_yaw.copy_(row_yaw)
+            return done, self._track(done, done_yaw)
+        return rows, self._track(rows, row_yaw)
+
+    @torch.jit.export
+    def flush(self) -> Tuple[Tensor, Tensor]:
+        """The rows and track rows still waiting (``stream_stages >= 2``); call it at the
+        end of a stream."""
+        done, done_yaw = self.p_rows, self.p_yaw.clone()
+        self.p_rows = torch.zeros(0, self.stream.n_columns)
+        first = self._track(done, done_yaw)
+        rows = self.stream.flush()
+        return torch.cat([done, rows]), torch.cat([first, self._track(rows, self.last_yaw)])
 
 
 def save_tracking_stream(params: Params, path, sample_rate: int = 16000):

@@ -59,6 +59,11 @@ def stream_recording(module, audio: torch.Tensor, sample_rate: int,
             rows.append(out.double().numpy())
             end_s = (i + chunk.size(1)) / sample_rate
             available.append(np.full(out.size(0), end_s + dt))
+    # stream_stages >= 2: the last frames' rows, available once the stream has ended
+    out = module.flush()
+    if out.size(0):
+        rows.append(out.double().numpy())
+        available.append(np.full(out.size(0), audio.size(1) / sample_rate))
     return StreamRun(np.concatenate(rows) if rows else np.zeros((0, len(ROW_COLUMNS))),
                      np.concatenate(available) if available else np.zeros(0),
                      np.asarray(compute))

@@ -104,6 +104,11 @@ class Params:
     # (at most track_hold_s) after its last measurement (0: every track confirmed at birth).
     track_confirm_s: float = 0.0
     track_young_hold_s: float = 1.0
+    # The streaming module's chunks a frame's work is spread over (core/streaming.py): 1
+    # all in the chunk that completes the frame; 2 its timing there and its selection in
+    # the next chunk; 3 the tracker in the chunk after that. Each stage delays the rows
+    # by one chunk; the rows themselves are the same. Offline it changes nothing.
+    stream_stages: int = 1
 
     def __post_init__(self):
         object.__setattr__(self, "phat_beta", tuple(float(b) for b in self.phat_beta))
@@ -139,6 +144,8 @@ class Params:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0.0):
                 raise ValueError(f"{name} must be a number >= 0, got {v!r}")
+        if not (isinstance(self.stream_stages, int) and 1 <= self.stream_stages <= 3):
+            raise ValueError(f"stream_stages must be 1, 2 or 3, got {self.stream_stages!r}")
         if not 0.0 <= self.track_keep_side < 1.0:
             raise ValueError(f"track_keep_side must be in [0, 1), got {self.track_keep_side!r}")
         if not 0.0 <= self.track_memory < 1.0:

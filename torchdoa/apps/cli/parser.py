@@ -104,6 +104,9 @@ PARAM_FLAGS = {
     "--track-keep-side": ("track_keep_side", float, "--track: in [0, 1), the share of a new "
                           "track's prior that keeps the old track's front/back odds (a talker "
                           "who moves between turns keeps the side a head turn told apart)"),
+    "--stream-stages": ("stream_stages", int, "the live stream: chunks a frame's work is spread "
+                        "over (1: all in the chunk that completes it; 2: its selection one chunk "
+                        "later; 3: the tracker one more), each delaying the rows by a chunk"),
     "--track-memory": ("track_memory", float, "--track: in [0, 1), the share of a new track's "
                        "prior taken from the belief before it (keeps a head turn's front-back)"),
 }
