@@ -1,0 +1,99 @@
+"""The tracked stream's compute per 10 ms chunk with a frame's work in one chunk and
+spread over two or three (``stream_stages``), side by side in one run.
+
+A chunk that completes a frame pays the frame's timing, its selection and the tracker
+at once, which sets the p99 (issue 17's budget: median <= 1 ms, p99 <= 5 ms per 10 ms
+chunk, TorchScript, 1 thread). ``stream_stages = 2`` runs the selection one chunk later
+and ``3`` the tracker one more: the same rows, each stage one chunk later. The modules
+run in alternation on the same chunks (so the machine's moods fall on all of them
+alike), and their outputs are checked equal at every chunk. The 10880-point rfft's rate
+is printed before and after, to name the machine's speed.
+
+    python benchmarks/bench_stages.py [--dataset ../shared/data/kemar-dev] \\
+        [--configs configs/robot_track.toml,configs/robot_noise.toml] [--recordings r01,r05] \\
+        [--seconds 120]
+"""
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from torchdoa.core.streaming import script
+from torchdoa.core.tracking import TrackingDOA
+from torchdoa.io.config import load_params
+from torchdoa.io.dataset import example_path, load_dataset
+
+ROOT = Path(__file__).resolve().parents[1]
+DEFAULT = ROOT.parent / "shared" / "data" / "kemar-dev"
+STAGES = (1, 2, 3)
+
+
+def fft_rate_us(rows: int) -> float:
+    """Median microseconds per row of a 10880-point rfft over ``rows`` rows, 1 thread."""
+    x = torch.randn(rows, 10880)
+    for _ in range(20):
+        torch.fft.rfft(x)
+    t = []
+    for _ in range(300):
+        t0 = time.perf_counter()
+        torch.fft.rfft(x)
+        t.append(time.perf_counter() - t0)
+    return float(np.median(t)) / rows * 1e6
+
+
+def chunk_times(params, rec, seconds: float) -> dict:
+    """Milliseconds per 10 ms chunk of each stage count's scripted tracked stream, the
+    modules called in turn on every chunk; their outputs must be equal."""
+    modules = {s: script(TrackingDOA(params.replace(stream_stages=s), rec.sample_rate)) for s in STAGES}
+    audio = rec.audio.float()[:, : int(seconds * rec.sample_rate)]
+    yaw = torch.zeros((), dtype=torch.float64)
+    hop = rec.sample_rate // 100
+    times = {s: [] for s in STAGES}
+    out = {s: [] for s in STAGES}
+    for i in range(0, audio.shape[1] - hop + 1, hop):
+        chunk = audio[:, i:i + hop].contiguous()
+        for s, m in modules.items():
+            t0 = time.perf_counter()
+            rows, track = m(chunk, yaw)
+            times[s].append(time.perf_counter() - t0)
+            out[s].append(track)
+    for s, m in modules.items():
+        out[s].append(m.flush()[1])
+        assert torch.equal(torch.cat(out[s]).nan_to_num(-99.0), torch.cat(out[1]).nan_to_num(-99.0)), s
+    return {s: np.array(t[20:]) * 1e3 for s, t in times.items()}
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--dataset", type=Path, default=DEFAULT)
+    ap.add_argument("--configs", default="configs/robot_track.toml,configs/robot_noise.toml")
+    ap.add_argument("--recordings", default="r01,r05", help="ids (default: kemar-dev's r01 and r05)")
+    ap.add_argument("--seconds", type=float, default=120.0, help="of each recording")
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    dataset = args.dataset if (args.dataset / "dataset.json").is_file() else example_path()
+    recs = load_dataset(dataset).recordings
+    wanted = [r for r in recs if r.id in args.recordings.split(",")] or recs[:2]
+    print(f"10880-point rfft, 1 thread: {fft_rate_us(2):.1f} us per row in a 2-row call, "
+          f"{fft_rate_us(64):.1f} in a batch of 64")
+    print(f"\n{dataset.name}, {args.seconds:g} s of each recording in 10 ms chunks, TorchScript, 1 thread")
+    print("| config | recording | stages | median (ms/chunk) | p99 (ms/chunk) | max (ms) "
+          "| p99 / one stage's | delay of a track row |")
+    print("|---|---|---|---|---|---|---|---|")
+    for config in args.configs.split(","):
+        params = load_params(ROOT / config).replace(ear_distance_m=0.18)
+        for rec in wanted:
+            ms = chunk_times(params, rec, args.seconds)
+            p99_one = np.percentile(ms[1], 99)
+            for s in STAGES:
+                p99 = np.percentile(ms[s], 99)
+                print(f"| {Path(config).name} | {rec.id} | {s} | {np.median(ms[s]):.3f} | {p99:.2f} | "
+                      f"{ms[s].max():.2f} | {p99 / p99_one:.2f}x | +{10 * (s - 1)} ms |")
+    print(f"\n10880-point rfft, 1 thread, after: {fft_rate_us(2):.1f} us per row in a 2-row call, "
+          f"{fft_rate_us(64):.1f} in a batch of 64")
+
+
+if __name__ == "__main__":
+    main()
