@@ -35,9 +35,18 @@ def run(args) -> int:
             print(f"wrote the talker tracker's per-frame step as a pt2 program to {path}", file=sys.stderr)
             return 0
         path = save_tracking_stream(params, args.output, args.sample_rate)
-        print(f"wrote torchscript streaming module with the talker tracker to {path}", file=sys.stderr)
+        print(f"wrote torchscript streaming module with the talker tracker to {path}"
+              f"{_stages_note(params.stream_stages - 1)}", file=sys.stderr)
         return 0
     path = save_stream(params, args.output, args.sample_rate, args.format)
     print(f"wrote {args.format} streaming module to {path} ({params.to_dict()}, "
-          f"{args.sample_rate} Hz)", file=sys.stderr)
+          f"{args.sample_rate} Hz){_stages_note(min(params.stream_stages, 2) - 1)}", file=sys.stderr)
     return 0
+
+
+def _stages_note(calls: int) -> str:
+    """What ``stream_stages`` means to the module's caller: its rows ``calls`` late."""
+    if calls == 0:
+        return ""
+    return (f"; stream_stages: a frame's rows come {calls} call(s) after the chunk that completes "
+            "it, and flush() returns the last ones at the end of a stream")
