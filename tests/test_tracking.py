@@ -417,12 +417,12 @@ def test_pt2_tracker_step_loads_without_torchdoa_and_gives_the_offline_track(tmp
     rec = load_dataset(example_path()).recordings[2]
     plain = replace(Params(), track_max_speed_deg_s=30.0, track_walk_deg_s=6.0)
     params = replace(plain, track_pause_birth_s=1.0, track_keep_side=0.5, track_confirm_s=2.0,
-                     track_young_hold_s=0.5)
+                     track_young_hold_s=0.5, track_coast_s=0.5)
     path = tmp_path / "track.pt2"
     done = subprocess.run([sys.executable, "-m", "torchdoa", "export", "--track", "--format", "pt2",
                            "--track-max-speed", "30", "--track-walk", "6", "--track-pause-birth", "1",
                            "--track-keep-side", "0.5", "--track-confirm", "2",
-                           "--track-young-hold", "0.5", "-o", str(path)],
+                           "--track-young-hold", "0.5", "--track-coast", "0.5", "-o", str(path)],
                           capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
     track = Pipeline(params).estimate(rec.audio)
@@ -651,3 +651,38 @@ def test_a_young_track_is_held_for_the_young_hold_and_a_confirmed_one_for_the_ho
     assert torch.allclose(scripted_rows(p, t, meas, w, valid, yaw), on, equal_nan=True)
     with pytest.raises(ValueError, match="track_young_hold_s"):
         replace(Params(), track_young_hold_s=-1.0)
+
+
+def test_coast_holds_a_walker_where_they_stopped_talking():
+    """A talker walking at 15 deg/s for 3 s (0 -> 45 deg) who then pauses 3 s: with the
+    constant-velocity model the track keeps walking through the pause; with ``coast_s``
+    0.3 it moves for 0.3 s more and then holds its place (the talker was last heard at
+    45 deg). While the talker talks the two are the same; scripted too."""
+    from dataclasses import replace
+
+    from torchdoa.io.config import Params
+
+    n = 60
+    t = torch.arange(n, dtype=torch.float64) * DT
+    truth = (15.0 * t).clamp(max=45.0)
+    valid = t < 3.0
+    g = torch.Generator().manual_seed(2)
+    meas = frontal(truth + 1.0 * torch.randn(n, generator=g, dtype=torch.float64))
+    w = torch.full((n,), 0.8, dtype=torch.float64)
+    yaw = torch.zeros(n, dtype=torch.float64)
+    opts = dict(speeds=9, max_speed_deg_s=30.0, speed_tc_s=10.0, walk_deg_s=2.0, hold_s=5.0)
+    walking = run_tracker(t, meas, w, valid, yaw, **opts)
+    held = run_tracker(t, meas, w, valid, yaw, coast_s=0.3, **opts)
+    talking = slice(0, 30)
+    assert torch.allclose(walking[talking], held[talking], equal_nan=True)
+    assert (held[30:, 4] == 1).all() and (walking[30:, 4] == 1).all()
+    # the end of the pause: the walker's track has gone on by about 15 deg/s x 3 s
+    assert err_deg(walking[-1, 0], 45.0) > 25.0
+    # coasted 0.3 s at 15 deg/s: 4.5 deg past, then held
+    assert err_deg(held[-1, 0], 45.0).abs() < 8.0
+    assert (held[34:, 0] - held[34, 0]).abs().max() < 0.5
+    p = replace(Params(), track_max_speed_deg_s=30.0, track_speed_tc_s=10.0, track_walk_deg_s=2.0,
+                track_coast_s=0.3)
+    assert torch.allclose(scripted_rows(p, t, meas, w, valid, yaw), held, equal_nan=True)
+    with pytest.raises(ValueError, match="track_coast_s"):
+        replace(Params(), track_coast_s=-1.0)

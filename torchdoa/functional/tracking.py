@@ -157,7 +157,8 @@ def _agree(head: Tensor, yaw: Tensor, times: Tensor, now_s: Tensor, window_s: Te
 #: ``grid``, with their :class:`~torchdoa.io.config.Params` fields (``track_`` + name).
 TRACK_OPTIONS = ["walk_deg_s", "meas_std_deg", "gate", "birth_window_s", "birth_gate_deg",
                  "min_weight", "hold_s", "max_speed_deg_s", "speed_tc_s", "ego_tc_s", "ego_suppress",
-                 "memory", "weight_power", "pause_birth_s", "keep_side", "confirm_s", "young_hold_s"]
+                 "memory", "weight_power", "pause_birth_s", "keep_side", "confirm_s", "young_hold_s",
+                 "coast_s"]
 
 
 def track_step(state: List[Tensor], time_s: Tensor, head_az: Tensor, weight: Tensor, valid: Tensor,
@@ -165,7 +166,7 @@ def track_step(state: List[Tensor], time_s: Tensor, head_az: Tensor, weight: Ten
                birth_window_s: Tensor, birth_gate_deg: Tensor, min_weight: Tensor, hold_s: Tensor,
                max_speed_deg_s: Tensor, speed_tc_s: Tensor, ego_tc_s: Tensor, ego_suppress: Tensor,
                memory: Tensor, weight_power: Tensor, pause_birth_s: Tensor, keep_side: Tensor,
-               confirm_s: Tensor, young_hold_s: Tensor, floor: float = 0.02,
+               confirm_s: Tensor, young_hold_s: Tensor, coast_s: Tensor, floor: float = 0.02,
                ambiguous: float = 0.2, turn_deg: float = 20.0) -> Tuple[List[Tensor], Tensor]:
     """One frame of the tracker.
 
@@ -211,6 +212,11 @@ def track_step(state: List[Tensor], time_s: Tensor, head_az: Tensor, weight: Ten
             measurement instead of ``hold_s``: a short burst of a foley sound that passes
             the selection starts a track, and without this it is held as long as a
             talker's; ``confirm_s = 0`` (the default) confirms every track at its birth.
+            ``coast_s``: where > 0, the speeds move the belief only up to ``coast_s``
+            after the last accepted measurement (the part of each step's interval before
+            then); after that the track holds its place, so a walker who stops talking is
+            held where they were heard, not carried on at their speed through the pause.
+            0 (the default): the speeds move it whatever the pause.
 
     Returns:
         The new state, and ``(..., 6)`` outputs in :data:`TRACK_COLUMNS` order (degrees;
@@ -228,7 +234,11 @@ def track_step(state: List[Tensor], time_s: Tensor, head_az: Tensor, weight: Ten
     y = yaw.to(dtype)
     dt = (t - now_s).clamp(min=0.0)
     velocity = speed_grid(speeds, max_speed_deg_s.to(dtype))
-    belief = predict(belief, torch.deg2rad(walk_deg_s) * torch.sqrt(dt), velocity * dt.unsqueeze(-1))
+    # the share of the interval the talker is taken to keep walking
+    coast = coast_s.to(dtype)
+    moving = torch.where(coast > 0, (torch.minimum(t, last_s + coast) - now_s).clamp(min=0.0), dt)
+    moving = torch.minimum(moving, dt)
+    belief = predict(belief, torch.deg2rad(walk_deg_s) * torch.sqrt(dt), velocity * moving.unsqueeze(-1))
     if speeds > 1:
         keep = torch.exp(-dt / speed_tc_s).unsqueeze(-1).unsqueeze(-1)
         belief = keep * belief + (1.0 - keep) * belief.mean(-2, keepdim=True)
@@ -309,7 +319,7 @@ DEFAULT_OPTIONS = {"walk_deg_s": 12.0, "meas_std_deg": 8.0, "gate": 3.0, "birth_
                    "birth_gate_deg": 15.0, "min_weight": 0.3, "hold_s": 5.0,
                    "max_speed_deg_s": 0.0, "speed_tc_s": 2.0, "ego_tc_s": 30.0, "ego_suppress": 0.0,
                    "memory": 0.0, "weight_power": 1.0, "pause_birth_s": 0.0,
-                   "keep_side": 0.0, "confirm_s": 0.0, "young_hold_s": 1.0}
+                   "keep_side": 0.0, "confirm_s": 0.0, "young_hold_s": 1.0, "coast_s": 0.0}
 
 
 def run_tracker(times: Tensor, head_az: Tensor, weight: Tensor, valid: Tensor, yaw: Tensor,

@@ -101,6 +101,9 @@ PARAM_FLAGS = {
                         "measurement (a foley burst that passes the selection; default 0: off)"),
     "--track-young-hold": ("track_young_hold_s", float, "--track: seconds a young track (see "
                            "--track-confirm) is held, at most --track-hold (default 1)"),
+    "--track-coast": ("track_coast_s", float, "--track: where > 0, seconds after its last "
+                      "measurement that a track keeps moving at the talker's speed (--track-max-speed), "
+                      "then holds its place through the pause (default 0: no limit)"),
     "--track-keep-side": ("track_keep_side", float, "--track: in [0, 1), the share of a new "
                           "track's prior that keeps the old track's front/back odds (a talker "
                           "who moves between turns keeps the side a head turn told apart)"),
