@@ -17,8 +17,9 @@ talker in ``frame_id`` by REP 103 (x forward, y left, z up), so the azimuth is
 frame centre: the receive time of the first chunk, less its length, plus the frame's
 time in the stream (so the stamps follow the audio's own clock).
 
-The talker track (:class:`torchdoa.core.tracking.TalkerTracker`, fed every frame row
-and the latest yaw from ``yaw_topic``, ``std_msgs/Float64`` in rad, REP 103: positive
+The talker track (:class:`torchdoa.core.tracking.TrackingDOA`, the stream with the
+tracker after it, as ``torchdoa export --track`` writes it, fed each audio block with
+the latest yaw from ``yaw_topic``, ``std_msgs/Float64`` in rad, REP 103: positive
 turned left) goes out on ``track_topic`` while a track is active, as
 ``geometry_msgs/PoseWithCovarianceStamped`` in ``frame_id``: the orientation is the
 rotation about z by the track's azimuth (relative to the head, full circle), the
@@ -36,7 +37,7 @@ import numpy as np
 import torch
 
 from ..core.streaming import StreamingDOA
-from ..io.columns import AZIMUTH, CONFIDENCE, GOOD, TIME
+from ..io.columns import AZIMUTH, GOOD, TIME
 from ..io.config import Params, load_params
 from .live import BlockQueue, find_input_device
 
@@ -109,19 +110,20 @@ class DoaNode(Node):
         track_topic = self.declare_parameter("track_topic", "doa_track").value
         yaw_topic = self.declare_parameter("yaw_topic", "").value
         params = load_params(config) if config else Params()
-        self.module = StreamingDOA(params, rate)
-        self.waiting = []
+        self.rate = rate
         qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
         self.publisher = self.create_publisher(Vector3Stamped, doa_topic, qos)
-        self.tracker = None
-        if track_topic:
-            from ..core.tracking import TalkerTracker
+        self.tracking = bool(track_topic)
+        if self.tracking:
+            from ..core.tracking import TrackingDOA
 
-            self.tracker = TalkerTracker(params)
-            self.track_state = self.tracker.initial_state()
+            # the stream with the tracker after it, its stages as the exported module's
+            self.module = TrackingDOA(params, rate)
             self.track_publisher = self.create_publisher(PoseWithCovarianceStamped, track_topic, qos)
             turn_topic = self.declare_parameter("turn_topic", "doa_turn_request").value
             self.turn_publisher = self.create_publisher(Float64, turn_topic, qos) if turn_topic else None
+        else:
+            self.module = StreamingDOA(params, rate)
         self.yaw = 0.0
         if yaw_topic:
             self.create_subscription(Float64, yaw_topic, self.on_yaw, qos)
@@ -164,36 +166,26 @@ class DoaNode(Node):
     def process(self, block: np.ndarray) -> None:
         if self.start is None:
             # The stream's sample 0, on the node's clock: the first block ended now.
-            seconds = block.shape[1] / self.module.sample_rate
+            seconds = block.shape[1] / self.rate
             self.start = self.get_clock().now() - Duration(nanoseconds=int(seconds * 1e9))
-        self.publish_rows(self.module(torch.from_numpy(block)))
+        chunk = torch.from_numpy(block)
+        if self.tracking:
+            self.publish(*self.module(chunk, torch.tensor(self.yaw, dtype=torch.float64)))
+        else:
+            self.publish(self.module(chunk))
 
-    def publish_rows(self, rows: torch.Tensor) -> None:
-        # stream_stages 3: the tracker steps on a block's rows with the next block, so no
-        # block pays for the frame's timing, selection and tracker at once.
-        waiting, self.waiting = self.waiting, []
-        for row, stamp in waiting:
-            self.publish_track(row, stamp)
-        for row in rows.tolist():
-            t, az, good = row[TIME], row[AZIMUTH], row[GOOD]
-            stamp = self.start + Duration(nanoseconds=int(t * 1e9))
-            if good:
-                self.publisher.publish(direction_message(az, stamp.to_msg(), self.frame_id))
-            if self.tracker is not None:
-                if self.module.stages >= 3:
-                    self.waiting.append((row, stamp))
-                else:
-                    self.publish_track(row, stamp)
+    def publish(self, rows: torch.Tensor, tracks: Optional[torch.Tensor] = None) -> None:
+        """The good frames' directions and, with ``tracks`` (one row per frame row), the
+        active track and any turn request."""
+        for i, row in enumerate(rows.tolist()):
+            stamp = self.start + Duration(nanoseconds=int(row[TIME] * 1e9))
+            if row[GOOD]:
+                self.publisher.publish(direction_message(row[AZIMUTH], stamp.to_msg(), self.frame_id))
+            if tracks is not None:
+                self.publish_track(tracks[i].tolist(), stamp)
 
-    def publish_track(self, row, stamp) -> None:
-        from ..core.tracking import measurement_weight
-
-        f64 = torch.float64
-        weight = measurement_weight(torch.tensor(row[CONFIDENCE], dtype=f64))
-        out, self.track_state = self.tracker(
-            torch.tensor(row[TIME], dtype=f64), torch.tensor(row[AZIMUTH], dtype=f64), weight,
-            torch.tensor(bool(row[GOOD])), torch.tensor(self.yaw, dtype=f64), self.track_state)
-        az, std, _, _, active, turn = out.tolist()
+    def publish_track(self, track_row, stamp) -> None:
+        az, std, _, _, active, turn = track_row
         if active:
             self.track_publisher.publish(track_message(math.radians(az), math.radians(std),
                                                        stamp.to_msg(), self.frame_id))
@@ -205,10 +197,11 @@ class DoaNode(Node):
             self.stream.abort()
             self.stream.close()
         if self.start is not None:
-            # the frames and tracks still waiting for their later stages
-            self.publish_rows(self.module.flush())
-            for row, stamp in self.waiting:
-                self.publish_track(row, stamp)
+            # the frames (and tracks) still waiting for their later stages
+            if self.tracking:
+                self.publish(*self.module.flush())
+            else:
+                self.publish(self.module.flush())
         super().destroy_node()
 
 
