@@ -248,9 +248,10 @@ class StreamingDOA(nn.Module):
                 self.p_spectra, self.p_tau, self.p_confidence = spectra, tau, confidence
                 self.p_carried = carried
                 self.p_has_previous = self.counters[2] > 0
-                # The next frame's timing continues from these frames' carried state.
-                width = self.previous_width - carried.size(-1)
-                self.previous[width:] = carried[k - 1].to(self.previous.dtype)
+                # The next frame's timing continues from these frames' carried state; the
+                # selector rows stay the last selected frame's until the selection runs.
+                previous_rows, _ = self.model.split_state(self.previous)
+                self.previous.copy_(self.model.frame_state(previous_rows, [carried[k - 1]]))
             else:
                 rows, scores = self._rows(frames, history, starts, self.previous, self.counters)
                 self.previous.copy_(scores[k - 1])
