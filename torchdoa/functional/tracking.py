@@ -237,7 +237,6 @@ def track_step(state: List[Tensor], time_s: Tensor, head_az: Tensor, weight: Ten
     # the share of the interval the talker is taken to keep walking
     coast = coast_s.to(dtype)
     moving = torch.where(coast > 0, (torch.minimum(t, last_s + coast) - now_s).clamp(min=0.0), dt)
-    moving = torch.minimum(moving, dt)
     belief = predict(belief, torch.deg2rad(walk_deg_s) * torch.sqrt(dt), velocity * moving.unsqueeze(-1))
     if speeds > 1:
         keep = torch.exp(-dt / speed_tc_s).unsqueeze(-1).unsqueeze(-1)
