@@ -193,6 +193,15 @@ def test_compare_weightings_scores_each_recording_held_out(example):
             assert row.mae_by_recording[rec.id] == pytest.approx(expected, rel=1e-4)
         assert sum(math.isfinite(v) for v in row.mae_by_recording.values()) >= 2
         assert 0 < row.compute_median_ms <= row.compute_p99_ms
+    # Each row against phat's, per recording: the difference of the two MAEs above, its
+    # interval around it; none for phat itself.
+    assert rows[0].mae_difference_by_recording == {}
+    for rec in recs:
+        diff, low, high = rows[1].mae_difference_by_recording[rec.id]
+        mae_scot, mae_phat = rows[1].mae_by_recording[rec.id], rows[0].mae_by_recording[rec.id]
+        if math.isfinite(mae_scot) and math.isfinite(mae_phat):
+            assert diff == pytest.approx(mae_scot - mae_phat, rel=1e-6)
+            assert low <= diff <= high
     with pytest.raises(ValueError, match="model"):
         compare_weightings(recs, base.replace(voice="learned"), ["phat"], [0.2])
 
@@ -207,6 +216,10 @@ def test_compare_weightings_cli(capsys):
     out = json.loads(capsys.readouterr().out)
     assert out["selector"] == "srmr" and [r["weighting"] for r in out["rows"]] == ["phat", "cc"]
     assert set(out["rows"][0]["mae_by_recording"]) == {"r01", "r03", "r05"}
+    assert set(out["rows"][1]["mae_difference_by_recording"]) == {"r01", "r03", "r05"}
+    assert main(["compare", "--weightings", "phat,cc", "--frames", "0.2", "--step", "0.5",
+                 "--no-progress"]) == 0
+    assert "MAE minus phat's" in capsys.readouterr().out
 
 
 @pytest.mark.parametrize("timing", ["scot", "xcorr"])

@@ -8,6 +8,7 @@ from conftest import CONFIGS
 
 from torchdoa.config import Params
 from torchdoa.dataset import Labels, Recording, read_labels
+from torchdoa.functional.metrics import paired_turn_bootstrap, speech_turns
 from torchdoa.metrics import frame_counts, label_frames, scores, weighted_objectives
 from torchdoa.pipeline import Pipeline, objectives_of, score_track
 
@@ -168,3 +169,54 @@ def test_front_back_confusion_and_mirror_error():
                  torch.deg2rad(torch.tensor([155.0], dtype=torch.float64)), torch.ones(1),
                  torch.ones(1, dtype=torch.bool))
     assert score_track(back, rec2).n_confused == 1
+
+
+def test_speech_turns_join_touching_rows():
+    # rows [1, 3) and [3, 4) touch: one turn (a walker labelled in two rows); [6, 8) another
+    start, end = torch.tensor([1.0, 3.0, 6.0]), torch.tensor([3.0, 4.0, 8.0])
+    times = torch.tensor([0.5, 1.0, 2.9, 3.0, 3.9, 4.0, 5.0, 6.5, 8.0])
+    assert speech_turns(times, start, end).tolist() == [-1, 0, 0, 0, 0, -1, -1, 1, -1]
+    assert speech_turns(times, start[:0], end[:0]).tolist() == [-1] * 9
+
+
+def test_paired_turn_bootstrap_against_a_numpy_loop():
+    rng = np.random.default_rng(3)
+    turns = 12
+    # each turn has its own offset: frames within a turn are correlated
+    offset = rng.gamma(2.0, 2.0, turns)
+    turn_a, turn_b = rng.integers(0, turns, 300), rng.integers(0, turns, 200)
+    err_a = offset[turn_a] + rng.exponential(1.0, 300)
+    err_b = offset[turn_b] + rng.exponential(1.5, 200)
+    diff, low, high = paired_turn_bootstrap(torch.from_numpy(err_a), torch.from_numpy(turn_a),
+                                            torch.from_numpy(err_b), torch.from_numpy(turn_b),
+                                            draws=4000, seed=1)
+    assert diff == pytest.approx(err_a.mean() - err_b.mean(), rel=1e-12)
+    # the same resampling written out: turns drawn with replacement, both methods' frames
+    ref = []
+    for _ in range(4000):
+        pick = rng.integers(0, turns, turns)
+        ia = np.concatenate([np.flatnonzero(turn_a == k) for k in pick])
+        ib = np.concatenate([np.flatnonzero(turn_b == k) for k in pick])
+        if ia.size and ib.size:
+            ref.append(err_a[ia].mean() - err_b[ib].mean())
+    ref_low, ref_high = np.quantile(ref, [0.025, 0.975])
+    width = ref_high - ref_low
+    assert abs(low - ref_low) < 0.15 * width and abs(high - ref_high) < 0.15 * width
+    # pairing: the turns' shared offsets cancel, so the interval is far narrower than
+    # the two means' own spreads
+    own = [err_a[np.concatenate([np.flatnonzero(turn_a == k) for k in rng.integers(0, turns, turns)])].mean()
+           for _ in range(2000)]
+    assert high - low < 0.5 * (np.quantile(own, 0.975) - np.quantile(own, 0.025))
+
+
+def test_paired_turn_bootstrap_shift_and_edges():
+    err = torch.rand(50, dtype=torch.float64)
+    turn = torch.arange(50) % 7
+    # the same frames 0.5 worse: every draw's difference is exactly -0.5
+    diff, low, high = paired_turn_bootstrap(err, turn, err + 0.5, turn)
+    assert (diff, low, high) == pytest.approx((-0.5, -0.5, -0.5), abs=1e-12)
+    assert all(math.isnan(x) for x in paired_turn_bootstrap(err[:0], turn[:0], err, turn))
+    with pytest.raises(ValueError, match="speech frames"):
+        paired_turn_bootstrap(err, turn - 1, err, turn)
+    with pytest.raises(ValueError, match="level"):
+        paired_turn_bootstrap(err, turn, err, turn, level=1.0)

@@ -24,7 +24,7 @@ import torch
 from ..core.pipeline import Pipeline
 from ..core.tracking import weighted_track_metrics
 from ..functional.framing import frame_geometry
-from ..functional.metrics import frame_counts, objectives_from_counts
+from ..functional.metrics import frame_counts, objectives_from_counts, paired_turn_bootstrap, speech_turns
 from ..functional.tracking import TRACK_OPTIONS
 from ..functional.voice import OPEN_HIGH
 from ..io.columns import AZIMUTH, GOOD, ROW_COLUMNS, TIME
@@ -375,6 +375,9 @@ class WeightingRow:
     track: Dict[str, float] = field(default_factory=dict)
     # track_candidates > 1: the tracker options each recording's fold chose
     track_options_by_recording: Dict[str, dict] = field(default_factory=dict)
+    # mae_baseline: each recording's MAE minus the baseline weighting's at the same frame
+    # size, and its 95 % interval (paired bootstrap over talker turns), deg: [diff, low, high]
+    mae_difference_by_recording: Dict[str, List[float]] = field(default_factory=dict)
 
     def markdown(self, focus: Sequence[str]) -> str:
         each = " | ".join(f"{self.mae_by_recording.get(r, math.nan):.2f}" for r in focus)
@@ -402,7 +405,8 @@ def compare_weightings(recordings: Sequence[Recording], params: Params, weightin
                        false_weight: float = 1.0,
                        track_space: TrackSpace = TRACKER_SPACE,
                        track_extra: Sequence[Recording] = (),
-                       front_back_weight: float = 0.0) -> List[WeightingRow]:
+                       front_back_weight: float = 0.0,
+                       mae_baseline: Optional[str] = "phat") -> List[WeightingRow]:
     """Timing methods side by side with ``params``' selector, leave-one-recording-out:
     the selector's thresholds fitted on the other recordings for each held-out one (a
     probability selector decides ``p > 0.5``), F1, MSE and MAE as in
@@ -427,7 +431,12 @@ def compare_weightings(recordings: Sequence[Recording], params: Params, weightin
     ``track_seed``), chosen on the fold's training recordings under the fold's model and
     thresholds by the track cost with ``false_weight`` (and ``front_back_weight``), with
     the ``track_extra`` recordings (e.g. simulated scenes with head turns) in every fold's
-    training: their frames under the fold's model, selected by its rule, never scored."""
+    training: their frames under the fold's model, selected by its rule, never scored.
+    ``mae_baseline``: where that weighting is among ``weightings``, every other row gets
+    each recording's MAE minus the baseline's at the same frame size, with a 95 % paired
+    bootstrap interval over the recording's talker turns
+    (:func:`~torchdoa.functional.metrics.paired_turn_bootstrap`): whether a recording is
+    worse than with the baseline, or within what the turns it holds can tell."""
     from ..core.streaming import StreamingDOA, script
     from .latency import stream_recording
 
@@ -450,6 +459,7 @@ def compare_weightings(recordings: Sequence[Recording], params: Params, weightin
     fs = recordings[0].sample_rate
     weights = torch.tensor([r.weight for r in recordings], dtype=torch.float64)
     rows = []
+    kept_errors = {}  # (weighting, frame_s) -> each recording's (abs errors, turns) kept
     for frame_s in frames:
         for w in weightings:
             p = params.replace(timing=w, frame_s=frame_s)
@@ -478,11 +488,13 @@ def compare_weightings(recordings: Sequence[Recording], params: Params, weightin
             length, _ = frame_geometry(frame_s, p.step, fs)
             r = score_decisions(w, frame_s, length, recordings, base, goods, weights, lam,
                                 tolerance_deg, chunk_s)
-            mae = {}
+            mae, kept_errors[w, frame_s] = {}, {}
             for rec, b, g in zip(recordings, base, goods, strict=True):
                 kept = g & b["speech"]
                 mae[rec.id] = (math.degrees(float(b["error"][kept].abs().mean()))
                                if bool(kept.any()) else math.inf)
+                turns = speech_turns(b["times"], rec.labels.start_s, rec.labels.end_s)
+                kept_errors[w, frame_s][rec.id] = (torch.rad2deg(b["error"][kept].abs()), turns[kept])
             threads = torch.get_num_threads()
             torch.set_num_threads(1)
             try:
@@ -503,6 +515,11 @@ def compare_weightings(recordings: Sequence[Recording], params: Params, weightin
                                      fitted, *tracked))
             if progress is not None:
                 progress(f"{w} at {frame_s:.2f} s: F1 {r.f1:.3f}, MSE {r.mse:.4f}")
+    for row in rows:
+        if mae_baseline in weightings and row.weighting != mae_baseline:
+            ours, theirs = kept_errors[row.weighting, row.frame_s], kept_errors[mae_baseline, row.frame_s]
+            row.mae_difference_by_recording = {
+                rec.id: list(paired_turn_bootstrap(*ours[rec.id], *theirs[rec.id])) for rec in recordings}
     return rows
 
 

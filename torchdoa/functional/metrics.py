@@ -214,6 +214,85 @@ TRACK_METRICS = ("rmse_deg", "coverage", "false_track_frac", "onset_to_track_s",
                  "uncovered_before_measurement", "false_measured_frac")
 
 
+def speech_turns(times: Tensor, start_s: Tensor, end_s: Tensor, joined_s: float = 1e-3) -> Tensor:
+    """The talker turn of each frame: ``(frames,)`` int64, -1 outside speech.
+
+    A turn is a run of label rows that touch (each starts within ``joined_s`` of the
+    previous one's end): a talker who walks is labelled in several rows within one turn.
+    Frames within a turn share the talker's place, the room's echoes and the noise of
+    the moment, so their errors are not independent: a turn, not a frame, is the unit an
+    interval over recordings resamples (:func:`paired_turn_bootstrap`).
+
+    Args:
+        times: ``(frames,)`` frame centres in seconds.
+        start_s, end_s: ``(rows,)`` sorted label rows.
+    """
+    t = times.to(torch.float64)
+    if start_s.numel() == 0:
+        return torch.full(t.shape, -1, dtype=torch.int64)
+    start, end = start_s.to(torch.float64), end_s.to(torch.float64)
+    new_turn = torch.ones_like(start, dtype=torch.int64)
+    new_turn[1:] = (start[1:] - end[:-1] > joined_s).to(torch.int64)
+    turn_of_row = new_turn.cumsum(0) - 1
+    row = torch.searchsorted(start.contiguous(), t, right=True) - 1
+    safe = row.clamp(min=0)
+    speech = (row >= 0) & (t >= start[safe]) & (t < end[safe])
+    return torch.where(speech, turn_of_row[safe], torch.full_like(safe, -1))
+
+
+def paired_turn_bootstrap(abs_error_a: Tensor, turn_a: Tensor, abs_error_b: Tensor, turn_b: Tensor,
+                          draws: int = 2000, level: float = 0.95,
+                          seed: int = 0) -> Tuple[float, float, float]:
+    """The difference of two methods' mean absolute errors on one recording, with a
+    paired percentile bootstrap interval that resamples talker turns.
+
+    Each draw takes the recording's turns with replacement, the same draw for both
+    methods (paired: the turns a draw leaves out are left out of both, so what they share,
+    the talker's place and the noise of the moment, cancels), and each method's mean
+    absolute error over its own frames in those turns. The frames each method keeps
+    may differ (each has its own selection); a draw in which one of them keeps no frame is
+    left out.
+
+    Args:
+        abs_error_a, abs_error_b: ``(n_a,)``, ``(n_b,)`` absolute errors of the frames
+            each method kept (any unit: the result is in it).
+        turn_a, turn_b: their turns (:func:`speech_turns`), int64 ``>= 0``.
+        draws, level, seed: bootstrap draws, the interval's coverage, the generator's seed.
+
+    Returns:
+        ``(mean_a - mean_b, low, high)``; NaNs where either method kept no frame.
+    """
+    if not 0.0 < level < 1.0:
+        raise ValueError(f"level must be in (0, 1), got {level}")
+    if any(t.numel() > 0 and int(t.min()) < 0 for t in (turn_a, turn_b)):
+        raise ValueError("paired_turn_bootstrap takes speech frames only (turn >= 0)")
+    if abs_error_a.numel() == 0 or abs_error_b.numel() == 0:
+        return math.nan, math.nan, math.nan
+    ea, eb = abs_error_a.to(torch.float64), abs_error_b.to(torch.float64)
+    turns = int(max(int(turn_a.max()), int(turn_b.max()))) + 1
+    sum_a = torch.bincount(turn_a, ea, minlength=turns)
+    sum_b = torch.bincount(turn_b, eb, minlength=turns)
+    n_a = torch.bincount(turn_a, minlength=turns).to(torch.float64)
+    n_b = torch.bincount(turn_b, minlength=turns).to(torch.float64)
+    diff = float(ea.mean() - eb.mean())
+    # only turns where either method kept a frame can change a draw's means
+    used = (n_a > 0) | (n_b > 0)
+    sum_a, sum_b, n_a, n_b = sum_a[used], sum_b[used], n_a[used], n_b[used]
+    k = int(used.sum())
+    g = torch.Generator().manual_seed(seed)
+    picks = torch.randint(k, (draws, k), generator=g)
+    times_drawn = torch.zeros(draws, k, dtype=torch.float64).scatter_add_(
+        1, picks, torch.ones(draws, k, dtype=torch.float64))
+    kept_a, kept_b = times_drawn @ n_a, times_drawn @ n_b
+    ok = (kept_a > 0) & (kept_b > 0)
+    d = (times_drawn @ sum_a)[ok] / kept_a[ok] - (times_drawn @ sum_b)[ok] / kept_b[ok]
+    if d.numel() == 0:
+        return diff, math.nan, math.nan
+    tail = (1.0 - level) / 2.0
+    low, high = torch.quantile(d, torch.tensor([tail, 1.0 - tail], dtype=torch.float64)).tolist()
+    return diff, low, high
+
+
 def first_turn_end_s(knot_t: Tensor, knot_deg: Tensor, min_deg: float = 30.0) -> float:
     """When the head's first turn of at least ``min_deg`` ends: the time of the first
     yaw knot that ends a run of knots whose yaw moved by ``min_deg`` or more since the

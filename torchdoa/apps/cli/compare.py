@@ -33,6 +33,11 @@ def add_arguments(p) -> None:
                         "phat,scot,cc,xcorr) with the --voice selector, thresholds (and "
                         "learned_phat's network) fitted per fold; prints each recording of "
                         "--focus on its own and the TorchScript compute per chunk")
+    p.add_argument("--mae-baseline", default="phat", metavar="WEIGHTING",
+                   help="--weightings: where this timing is among them, print each other's "
+                        "per-recording MAE minus its, with a 95%% interval (paired bootstrap "
+                        "over the recording's talker turns): worse, or within what the turns "
+                        "tell (default phat)")
     p.add_argument("--weighting-steps", type=int, default=400,
                    help="--weightings learned_phat: training steps of each fold's network")
     p.add_argument("--weighting-extra", action="append", type=Path, metavar="DATASET",
@@ -162,7 +167,8 @@ def _weightings(args, ds, base) -> int:
                               track_candidates=args.track_candidates, track_seed=args.track_seed,
                               false_weight=args.false_weight,
                               track_extra=extra_recordings(args.track_extra, ds, "--track-extra"),
-                              front_back_weight=args.front_back_weight, **space)
+                              front_back_weight=args.front_back_weight,
+                              mae_baseline=args.mae_baseline, **space)
     if args.json:
         print(json.dumps({"selector": base.voice, "rows": [jsonable(vars(r)) for r in rows]}))
     else:
@@ -170,6 +176,15 @@ def _weightings(args, ds, base) -> int:
               f"{args.objective})")
         print(weightings_header(focus))
         print("\n".join(r.markdown(focus) for r in rows))
+        differences = [r for r in rows if r.mae_difference_by_recording]
+        if differences:
+            print(f"\nMAE minus {args.mae_baseline}'s, deg, [95 % interval, talker turns resampled "
+                  "in pairs]; * where the interval excludes 0")
+            print("| weighting | frame (s) | " + " | ".join(x.id for x in recs) + " |\n"
+                  + "|---" * (2 + len(recs)) + "|")
+            for r in differences:
+                print(f"| {r.weighting} | {r.frame_s:.2f} | " + " | ".join(
+                    _difference_cell(*r.mae_difference_by_recording[x.id]) for x in recs) + " |")
         for r in rows:
             if r.min_confidence_by_recording:
                 gates = ", ".join(f"{k} {v:.3g}" for k, v in r.min_confidence_by_recording.items())
@@ -183,6 +198,15 @@ def _weightings(args, ds, base) -> int:
     if args.write_config:
         _write_config(args, recs, base.replace(timing=names[0], frame_s=frames[0]), rows[0])
     return 0
+
+
+def _difference_cell(diff: float, low: float, high: float) -> str:
+    if diff != diff:
+        return "no frame kept"
+    if low != low:
+        return f"{diff:+.2f}"
+    sure = "*" if low > 0 or high < 0 else ""
+    return f"{diff:+.2f} [{low:+.2f}, {high:+.2f}]{sure}"
 
 
 def _option_flags(p) -> str:
