@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from machine import fft_us_per_row
 
 import torchdoa.simulation.render as render
 from torchdoa.simulation.hrir import unit_vectors
@@ -28,22 +29,6 @@ from torchdoa.simulation.room import RoomSpec
 from torchdoa.simulation.scene import SceneConfig, load_material, simulate_recording
 
 TABLE1 = Path(__file__).resolve().parents[1] / "configs" / "simulate" / "table1.toml"
-
-
-def fft_rate() -> float:
-    """10880-point real FFTs per second (batch of 64, one thread), this machine's yardstick."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    x = torch.randn(64, 10880)
-    torch.fft.rfft(x)
-    t0 = time.perf_counter()
-    n = 0
-    while time.perf_counter() - t0 < 1.0:
-        torch.fft.rfft(x)
-        n += 64
-    rate = n / (time.perf_counter() - t0)
-    torch.set_num_threads(threads)
-    return rate
 
 
 def throughput(scenes: int, seconds: float) -> None:
@@ -174,7 +159,7 @@ def main() -> None:
     ap.add_argument("--scenes", type=int, default=100)
     ap.add_argument("--seconds", type=float, default=60.0)
     args = ap.parse_args()
-    print(f"machine: {fft_rate():,.0f} real FFTs of 10880 points per second (1 thread); "
+    print(f"machine: {1e6 / fft_us_per_row(64):,.0f} real FFTs of 10880 points per second (1 thread); "
           f"torch threads {torch.get_num_threads()}")
     physics()
     block_error()

@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from machine import fft_us_per_row
 
 from torchdoa.core.streaming import script
 from torchdoa.core.tracking import TrackingDOA
@@ -32,19 +33,6 @@ from torchdoa.io.dataset import example_path, load_dataset
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT = ROOT.parent / "shared" / "data" / "kemar-dev"
 STAGES = (1, 2, 3)
-
-
-def fft_rate_us(rows: int) -> float:
-    """Median microseconds per row of a 10880-point rfft over ``rows`` rows, 1 thread."""
-    x = torch.randn(rows, 10880)
-    for _ in range(20):
-        torch.fft.rfft(x)
-    t = []
-    for _ in range(300):
-        t0 = time.perf_counter()
-        torch.fft.rfft(x)
-        t.append(time.perf_counter() - t0)
-    return float(np.median(t)) / rows * 1e6
 
 
 def chunk_times(params, rec, seconds: float) -> dict:
@@ -109,8 +97,8 @@ def main():
     dataset = args.dataset if (args.dataset / "dataset.json").is_file() else example_path()
     recs = load_dataset(dataset).recordings
     wanted = [r for r in recs if r.id in args.recordings.split(",")] or recs[:2]
-    print(f"10880-point rfft, 1 thread: {fft_rate_us(2):.1f} us per row in a 2-row call, "
-          f"{fft_rate_us(64):.1f} in a batch of 64")
+    print(f"10880-point rfft, 1 thread: {fft_us_per_row(2):.1f} us per row in a 2-row call, "
+          f"{fft_us_per_row(64):.1f} in a batch of 64")
     print(f"\n{dataset.name}, {args.seconds:g} s of each recording in 10 ms chunks, TorchScript, 1 thread")
     print("| config | recording | stages | median (ms/chunk) | p99 (ms/chunk) | max (ms) "
           "| p99 / one stage's | delay of a track row |")
@@ -128,8 +116,8 @@ def main():
                       f"{ms[s].max():.2f} | {p99 / p99_one:.2f}x | +{10 * (s - 1)} ms |")
     if args.plot:
         print(f"\nwrote {plot_tails(measured, args.plot)}")
-    print(f"\n10880-point rfft, 1 thread, after: {fft_rate_us(2):.1f} us per row in a 2-row call, "
-          f"{fft_rate_us(64):.1f} in a batch of 64")
+    print(f"\n10880-point rfft, 1 thread, after: {fft_us_per_row(2):.1f} us per row in a 2-row call, "
+          f"{fft_us_per_row(64):.1f} in a batch of 64")
 
 
 if __name__ == "__main__":
