@@ -206,7 +206,7 @@ def test_compare_weightings_scores_each_recording_held_out(example):
         compare_weightings(recs, base.replace(voice="learned"), ["phat"], [0.2])
 
 
-def test_compare_weightings_cli(capsys):
+def test_compare_weightings_cli(capsys, tmp_path):
     import json
 
     from torchdoa.cli import main
@@ -218,8 +218,13 @@ def test_compare_weightings_cli(capsys):
     assert set(out["rows"][0]["mae_by_recording"]) == {"r01", "r03", "r05"}
     assert set(out["rows"][1]["mae_difference_by_recording"]) == {"r01", "r03", "r05"}
     assert main(["compare", "--weightings", "phat,cc", "--frames", "0.2", "--step", "0.5",
-                 "--no-progress"]) == 0
+                 "--no-progress", "--plot", str(tmp_path / "d.png")]) == 0
     assert "MAE minus phat's" in capsys.readouterr().out
+    assert (tmp_path / "d.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # no baseline among the weightings: no differences to draw, said before any work
+    assert main(["compare", "--weightings", "cc", "--frames", "0.2", "--step", "0.5",
+                 "--no-progress", "--plot", str(tmp_path / "e.png")]) == 2
+    assert "give phat among the weightings" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("timing", ["scot", "xcorr"])

@@ -27,7 +27,8 @@ def add_arguments(p) -> None:
     p.add_argument("--epochs", type=int, default=200, help="learned selector training epochs")
     p.add_argument("--fit-probability-thresholds", action="store_true",
                    help="fit silero's and the learned selector's thresholds too (nested)")
-    p.add_argument("--plot", type=Path, help="PNG of F1, MSE and latency per frame size")
+    p.add_argument("--plot", type=Path, help="PNG of F1, MSE and latency per frame size; with "
+                   "--weightings, of each recording's MAE minus --mae-baseline's with its interval")
     p.add_argument("--weightings",
                    help="compare these timing methods instead (comma-separated, e.g. "
                         "phat,scot,cc,xcorr) with the --voice selector, thresholds (and "
@@ -140,6 +141,10 @@ def _weightings(args, ds, base) -> int:
     if args.write_config and (len(names) != 1 or len(frames) != 1):
         raise ValueError("--write-config writes one configuration: give one --weightings "
                          "timing and one --frames size")
+    if args.plot and args.mae_baseline not in names:
+        raise ValueError(f"--plot with --weightings draws each recording's MAE minus "
+                         f"{args.mae_baseline}'s: give {args.mae_baseline} among the weightings "
+                         "(or another --mae-baseline)")
     space = {}
     if (args.track_extra or args.front_back_weight) and args.track_candidates < 2:
         raise ValueError("--track-extra and --front-back-weight shape the per-fold tracker "
@@ -195,6 +200,10 @@ def _weightings(args, ds, base) -> int:
             for rec_id, options in r.track_options_by_recording.items():
                 chosen = ", ".join(f"{k[6:]} {v:.3g}" for k, v in options.items())
                 print(f"  tracker chosen without {rec_id}: {chosen}")
+    if args.plot:
+        from ...io.plots import plot_mae_differences
+
+        print(f"wrote {plot_mae_differences(rows, args.mae_baseline, args.plot)}", file=sys.stderr)
     if args.write_config:
         _write_config(args, recs, base.replace(timing=names[0], frame_s=frames[0]), rows[0])
     return 0
