@@ -653,6 +653,49 @@ def test_a_young_track_is_held_for_the_young_hold_and_a_confirmed_one_for_the_ho
         replace(Params(), track_young_hold_s=-1.0)
 
 
+def test_a_young_track_yields_to_the_next_turns_first_frame():
+    # a talker at 30 deg for 3 s, 3 s of silence, a knock at -50 deg (four frames,
+    # 6.0-6.3 s: a young track), and 0.4 s later (less than the pause birth's 1 s) the
+    # talker again, now at 60 deg, for 2 s
+    n = 100
+    t = torch.arange(n, dtype=torch.float64) * DT
+    truth = torch.where(t < 3.0, torch.full_like(t, 30.0),
+                        torch.where(t < 6.5, torch.full_like(t, -50.0), torch.full_like(t, 60.0)))
+    truth[20] = -50.0  # a stray frame at 2.0 s, inside the first turn
+    valid = (t < 3.0) | ((t >= 6.0) & (t < 6.35)) | ((t >= 6.7) & (t < 8.7))
+    g = torch.Generator().manual_seed(1)
+    meas = frontal(truth + 2.0 * torch.randn(n, generator=g, dtype=torch.float64))
+    w = torch.full((n,), 0.8, dtype=torch.float64)
+    yaw = torch.zeros(n, dtype=torch.float64)
+    opts = dict(birth_count=3, hold_s=5.0, confirm_s=1.5, young_hold_s=2.0, pause_birth_s=1.0)
+    off = run_tracker(t, meas, w, valid, yaw, **opts)
+    on = run_tracker(t, meas, w, valid, yaw, young_yield=1.0, **opts)
+    first = 67  # t = 6.7 s, the talker's first frame at 60 deg
+    # the knock starts a track (a pause birth) in both, young at the talker's return
+    assert off[63, 2] == on[63, 2] == 2 and abs(err_deg(on[63, 0], -50.0)) < 5.0
+    # without the yield the knock's track holds until three frames at 60 deg agree
+    assert off[first, 2] == 2 and abs(err_deg(off[first, 0], -50.0)) < 5.0
+    assert off[first + 2, 2] == 3
+    # with it the talker's first frame is their track, and it stays theirs
+    assert on[first, 2] == 3 and abs(err_deg(on[first, 0], 60.0)) < 5.0
+    assert on[first:88, 2].unique().tolist() == [3.0]
+    assert err_deg(on[first:88, 0], 60.0).abs().max() < 5.0
+    # a confirmed track does not yield: the stray frame at 2.0 s (the talker followed for
+    # 2 s, confirmed at 1.5) starts nothing, as without the option
+    assert on[:60, 2].unique().tolist() == off[:60, 2].unique().tolist() == [1.0]
+    assert abs(err_deg(on[20, 0], 30.0)) < 5.0
+    # the scripted module (the streaming path) gives the same rows
+    from dataclasses import replace
+
+    from torchdoa.io.config import Params
+
+    p = replace(Params(), track_birth_count=3, track_hold_s=5.0, track_confirm_s=1.5,
+                track_young_hold_s=2.0, track_pause_birth_s=1.0, track_young_yield=1.0)
+    assert torch.allclose(scripted_rows(p, t, meas, w, valid, yaw), on, equal_nan=True)
+    with pytest.raises(ValueError, match="track_young_yield"):
+        replace(Params(), track_young_yield=-1.0)
+
+
 def test_coast_holds_a_walker_where_they_stopped_talking():
     """A talker walking at 15 deg/s for 3 s (0 -> 45 deg) who then pauses 3 s: with the
     constant-velocity model the track keeps walking through the pause; with ``coast_s``

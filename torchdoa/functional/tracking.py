@@ -158,7 +158,7 @@ def _agree(head: Tensor, yaw: Tensor, times: Tensor, now_s: Tensor, window_s: Te
 TRACK_OPTIONS = ["walk_deg_s", "meas_std_deg", "gate", "birth_window_s", "birth_gate_deg",
                  "min_weight", "hold_s", "max_speed_deg_s", "speed_tc_s", "ego_tc_s", "ego_suppress",
                  "memory", "weight_power", "pause_birth_s", "keep_side", "confirm_s", "young_hold_s",
-                 "coast_s"]
+                 "coast_s", "young_yield"]
 
 
 def track_step(state: List[Tensor], time_s: Tensor, head_az: Tensor, weight: Tensor, valid: Tensor,
@@ -166,7 +166,8 @@ def track_step(state: List[Tensor], time_s: Tensor, head_az: Tensor, weight: Ten
                birth_window_s: Tensor, birth_gate_deg: Tensor, min_weight: Tensor, hold_s: Tensor,
                max_speed_deg_s: Tensor, speed_tc_s: Tensor, ego_tc_s: Tensor, ego_suppress: Tensor,
                memory: Tensor, weight_power: Tensor, pause_birth_s: Tensor, keep_side: Tensor,
-               confirm_s: Tensor, young_hold_s: Tensor, coast_s: Tensor, floor: float = 0.02,
+               confirm_s: Tensor, young_hold_s: Tensor, coast_s: Tensor, young_yield: Tensor,
+               floor: float = 0.02,
                ambiguous: float = 0.2, turn_deg: float = 20.0) -> Tuple[List[Tensor], Tensor]:
     """One frame of the tracker.
 
@@ -217,6 +218,12 @@ def track_step(state: List[Tensor], time_s: Tensor, head_az: Tensor, weight: Ten
             then); after that the track holds its place, so a walker who stops talking is
             held where they were heard, not carried on at their speed through the pause.
             0 (the default): the speeds move it whatever the pause.
+            ``young_yield``: where > 0, a young track (see ``confirm_s``) yields to a
+            candidate elsewhere: the candidate is born alone, as after a pause, instead of
+            waiting for ``birth_count`` agreeing ones. A young track is most often a
+            foley burst between turns, and the next turn's first frame is as much
+            evidence of a talker as the burst's was; a confirmed track is replaced only
+            by agreeing candidates, as before. 0 (the default): off.
 
     Returns:
         The new state, and ``(..., 6)`` outputs in :data:`TRACK_COLUMNS` order (degrees;
@@ -228,6 +235,8 @@ def track_step(state: List[Tensor], time_s: Tensor, head_az: Tensor, weight: Ten
     """
     belief, active, track_id, last_s, now_s, cand_head, cand_yaw, cand_s, ego, born_s = state
     dtype = belief.dtype
+    # young before this frame's measurement can confirm it
+    yields = (young_yield > 0) & active & ((last_s - born_s) < confirm_s)
     speeds, bins = belief.shape[-2], belief.shape[-1]
     t = time_s.to(dtype)
     a = head_az.to(dtype)
@@ -268,7 +277,7 @@ def track_step(state: List[Tensor], time_s: Tensor, head_az: Tensor, weight: Ten
     cand_yaw = torch.where(candidate, torch.cat([cand_yaw[..., 1:], y.unsqueeze(-1)], -1), cand_yaw)
     cand_s = torch.where(candidate, torch.cat([cand_s[..., 1:], t.unsqueeze(-1)], -1), cand_s)
     agreed = _agree(cand_head, cand_yaw, cand_s, t, birth_window_s, torch.deg2rad(birth_gate_deg))
-    born = candidate.squeeze(-1) & (agreed | after_pause)
+    born = candidate.squeeze(-1) & (agreed | after_pause | yields)
     # born alone: the older candidates (from before the pause) are not its evidence
     alone = (born & ~agreed).unsqueeze(-1)
     # a new track: the product of its candidates' likelihoods, each at its own yaw, at
@@ -318,7 +327,8 @@ DEFAULT_OPTIONS = {"walk_deg_s": 12.0, "meas_std_deg": 8.0, "gate": 3.0, "birth_
                    "birth_gate_deg": 15.0, "min_weight": 0.3, "hold_s": 5.0,
                    "max_speed_deg_s": 0.0, "speed_tc_s": 2.0, "ego_tc_s": 30.0, "ego_suppress": 0.0,
                    "memory": 0.0, "weight_power": 1.0, "pause_birth_s": 0.0,
-                   "keep_side": 0.0, "confirm_s": 0.0, "young_hold_s": 1.0, "coast_s": 0.0}
+                   "keep_side": 0.0, "confirm_s": 0.0, "young_hold_s": 1.0, "coast_s": 0.0,
+                   "young_yield": 0.0}
 
 
 def run_tracker(times: Tensor, head_az: Tensor, weight: Tensor, valid: Tensor, yaw: Tensor,

@@ -104,6 +104,9 @@ PARAM_FLAGS = {
     "--track-coast": ("track_coast_s", float, "--track: where > 0, seconds after its last "
                       "measurement that a track keeps moving at the talker's speed (--track-max-speed), "
                       "then holds its place through the pause (default 0: no limit)"),
+    "--track-young-yield": ("track_young_yield", float, "--track: where > 0, a young track (see "
+                            "--track-confirm) yields to a confident frame elsewhere, which starts "
+                            "a track alone (default 0: off)"),
     "--track-keep-side": ("track_keep_side", float, "--track: in [0, 1), the share of a new "
                           "track's prior that keeps the old track's front/back odds (a talker "
                           "who moves between turns keeps the side a head turn told apart)"),
