@@ -417,12 +417,13 @@ def test_pt2_tracker_step_loads_without_torchdoa_and_gives_the_offline_track(tmp
     rec = load_dataset(example_path()).recordings[2]
     plain = replace(Params(), track_max_speed_deg_s=30.0, track_walk_deg_s=6.0)
     params = replace(plain, track_pause_birth_s=1.0, track_keep_side=0.5, track_confirm_s=2.0,
-                     track_young_hold_s=0.5, track_coast_s=0.5)
+                     track_young_hold_s=0.5, track_coast_s=0.5, track_young_yield=1.0)
     path = tmp_path / "track.pt2"
     done = subprocess.run([sys.executable, "-m", "torchdoa", "export", "--track", "--format", "pt2",
                            "--track-max-speed", "30", "--track-walk", "6", "--track-pause-birth", "1",
                            "--track-keep-side", "0.5", "--track-confirm", "2",
-                           "--track-young-hold", "0.5", "--track-coast", "0.5", "-o", str(path)],
+                           "--track-young-hold", "0.5", "--track-coast", "0.5", "--track-young-yield", "1",
+                           "-o", str(path)],
                           capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
     track = Pipeline(params).estimate(rec.audio)
