@@ -417,13 +417,14 @@ def test_pt2_tracker_step_loads_without_torchdoa_and_gives_the_offline_track(tmp
     rec = load_dataset(example_path()).recordings[2]
     plain = replace(Params(), track_max_speed_deg_s=30.0, track_walk_deg_s=6.0)
     params = replace(plain, track_pause_birth_s=1.0, track_keep_side=0.5, track_confirm_s=2.0,
-                     track_young_hold_s=0.5, track_coast_s=0.5, track_young_yield=1.0)
+                     track_young_hold_s=0.5, track_coast_s=0.5, track_young_yield=1.0,
+                     track_revive_s=1.0)
     path = tmp_path / "track.pt2"
     done = subprocess.run([sys.executable, "-m", "torchdoa", "export", "--track", "--format", "pt2",
                            "--track-max-speed", "30", "--track-walk", "6", "--track-pause-birth", "1",
                            "--track-keep-side", "0.5", "--track-confirm", "2",
                            "--track-young-hold", "0.5", "--track-coast", "0.5", "--track-young-yield", "1",
-                           "-o", str(path)],
+                           "--track-revive", "1", "-o", str(path)],
                           capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
     track = Pipeline(params).estimate(rec.audio)
@@ -695,6 +696,48 @@ def test_a_young_track_yields_to_the_next_turns_first_frame():
     assert torch.allclose(scripted_rows(p, t, meas, w, valid, yaw), on, equal_nan=True)
     with pytest.raises(ValueError, match="track_young_yield"):
         replace(Params(), track_young_yield=-1.0)
+
+
+def test_a_dropped_young_track_revives_on_a_frame_it_expects():
+    # a talker at -15 deg whose frames pass the selection sparsely: two frames, 1.0 s
+    # without one, two more, 1.0 s, two more (0-4 s); then 3 s of silence and a knock at
+    # 60 deg (two frames at 8.0 s) that never recurs
+    n = 100
+    t = torch.arange(n, dtype=torch.float64) * DT
+    truth = torch.where(t < 7.5, torch.full_like(t, -15.0), torch.full_like(t, 60.0))
+    valid = torch.zeros(n, dtype=torch.bool)
+    valid[[0, 1, 12, 13, 24, 25, 80, 81]] = True
+    # one stray frame elsewhere while the track is dropped, too weak to be a candidate
+    truth[7], valid[7] = 60.0, True
+    g = torch.Generator().manual_seed(2)
+    meas = frontal(truth + 2.0 * torch.randn(n, generator=g, dtype=torch.float64))
+    w = torch.full((n,), 0.8, dtype=torch.float64)
+    w[7] = 0.2
+    yaw = torch.zeros(n, dtype=torch.float64)
+    opts = dict(birth_count=3, hold_s=5.0, confirm_s=1.5, young_hold_s=0.5, pause_birth_s=0.8)
+    off = run_tracker(t, meas, w, valid, yaw, **opts)
+    on = run_tracker(t, meas, w, valid, yaw, revive_s=1.5, **opts)
+    # without it: three young tracks, each dropped 0.5 s after its frames
+    assert off[:30, 2].unique().tolist() == [0.0, 1.0, 2.0, 3.0]
+    assert off[8, 4] == 0 and off[20, 4] == 0
+    # with it: one track; dropped at 0.6-1.1 s (still young), revived at 1.2 s with its id,
+    # confirmed at 2.5 s (followed 2.5 s since its birth), then held through the pause
+    assert on[:30, 2].max() == 1 and on[8, 4] == 0 and on[12, 4] == 1 and on[12, 2] == 1
+    assert (on[24:75, 4] == 1).all() and err_deg(on[24:75, 0], -15.0).abs().max() < 5.0
+    # the knock starts its own young track (far from the talker's), dropped after 0.5 s
+    assert on[80, 2] == 2 and (on[87:, 4] == 0).all()
+    # the stray frame at 0.7 s, which the dropped track does not expect, revives nothing
+    assert on[7, 4] == 0 and on[7, 2] == 0
+    # the scripted module (the streaming path) gives the same rows
+    from dataclasses import replace
+
+    from torchdoa.io.config import Params
+
+    p = replace(Params(), track_birth_count=3, track_hold_s=5.0, track_confirm_s=1.5,
+                track_young_hold_s=0.5, track_pause_birth_s=0.8, track_revive_s=1.5)
+    assert torch.allclose(scripted_rows(p, t, meas, w, valid, yaw), on, equal_nan=True)
+    with pytest.raises(ValueError, match="track_revive_s"):
+        replace(Params(), track_revive_s=-1.0)
 
 
 def test_coast_holds_a_walker_where_they_stopped_talking():

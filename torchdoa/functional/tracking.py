@@ -158,7 +158,7 @@ def _agree(head: Tensor, yaw: Tensor, times: Tensor, now_s: Tensor, window_s: Te
 TRACK_OPTIONS = ["walk_deg_s", "meas_std_deg", "gate", "birth_window_s", "birth_gate_deg",
                  "min_weight", "hold_s", "max_speed_deg_s", "speed_tc_s", "ego_tc_s", "ego_suppress",
                  "memory", "weight_power", "pause_birth_s", "keep_side", "confirm_s", "young_hold_s",
-                 "coast_s", "young_yield"]
+                 "coast_s", "young_yield", "revive_s"]
 
 
 def track_step(state: List[Tensor], time_s: Tensor, head_az: Tensor, weight: Tensor, valid: Tensor,
@@ -167,7 +167,7 @@ def track_step(state: List[Tensor], time_s: Tensor, head_az: Tensor, weight: Ten
                max_speed_deg_s: Tensor, speed_tc_s: Tensor, ego_tc_s: Tensor, ego_suppress: Tensor,
                memory: Tensor, weight_power: Tensor, pause_birth_s: Tensor, keep_side: Tensor,
                confirm_s: Tensor, young_hold_s: Tensor, coast_s: Tensor, young_yield: Tensor,
-               floor: float = 0.02,
+               revive_s: Tensor, floor: float = 0.02,
                ambiguous: float = 0.2, turn_deg: float = 20.0) -> Tuple[List[Tensor], Tensor]:
     """One frame of the tracker.
 
@@ -224,6 +224,13 @@ def track_step(state: List[Tensor], time_s: Tensor, head_az: Tensor, weight: Ten
             foley burst between turns, and the next turn's first frame is as much
             evidence of a talker as the burst's was; a confirmed track is replaced only
             by agreeing candidates, as before. 0 (the default): off.
+            ``revive_s``: where > 0, a track that was dropped (a young track after
+            ``young_hold_s``) revives, with its id and its age, on a measurement its
+            belief expects (the ``gate``) within ``revive_s`` of its last one: a talker
+            whose frames pass the selection sparsely is one track that becomes
+            confirmed, not a string of young ones each dropped between frames; the
+            dropped time stays inactive, so a burst that does not recur costs nothing
+            more. 0 (the default): off.
 
     Returns:
         The new state, and ``(..., 6)`` outputs in :data:`TRACK_COLUMNS` order (degrees;
@@ -263,7 +270,8 @@ def track_step(state: List[Tensor], time_s: Tensor, head_az: Tensor, weight: Ten
     forget = torch.exp(-dt / ego_tc_s).unsqueeze(-1)
     rejected = (~valid).to(dtype) * w_frame
     ego = forget * ego + (1.0 - forget) * rejected.unsqueeze(-1) * head_meas * bins
-    accept = valid & active & (expected >= gate)
+    revive = (revive_s > 0) & ~active & (track_id > 0) & ((t - last_s) <= revive_s)
+    accept = valid & (active | revive) & (expected >= gate)
     # the pause before this frame, read before this frame's measurement is kept
     quiet = t - torch.maximum(last_s, cand_s[..., -1])
     after_pause = (pause_birth_s > 0) & (quiet >= pause_birth_s)
@@ -308,7 +316,7 @@ def track_step(state: List[Tensor], time_s: Tensor, head_az: Tensor, weight: Ten
     born_s = torch.where(born, t, born_s)
     confirmed = (last_s - born_s) >= confirm_s
     hold = torch.where(confirmed, hold_s.to(dtype), torch.minimum(young_hold_s, hold_s).to(dtype))
-    active = (active | born) & ((t - last_s) <= hold)
+    active = (active | born | accept) & ((t - last_s) <= hold)
     az, std, p_front = track_summary(belief.sum(-2), grid, y)
     nan = torch.full_like(az, math.nan)
     unsure = active & (p_front > ambiguous) & (p_front < 1.0 - ambiguous)
@@ -328,7 +336,7 @@ DEFAULT_OPTIONS = {"walk_deg_s": 12.0, "meas_std_deg": 8.0, "gate": 3.0, "birth_
                    "max_speed_deg_s": 0.0, "speed_tc_s": 2.0, "ego_tc_s": 30.0, "ego_suppress": 0.0,
                    "memory": 0.0, "weight_power": 1.0, "pause_birth_s": 0.0,
                    "keep_side": 0.0, "confirm_s": 0.0, "young_hold_s": 1.0, "coast_s": 0.0,
-                   "young_yield": 0.0}
+                   "young_yield": 0.0, "revive_s": 0.0}
 
 
 def run_tracker(times: Tensor, head_az: Tensor, weight: Tensor, valid: Tensor, yaw: Tensor,

@@ -110,6 +110,9 @@ class Params:
     # Where > 0: a young track (track_confirm_s) yields to a confident frame elsewhere,
     # which starts a new track alone (0: off; a young track is replaced as any other).
     track_young_yield: float = 0.0
+    # Where > 0: a dropped track revives, with its id and age, on a measurement it expects
+    # within this many seconds of its last one (0: off).
+    track_revive_s: float = 0.0
     # The streaming module's chunks a frame's work is spread over (core/streaming.py): 1
     # all in the chunk that completes the frame; 2 its timing there and its selection in
     # the next chunk; 3 the tracker in the chunk after that. Each stage delays the rows
@@ -146,7 +149,8 @@ class Params:
             raise ValueError(f"track_max_speed_deg_s must be >= 0, got {self.track_max_speed_deg_s!r}")
         if not (math.isfinite(self.track_pause_birth_s) and self.track_pause_birth_s >= 0.0):
             raise ValueError(f"track_pause_birth_s must be >= 0 (0: off), got {self.track_pause_birth_s!r}")
-        for name in ("track_confirm_s", "track_young_hold_s", "track_coast_s", "track_young_yield"):
+        for name in ("track_confirm_s", "track_young_hold_s", "track_coast_s", "track_young_yield",
+                     "track_revive_s"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0.0):
                 raise ValueError(f"{name} must be a number >= 0, got {v!r}")

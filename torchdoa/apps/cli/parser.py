@@ -107,6 +107,9 @@ PARAM_FLAGS = {
     "--track-young-yield": ("track_young_yield", float, "--track: where > 0, a young track (see "
                             "--track-confirm) yields to a confident frame elsewhere, which starts "
                             "a track alone (default 0: off)"),
+    "--track-revive": ("track_revive_s", float, "--track: where > 0, a dropped track (a young one "
+                       "after --track-young-hold) revives with its id and age on a frame it expects "
+                       "within this many seconds of its last (default 0: off)"),
     "--track-keep-side": ("track_keep_side", float, "--track: in [0, 1), the share of a new "
                           "track's prior that keeps the old track's front/back odds (a talker "
                           "who moves between turns keeps the side a head turn told apart)"),
