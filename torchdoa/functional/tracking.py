@@ -23,6 +23,9 @@ after that. A track whose candidates for a new talker agree replaces it with a n
 With ``pause_birth_s`` > 0, a candidate that comes after at least that long without a
 measurement (none accepted, none a candidate) is born alone: a talker who starts a turn
 somewhere new is followed from the turn's first frame instead of its ``birth_count``-th.
+A track followed for less than ``confirm_s`` is young: it is held only ``young_hold_s``,
+with ``young_yield`` it gives way to a candidate elsewhere, and with ``revive_s`` it comes
+back (its id and age kept) on a frame it expects soon after it was dropped.
 
 State (all tensors, batched over ``(...)``): ``belief (..., speeds, bins)``, ``active``,
 ``track_id``, ``last_s`` (time of the last accepted measurement), ``now_s`` (time of
