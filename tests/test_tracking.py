@@ -34,6 +34,16 @@ def err_deg(a, b):
     return (a - b + 180) % 360 - 180
 
 
+def noisy_frames(truth_deg, seed, noise_deg=2.0):
+    """Frames every ``DT`` of a head that does not turn: times, frontal measurements of
+    ``truth_deg`` with ``noise_deg`` of noise, weight 0.8, and the zero yaw."""
+    n = truth_deg.numel()
+    g = torch.Generator().manual_seed(seed)
+    t = torch.arange(n, dtype=torch.float64) * DT
+    meas = frontal(truth_deg + noise_deg * torch.randn(n, generator=g, dtype=torch.float64))
+    return t, meas, torch.full((n,), 0.8, dtype=torch.float64), torch.zeros(n, dtype=torch.float64)
+
+
 def save_frames(track, path):
     """A pipeline track's tracker inputs, for a process that never imports torchdoa."""
     from torchdoa.core.tracking import measurement_weight
@@ -544,10 +554,8 @@ def pause_stream():
     truth[10], truth[19] = -60.0, 80.0
     valid = torch.ones(60, dtype=torch.bool)
     valid[20:40] = False
-    g = torch.Generator().manual_seed(3)
-    t = torch.arange(60, dtype=torch.float64) * DT
-    meas = frontal(truth + 1.0 * torch.randn(60, generator=g, dtype=torch.float64))
-    return t, meas, torch.full((60,), 0.8, dtype=torch.float64), valid, torch.zeros(60, dtype=torch.float64)
+    t, meas, w, yaw = noisy_frames(truth, seed=3, noise_deg=1.0)
+    return t, meas, w, valid, yaw
 
 
 def test_pause_birth_starts_a_new_turns_track_at_its_first_frame():
@@ -625,10 +633,7 @@ def test_a_young_track_is_held_for_the_young_hold_and_a_confirmed_one_for_the_ho
     t = torch.arange(n, dtype=torch.float64) * DT
     truth = torch.where(t < 3.0, torch.full_like(t, 30.0), torch.full_like(t, -50.0))
     valid = (t < 3.0) | ((t >= 6.0) & (t < 6.35))
-    g = torch.Generator().manual_seed(0)
-    meas = frontal(truth + 2.0 * torch.randn(n, generator=g, dtype=torch.float64))
-    w = torch.full((n,), 0.8, dtype=torch.float64)
-    yaw = torch.zeros(n, dtype=torch.float64)
+    t, meas, w, yaw = noisy_frames(truth, seed=0)
     opts = dict(birth_count=3, hold_s=5.0)
     off = run_tracker(t, meas, w, valid, yaw, **opts)
     on = run_tracker(t, meas, w, valid, yaw, confirm_s=1.5, young_hold_s=0.45, **opts)
@@ -665,10 +670,7 @@ def test_a_young_track_yields_to_the_next_turns_first_frame():
                         torch.where(t < 6.5, torch.full_like(t, -50.0), torch.full_like(t, 60.0)))
     truth[20] = -50.0  # a stray frame at 2.0 s, inside the first turn
     valid = (t < 3.0) | ((t >= 6.0) & (t < 6.35)) | ((t >= 6.7) & (t < 8.7))
-    g = torch.Generator().manual_seed(1)
-    meas = frontal(truth + 2.0 * torch.randn(n, generator=g, dtype=torch.float64))
-    w = torch.full((n,), 0.8, dtype=torch.float64)
-    yaw = torch.zeros(n, dtype=torch.float64)
+    t, meas, w, yaw = noisy_frames(truth, seed=1)
     opts = dict(birth_count=3, hold_s=5.0, confirm_s=1.5, young_hold_s=2.0, pause_birth_s=1.0)
     off = run_tracker(t, meas, w, valid, yaw, **opts)
     on = run_tracker(t, meas, w, valid, yaw, young_yield=1.0, **opts)
@@ -709,11 +711,8 @@ def test_a_dropped_young_track_revives_on_a_frame_it_expects():
     valid[[0, 1, 12, 13, 24, 25, 80, 81]] = True
     # one stray frame elsewhere while the track is dropped, too weak to be a candidate
     truth[7], valid[7] = 60.0, True
-    g = torch.Generator().manual_seed(2)
-    meas = frontal(truth + 2.0 * torch.randn(n, generator=g, dtype=torch.float64))
-    w = torch.full((n,), 0.8, dtype=torch.float64)
+    t, meas, w, yaw = noisy_frames(truth, seed=2)
     w[7] = 0.2
-    yaw = torch.zeros(n, dtype=torch.float64)
     opts = dict(birth_count=3, hold_s=5.0, confirm_s=1.5, young_hold_s=0.5, pause_birth_s=0.8)
     off = run_tracker(t, meas, w, valid, yaw, **opts)
     on = run_tracker(t, meas, w, valid, yaw, revive_s=1.5, **opts)

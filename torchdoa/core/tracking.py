@@ -6,7 +6,7 @@ from typing import Dict, List, Optional, Tuple
 import torch
 from torch import Tensor, nn
 
-from ..functional.metrics import first_turn_end_s, same_place_since
+from ..functional.metrics import first_turn_end_s, frame_rows, same_place_since
 from ..functional.tracking import TRACK_COLUMNS, TRACK_OPTIONS, bin_centres, initial_state, track_step
 from ..io.columns import AZIMUTH, CONFIDENCE, GOOD, TIME
 from ..io.config import Params
@@ -115,7 +115,7 @@ def track_reference(times: Tensor, rec) -> dict:
     lab = rec.labels
     speech, truth = lab.frames(times)
     ref = {"speech": speech, "truth": truth,
-           "row": torch.searchsorted(lab.start_s.contiguous(), times.double(), right=True) - 1,
+           "row": frame_rows(times, lab.start_s),
            "row_start_s": lab.start_s, "row_end_az": torch.deg2rad(lab.azimuth_end_deg),
            "yaw": None, "row_end_yaw": None, "after_turn": None}
     if getattr(rec, "yaw", None) is not None:

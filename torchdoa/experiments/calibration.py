@@ -9,7 +9,7 @@ import torch
 from ..core.pipeline import Pipeline
 from ..functional.framing import frame_times
 from ..functional.head import fit_ear_distance
-from ..functional.metrics import frontal_azimuth
+from ..functional.metrics import frame_rows, frontal_azimuth
 from ..io.config import Params
 from ..io.dataset import Recording
 
@@ -45,7 +45,7 @@ def calibrate_ear_distance(recordings: Sequence[Recording], params: Params = Par
         times = frame_times(tau.numel(), pipe.frame_length, pipe.hop, rec.sample_rate)
         lab = rec.labels
         speech, truth = lab.frames(times)
-        row = torch.searchsorted(lab.start_s.contiguous(), times.double(), right=True) - 1
+        row = frame_rows(times, lab.start_s)
         taus.append(tau[speech].double())
         # ITDs of a talker behind the head are those of its frontal mirror
         azs.append(frontal_azimuth(truth[speech]))

@@ -12,6 +12,19 @@ from torch import Tensor
 OBJECTIVES = ("classification", "doa", "joint", "joint_reg")
 
 
+def frame_rows(times: Tensor, start_s: Tensor) -> Tensor:
+    """Each frame's label row: the last row starting at or before its centre, -1 before
+    the first. ``times (frames,)`` s, ``start_s (rows,)`` sorted; ``(frames,)`` int64."""
+    return torch.searchsorted(start_s.to(torch.float64).contiguous(), times.to(torch.float64),
+                              right=True) - 1
+
+
+def _in_rows(t: Tensor, row: Tensor, start_s: Tensor, end_s: Tensor) -> Tensor:
+    """Whether each frame time lies in ``[start_s, end_s)`` of its :func:`frame_rows` row."""
+    safe = row.clamp(min=0)
+    return (row >= 0) & (t >= start_s[safe]) & (t < end_s[safe])
+
+
 def label_frames(times: Tensor, start_s: Tensor, end_s: Tensor, azimuth_start_deg: Tensor,
                  azimuth_end_deg: Tensor) -> Tuple[Tensor, Tensor]:
     """Which frames are speech, and their true azimuth.
@@ -29,10 +42,10 @@ def label_frames(times: Tensor, start_s: Tensor, end_s: Tensor, azimuth_start_de
     t = times.to(torch.float64)
     if start_s.numel() == 0:
         return torch.zeros_like(t, dtype=torch.bool), torch.zeros_like(t)
-    row = torch.searchsorted(start_s.contiguous(), t, right=True) - 1
+    row = frame_rows(t, start_s)
     safe = row.clamp(min=0)
     s, e = start_s[safe], end_s[safe]
-    speech = (row >= 0) & (t >= s) & (t < e)
+    speech = _in_rows(t, row, start_s, end_s)
     frac = (t - s) / (e - s)
     a0, a1 = azimuth_start_deg[safe], azimuth_end_deg[safe]
     az = torch.deg2rad(a0 + frac * (a1 - a0))
@@ -234,10 +247,9 @@ def speech_turns(times: Tensor, start_s: Tensor, end_s: Tensor, joined_s: float 
     new_turn = torch.ones_like(start, dtype=torch.int64)
     new_turn[1:] = (start[1:] - end[:-1] > joined_s).to(torch.int64)
     turn_of_row = new_turn.cumsum(0) - 1
-    row = torch.searchsorted(start.contiguous(), t, right=True) - 1
+    row = frame_rows(t, start)
     safe = row.clamp(min=0)
-    speech = (row >= 0) & (t >= start[safe]) & (t < end[safe])
-    return torch.where(speech, turn_of_row[safe], torch.full_like(safe, -1))
+    return torch.where(_in_rows(t, row, start, end), turn_of_row[safe], torch.full_like(safe, -1))
 
 
 def paired_turn_bootstrap(abs_error_a: Tensor, turn_a: Tensor, abs_error_b: Tensor, turn_b: Tensor,
