@@ -243,6 +243,47 @@ def test_front_back_after_the_turn_against_hand_counts():
     assert math.isnan(track_metrics(*args, after_turn=times > 100)["front_back_after_turn"])
 
 
+def test_still_axis_crossing_by_hand():
+    """When the talker first crosses the interaural axis with the head still, from rows
+    whose crossing times are worked out by hand."""
+    from torchdoa.functional.metrics import still_axis_crossing_s
+
+    def crossing(rows, since=0.0):
+        r = torch.tensor(rows, dtype=torch.float64)
+        return still_axis_crossing_s(r[:, 0], r[:, 1], r[:, 2], r[:, 3], r[:, 4], r[:, 5], since)
+
+    # 60 -> 120 over 2-8 s crosses +90 half way, at 5 s
+    assert crossing([[2, 8, 60, 120, 10, 10]]) == pytest.approx(5.0)
+    # -80 -> -100 over 0-4 s crosses -90 at 2 s; 170 -> -170 crosses the back (180), not the axis
+    assert crossing([[0, 4, 170, -170, 0, 0], [5, 9, -80, -100, 0, 0]]) == pytest.approx(7.0)
+    assert crossing([[0, 4, 170, -170, 0, 0]]) == math.inf
+    # the short way round: 100 -> -100 passes 180, not 0, so it never crosses
+    assert crossing([[0, 4, 100, -100, 0, 0]]) == math.inf
+    # a crossing while the head turns (yaw 0 -> 30) tells the side again: not counted
+    assert crossing([[0, 2, 80, 110, 0, 30], [3, 7, 110, 70, 30, 30]]) == pytest.approx(3 + 4 * 20 / 40)
+    # crossings before since_s are not counted; the first after it is
+    assert crossing([[0, 2, 80, 100, 0, 0], [3, 5, 100, 80, 0, 0]], since=2.5) == pytest.approx(4.0)
+
+
+def test_front_back_resolved_stops_at_a_still_crossing():
+    """``front_back_resolved`` counts the ``resolved`` frames only, and ``evaluate``'s
+    reference stops them where the talker crosses the axis with the head still."""
+    times = torch.arange(10, dtype=torch.float64)
+    speech = torch.ones(10, dtype=torch.bool)
+    truth = torch.deg2rad(torch.tensor([30, 30, 30, 30, 30, 150, 150, 150, 150, 150], dtype=torch.float64))
+    row = torch.zeros(10, dtype=torch.long)
+    # the track stays in front: right before the crossing, at the mirror after it
+    track = torch.full((10,), 30.0, dtype=torch.float64)
+    active = torch.ones(10, dtype=torch.bool)
+    args = (times, track, active, speech, truth, row, torch.tensor([0.0]),
+            torch.deg2rad(torch.tensor([150.0])))
+    after = times >= 2
+    m = track_metrics(*args, after_turn=after, resolved=after & (times < 4.5))
+    assert m["front_back_after_turn"] == pytest.approx(5 / 8)
+    assert m["front_back_resolved"] == 0.0
+    assert math.isnan(track_metrics(*args, after_turn=after)["front_back_resolved"])
+
+
 def test_evaluate_track_reports_front_back_after_the_turn(tmp_path):
     """``evaluate --track`` on a dataset with a REC.yaw.csv: the JSON's
     ``front_back_after_turn`` is the library's for the recording whose head turns and
@@ -277,6 +318,18 @@ def test_evaluate_track_reports_front_back_after_the_turn(tmp_path):
     assert math.isfinite(want["front_back_after_turn"])
     assert got[0] == pytest.approx(want["front_back_after_turn"], abs=1e-9)
     assert got[1] == "nan"  # the JSON reports write non-finite numbers as strings
+    resolved = report["recordings"][0]["track"]["front_back_resolved"]
+    assert resolved == pytest.approx(want["front_back_resolved"], abs=1e-9)
+    # the reference's resolved frames: those after the turn before any still crossing
+    from torchdoa.core.tracking import track_reference
+    from torchdoa.functional.metrics import first_turn_end_s, still_axis_crossing_s
+
+    ref = track_reference(tr.times, back[0])
+    lab, yaw = back[0].labels, back[0].yaw
+    crossed = still_axis_crossing_s(lab.start_s, lab.end_s, lab.azimuth_start_deg, lab.azimuth_end_deg,
+                                    yaw.at(lab.start_s), yaw.at(lab.end_s),
+                                    first_turn_end_s(yaw.time_s, yaw.yaw_deg))
+    assert torch.equal(ref["resolved"], ref["after_turn"] & (tr.times.double() < crossed))
     text = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert text.returncode == 0 and "after_turn" in text.stdout
 

@@ -6,7 +6,7 @@ from typing import Dict, List, Optional, Tuple
 import torch
 from torch import Tensor, nn
 
-from ..functional.metrics import first_turn_end_s, frame_rows, same_place_since
+from ..functional.metrics import first_turn_end_s, frame_rows, same_place_since, still_axis_crossing_s
 from ..functional.tracking import TRACK_COLUMNS, TRACK_OPTIONS, bin_centres, initial_state, track_step
 from ..io.columns import AZIMUTH, CONFIDENCE, GOOD, TIME
 from ..io.config import Params
@@ -110,22 +110,26 @@ def track_reference(times: Tensor, rec) -> dict:
     """``rec``'s labels at frame ``times`` ``(frames,)`` as
     :func:`~torchdoa.functional.metrics.track_metrics` reads them (``speech``, ``truth``,
     ``row``, ``row_start_s``, ``row_end_az`` and, where the head turns, ``yaw`` and
-    ``row_end_yaw``, and ``after_turn``, the frames a head turn of 30 degrees has told
-    front from back): the same for every tracker run over those frames."""
+    ``row_end_yaw``, ``after_turn``, the frames a head turn of 30 degrees has told front
+    from back, and ``resolved``, those of them before the talker crosses the interaural
+    axis with the head still): the same for every tracker run over those frames."""
     lab = rec.labels
     speech, truth = lab.frames(times)
     ref = {"speech": speech, "truth": truth,
            "row": frame_rows(times, lab.start_s),
            "row_start_s": lab.start_s, "row_end_az": torch.deg2rad(lab.azimuth_end_deg),
-           "yaw": None, "row_end_yaw": None, "after_turn": None}
+           "yaw": None, "row_end_yaw": None, "after_turn": None, "resolved": None}
     if getattr(rec, "yaw", None) is not None:
         ref["yaw"] = torch.deg2rad(rec.yaw.at(times.double()).double())
         start_yaw = rec.yaw.at(lab.start_s).double()
         end_yaw = rec.yaw.at(lab.end_s).double()
         ref["row_end_yaw"] = torch.deg2rad(end_yaw)
+        turned = first_turn_end_s(rec.yaw.time_s, rec.yaw.yaw_deg)
         ref["after_turn"] = same_place_since(times, lab.start_s, lab.azimuth_start_deg + start_yaw,
-                                             lab.azimuth_end_deg + end_yaw,
-                                             first_turn_end_s(rec.yaw.time_s, rec.yaw.yaw_deg))
+                                             lab.azimuth_end_deg + end_yaw, turned)
+        crossed = still_axis_crossing_s(lab.start_s, lab.end_s, lab.azimuth_start_deg,
+                                        lab.azimuth_end_deg, start_yaw, end_yaw, turned)
+        ref["resolved"] = ref["after_turn"] & (times.double() < crossed)
     return ref
 
 
@@ -141,7 +145,8 @@ def score_recording_track(columns: Tensor, times: Tensor, rec, reference: Option
     r = track_reference(times, rec) if reference is None else reference
     return track_metrics(times, columns[:, 0], columns[:, 4] > 0, r["speech"], r["truth"], r["row"],
                          r["row_start_s"], r["row_end_az"], yaw=r["yaw"], row_end_yaw=r["row_end_yaw"],
-                         after_turn=r["after_turn"], measured=good, measured_azimuth=azimuth)
+                         after_turn=r["after_turn"], measured=good, measured_azimuth=azimuth,
+                         resolved=r.get("resolved"))
 
 
 def weighted_track_metrics(per_recording: List[dict], weights: List[float]) -> dict:

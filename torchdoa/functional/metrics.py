@@ -223,7 +223,8 @@ def objectives_from_counts(n_good: Tensor, n_speech: Tensor, tp: Tensor, sse: Te
 
 #: The per-recording metrics of a talker track (``evaluate --track``).
 TRACK_METRICS = ("rmse_deg", "coverage", "false_track_frac", "onset_to_track_s", "front_back_confusion",
-                 "front_back_after_turn", "uncovered_onset", "uncovered_inactive", "uncovered_off_target",
+                 "front_back_after_turn", "front_back_resolved", "uncovered_onset", "uncovered_inactive",
+                 "uncovered_off_target",
                  "uncovered_before_measurement", "false_measured_frac")
 
 
@@ -344,6 +345,39 @@ def same_place_since(times: Tensor, start_s: Tensor, world_start_deg: Tensor, wo
     return (t >= since_s) & (t < stop)
 
 
+def still_axis_crossing_s(start_s: Tensor, end_s: Tensor, az_start_deg: Tensor, az_end_deg: Tensor,
+                          yaw_start_deg: Tensor, yaw_end_deg: Tensor, since_s: float,
+                          still_deg: float = 0.5) -> float:
+    """When the talker first crosses the interaural axis (the azimuth relative to the head
+    passes +-90 deg) while the head stands still, at or after ``since_s``: a float, s;
+    ``inf`` when that never happens.
+
+    The label rows ``(rows,)`` give the relative azimuth (deg) at each row's start and
+    end, linear between them the short way round, and the head's yaw (deg) there; a row
+    whose yaw moves by more than ``still_deg`` is a head turn, which tells front from back
+    again, so its crossings do not count. Why it matters: with the head still, a path
+    that crosses the axis and its mirror after the crossing (the two meet on the axis)
+    give the same ITD at every frame, so no measurement can tell which one the talker
+    took; a head turn before the crossing told the side only up to it."""
+    first = math.inf
+    for k in range(start_s.numel()):
+        s, e = float(start_s[k]), float(end_s[k])
+        if e < since_s or abs(float(yaw_end_deg[k] - yaw_start_deg[k])) > still_deg:
+            continue
+        a0 = float(az_start_deg[k])
+        d = math.remainder(float(az_end_deg[k]) - a0, 360.0)
+        if d == 0.0:
+            continue
+        for axis in (90.0, -90.0):
+            # the first u in [0, 1] with a0 + d u on the axis (mod 360)
+            off = (axis - a0) % 360.0 if d > 0 else -((a0 - axis) % 360.0)
+            if abs(off) <= abs(d):
+                t = s + (off / d) * (e - s)
+                if t >= since_s:
+                    first = min(first, t)
+    return first
+
+
 def _first_times(hit: Tensor, row: Tensor, rows: int, times: Tensor) -> Tensor:
     """``(rows,)`` float64: the time of each row's first ``hit`` frame, ``inf`` where the
     row has none (frames ``(frames,)``: hit flags, rows, times)."""
@@ -364,7 +398,8 @@ def track_metrics(times: Tensor, track_azimuth_deg: Tensor, active: Tensor, spee
                   hit_deg: float = 10.0, false_deg: float = 20.0, yaw: Optional[Tensor] = None,
                   row_end_yaw: Optional[Tensor] = None,
                   after_turn: Optional[Tensor] = None, measured: Optional[Tensor] = None,
-                  measured_azimuth: Optional[Tensor] = None) -> Dict[str, float]:
+                  measured_azimuth: Optional[Tensor] = None,
+                  resolved: Optional[Tensor] = None) -> Dict[str, float]:
     """Metrics of a track against full-circle labels, over frame times ``(frames,)``.
 
     ``track_azimuth_deg`` and ``active``: the tracker's output; ``speech`` and ``truth``
@@ -391,6 +426,10 @@ def track_metrics(times: Tensor, track_azimuth_deg: Tensor, active: Tensor, spee
       the first turn, while the talker stays where the turn saw them,
       :func:`first_turn_end_s` and :func:`same_place_since`); NaN when not given or
       when it holds no counted frame;
+    - ``front_back_resolved``: the same share among the speech frames of ``resolved
+      (frames,)`` bool: ``after_turn`` until the talker also crosses the interaural axis
+      while the head stands still (:func:`still_axis_crossing_s`), after which the
+      measurements cannot tell the talker's path from its mirror; NaN as above;
     - where the speech time not covered goes, as shares of the speech frames that add up
       to ``1 - coverage``: ``uncovered_onset``, a row's frames before its first frame
       with a track within ``hit_deg`` (the whole row where none is); after that,
@@ -447,8 +486,12 @@ def track_metrics(times: Tensor, track_azimuth_deg: Tensor, active: Tensor, spee
     fb_turn = math.nan
     if after_turn is not None and bool((outside & after_turn).any()):
         fb_turn = float((confused & after_turn).sum()) / int((outside & after_turn).sum())
+    fb_resolved = math.nan
+    if resolved is not None and bool((outside & resolved).any()):
+        fb_resolved = float((confused & resolved).sum()) / int((outside & resolved).sum())
     return {"rmse_deg": rmse, "coverage": coverage, "false_track_frac": false_frac,
             "onset_to_track_s": onset, "front_back_confusion": fb, "front_back_after_turn": fb_turn,
+            "front_back_resolved": fb_resolved,
             "uncovered_onset": float(before.sum()) / n_sp,
             "uncovered_inactive": float((missed & ~on).sum()) / n_sp,
             "uncovered_off_target": float((missed & on).sum()) / n_sp,
