@@ -185,9 +185,10 @@ def test_each_fold_takes_the_candidate_best_on_its_training_recordings(false_wei
     if extra:  # the turning copy is scored after its turn; the others have no turn
         assert all(math.isfinite(m[-1]["front_back_after_turn"]) for m in recount)
         assert all(math.isnan(m[0]["front_back_after_turn"]) for m in recount)
+        assert all(math.isfinite(m[-1]["front_back_resolved"]) for m in recount)
 
     def cost(m):
-        fb = m["front_back_after_turn"]
+        fb = m["front_back_resolved"]
         return ((1 - m["coverage"]) + false_weight * m["false_track_frac"]
                 + (front_back_weight * fb if math.isfinite(fb) else 0.0))
 

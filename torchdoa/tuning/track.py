@@ -39,7 +39,7 @@ DEFAULT_RANGES: Dict[str, Tuple[float, float, str]] = {
 }
 DEFAULT_BIRTH_COUNTS = (1, 2, 3, 4)
 TRACK_KEYS = ("rmse_deg", "coverage", "false_track_frac", "onset_to_track_s", "front_back_confusion",
-              "front_back_after_turn")
+              "front_back_after_turn", "front_back_resolved")
 
 
 @dataclass(frozen=True)
@@ -177,11 +177,13 @@ def track_cost(metrics: dict, false_weight: float = 1.0, front_back_weight: floa
     within 10 deg of the talker (``1 - coverage``) plus ``false_weight`` times the share
     of non-speech time with a false track (two shares of time in the same units; a weight
     above 1 for a robot that must not turn to its own fan), plus ``front_back_weight``
-    times the front-back confusion share after the first head turn
-    (``front_back_after_turn``, in recordings where the head turns; coverage counts a
-    confused track as a miss already, and this term asks for the side a turn told)."""
+    times the front-back confusion share after the first head turn while it still tells
+    the side (``front_back_resolved``, in recordings where the head turns: until the
+    talker crosses the interaural axis with the head still, after which a side is a guess
+    the search should not be paid for; coverage counts a confused track as a miss
+    already, and this term asks for the side a turn told)."""
     cost = (1.0 - metrics["coverage"]) + false_weight * metrics["false_track_frac"]
-    fb = metrics["front_back_after_turn"]
+    fb = metrics["front_back_resolved"]
     if front_back_weight and math.isfinite(fb):
         cost += front_back_weight * fb
     return cost

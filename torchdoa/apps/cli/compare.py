@@ -79,8 +79,10 @@ def add_arguments(p) -> None:
                         "scored, never held out (repeatable)")
     p.add_argument("--front-back-weight", type=float, default=0.0,
                    help="--track-candidates: + this times the front-back confusion share after "
-                        "the first head turn in the folds' cost (recordings with REC.yaw.csv, "
-                        "e.g. --track-extra scenes; default 0, off, as optimize --method track)")
+                        "the first head turn, until the talker crosses the interaural axis with "
+                        "the head still (front_back_resolved), in the folds' cost (recordings "
+                        "with REC.yaw.csv, e.g. --track-extra scenes; default 0, off, as optimize "
+                        "--method track)")
     p.add_argument("--track-space", metavar="FILE",
                    help="--track-candidates: a [track] TOML table of the tracker's options to "
                         "search (ranges and birth_count, as configs/track_space.toml without "

@@ -39,7 +39,8 @@ def add_arguments(p) -> None:
                    help="track: the cost is (1 - coverage) + this times the false-track share")
     p.add_argument("--front-back-weight", type=float, default=0.0,
                    help="track: + this times the front-back confusion share after the first "
-                        "head turn (recordings with REC.yaw.csv; default 0, off)")
+                        "head turn, until the talker crosses the interaural axis with the head "
+                        "still (front_back_resolved; recordings with REC.yaw.csv; default 0, off)")
     p.add_argument("--train-extra", action="append", type=Path, metavar="DATASET",
                    help="track: recordings in every fold's training, never held out (e.g. "
                         "torchdoa simulate scenes with head turns, configs/simulate/"
@@ -501,7 +502,7 @@ def _track(args, recs, base, ds) -> int:
     report = {
         "method": "track", "n_evaluated": len(res.candidates), "wall_s": wall,
         "objective_name": f"track_cost (1 - coverage + {fw:g} * false_track_frac"
-                          + (f" + {bw:g} * front_back_after_turn)" if bw else ")"),
+                          + (f" + {bw:g} * front_back_resolved)" if bw else ")"),
         "false_weight": fw, "front_back_weight": bw,
         "best": {"params": params_record(best) | track_record(best),
                  "track_cost": weighted_cost(ins, weights, everyone, fw, bw)},
