@@ -209,6 +209,24 @@ def test_dataset_round_trips_with_yaw_motion_and_back_talkers(material, tmp_path
         assert fs == FS and audio.shape == (15 * FS, 2)
 
 
+def test_motion_bursts_keep_their_knots_in_order_up_to_the_end():
+    """A burst that would start within three ramps of the end is not started: its knots
+    would go back in time, and the dataset reader refuses such a REC.motion.csv. Gaps of
+    0.55 s and bursts of 0.8 s over 2 s put the second burst's start at 1.625 s, inside
+    the last three ramps of 0.15 s (a seed of front_back.toml hit this)."""
+    from torchdoa.simulation.sources import motion_envelope
+
+    env, knots = motion_envelope(2.0, 1000, np.random.default_rng(0), "bursts", burst_s=(0.8, 0.8),
+                                 gap_s=(0.55, 0.55))
+    times = [t for t, _ in knots]
+    assert times == sorted(times) and len(set(times)) == len(times)
+    assert times[-1] == 2.0 and len(knots) == 6  # the start, one burst's four knots, the end
+    for seed in range(200):
+        _, knots = motion_envelope(60.0, 100, np.random.default_rng(seed), "bursts")
+        times = np.array([t for t, _ in knots])
+        assert (np.diff(times) > 0).all(), seed
+
+
 def test_same_seed_same_dataset(material):
     cfg = SceneConfig.from_dict({"dataset": {"duration_s": 10.0},
                                  "conditions": [{"events": "simultaneous", "robot": "bursts"}]})

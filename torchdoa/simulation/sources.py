@@ -153,7 +153,9 @@ def motion_envelope(duration_s: float, sample_rate: int, rng: np.random.Generato
         raise ValueError(f"unknown motion mode {mode!r}: none, bursts or throughout")
     knots = [(0.0, 0.0)]
     t = float(rng.uniform(*gap_s)) / 2
-    while t + ramp_s * 2 < duration_s:
+    # a burst needs its two ramps and the ramp before the end: a later start would put
+    # its knots out of order
+    while t + ramp_s * 3 < duration_s:
         length = float(rng.uniform(*burst_s))
         end = min(t + length, duration_s - ramp_s)
         knots += [(t, 0.0), (t + ramp_s, 1.0), (end - ramp_s, 1.0), (end, 0.0)]
