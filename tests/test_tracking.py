@@ -481,13 +481,13 @@ def test_pt2_tracker_step_loads_without_torchdoa_and_gives_the_offline_track(tmp
     plain = replace(Params(), track_max_speed_deg_s=30.0, track_walk_deg_s=6.0)
     params = replace(plain, track_pause_birth_s=1.0, track_keep_side=0.5, track_confirm_s=2.0,
                      track_young_hold_s=0.5, track_coast_s=0.5, track_young_yield=1.0,
-                     track_revive_s=1.0)
+                     track_revive_s=1.0, track_still_walk_deg_s=2.0)
     path = tmp_path / "track.pt2"
     done = subprocess.run([sys.executable, "-m", "torchdoa", "export", "--track", "--format", "pt2",
                            "--track-max-speed", "30", "--track-walk", "6", "--track-pause-birth", "1",
                            "--track-keep-side", "0.5", "--track-confirm", "2",
                            "--track-young-hold", "0.5", "--track-coast", "0.5", "--track-young-yield", "1",
-                           "--track-revive", "1", "-o", str(path)],
+                           "--track-revive", "1", "--track-still-walk", "2", "-o", str(path)],
                           capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
     track = Pipeline(params).estimate(rec.audio)
@@ -790,6 +790,55 @@ def test_a_dropped_young_track_revives_on_a_frame_it_expects():
     assert torch.allclose(scripted_rows(p, t, meas, w, valid, yaw), on, equal_nan=True)
     with pytest.raises(ValueError, match="track_revive_s"):
         replace(Params(), track_revive_s=-1.0)
+
+
+def test_a_still_mode_keeps_the_side_a_head_turn_told():
+    """A talker standing behind the head at -149 deg (world); the head turns to -42 deg
+    (3.0-3.6 s, no frames during it), after which the talker sits at -107 deg, 17 deg
+    behind the axis, and the frames read -73 (the mirror). With one random walk of 12
+    deg per sqrt(s) the belief has spread so far in the 0.8 s without frames that the
+    frames after the turn start a new track that knows no side (p_front 0.5
+    throughout); with a still mode (``still_walk_deg_s`` 3) the track keeps the frame,
+    the product of the frames before and after the turn puts it behind the head, and it
+    stays there for the 8 s of identical frames. A walker at 20 deg/s with the head still
+    is followed within 6 deg either way (the moving row follows). Scripted too."""
+    n = 120
+    t = torch.arange(n, dtype=torch.float64) * DT
+    yaw_deg = torch.where(t < 3.0, torch.zeros_like(t),
+                          torch.where(t < 3.6, -70.0 * (t - 3.0), torch.full_like(t, -42.0)))
+    g = torch.Generator().manual_seed(4)
+    meas = frontal(-149.0 - yaw_deg + 2.0 * torch.randn(n, generator=g, dtype=torch.float64))
+    valid = (t < 3.0) | (t >= 3.8)
+    w = torch.full((n,), 0.8, dtype=torch.float64)
+    yaw = torch.deg2rad(yaw_deg)
+    opts = dict(speeds=2, birth_count=3, hold_s=5.0)
+    off = run_tracker(t, meas, w, valid, yaw, **opts)
+    on = run_tracker(t, meas, w, valid, yaw, still_walk_deg_s=3.0, **opts)
+    after = t >= 3.8
+    # without it the turn's evidence is lost: three frames later a new track, no side
+    late = t >= 4.0
+    assert off[late, 2].unique().tolist() == [2.0] and (off[late, 3] - 0.5).abs().max() < 0.05
+    assert on[:, 2].max() == 1 and on[after, 3].max() < 0.02
+    assert err_deg(on[after, 0], -107.0).abs().max() < 5.0
+    # the walker, followed by the moving row
+    truth = 20.0 * t.clamp(max=5.0)
+    walk_meas = frontal(truth + 2.0 * torch.randn(n, generator=g, dtype=torch.float64))
+    everywhere, still_head = torch.ones(n, dtype=torch.bool), torch.zeros(n, dtype=torch.float64)
+    for sw in (0.0, 3.0):
+        out = run_tracker(t, walk_meas, w, everywhere, still_head, still_walk_deg_s=sw, **opts)
+        assert err_deg(out[5:45, 0], truth[5:45]).abs().max() < 6.0
+    # the module picks the two rows itself, and the scripted stream gives the same rows
+    from dataclasses import replace
+
+    from torchdoa.core.tracking import belief_speeds
+    from torchdoa.io.config import Params
+
+    p = replace(Params(), track_birth_count=3, track_hold_s=5.0, track_min_weight=0.3,
+                track_still_walk_deg_s=3.0)
+    assert belief_speeds(p) == 2 and belief_speeds(replace(p, track_still_walk_deg_s=0.0)) == 1
+    assert torch.allclose(scripted_rows(p, t, meas, w, valid, yaw), on, equal_nan=True)
+    with pytest.raises(ValueError, match="track_still_walk_deg_s"):
+        replace(Params(), track_still_walk_deg_s=-1.0)
 
 
 def test_coast_holds_a_walker_where_they_stopped_talking():

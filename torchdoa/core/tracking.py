@@ -32,8 +32,7 @@ class TalkerTracker(nn.Module):
         super().__init__()
         self.bins = bins
         self.birth_count = int(params.track_birth_count)
-        # one speed is a random walk alone: no need to keep the others
-        self.speeds = int(params.track_speeds) if params.track_max_speed_deg_s > 0 else 1
+        self.speeds = belief_speeds(params)
         self.register_buffer("grid", bin_centres(bins), persistent=False)
         # the options as 0-dim tensors, as the functional takes them (batched in the search)
         opts = tracker_options(params)
@@ -48,8 +47,18 @@ class TalkerTracker(nn.Module):
         o = self.options
         state, out = track_step(state, time_s, head_az, weight, valid, yaw, self.grid,
                                 o[0], o[1], o[2], o[3], o[4], o[5], o[6], o[7], o[8], o[9], o[10], o[11],
-                                o[12], o[13], o[14], o[15], o[16], o[17], o[18], o[19])
+                                o[12], o[13], o[14], o[15], o[16], o[17], o[18], o[19], o[20])
         return out, state
+
+
+def belief_speeds(params: Params) -> int:
+    """The rows of the tracker's belief for ``params``: ``track_speeds`` with the
+    constant-velocity model (``track_max_speed_deg_s`` > 0); else 2 with a still mode
+    (``track_still_walk_deg_s`` > 0: a moving row and a still one, both of speed 0); else 1,
+    a random walk alone, which needs no other row."""
+    if params.track_max_speed_deg_s > 0:
+        return int(params.track_speeds)
+    return 2 if params.track_still_walk_deg_s > 0 else 1
 
 
 def tracker_options(params: Params) -> Dict[str, Tensor]:

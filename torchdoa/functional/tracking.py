@@ -9,7 +9,10 @@ one. The belief is kept per talker speed too (``speeds`` angular speeds up to
 ``max_speed_deg_s``, a constant-velocity model on the grid: a walking talker keeps
 moving between measurements); between measurements each speed's share moves by its speed
 and diffuses (a random walk of ``walk_deg_s`` degrees per square-root second), and the
-speeds mix with time constant ``speed_tc_s``. A measurement multiplies it by the mixture
+speeds mix with time constant ``speed_tc_s``. With ``still_walk_deg_s`` the speed-0 row is
+a talker standing still, whose random walk is that instead (two modes, still and moving,
+mixed as the speeds are: the interacting-multiple-model idea on the grid). A measurement
+multiplies it by the mixture
 ``floor + w (vM(a + yaw) + vM(180 - a + yaw)) / 2`` of von Mises densities of
 concentration ``1 / meas_std^2``, weighted by the measurement's weight ``w`` (its
 confidence). A measurement that the track's belief does not expect (its predicted
@@ -72,13 +75,13 @@ def both_hypotheses(grid: Tensor, head_az: Tensor, yaw: Tensor, kappa: Tensor) -
 
 def predict(belief: Tensor, sigma: Tensor, shift: Tensor) -> Tensor:
     """Circular convolution of ``belief (..., speeds, bins)`` with a wrapped Gaussian of
-    standard deviation ``sigma (...)`` rad (the random walk over ``dt``) centred at
+    standard deviation ``sigma (..., speeds)`` rad (each row's random walk over ``dt``) centred at
     ``shift (..., speeds)`` rad (each speed's motion over ``dt``), by FFT: the shift is a
     phase ramp, so it is exact for any fraction of a bin."""
     bins = belief.shape[-1]
     k = torch.fft.rfftfreq(bins, 1.0 / bins, dtype=belief.dtype)
     # characteristic function of the wrapped normal at integer frequencies
-    gain = torch.exp(-0.5 * (k * sigma.unsqueeze(-1).unsqueeze(-1)) ** 2)
+    gain = torch.exp(-0.5 * (k * sigma.unsqueeze(-1)) ** 2)
     phase = torch.polar(gain, -k * shift.unsqueeze(-1))
     out = torch.fft.irfft(torch.fft.rfft(belief, dim=-1) * phase, bins, dim=-1)
     out = out.clamp(min=0.0)
@@ -161,7 +164,7 @@ def _agree(head: Tensor, yaw: Tensor, times: Tensor, now_s: Tensor, window_s: Te
 TRACK_OPTIONS = ["walk_deg_s", "meas_std_deg", "gate", "birth_window_s", "birth_gate_deg",
                  "min_weight", "hold_s", "max_speed_deg_s", "speed_tc_s", "ego_tc_s", "ego_suppress",
                  "memory", "weight_power", "pause_birth_s", "keep_side", "confirm_s", "young_hold_s",
-                 "coast_s", "young_yield", "revive_s"]
+                 "coast_s", "young_yield", "revive_s", "still_walk_deg_s"]
 
 
 def track_step(state: List[Tensor], time_s: Tensor, head_az: Tensor, weight: Tensor, valid: Tensor,
@@ -170,7 +173,7 @@ def track_step(state: List[Tensor], time_s: Tensor, head_az: Tensor, weight: Ten
                max_speed_deg_s: Tensor, speed_tc_s: Tensor, ego_tc_s: Tensor, ego_suppress: Tensor,
                memory: Tensor, weight_power: Tensor, pause_birth_s: Tensor, keep_side: Tensor,
                confirm_s: Tensor, young_hold_s: Tensor, coast_s: Tensor, young_yield: Tensor,
-               revive_s: Tensor, floor: float = 0.02,
+               revive_s: Tensor, still_walk_deg_s: Tensor, floor: float = 0.02,
                ambiguous: float = 0.2, turn_deg: float = 20.0) -> Tuple[List[Tensor], Tensor]:
     """One frame of the tracker.
 
@@ -234,6 +237,13 @@ def track_step(state: List[Tensor], time_s: Tensor, head_az: Tensor, weight: Ten
             confirmed, not a string of young ones each dropped between frames; the
             dropped time stays inactive, so a burst that does not recur costs nothing
             more. 0 (the default): off.
+            ``still_walk_deg_s``: where > 0, the belief's speed-0 row (the middle one of
+            :func:`speed_grid`; with two rows of speed 0, the second) is a talker standing
+            still, whose random walk is this instead of ``walk_deg_s``, and the speeds
+            mix with it as they mix with each other: a talker who stands still is
+            followed by a belief that stays put, so the front-back odds a head turn gave
+            do not leak across the interaural axis where the two hypotheses lie close,
+            while the other rows follow a walker. 0 (the default): off.
 
     Returns:
         The new state, and ``(..., 6)`` outputs in :data:`TRACK_COLUMNS` order (degrees;
@@ -256,7 +266,13 @@ def track_step(state: List[Tensor], time_s: Tensor, head_az: Tensor, weight: Ten
     # the share of the interval the talker is taken to keep walking
     coast = coast_s.to(dtype)
     moving = torch.where(coast > 0, (torch.minimum(t, last_s + coast) - now_s).clamp(min=0.0), dt)
-    belief = predict(belief, torch.deg2rad(walk_deg_s) * torch.sqrt(dt), velocity * moving.unsqueeze(-1))
+    # each row's random walk over the interval: the still row's its own where there is one
+    walk = (torch.deg2rad(walk_deg_s.to(dtype)) * torch.sqrt(dt)).unsqueeze(-1)
+    walk = walk * torch.ones(speeds, dtype=dtype)
+    still_row = torch.arange(speeds) == speeds // 2
+    still = (torch.deg2rad(still_walk_deg_s.to(dtype)) * torch.sqrt(dt)).unsqueeze(-1)
+    walk = torch.where(still_row & (still_walk_deg_s > 0).unsqueeze(-1), still, walk)
+    belief = predict(belief, walk, velocity * moving.unsqueeze(-1))
     if speeds > 1:
         keep = torch.exp(-dt / speed_tc_s).unsqueeze(-1).unsqueeze(-1)
         belief = keep * belief + (1.0 - keep) * belief.mean(-2, keepdim=True)
@@ -339,7 +355,7 @@ DEFAULT_OPTIONS = {"walk_deg_s": 12.0, "meas_std_deg": 8.0, "gate": 3.0, "birth_
                    "max_speed_deg_s": 0.0, "speed_tc_s": 2.0, "ego_tc_s": 30.0, "ego_suppress": 0.0,
                    "memory": 0.0, "weight_power": 1.0, "pause_birth_s": 0.0,
                    "keep_side": 0.0, "confirm_s": 0.0, "young_hold_s": 1.0, "coast_s": 0.0,
-                   "young_yield": 0.0, "revive_s": 0.0}
+                   "young_yield": 0.0, "revive_s": 0.0, "still_walk_deg_s": 0.0}
 
 
 def run_tracker(times: Tensor, head_az: Tensor, weight: Tensor, valid: Tensor, yaw: Tensor,

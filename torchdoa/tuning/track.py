@@ -223,9 +223,11 @@ def _track_inputs(tracks, recs):
 def _groups(candidates: Sequence[Params], batch: int, by_framing: bool = True):
     """The candidates' indices in chunks of ``batch`` that step together: one selector
     and framing (``by_framing``), birth count and number of speeds each."""
+    from ..core.tracking import belief_speeds
+
     groups: Dict[tuple, List[int]] = {}
     for i, p in enumerate(candidates):
-        speeds = p.track_speeds if p.track_max_speed_deg_s > 0 else 1
+        speeds = belief_speeds(p)
         key = ((p.voice, p.frame_s, p.step) if by_framing else ()) + (p.track_birth_count, speeds)
         groups.setdefault(key, []).append(i)
     return [(key, idx[j:j + batch]) for key, idx in sorted(groups.items())

@@ -110,6 +110,10 @@ PARAM_FLAGS = {
     "--track-revive": ("track_revive_s", float, "--track: where > 0, a dropped track (a young one "
                        "after --track-young-hold) revives with its id and age on a frame it expects "
                        "within this many seconds of its last (default 0: off)"),
+    "--track-still-walk": ("track_still_walk_deg_s", float, "--track: where > 0, the belief keeps a "
+                           "still mode whose random walk is this (deg per sqrt(s)) beside the moving "
+                           "ones of --track-walk, so a talker standing still keeps the side a head "
+                           "turn told (default 0: off)"),
     "--track-keep-side": ("track_keep_side", float, "--track: in [0, 1), the share of a new "
                           "track's prior that keeps the old track's front/back odds (a talker "
                           "who moves between turns keeps the side a head turn told apart)"),
