@@ -5,6 +5,7 @@ import math
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 import torch
 
@@ -839,6 +840,44 @@ def test_a_still_mode_keeps_the_side_a_head_turn_told():
     assert torch.allclose(scripted_rows(p, t, meas, w, valid, yaw), on, equal_nan=True)
     with pytest.raises(ValueError, match="track_still_walk_deg_s"):
         replace(Params(), track_still_walk_deg_s=-1.0)
+
+
+def test_track_figure_draws_p_front_beside_the_labels_side_and_the_yaw(tmp_path):
+    """The track plot's lower panel holds the tracker's ``p_front`` (NaN while no track
+    is active), the labels' side of the talker at the speech frames (1 in front, 0
+    behind) and the head's yaw; ``estimate --track --plot`` writes it."""
+    from torchdoa.core.pipeline import Pipeline
+    from torchdoa.core.tracking import recording_track
+    from torchdoa.io.config import Params
+    from torchdoa.io.dataset import example_path, load_dataset
+    from torchdoa.io.plots import track_figure
+
+    ds = load_dataset(example_path())
+    rec = ds.recordings[0]
+    params = Params(ear_distance_m=ds.ear_distance_m)
+    track = Pipeline(params).estimate(rec.audio)
+    cols = recording_track(track, rec, params)
+    yaw = torch.linspace(0.0, 30.0, len(track), dtype=torch.float64)
+    fig = track_figure(track, rec.labels, talker=cols, yaw_deg=yaw)
+    top, low, yaw_ax = fig.axes
+    lines = {ln.get_label(): ln for ln in low.get_lines()}
+    got = lines["p_front (track)"].get_ydata()
+    want = torch.where(cols[:, 4] > 0, cols[:, 3], torch.full_like(cols[:, 3], math.nan)).numpy()
+    assert np.allclose(got, want, equal_nan=True) and np.isfinite(got).any()
+    speech, truth = rec.labels.frames(track.times.double())
+    side = lines["talker in front (labels)"].get_ydata()
+    assert np.array_equal(side, (truth.abs() < math.pi / 2).double().numpy()[speech.numpy().astype(bool)])
+    assert np.allclose(yaw_ax.get_lines()[0].get_ydata(), yaw.numpy())
+    import matplotlib.pyplot as plt
+
+    plt.close(fig)
+    png = tmp_path / "t.png"
+    audio = str(example_path() / f"{rec.id}.flac")
+    done = subprocess.run([sys.executable, "-m", "torchdoa", "estimate", audio,
+                           "--track", "--plot", str(png), "--out", str(tmp_path / "t.csv")],
+                          capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert png.stat().st_size > 10000
 
 
 def test_coast_holds_a_walker_where_they_stopped_talking():

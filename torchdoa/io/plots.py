@@ -1,7 +1,9 @@
 """Figures: a track like the paper's Fig. 14 to 16 (more figures in ``search``)."""
+import math
 from pathlib import Path
 from typing import Optional, Union
 
+import numpy as np
 import torch
 
 from .dataset import Labels
@@ -41,13 +43,27 @@ def _frame_step_figure(plt, contour, label: str, title: str):
 
 
 def plot_track(track, path: Union[str, Path], labels: Optional[Labels] = None,
-               title: str = "", talker=None) -> Path:
+               title: str = "", talker=None, yaw_deg=None) -> Path:
+    """Write :func:`track_figure` to ``path`` (PNG)."""
+    return _save(track_figure(track, labels, title, talker, yaw_deg), path, 110)
+
+
+def track_figure(track, labels: Optional[Labels] = None, title: str = "", talker=None, yaw_deg=None):
     """Estimated azimuth over time: good frames as dots, the other frames faint,
     labelled speech periods shaded, the ground truth as a dotted line; with ``talker``
-    (the tracker's ``(frames, 5)`` columns) its track and +-2 std band too, over the
-    full circle."""
+    (the tracker's ``(frames, 6)`` columns) its track and +-2 std band too, over the
+    full circle, and a panel below with its front probability ``p_front`` (where the
+    labels say, dots at 1 for a talker in front and 0 behind, so a confusion is a line
+    far from its dots) and, with ``yaw_deg (frames,)``, the head's yaw: front and back
+    are told apart by the turns, so the panel shows when and how far. A matplotlib
+    figure."""
     plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(10, 3.6))
+    if talker is not None and len(talker):
+        fig, (ax, low) = plt.subplots(2, 1, figsize=(10, 5.0), sharex=True,
+                                      gridspec_kw={"height_ratios": [3, 1.2]})
+    else:
+        fig, ax = plt.subplots(figsize=(10, 3.6))
+        low = None
     t = track.times.double().numpy()
     az = torch.rad2deg(track.azimuth.double()).numpy()
     good = track.good.numpy().astype(bool)
@@ -61,7 +77,7 @@ def plot_track(track, path: Union[str, Path], labels: Optional[Labels] = None,
     ax.plot(t[good], az[good], "o", color="tab:blue", ms=4, label="good frames (DOA)")
     full = talker is not None or (labels is not None and len(labels)
                                   and float(labels.azimuth_start_deg.abs().max()) > 90)
-    if talker is not None and len(talker):
+    if low is not None:
         tc = talker.double().numpy()
         # break the line where the track wraps around +-180 or is inactive
         a = tc[:, 0].copy()
@@ -69,7 +85,27 @@ def plot_track(track, path: Union[str, Path], labels: Optional[Labels] = None,
         ax.plot(t, a, "-", color="tab:red", lw=1.6, label="talker track")
         ax.fill_between(t, tc[:, 0] - 2 * tc[:, 1], tc[:, 0] + 2 * tc[:, 1], color="tab:red", alpha=0.15,
                         lw=0, label="track +-2 std")
-    ax.set_xlabel("time (s)")
+        p_front = np.where(tc[:, 4] > 0, tc[:, 3], np.nan)  # none while no track is active
+        low.plot(t, p_front, "-", color="tab:red", lw=1.4, label="p_front (track)")
+        low.axhline(0.5, color="0.5", lw=0.8, ls="--")
+        if labels is not None and len(labels):
+            speech, truth = labels.frames(track.times.double())
+            sp = speech.numpy().astype(bool)
+            front = (truth.abs() < math.pi / 2).double().numpy()
+            low.plot(t[sp], front[sp], ".", color="k", ms=2.5, label="talker in front (labels)")
+        low.set_ylim(-0.05, 1.05)
+        low.set_ylabel("p_front")
+        low.grid(alpha=0.3)
+        if yaw_deg is not None:
+            yaw_ax = low.twinx()
+            yaw_ax.plot(t, np.asarray(yaw_deg, dtype=float), "-", color="tab:purple", lw=1.0,
+                        label="head yaw")
+            yaw_ax.set_ylabel("yaw (deg)", color="tab:purple")
+            yaw_ax.legend(loc="lower right", fontsize=7)
+        low.legend(loc="upper right", fontsize=7, ncol=2)
+        low.set_xlabel("time (s)")
+    else:
+        ax.set_xlabel("time (s)")
     ax.set_ylabel("azimuth (deg, + = left)")
     ax.set_ylim(*((-185, 185) if full else (-95, 95)))
     ax.set_xlim(0, max(float(t[-1]) if len(t) else 1.0, 1.0))
@@ -77,7 +113,7 @@ def plot_track(track, path: Union[str, Path], labels: Optional[Labels] = None,
     ax.legend(loc="upper right", fontsize=7, ncol=4)
     if title:
         ax.set_title(title)
-    return _save(fig, path, 110)
+    return fig
 
 
 def plot_grid(res, folder: Union[str, Path], objective: str = "joint_reg") -> list:

@@ -14,7 +14,8 @@ def add_arguments(p) -> None:
     p.add_argument("recording", type=Path)
     p.add_argument("--labels", type=Path, help="label CSV: score the track, draw the truth")
     p.add_argument("--out", type=Path, help="track CSV (default: standard output)")
-    p.add_argument("--plot", type=Path, help="PNG like the paper's Fig. 14")
+    p.add_argument("--plot", type=Path, help="PNG like the paper's Fig. 14 (with --track: the track "
+                   "and its band, and a panel of p_front and the head's yaw)")
     p.add_argument("--resample", type=int, help="resample the recording to this rate")
     p.add_argument("--track", action="store_true",
                    help="add the talker tracker's columns (track_azimuth_deg, track_std_deg, "
@@ -54,6 +55,7 @@ def run(args) -> int:
     if args.plot:
         from ...io.plots import plot_track
 
-        plot_track(track, args.plot, labels, title=Path(args.recording).name, talker=talker)
+        plot_track(track, args.plot, labels, title=Path(args.recording).name, talker=talker,
+                   yaw_deg=None if talker is None or yaw is None else yaw)
         print(f"wrote {args.plot}", file=sys.stderr)
     return 0

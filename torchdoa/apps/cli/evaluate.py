@@ -60,9 +60,11 @@ def run(args) -> int:
         from ...io.plots import plot_track
 
         for i, (rec, track) in enumerate(zip(recs, ev.tracks, strict=True)):
+            yaw = getattr(rec, "yaw", None)
             path = plot_track(track, Path(args.plot_dir) / f"{rec.id}.png", rec.labels,
                               title=f"{ds.name} {rec.id}",
-                              talker=None if tracked is None else tracked[0][i])
+                              talker=None if tracked is None else tracked[0][i],
+                              yaw_deg=None if yaw is None else yaw.at(track.times))
             print(f"wrote {path}", file=sys.stderr)
     return 0
 
