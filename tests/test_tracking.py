@@ -600,6 +600,19 @@ def scripted_rows(params, t, meas, w, valid, yaw):
     return torch.stack(rows)
 
 
+def scripted_rows_and_bound(params, stream, want, option):
+    """The scripted single-stream tracker of ``params`` gives ``want`` over ``stream``
+    (times, measurements, weights, valid flags, yaw), and ``Params`` refuses a negative
+    ``option``, naming it: the tail of every option's test."""
+    from dataclasses import replace
+
+    from torchdoa.io.config import Params
+
+    assert torch.allclose(scripted_rows(params, *stream), want, equal_nan=True)
+    with pytest.raises(ValueError, match=option):
+        replace(Params(), **{option: -1.0})
+
+
 def pause_stream():
     """A talker at 30 deg (0-1.9 s) with one stray frame at -60 deg mid-turn (1.0 s) and
     one at 80 deg at the turn's end (1.9 s); 2 s without a measurement; then the talker
@@ -709,9 +722,7 @@ def test_a_young_track_is_held_for_the_young_hold_and_a_confirmed_one_for_the_ho
 
     p = replace(Params(), track_birth_count=3, track_hold_s=5.0, track_confirm_s=1.5,
                 track_young_hold_s=0.45)
-    assert torch.allclose(scripted_rows(p, t, meas, w, valid, yaw), on, equal_nan=True)
-    with pytest.raises(ValueError, match="track_young_hold_s"):
-        replace(Params(), track_young_hold_s=-1.0)
+    scripted_rows_and_bound(p, (t, meas, w, valid, yaw), on, "track_young_hold_s")
 
 
 def test_a_young_track_yields_to_the_next_turns_first_frame():
@@ -749,9 +760,7 @@ def test_a_young_track_yields_to_the_next_turns_first_frame():
 
     p = replace(Params(), track_birth_count=3, track_hold_s=5.0, track_confirm_s=1.5,
                 track_young_hold_s=2.0, track_pause_birth_s=1.0, track_young_yield=1.0)
-    assert torch.allclose(scripted_rows(p, t, meas, w, valid, yaw), on, equal_nan=True)
-    with pytest.raises(ValueError, match="track_young_yield"):
-        replace(Params(), track_young_yield=-1.0)
+    scripted_rows_and_bound(p, (t, meas, w, valid, yaw), on, "track_young_yield")
 
 
 def test_a_dropped_young_track_revives_on_a_frame_it_expects():
@@ -788,9 +797,7 @@ def test_a_dropped_young_track_revives_on_a_frame_it_expects():
 
     p = replace(Params(), track_birth_count=3, track_hold_s=5.0, track_confirm_s=1.5,
                 track_young_hold_s=0.5, track_pause_birth_s=0.8, track_revive_s=1.5)
-    assert torch.allclose(scripted_rows(p, t, meas, w, valid, yaw), on, equal_nan=True)
-    with pytest.raises(ValueError, match="track_revive_s"):
-        replace(Params(), track_revive_s=-1.0)
+    scripted_rows_and_bound(p, (t, meas, w, valid, yaw), on, "track_revive_s")
 
 
 def test_a_still_mode_keeps_the_side_a_head_turn_told():
@@ -837,9 +844,7 @@ def test_a_still_mode_keeps_the_side_a_head_turn_told():
     p = replace(Params(), track_birth_count=3, track_hold_s=5.0, track_min_weight=0.3,
                 track_still_walk_deg_s=3.0)
     assert belief_speeds(p) == 2 and belief_speeds(replace(p, track_still_walk_deg_s=0.0)) == 1
-    assert torch.allclose(scripted_rows(p, t, meas, w, valid, yaw), on, equal_nan=True)
-    with pytest.raises(ValueError, match="track_still_walk_deg_s"):
-        replace(Params(), track_still_walk_deg_s=-1.0)
+    scripted_rows_and_bound(p, (t, meas, w, valid, yaw), on, "track_still_walk_deg_s")
 
 
 def test_track_figure_draws_p_front_beside_the_labels_side_and_the_yaw(tmp_path):
@@ -910,6 +915,4 @@ def test_coast_holds_a_walker_where_they_stopped_talking():
     assert (held[34:, 0] - held[34, 0]).abs().max() < 0.5
     p = replace(Params(), track_max_speed_deg_s=30.0, track_speed_tc_s=10.0, track_walk_deg_s=2.0,
                 track_coast_s=0.3)
-    assert torch.allclose(scripted_rows(p, t, meas, w, valid, yaw), held, equal_nan=True)
-    with pytest.raises(ValueError, match="track_coast_s"):
-        replace(Params(), track_coast_s=-1.0)
+    scripted_rows_and_bound(p, (t, meas, w, valid, yaw), held, "track_coast_s")

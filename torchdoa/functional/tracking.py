@@ -266,12 +266,12 @@ def track_step(state: List[Tensor], time_s: Tensor, head_az: Tensor, weight: Ten
     # the share of the interval the talker is taken to keep walking
     coast = coast_s.to(dtype)
     moving = torch.where(coast > 0, (torch.minimum(t, last_s + coast) - now_s).clamp(min=0.0), dt)
-    # each row's random walk over the interval: the still row's its own where there is one
-    walk = (torch.deg2rad(walk_deg_s.to(dtype)) * torch.sqrt(dt)).unsqueeze(-1)
-    walk = walk * torch.ones(speeds, dtype=dtype)
-    still_row = torch.arange(speeds) == speeds // 2
-    still = (torch.deg2rad(still_walk_deg_s.to(dtype)) * torch.sqrt(dt)).unsqueeze(-1)
-    walk = torch.where(still_row & (still_walk_deg_s > 0).unsqueeze(-1), still, walk)
+    # each row's random walk over the interval (..., speeds): the still row's its own
+    # where there is one
+    root = torch.sqrt(dt)
+    still_row = (torch.arange(speeds) == speeds // 2) & (still_walk_deg_s > 0).unsqueeze(-1)
+    walk = torch.where(still_row, (torch.deg2rad(still_walk_deg_s.to(dtype)) * root).unsqueeze(-1),
+                       (torch.deg2rad(walk_deg_s.to(dtype)) * root).unsqueeze(-1))
     belief = predict(belief, walk, velocity * moving.unsqueeze(-1))
     if speeds > 1:
         keep = torch.exp(-dt / speed_tc_s).unsqueeze(-1).unsqueeze(-1)

@@ -31,7 +31,7 @@ def run(args) -> int:
     params = resolve_params(args)
     track = Pipeline(params, rate).estimate(audio)
     labels = read_labels(args.labels) if args.labels else None
-    talker = None
+    talker = yaw = None
     if args.track or params.track:
         from ...core.tracking import TRACK_COLUMNS, recording_track
 
@@ -56,6 +56,6 @@ def run(args) -> int:
         from ...io.plots import plot_track
 
         plot_track(track, args.plot, labels, title=Path(args.recording).name, talker=talker,
-                   yaw_deg=None if talker is None or yaw is None else yaw)
+                   yaw_deg=yaw)
         print(f"wrote {args.plot}", file=sys.stderr)
     return 0
