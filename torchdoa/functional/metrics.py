@@ -483,12 +483,14 @@ def track_metrics(times: Tensor, track_azimuth_deg: Tensor, active: Tensor, spee
     outside = sp & ((truth.abs() < lo) | (truth.abs() > hi))  # speech outside the band
     confused = on & outside & (wrap_angle(est - mirror_azimuth(truth)).abs() < err)
     fb = float(confused.sum()) / max(int(outside.sum()), 1)
-    fb_turn = math.nan
-    if after_turn is not None and bool((outside & after_turn).any()):
-        fb_turn = float((confused & after_turn).sum()) / int((outside & after_turn).sum())
-    fb_resolved = math.nan
-    if resolved is not None and bool((outside & resolved).any()):
-        fb_resolved = float((confused & resolved).sum()) / int((outside & resolved).sum())
+
+    def confused_share(among: Optional[Tensor]) -> float:
+        """The confused share of the counted speech frames ``among`` selects (NaN: none)."""
+        if among is None or not bool((outside & among).any()):
+            return math.nan
+        return float((confused & among).sum()) / int((outside & among).sum())
+
+    fb_turn, fb_resolved = confused_share(after_turn), confused_share(resolved)
     return {"rmse_deg": rmse, "coverage": coverage, "false_track_frac": false_frac,
             "onset_to_track_s": onset, "front_back_confusion": fb, "front_back_after_turn": fb_turn,
             "front_back_resolved": fb_resolved,
