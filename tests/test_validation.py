@@ -153,13 +153,16 @@ def test_grid_cross_validation_equals_a_loop_over_folds(example, min_f1, min_rec
     assert (p.low, p.high) == tuple(round(x, 10) for x in pairs[j])
 
 
+# Thresholds where the default rule (a recall floor of 0.7, pairs smoothed over 2 grid
+# steps) admits 4 of the 16 configurations on the example data: with Table 2's low
+# thresholds from 1.0 it admits none, and there is no best to check.
 SMALL_SPACE = """[grid]
 voice = ["srmr", "po"]
 timing = ["phat", "scot"]
 frame_s = {min = 0.2, max = 0.3, step = 0.1}
 step = {min = 0.5, max = 1.0, step = 0.5}
-low = {min = 1.0, max = 2.0, step = 0.5}
-high = {min = 2.0, max = 5.0, step = 1.5}
+low = {min = 0.0, max = 0.5, step = 0.25}
+high = {min = 2.0, max = 8.0, step = 3.0}
 """
 
 
@@ -371,3 +374,45 @@ def test_smooth_framing_ranks_the_cross_validated_grid_by_the_neighbour_means(ex
             or not torch.equal(nested["choice"], plain.nested("joint")["choice"]))
     with pytest.raises(ValueError, match="folds"):
         grid_search(recs, space, base, progress=False, smooth_framing=1)
+
+
+def test_a_search_with_no_admissible_configuration_names_none(example, tmp_path, capsys):
+    """An F1 floor no threshold pair reaches leaves every configuration at +inf: there is
+    no best configuration, and the search says so instead of taking the grid's first."""
+    from torchdoa.cli import main
+
+    recs = example.split("all")
+    space = SearchSpace(voice=("srmr",), timing=("phat",), frame_s=(0.2, 0.3, 0.1),
+                        step=(0.5, 0.5, 0.5), low=(1.0, 2.0, 0.5), high=(2.0, 5.0, 1.5))
+    base = Params(ear_distance_m=example.ear_distance_m)
+    res = grid_search(recs, space, base, progress=False, folds=parse_validate("loo", len(recs)),
+                      min_f1=1.01)
+    assert not bool(torch.isfinite(res.best["joint"]).any())
+    for held_out in (False, True):
+        with pytest.raises(ValueError, match="no configuration of the grid"):
+            res.best_index("joint", held_out=held_out)
+    space_file = tmp_path / "space.toml"
+    space_file.write_text(SMALL_SPACE)
+    assert main(["optimize", "--split", "all", "--method", "grid", "--space", str(space_file),
+                 "--objective", "joint", "--no-progress", "--min-f1", "1.01"]) == 2
+    assert "no configuration of the grid" in capsys.readouterr().err
+
+
+def test_nested_fold_without_an_admissible_configuration_fails(example):
+    """An outer fold whose inner search admits no configuration (every inner value
+    +inf, set by hand here on fold 0) has no choice: the nested objectives are +inf and
+    the fold is named, where argmin would have taken the first configuration."""
+    recs = example.split("all")
+    space = SearchSpace(voice=("srmr", "po"), timing=("phat",), frame_s=(0.2, 0.3, 0.1),
+                        step=(0.5, 0.5, 0.5), low=(1.0, 2.0, 0.5), high=(2.0, 5.0, 1.5))
+    base = Params(ear_distance_m=example.ear_distance_m)
+    res = grid_search(recs, space, base, dtype=torch.float64, progress=False,
+                      folds=parse_validate("loo", len(recs)), nested=True)
+    ok = res.nested("joint")
+    assert ok["failed_folds"] == [] and math.isfinite(float(ok["joint"]))
+    res.inner["joint"][..., 0] = math.inf
+    bad = res.nested("joint")
+    assert bad["failed_folds"] == [0]
+    assert all(math.isinf(float(bad[k])) for k in ("joint", "classification", "doa", "joint_reg"))
+    # the other folds' choices are those they made before
+    assert torch.equal(bad["choice"][1:], ok["choice"][1:])

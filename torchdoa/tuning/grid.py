@@ -74,8 +74,11 @@ class GridResult:
 
         Returns the objectives over the held-out recordings (``joint_reg`` with the
         sigma-weighted mean of the chosen frame sizes), their ``counts``, ``choice``
-        ``(folds, 4)`` (each fold's ``v, t, f, s``), ``pairs`` ``(folds,)`` and
-        ``recordings``.
+        ``(folds, 4)`` (each fold's ``v, t, f, s``), ``pairs`` ``(folds,)``,
+        ``recordings`` and ``failed_folds``: the outer folds whose inner search found no
+        configuration with an admissible pair (every inner value ``+inf``: the F1 or
+        recall floor out of reach on every configuration); with any, the objectives are
+        ``+inf``, as a configuration's are where a fold admits no pair.
         """
         from .validation import nested_choice
 
@@ -83,6 +86,9 @@ class GridResult:
         inner = framing_mean(self.inner[objective], self.smooth_framing).reshape(-1, len(self.folds))
         outer = {k: v.reshape(-1, v.size(-1)) for k, v in self.outer_counts[objective].items()}
         held = nested_choice(inner, outer, self.folds)
+        # A fold whose inner search admits no configuration has no choice (argmin's
+        # first index is no choice): the procedure fails there.
+        failed = [f for f in range(len(self.folds)) if not bool(torch.isfinite(inner[:, f]).any())]
         choice = torch.stack(torch.unravel_index(held["choice"], shape), -1)
         owner = {i: f for f, members in enumerate(self.folds) for i in members}
         recs = held["recordings"].tolist()
@@ -93,14 +99,26 @@ class GridResult:
                                      w, float((w * frame).sum() / w.sum()), lam)
         pairs = torch.stack([self.held_out_pair[objective][tuple(c.tolist()) + (f,)]
                              for f, c in enumerate(choice)])
-        res.update(counts=held, choice=choice, pairs=pairs, recordings=held["recordings"])
+        if failed:
+            for o in OBJECTIVES:
+                res[o] = torch.full_like(res[o], math.inf)
+        res.update(counts=held, choice=choice, pairs=pairs, recordings=held["recordings"],
+                   failed_folds=failed)
         return res
 
     def best_index(self, objective: str, held_out: bool = False) -> tuple:
         """``(v, t, f, s)`` of the best configuration: by the in-sample value, or by
-        the cross-validated one (``held_out``; its framing mean with ``smooth_framing``)."""
+        the cross-validated one (``held_out``; its framing mean with ``smooth_framing``).
+        Raises ``ValueError`` where no configuration has a finite value (there is no
+        best to name)."""
         arr = (framing_mean(self.held_out[objective], self.smooth_framing) if held_out
                else self.best[objective])
+        if not bool(torch.isfinite(arr).any()):
+            raise ValueError(
+                f"no configuration of the grid has an admissible threshold pair for {objective}"
+                + (" in every fold" if held_out else "") + ": every value is +inf (the F1 or recall "
+                "floor, --min-f1 or --min-recall, is out of reach, or a recording has no good "
+                "speech frame at any pair); lower the floor or widen the space")
         flat = int(torch.argmin(arr.flatten()))
         return tuple(int(i) for i in torch.unravel_index(torch.tensor(flat), arr.shape))
 

@@ -220,6 +220,14 @@ def _nested_report(args, res, recs, folds) -> dict:
                                                           "joint_reg")})
     report["chosen"] = {r.id: {k: getattr(p, k) for k in KEYS}
                         for r, p in zip(rows, params, strict=True)}
+    failed = [recs[i].id for f in nested["failed_folds"] for i in folds[f]]
+    report["no_choice"] = failed
+    if failed:
+        print(f"nested: the search without {', '.join(failed)} found no configuration with an "
+              f"admissible threshold pair (the F1 or recall floor out of reach on its training "
+              f"recordings), so the procedure fails there: the nested objectives are +inf, and "
+              f"those recordings' rows are the grid's first configuration, no choice",
+              file=sys.stderr)
     return report
 
 
@@ -423,9 +431,10 @@ def _validation_table(v: dict, objective: str) -> str:
                   "|---|---|---|---|---|"]
         for rid, r in n["recordings"].items():
             c = n["chosen"][rid]
-            lines.append(f"| {rid} | {r['f1']:.3f} | {r['rmse_deg']:.2f} | {r['mae_deg']:.2f} | "
-                         f"{c['voice']} {c['timing']} {c['frame_s']:.2f} s step {c['step']:.2f}, "
-                         f"{c['low']:.2f} < r < {c['high']:.2f} |")
+            what = ("none admissible (the grid's first)" if rid in n.get("no_choice", ()) else
+                    f"{c['voice']} {c['timing']} {c['frame_s']:.2f} s step {c['step']:.2f}, "
+                    f"{c['low']:.2f} < r < {c['high']:.2f}")
+            lines.append(f"| {rid} | {r['f1']:.3f} | {r['rmse_deg']:.2f} | {r['mae_deg']:.2f} | {what} |")
     return "\n".join(lines)
 
 
