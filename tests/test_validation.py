@@ -389,8 +389,11 @@ def test_a_search_with_no_admissible_configuration_names_none(example, tmp_path,
                       min_f1=1.01)
     assert not bool(torch.isfinite(res.best["joint"]).any())
     for held_out in (False, True):
+        assert not res.has_best("joint", held_out)
         with pytest.raises(ValueError, match="no configuration of the grid"):
             res.best_index("joint", held_out=held_out)
+    assert res.has_best("joint", False) is False and grid_search(
+        recs, space, base, progress=False).has_best("joint")
     space_file = tmp_path / "space.toml"
     space_file.write_text(SMALL_SPACE)
     assert main(["optimize", "--split", "all", "--method", "grid", "--space", str(space_file),

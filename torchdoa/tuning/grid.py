@@ -106,13 +106,21 @@ class GridResult:
                    failed_folds=failed)
         return res
 
+    def _ranking(self, objective: str, held_out: bool) -> torch.Tensor:
+        """The ``(V, T, F, S)`` values the configurations are ranked by."""
+        return (framing_mean(self.held_out[objective], self.smooth_framing) if held_out
+                else self.best[objective])
+
+    def has_best(self, objective: str, held_out: bool = False) -> bool:
+        """Whether some configuration has a finite value to rank by (:meth:`best_index`)."""
+        return bool(torch.isfinite(self._ranking(objective, held_out)).any())
+
     def best_index(self, objective: str, held_out: bool = False) -> tuple:
         """``(v, t, f, s)`` of the best configuration: by the in-sample value, or by
         the cross-validated one (``held_out``; its framing mean with ``smooth_framing``).
         Raises ``ValueError`` where no configuration has a finite value (there is no
         best to name)."""
-        arr = (framing_mean(self.held_out[objective], self.smooth_framing) if held_out
-               else self.best[objective])
+        arr = self._ranking(objective, held_out)
         if not bool(torch.isfinite(arr).any()):
             raise ValueError(
                 f"no configuration of the grid has an admissible threshold pair for {objective}"

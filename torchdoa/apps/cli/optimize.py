@@ -140,7 +140,10 @@ def _grid(args, recs, space, base):
                       threshold_quantiles=args.threshold_quantiles,
                       smooth_framing=args.smooth_framing if folds else 0)
     held = bool(folds)
-    bests = [(name, res.argbest(name, held)) for name in OBJECTIVE_NAMES]
+    # The objective asked for must have a best (argbest's error says why not); another
+    # objective with no admissible configuration is left out of the table.
+    bests = [(name, res.argbest(name, held)) for name in OBJECTIVE_NAMES
+             if name == args.objective or res.has_best(name, held)]
     if held:
         args.validation = _validation_report(args, res, recs, folds)
     if args.plots:
