@@ -45,7 +45,7 @@ def label_frames(times: Tensor, start_s: Tensor, end_s: Tensor, azimuth_start_de
     row = frame_rows(t, start_s)
     safe = row.clamp(min=0)
     s, e = start_s[safe], end_s[safe]
-    speech = _in_rows(t, row, start_s, end_s)
+    speech = (row >= 0) & (t >= s) & (t < e)  # _in_rows, on the rows already gathered
     frac = (t - s) / (e - s)
     a0, a1 = azimuth_start_deg[safe], azimuth_end_deg[safe]
     az = torch.deg2rad(a0 + frac * (a1 - a0))
