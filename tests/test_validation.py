@@ -222,22 +222,32 @@ def load_space_text(tmp_path):
     return load_space(tmp_path / "space.toml")
 
 
-def test_nested_cross_validation_equals_a_search_per_outer_fold(example):
+@pytest.mark.parametrize("min_f1", [0.0, 0.6])
+def test_nested_cross_validation_equals_a_search_per_outer_fold(example, min_f1):
+    """Also under an F1 floor (0.6, which leaves some configurations without an
+    admissible pair in some folds): each outer fold's choice has thresholds fitted on its
+    training recordings, admissible there (a configuration whose inner folds all fit
+    while that fit does not, each inner fold by another pair, cannot be the choice; the
+    example has none, so this checks the invariant, not the exclusion itself)."""
     recs = example.split("all")
     space = SearchSpace(voice=("srmr", "po"), timing=("phat", "xcorr"), frame_s=(0.2, 0.3, 0.1),
-                        step=(0.5, 1.0, 0.5), low=(1.0, 2.0, 0.5), high=(2.0, 5.0, 1.5))
+                        step=(0.5, 1.0, 0.5), low=(0.0, 2.0, 0.5), high=(2.0, 5.0, 1.5))
     base = Params(ear_distance_m=example.ear_distance_m)
     res = grid_search(recs, space, base, dtype=torch.float64, progress=False,
-                      folds=parse_validate("loo", len(recs)), nested=True)
+                      folds=parse_validate("loo", len(recs)), nested=True, min_f1=min_f1)
     nested = res.nested("joint")
+    assert nested["failed_folds"] == []
     chosen = []
     for o, rec in enumerate(recs):
         # The search that picks the outer fold's configuration never sees recording o.
         train = [r for j, r in enumerate(recs) if j != o]
         inner = grid_search(train, space, base, dtype=torch.float64, progress=False,
-                            folds=parse_validate("loo", len(train)))
+                            folds=parse_validate("loo", len(train)), min_f1=min_f1)
         p = inner.argbest("joint", held_out=True)
-        assert tuple(nested["choice"][o].tolist()) == inner.best_index("joint", held_out=True)
+        at = inner.best_index("joint", held_out=True)
+        assert tuple(nested["choice"][o].tolist()) == at
+        # its thresholds are a fit on the fold's training recordings, admissible there
+        assert math.isfinite(float(inner.best["joint"][at]))
         low, high = res.pairs[int(nested["pairs"][o])].tolist()
         assert (round(low, 10), round(high, 10)) == (p.low, p.high)
         chosen.append(Pipeline(p, example.sample_rate, torch.float64).evaluate([rec]).recordings[0])

@@ -107,9 +107,13 @@ class GridResult:
         return res
 
     def _ranking(self, objective: str, held_out: bool) -> torch.Tensor:
-        """The ``(V, T, F, S)`` values the configurations are ranked by."""
-        return (framing_mean(self.held_out[objective], self.smooth_framing) if held_out
-                else self.best[objective])
+        """The ``(V, T, F, S)`` values the configurations are ranked by: with
+        ``held_out``, ``+inf`` where the thresholds cannot be fitted on every recording
+        (the winner's are refitted there, :meth:`argbest`)."""
+        if not held_out:
+            return self.best[objective]
+        ranked = framing_mean(self.held_out[objective], self.smooth_framing)
+        return torch.where(torch.isfinite(self.best[objective]), ranked, torch.full_like(ranked, math.inf))
 
     def has_best(self, objective: str, held_out: bool = False) -> bool:
         """Whether some configuration has a finite value to rank by (:meth:`best_index`)."""
@@ -296,7 +300,11 @@ class GridTable:
         inner = nested_values(counts, weights, frame_s, lam, self.folds, self.min_f1,
                               self.min_recall, self.neighbours, self.quantiles)
         for o in OBJECTIVES:
-            self.inner[o][at] = inner[o]
+            # An outer fold can take this configuration only where its thresholds can be
+            # fitted on the fold's training recordings (the inner folds' fits may all exist
+            # where that one does not): else its pick would be the first pair, no fit.
+            fitted = torch.isfinite(cv[o]["fitted"])
+            self.inner[o][at] = torch.where(fitted, inner[o], torch.full_like(inner[o], math.inf))
             held = cv[o]["counts"]
             for k in ("n_good", "tp", "sse", "n_speech"):
                 self.outer_counts[o][k][at + (held["recordings"],)] = held[k].double()

@@ -320,7 +320,8 @@ def cross_validate(counts: Dict[str, torch.Tensor], weights: torch.Tensor, frame
 
     Returns, per objective fitted on the training folds, its held-out objectives (the
     four of ``OBJECTIVES``, and the held-out recordings' ``f1``, ``mse``...), the
-    ``picks`` ``(folds,)``, the held-out ``recordings`` and their ``counts``. The
+    ``picks`` ``(folds,)``, their training values ``fitted`` ``(folds,)`` (``+inf``
+    where a fold admits no pair), the held-out ``recordings`` and their ``counts``. The
     training fits obey ``min_f1`` (:func:`floor_f1`); the held-out scores do not. A
     fold whose training recordings admit no pair (every one ``+inf``: a recording
     without a good speech frame, or the F1 floor out of reach) makes the objectives
@@ -341,6 +342,7 @@ def cross_validate(counts: Dict[str, torch.Tensor], weights: torch.Tensor, frame
             for k in OBJECTIVES:
                 res[k] = torch.full_like(res[k], math.inf)
         res["picks"] = picks[o]
+        res["fitted"] = fitted[o]
         res["recordings"] = held["recordings"]
         res["counts"] = held
         out[o] = res
