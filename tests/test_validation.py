@@ -429,3 +429,59 @@ def test_nested_fold_without_an_admissible_configuration_fails(example):
     assert all(math.isinf(float(bad[k])) for k in ("joint", "classification", "doa", "joint_reg"))
     # the other folds' choices are those they made before
     assert torch.equal(bad["choice"][1:], ok["choice"][1:])
+
+
+@pytest.mark.parametrize("min_recall, smooth", [(0.95, 0), (0.8, 2)])
+def test_a_fallback_recall_floor_chooses_where_the_floor_admits_nothing(example, min_recall, smooth):
+    """``fallback_recall``: the ranking and each nested outer fold are those of the
+    search under ``min_recall`` where it admits a configuration, else those of the
+    search under the fallback, each run on its own here; 0.95 without smoothing leaves
+    one outer fold without a configuration, 0.8 with pairs smoothed over 2 steps every
+    fold and the ranking."""
+    recs = example.split("all")
+    space = SearchSpace(voice=("srmr", "po"), timing=("phat", "scot"), frame_s=(0.2, 0.3, 0.1),
+                        step=(0.5, 1.0, 0.5), low=(0.0, 0.5, 0.25), high=(2.0, 8.0, 3.0))
+    base = Params(ear_distance_m=example.ear_distance_m)
+    folds = parse_validate("loo", len(recs))
+    kw = dict(progress=False, folds=folds, nested=True, smooth_pairs=smooth, dtype=torch.float64)
+    strict = grid_search(recs, space, base, min_recall=min_recall, **kw)
+    loose = grid_search(recs, space, base, min_recall=0.7, **kw)
+    both = grid_search(recs, space, base, min_recall=min_recall, fallback_recall=0.7, **kw)
+    failed = strict.nested("joint")["failed_folds"]
+    assert failed and len(failed) == (3 if smooth else 1)
+    top = strict if strict.has_best("joint", True) else loose
+    assert (top is strict) == (smooth == 0)
+    assert both.best_index("joint", True) == top.best_index("joint", True)
+    assert both.argbest("joint", True) == top.argbest("joint", True)
+    assert both.recall_floors["joint"]["ranking"] == (min_recall if top is strict else 0.7)
+    n_strict, n_loose, n_both = (r.nested("joint") for r in (strict, loose, both))
+    assert n_both["failed_folds"] == []
+    for f in range(len(folds)):
+        src = n_loose if f in failed else n_strict
+        assert torch.equal(n_both["choice"][f], src["choice"][f]) and n_both["pairs"][f] == src["pairs"][f]
+    assert both.recall_floors["joint"]["nested"] == [0.7 if f in failed else min_recall
+                                                     for f in range(len(folds))]
+    # each recording under its fold's choice, by the pipeline
+    chosen = [Pipeline(both.params_at("joint", tuple(n_both["choice"][f].tolist()), int(n_both["pairs"][f])),
+                       example.sample_rate, torch.float64).evaluate([rec]).recordings[0]
+              for f, rec in enumerate(recs)]
+    ref = objectives_of(chosen, 0.2)
+    for key in ("joint", "classification", "doa"):
+        assert float(n_both[key]) == pytest.approx(ref[key], rel=1e-9)
+    with pytest.raises(ValueError, match="fallback recall floor"):
+        grid_search(recs, space, base, min_recall=0.7, fallback_recall=0.7, **kw)
+
+
+def test_optimize_fallback_recall_reports_each_folds_floor(example, tmp_path, capsys):
+    from torchdoa.cli import main
+
+    out = run_optimize(tmp_path, capsys, "--validate", "loo", "--nested", "--min-recall", "0.95",
+                       "--smooth-pairs", "0", "--fallback-recall", "0.7")
+    assert out["threshold_rule"]["fallback_recall"] == 0.7
+    n = out["validation"]["nested"]
+    assert n["no_choice"] == [] and sorted(set(n["recall_floor"].values())) == [0.7, 0.95]
+    assert out["validation"]["recall_floor"] == 0.95
+    assert main(["optimize", "--method", "grid", "--min-recall", "0.7", "--fallback-recall", "0.8"]) == 2
+    assert "--fallback-recall must be" in capsys.readouterr().err
+    assert main(["optimize", "--method", "tpe", "--trials", "2", "--fallback-recall", "0.5"]) == 2
+    assert "--fallback-recall" in capsys.readouterr().err

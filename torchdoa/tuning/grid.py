@@ -9,7 +9,7 @@ evaluation.
 import math
 import time
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Dict, List, Optional, Sequence
 
 import torch
@@ -65,6 +65,12 @@ class GridResult:
     # The cross-validated rankings (held-out and nested) by the mean over the frame sizes
     # and steps within this many grid steps (validation.framing_mean; 0: each its own).
     smooth_framing: int = 0
+    # With a fallback recall floor (with_fallback): objective -> the (V, T, F, S, folds)
+    # thresholds each outer fold of the nested estimate fitted (held_out_pair otherwise),
+    # and objective -> the recall floor the ranking used ("ranking") and each outer fold's
+    # search used ("nested", per fold).
+    nested_pair: Optional[Dict[str, torch.Tensor]] = None
+    recall_floors: Optional[Dict[str, dict]] = None
 
     def nested(self, objective: str, lam: float = 0.5) -> Dict[str, torch.Tensor]:
         """Nested cross-validation of the whole search for ``objective``: each outer
@@ -97,8 +103,8 @@ class GridResult:
                              dtype=torch.float64)
         res = objectives_from_counts(held["n_good"], held["n_speech"], held["tp"], held["sse"],
                                      w, float((w * frame).sum() / w.sum()), lam)
-        pairs = torch.stack([self.held_out_pair[objective][tuple(c.tolist()) + (f,)]
-                             for f, c in enumerate(choice)])
+        fold_pair = (self.nested_pair or self.held_out_pair)[objective]
+        pairs = torch.stack([fold_pair[tuple(c.tolist()) + (f,)] for f, c in enumerate(choice)])
         if failed:
             for o in OBJECTIVES:
                 res[o] = torch.full_like(res[o], math.inf)
@@ -149,6 +155,48 @@ class GridResult:
         recording; ``held_out`` ranks the configurations by their cross-validated
         value (the thresholds of the winner are then refitted on all recordings)."""
         return self.params_at(objective, self.best_index(objective, held_out))
+
+
+def with_fallback(primary: GridResult, fallback: GridResult, floors: Sequence[float]) -> GridResult:
+    """One search's results under a recall floor and a lower fallback one (``floors``:
+    the two values): for each objective, the ranking (in-sample, or held out with folds)
+    is the primary's where some configuration is admissible under it, else the
+    fallback's; and each outer fold of the nested estimate searches under the primary
+    floor where its training recordings admit a configuration under it, else under the
+    fallback. Both are the same grid, scored from the same counts
+    (:func:`grid_search`'s ``fallback_recall``)."""
+    held = primary.folds is not None
+    out = {k: {} for k in ("best", "best_pair", "mean_finite", "held_out", "held_out_pair")}
+    inner = {} if primary.inner is not None else None
+    outer = {} if primary.outer_counts is not None else None
+    nested_pair = {} if primary.inner is not None else None
+    used: Dict[str, dict] = {}
+    for o in OBJECTIVES:
+        top = primary if primary.has_best(o, held) else fallback
+        for k in out:
+            if getattr(top, k) is not None:
+                out[k][o] = getattr(top, k)[o]
+        used[o] = {"ranking": floors[0] if top is primary else floors[1]}
+        if inner is None:
+            continue
+        inner[o] = primary.inner[o].clone()
+        outer[o] = {k: v.clone() for k, v in primary.outer_counts[o].items()}
+        nested_pair[o] = primary.held_out_pair[o].clone()
+        fold_floors = []
+        for f, members in enumerate(primary.folds):
+            if bool(torch.isfinite(primary.inner[o][..., f]).any()):
+                fold_floors.append(floors[0])
+                continue
+            fold_floors.append(floors[1])
+            inner[o][..., f] = fallback.inner[o][..., f]
+            nested_pair[o][..., f] = fallback.held_out_pair[o][..., f]
+            for k in outer[o]:
+                outer[o][k][..., members] = fallback.outer_counts[o][k][..., members]
+        used[o]["nested"] = fold_floors
+    return replace(primary, best=out["best"], best_pair=out["best_pair"], mean_finite=out["mean_finite"],
+                   held_out=out["held_out"] or None, held_out_pair=out["held_out_pair"] or None,
+                   inner=inner, outer_counts=outer, nested_pair=nested_pair, recall_floors=used,
+                   n_evaluated=primary.n_evaluated, all_values=primary.all_values)
 
 
 def threshold_pairs(space: SearchSpace, dtype=torch.float64) -> torch.Tensor:
@@ -316,7 +364,8 @@ def grid_search(recordings: Sequence[Recording], space: SearchSpace = SearchSpac
                 workers: Optional[int] = None,
                 folds: Optional[List[List[int]]] = None, nested: bool = False,
                 min_f1: float = 0.0, min_recall: float = 0.0, smooth_pairs: int = 0,
-                threshold_quantiles: int = 0, smooth_framing: int = 0) -> GridResult:
+                threshold_quantiles: int = 0, smooth_framing: int = 0,
+                fallback_recall: Optional[float] = None) -> GridResult:
     """Every combination of the grid, none sampled or skipped.
 
     ``base`` gives everything the space does not vary: the ear distance, speed of
@@ -346,6 +395,11 @@ def grid_search(recordings: Sequence[Recording], space: SearchSpace = SearchSpac
     ``smooth_framing`` R (with ``folds``): the cross-validated rankings, held out and
     nested, take each configuration's mean over the frame sizes and steps within R grid
     steps (:func:`~torchdoa.tuning.validation.framing_mean`; 0, the default: its own).
+    ``fallback_recall`` (below ``min_recall``): where no configuration is admissible
+    under ``min_recall`` on the recordings a choice is fitted on (all of them for the
+    ranking, an outer fold's training recordings for the nested estimate), that choice
+    is made under this floor instead (:func:`with_fallback`; the same counts, scored
+    twice); ``recall_floors`` says which each used.
     """
     if not recordings:
         raise ValueError("no recordings to search on (is the split empty?)")
@@ -360,10 +414,15 @@ def grid_search(recordings: Sequence[Recording], space: SearchSpace = SearchSpac
     low, high = pairs[:, 0].to(dtype).contiguous(), pairs[:, 1].to(dtype).contiguous()
     weights = torch.tensor([r.weight for r in recordings], dtype=torch.float64)
     K = max_lag(base.ear_distance_m, fs, base.c)
-    table = GridTable((len(voices), len(timings), len(frames_s), len(steps)), len(pairs),
-                      keep_all, folds, nested, len(recordings), min_f1, min_recall,
-                      pair_neighbours(pairs, smooth_pairs) if smooth_pairs > 0 else None,
-                      quantile_rule(pairs, threshold_quantiles) if threshold_quantiles else None)
+    if fallback_recall is not None and not 0.0 <= fallback_recall < min_recall:
+        raise ValueError(f"the fallback recall floor must be below the recall floor ({min_recall:g}) "
+                         f"and >= 0, got {fallback_recall!r}")
+    rules = [min_recall] if fallback_recall is None else [min_recall, fallback_recall]
+    tables = [GridTable((len(voices), len(timings), len(frames_s), len(steps)), len(pairs),
+                        keep_all, folds, nested, len(recordings), min_f1, r,
+                        pair_neighbours(pairs, smooth_pairs) if smooth_pairs > 0 else None,
+                        quantile_rule(pairs, threshold_quantiles) if threshold_quantiles else None)
+              for r in rules]
     audio = [r.audio.to(dtype) for r in recordings]
     bar = tqdm(total=len(frames_s) * len(recordings), desc="grid: features", unit="rec",
                disable=not progress)
@@ -388,11 +447,15 @@ def grid_search(recordings: Sequence[Recording], space: SearchSpace = SearchSpac
                     return out
 
                 per_rec = list(pool.map(counts, range(len(recordings))))
-                n_eval += table.add(fi, per_rec, weights, frame_s, lam)
+                # every rule scores the same counts: the features are computed once
+                scored = [table.add(fi, per_rec, weights, frame_s, lam) for table in tables]
+                n_eval += scored[0]
     finally:
         torch.set_num_threads(threads)
         bar.close()
-    return GridResult(space, voices, timings, frames_s, steps, pairs, table.best,
-                      table.best_pair, table.mean_finite, n_eval, time.perf_counter() - t0,
-                      table.all_values, base, folds, table.held_out, table.held_out_pair,
-                      table.inner, table.outer_counts, weights, smooth_framing)
+    results = [GridResult(space, voices, timings, frames_s, steps, pairs, table.best,
+                          table.best_pair, table.mean_finite, n_eval, time.perf_counter() - t0,
+                          table.all_values, base, folds, table.held_out, table.held_out_pair,
+                          table.inner, table.outer_counts, weights, smooth_framing)
+               for table in tables]
+    return results[0] if len(results) == 1 else with_fallback(results[0], results[1], rules)

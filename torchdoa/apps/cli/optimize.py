@@ -100,6 +100,11 @@ def add_arguments(p) -> None:
                    help="grid: no threshold pair whose sigma-weighted recall of the speech "
                         "frames (on the recordings it is fitted on) is below this can be "
                         f"chosen (grid default {ROBUST_MIN_RECALL:g}; 0: no floor)")
+    p.add_argument("--fallback-recall", type=float, default=None, metavar="F",
+                   help="grid: where no configuration meets --min-recall on the recordings a "
+                        "choice is fitted on (all of them, or a nested outer fold's training "
+                        "recordings), choose under this lower floor instead (e.g. --min-recall "
+                        "0.8 --fallback-recall 0.7; default: none, such a fold fails)")
     p.add_argument("--smooth-pairs", type=int, default=None, metavar="R",
                    help="grid: choose a threshold pair by the mean objective of the pairs "
                         "within R grid steps of it in low and high (a pair next to a worse "
@@ -138,7 +143,8 @@ def _grid(args, recs, space, base):
                       folds=folds or None, nested=args.nested, min_f1=args.min_f1,
                       min_recall=args.min_recall, smooth_pairs=args.smooth_pairs,
                       threshold_quantiles=args.threshold_quantiles,
-                      smooth_framing=args.smooth_framing if folds else 0)
+                      smooth_framing=args.smooth_framing if folds else 0,
+                      fallback_recall=args.fallback_recall)
     held = bool(folds)
     # The objective asked for must have a best (argbest's error says why not); another
     # objective with no admissible configuration is left out of the table.
@@ -185,6 +191,8 @@ def _validation_report(args, res, recs, folds) -> dict:
     out = _held_out_report(
         args, recs, folds, res.params_at(o, index),
         lambda f: res.params_at(o, index, int(res.held_out_pair[o][index + (f,)])))
+    if res.recall_floors is not None:
+        out["recall_floor"] = res.recall_floors[o]["ranking"]
     if args.nested:
         out["nested"] = _nested_report(args, res, recs, folds)
     return out
@@ -225,6 +233,9 @@ def _nested_report(args, res, recs, folds) -> dict:
                         for r, p in zip(rows, params, strict=True)}
     failed = [recs[i].id for f in nested["failed_folds"] for i in folds[f]]
     report["no_choice"] = failed
+    if res.recall_floors is not None:
+        floors = res.recall_floors[args.objective]["nested"]
+        report["recall_floor"] = {recs[i].id: floors[f] for f, members in enumerate(folds) for i in members}
     if failed:
         print(f"nested: the search without {', '.join(failed)} found no configuration with an "
               f"admissible threshold pair (the F1 or recall floor out of reach on its training "
@@ -318,8 +329,8 @@ def _tpe(args, recs, space, base):
     from ...tuning.tpe import tpe_search
     from ...tuning.validation import parse_validate
 
-    if args.min_recall > 0 or args.smooth_pairs > 0:
-        raise ValueError("--min-recall and --smooth-pairs work with --method grid so far "
+    if args.min_recall > 0 or args.smooth_pairs > 0 or args.fallback_recall is not None:
+        raise ValueError("--min-recall, --fallback-recall and --smooth-pairs work with --method grid so far "
                          "(its threshold pairs); tpe takes --min-f1")
 
     folds = parse_validate(args.validate or "none", len(recs), [r.split for r in recs])
@@ -369,7 +380,9 @@ def run(args) -> int:
     else:
         print(f"{args.method} search, {n_eval} evaluated in {wall:.1f} s\n")
         if args.method == "grid":
-            print(f"threshold pairs: F1 floor {args.min_f1:g}, recall floor {args.min_recall:g}, "
+            print(f"threshold pairs: F1 floor {args.min_f1:g}, recall floor {args.min_recall:g}"
+                  + (f" (where none meets it, {args.fallback_recall:g})" if args.fallback_recall is not None
+                     else "") + ", "
                   f"chosen by the mean over +-{args.smooth_pairs} grid steps"
                   + (f", at {args.threshold_quantiles}-quantiles of the speech ratios"
                      if args.threshold_quantiles else "")
@@ -391,6 +404,9 @@ def _threshold_rule(args) -> None:
         raise ValueError("--paper-thresholds is --min-recall 0 --smooth-pairs 0: give one or the other")
     if args.min_recall is None:
         args.min_recall = ROBUST_MIN_RECALL if robust else 0.0
+    if args.fallback_recall is not None and not 0.0 <= args.fallback_recall < args.min_recall:
+        raise ValueError(f"--fallback-recall must be >= 0 and below the recall floor "
+                         f"(--min-recall {args.min_recall:g}), got {args.fallback_recall:g}")
     if args.threshold_quantiles and args.smooth_pairs:
         raise ValueError("--threshold-quantiles picks among quantile pairs, whose grid "
                          "neighbours are not admissible: it takes no --smooth-pairs")
@@ -437,6 +453,8 @@ def _validation_table(v: dict, objective: str) -> str:
             what = ("none admissible (the grid's first)" if rid in n.get("no_choice", ()) else
                     f"{c['voice']} {c['timing']} {c['frame_s']:.2f} s step {c['step']:.2f}, "
                     f"{c['low']:.2f} < r < {c['high']:.2f}")
+            if "recall_floor" in n:
+                what += f" (recall floor {n['recall_floor'][rid]:g})"
             lines.append(f"| {rid} | {r['f1']:.3f} | {r['rmse_deg']:.2f} | {r['mae_deg']:.2f} | {what} |")
     return "\n".join(lines)
 
@@ -465,6 +483,7 @@ def _json(args, best, summary, n_eval: int, wall: float) -> dict:
            "n_evaluated": n_eval, "wall_s": wall}
     if args.method == "grid":
         out["threshold_rule"] = {"min_f1": args.min_f1, "min_recall": args.min_recall,
+                                 "fallback_recall": args.fallback_recall,
                                  "smooth_pairs": args.smooth_pairs,
                                  "threshold_quantiles": args.threshold_quantiles,
                                  "smooth_framing": args.smooth_framing}
