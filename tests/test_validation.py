@@ -205,8 +205,8 @@ def test_optimize_validate_none_is_the_in_sample_search(tmp_path, capsys, flags,
     over 2 grid steps; --paper-thresholds is Eq. 15 as it is."""
     none = run_optimize(tmp_path, capsys, "--validate", "none", *flags)
     assert "validation" not in none
-    assert none["threshold_rule"] == {"min_f1": 0.0, "min_recall": rule[0], "smooth_pairs": rule[1],
-                                      "threshold_quantiles": 0, "smooth_framing": 0}
+    assert none["threshold_rule"] == {"min_f1": 0.0, "min_recall": rule[0], "fallback_recall": None,
+                                      "smooth_pairs": rule[1], "threshold_quantiles": 0, "smooth_framing": 0}
     res = grid_search(load_dataset(example_path()).split("all"),
                       load_space_text(tmp_path), Params(ear_distance_m=load_dataset(
                           example_path()).ear_distance_m), progress=False,
@@ -300,8 +300,8 @@ def test_optimize_threshold_quantiles_reports_its_rule(tmp_path, capsys):
     """--threshold-quantiles without --smooth-pairs: the grid's recall floor stays, the
     smoothing is off, and the JSON names the rule."""
     out = run_optimize(tmp_path, capsys, "--threshold-quantiles", "3", "--validate", "none")
-    assert out["threshold_rule"] == {"min_f1": 0.0, "min_recall": 0.7, "smooth_pairs": 0,
-                                     "threshold_quantiles": 3, "smooth_framing": 0}
+    assert out["threshold_rule"] == {"min_f1": 0.0, "min_recall": 0.7, "fallback_recall": None,
+                                     "smooth_pairs": 0, "threshold_quantiles": 3, "smooth_framing": 0}
 
 
 def test_smooth_objective_is_the_mean_of_the_neighbours_by_hand():
