@@ -1,7 +1,7 @@
 """The full Table 2 grid (joint_reg) and TPE on kemar-dev's train split.
 
     python benchmarks/bench_search.py [--dataset ...] [--tpe-trials 1000 5000] [--sample 200]
-        [--validate loo] [--storages 300] [--smoothing]
+        [--validate loo [--fallback]] [--storages 300] [--smoothing]
 
 With ``--validate`` the grid runs a second time with that cross-validation (the same
 features, thresholds fitted per fold from the counts): the row gives its time and
@@ -43,6 +43,9 @@ def main():
     ap.add_argument("--skip-grid", action="store_true")
     ap.add_argument("--validate", default="",
                     help="also the cross-validated grid (loo, kfold:K)")
+    ap.add_argument("--fallback", action="store_true",
+                    help="with --validate: also the cross-validated grid under a recall floor of "
+                         "0.8 falling back to 0.7 (optimize --min-recall 0.8 --fallback-recall 0.7)")
     ap.add_argument("--storages", type=int, default=0,
                     help="TPE's overhead per trial on journal, SQLite and PostgreSQL, N trials")
     ap.add_argument("--continuous", type=int, default=0,
@@ -77,6 +80,17 @@ def main():
                          cv.n_evaluated, cv.wall_s, cv.n_evaluated / cv.wall_s,
                          cv.argbest("joint_reg", held_out=True),
                          float(cv.held_out["joint_reg"][idx])))
+            if args.fallback:
+                # the recall floor with its fallback: the folds' fits scored twice
+                fb = grid_search(recs, space, Params(ear_distance_m=D),
+                                 folds=parse_validate(args.validate, len(recs)), min_recall=0.8,
+                                 fallback_recall=0.7, smooth_pairs=2)
+                idx = fb.best_index("joint_reg", held_out=True)
+                rows.append((f"grid, {args.validate} cross-validated, recall floor 0.8 falling back to "
+                             f"0.7 ({fb.wall_s / res.wall_s:.2f}x the plain grid); value held out",
+                             fb.n_evaluated, fb.wall_s, fb.n_evaluated / fb.wall_s,
+                             fb.argbest("joint_reg", held_out=True),
+                             float(fb.held_out["joint_reg"][idx])))
         pairs = threshold_pairs(space).tolist()
         rng = random.Random(0)
         t = time.perf_counter()
