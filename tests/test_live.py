@@ -133,6 +133,10 @@ def test_listen_through_pulseaudio(pulse, recording, tmp_path):
     assert proc.returncode == 0, stderr
     assert "stopped after" in stderr
     rows = jsonl(stdout)
+    # A row is stamped when it is emitted, after its frame ended, so one stamped less
+    # than a frame after the playback began holds audio from before it; the offline
+    # reference below has only the excerpt's frames.
+    rows = [r for r in rows if r["unix_time"] >= t_play + Params().frame_s]
     assert len(rows) >= 6, rows
     # The stream starts before the playback, at a latency the test cannot pin to the
     # sample, so the check is on content: every good frame near one of the excerpt's
