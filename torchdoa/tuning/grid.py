@@ -182,9 +182,11 @@ def with_fallback(primary: GridResult, fallback: GridResult, floors: Sequence[fl
         inner[o] = primary.inner[o].clone()
         outer[o] = {k: v.clone() for k, v in primary.outer_counts[o].items()}
         nested_pair[o] = primary.held_out_pair[o].clone()
+        # the values nested() ranks by, so a fold falls back where its ranking has nothing
+        ranked = framing_mean(primary.inner[o], primary.smooth_framing)
         fold_floors = []
         for f, members in enumerate(primary.folds):
-            if bool(torch.isfinite(primary.inner[o][..., f]).any()):
+            if bool(torch.isfinite(ranked[..., f]).any()):
                 fold_floors.append(floors[0])
                 continue
             fold_floors.append(floors[1])
@@ -195,8 +197,7 @@ def with_fallback(primary: GridResult, fallback: GridResult, floors: Sequence[fl
         used[o]["nested"] = fold_floors
     return replace(primary, best=out["best"], best_pair=out["best_pair"], mean_finite=out["mean_finite"],
                    held_out=out["held_out"] or None, held_out_pair=out["held_out_pair"] or None,
-                   inner=inner, outer_counts=outer, nested_pair=nested_pair, recall_floors=used,
-                   n_evaluated=primary.n_evaluated, all_values=primary.all_values)
+                   inner=inner, outer_counts=outer, nested_pair=nested_pair, recall_floors=used)
 
 
 def threshold_pairs(space: SearchSpace, dtype=torch.float64) -> torch.Tensor:
