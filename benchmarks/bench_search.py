@@ -72,25 +72,20 @@ def main():
         if args.validate:
             from torchdoa.tuning.validation import parse_validate
 
-            cv = grid_search(recs, space, Params(ear_distance_m=D),
-                             folds=parse_validate(args.validate, len(recs)))
-            idx = cv.best_index("joint_reg", held_out=True)
-            rows.append((f"grid, {args.validate} cross-validated "
-                         f"({cv.wall_s / res.wall_s:.2f}x the plain grid); value held out",
-                         cv.n_evaluated, cv.wall_s, cv.n_evaluated / cv.wall_s,
-                         cv.argbest("joint_reg", held_out=True),
-                         float(cv.held_out["joint_reg"][idx])))
+            rules = [("", {})]
             if args.fallback:
                 # the recall floor with its fallback: the folds' fits scored twice
-                fb = grid_search(recs, space, Params(ear_distance_m=D),
-                                 folds=parse_validate(args.validate, len(recs)), min_recall=0.8,
-                                 fallback_recall=0.7, smooth_pairs=2)
-                idx = fb.best_index("joint_reg", held_out=True)
-                rows.append((f"grid, {args.validate} cross-validated, recall floor 0.8 falling back to "
-                             f"0.7 ({fb.wall_s / res.wall_s:.2f}x the plain grid); value held out",
-                             fb.n_evaluated, fb.wall_s, fb.n_evaluated / fb.wall_s,
-                             fb.argbest("joint_reg", held_out=True),
-                             float(fb.held_out["joint_reg"][idx])))
+                rules.append((", recall floor 0.8 falling back to 0.7",
+                              dict(min_recall=0.8, fallback_recall=0.7, smooth_pairs=2)))
+            for label, rule in rules:
+                cv = grid_search(recs, space, Params(ear_distance_m=D),
+                                 folds=parse_validate(args.validate, len(recs)), **rule)
+                idx = cv.best_index("joint_reg", held_out=True)
+                rows.append((f"grid, {args.validate} cross-validated{label} "
+                             f"({cv.wall_s / res.wall_s:.2f}x the plain grid); value held out",
+                             cv.n_evaluated, cv.wall_s, cv.n_evaluated / cv.wall_s,
+                             cv.argbest("joint_reg", held_out=True),
+                             float(cv.held_out["joint_reg"][idx])))
         pairs = threshold_pairs(space).tolist()
         rng = random.Random(0)
         t = time.perf_counter()

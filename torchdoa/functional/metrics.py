@@ -19,10 +19,10 @@ def frame_rows(times: Tensor, start_s: Tensor) -> Tensor:
                               right=True) - 1
 
 
-def _in_rows(t: Tensor, row: Tensor, start_s: Tensor, end_s: Tensor) -> Tensor:
-    """Whether each frame time lies in ``[start_s, end_s)`` of its :func:`frame_rows` row."""
-    safe = row.clamp(min=0)
-    return (row >= 0) & (t >= start_s[safe]) & (t < end_s[safe])
+def _in_rows(t: Tensor, row: Tensor, row_start_s: Tensor, row_end_s: Tensor) -> Tensor:
+    """Whether each frame time lies in ``[row_start_s, row_end_s)``, the bounds of its
+    :func:`frame_rows` row gathered per frame (any value where ``row`` is -1)."""
+    return (row >= 0) & (t >= row_start_s) & (t < row_end_s)
 
 
 def label_frames(times: Tensor, start_s: Tensor, end_s: Tensor, azimuth_start_deg: Tensor,
@@ -45,7 +45,7 @@ def label_frames(times: Tensor, start_s: Tensor, end_s: Tensor, azimuth_start_de
     row = frame_rows(t, start_s)
     safe = row.clamp(min=0)
     s, e = start_s[safe], end_s[safe]
-    speech = (row >= 0) & (t >= s) & (t < e)  # _in_rows, on the rows already gathered
+    speech = _in_rows(t, row, s, e)
     frac = (t - s) / (e - s)
     a0, a1 = azimuth_start_deg[safe], azimuth_end_deg[safe]
     az = torch.deg2rad(a0 + frac * (a1 - a0))
@@ -250,7 +250,7 @@ def speech_turns(times: Tensor, start_s: Tensor, end_s: Tensor, joined_s: float 
     turn_of_row = new_turn.cumsum(0) - 1
     row = frame_rows(t, start)
     safe = row.clamp(min=0)
-    return torch.where(_in_rows(t, row, start, end), turn_of_row[safe], torch.full_like(safe, -1))
+    return torch.where(_in_rows(t, row, start[safe], end[safe]), turn_of_row[safe], torch.full_like(safe, -1))
 
 
 def paired_turn_bootstrap(abs_error_a: Tensor, turn_a: Tensor, abs_error_b: Tensor, turn_b: Tensor,

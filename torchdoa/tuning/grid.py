@@ -94,7 +94,7 @@ class GridResult:
         held = nested_choice(inner, outer, self.folds)
         # A fold whose inner search admits no configuration has no choice (argmin's
         # first index is no choice): the procedure fails there.
-        failed = [f for f in range(len(self.folds)) if not bool(torch.isfinite(inner[:, f]).any())]
+        failed = [f for f, ok in enumerate(self.folds_admitting(objective).tolist()) if not ok]
         choice = torch.stack(torch.unravel_index(held["choice"], shape), -1)
         owner = {i: f for f, members in enumerate(self.folds) for i in members}
         recs = held["recordings"].tolist()
@@ -111,6 +111,12 @@ class GridResult:
         res.update(counts=held, choice=choice, pairs=pairs, recordings=held["recordings"],
                    failed_folds=failed)
         return res
+
+    def folds_admitting(self, objective: str) -> torch.Tensor:
+        """``(folds,)`` bool: whether each nested outer fold's inner search admits some
+        configuration (a finite value of what :meth:`nested` ranks by)."""
+        inner = framing_mean(self.inner[objective], self.smooth_framing)
+        return torch.isfinite(inner.reshape(-1, len(self.folds))).any(0)
 
     def _ranking(self, objective: str, held_out: bool) -> torch.Tensor:
         """The ``(V, T, F, S)`` values the configurations are ranked by: with
@@ -182,11 +188,10 @@ def with_fallback(primary: GridResult, fallback: GridResult, floors: Sequence[fl
         inner[o] = primary.inner[o].clone()
         outer[o] = {k: v.clone() for k, v in primary.outer_counts[o].items()}
         nested_pair[o] = primary.held_out_pair[o].clone()
-        # the values nested() ranks by, so a fold falls back where its ranking has nothing
-        ranked = framing_mean(primary.inner[o], primary.smooth_framing)
+        admits = primary.folds_admitting(o).tolist()
         fold_floors = []
         for f, members in enumerate(primary.folds):
-            if bool(torch.isfinite(ranked[..., f]).any()):
+            if admits[f]:
                 fold_floors.append(floors[0])
                 continue
             fold_floors.append(floors[1])
