@@ -6,6 +6,7 @@ import csv
 import math
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -291,3 +292,25 @@ def test_noise_clips_from_a_labelled_dataset_drive_the_motors():
                                  "conditions": [{"robot": "throughout", "head_turn": False}]})
     sim = simulate_recording(cfg, material, 0, 2)
     assert "noise clips" in sim.recording.notes and np.any(sim.components["motors"] != 0)
+
+
+SCENE_CONFIGS = Path(__file__).resolve().parents[1] / "configs" / "simulate"
+
+
+@pytest.mark.parametrize("path", sorted(SCENE_CONFIGS.glob("*.toml")), ids=lambda p: p.name)
+def test_shipped_scene_distributions_load(path):
+    assert SceneConfig.from_toml(path)["conditions"]
+
+
+def test_front_scenes_keep_the_talker_in_front_with_the_head_still(material):
+    """configs/simulate/table1_front.toml (kemar-dev's layout): Table 1's conditions, every
+    label within +-80 deg and no head turn, here on its mobile condition, shortened."""
+    cfg = SceneConfig.from_toml(SCENE_CONFIGS / "table1_front.toml")
+    assert [(c["notes"], c["weight"]) for c in cfg["conditions"]] == [
+        (c["notes"], c["weight"]) for c in SceneConfig.from_dict({})["conditions"]]
+    cfg.sections["dataset"]["duration_s"] = 20.0
+    for index in (1, 5):  # mobile, speech only; mobile with events
+        sim = simulate_recording(cfg, material, index, 500)
+        rows = sim.recording.labels.rows()
+        assert rows and all(-80.0 - 1e-6 <= a <= 80.0 + 1e-6 for *_, a0, a1 in rows for a in (a0, a1))
+        assert np.all(sim.talker.yaw(np.linspace(0.0, 20.0, 201)) == 0.0)
