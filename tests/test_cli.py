@@ -91,3 +91,33 @@ def test_calibrate_json_on_example():
     assert out.returncode == 0, out.stderr
     data = json.loads(out.stdout)
     assert 0.1 < data["ear_distance_m"] < 0.3 and data["n_frames"] > 0
+
+
+def _evaluate_json(capsys, *args):
+    assert main(["evaluate", "--json", *map(str, args)]) == 0
+    return json.loads(capsys.readouterr().out)
+
+
+def test_evaluate_against_a_baseline_gives_each_recordings_mae_difference(capsys, tmp_path):
+    """`evaluate --baseline`: the baseline's rows equal its own evaluation, each
+    recording's difference equals the two MAEs' and lies in its interval, and a
+    configuration against itself differs by exactly 0."""
+    scot = tmp_path / "scot.toml"
+    scot.write_text((CONFIGS / "paper_best.toml").read_text().replace('timing = "phat"', 'timing = "scot"'))
+    ours = _evaluate_json(capsys, "--config", CONFIGS / "paper_best.toml")
+    theirs = _evaluate_json(capsys, "--config", scot)
+    both = _evaluate_json(capsys, "--config", CONFIGS / "paper_best.toml", "--baseline", scot)
+    assert both["recordings"] == ours["recordings"]
+    assert both["baseline"]["recordings"] == theirs["recordings"]
+    assert both["baseline"]["params"]["timing"] == "scot"
+    diffs = both["baseline"]["mae_difference_by_recording"]
+    assert any(abs(d) > 0.05 for d, _, _ in diffs.values())  # the two timings do differ
+    for a, b in zip(ours["recordings"], theirs["recordings"], strict=True):
+        d, lo, hi = diffs[a["id"]]
+        assert d == pytest.approx(a["mae_deg"] - b["mae_deg"], abs=1e-6)
+        assert lo <= d <= hi and lo < hi
+    same = _evaluate_json(capsys, "--config", scot, "--baseline", scot)
+    assert all(v == [0.0, 0.0, 0.0] for v in same["baseline"]["mae_difference_by_recording"].values())
+    assert main(["evaluate", "--config", str(CONFIGS / "paper_best.toml"), "--baseline", str(scot)]) == 0
+    text = capsys.readouterr().out
+    assert "against the baseline" in text and all(r["id"] in text for r in ours["recordings"])

@@ -9,7 +9,14 @@ from torch import Tensor, nn
 
 from ..functional.framing import frame_times
 from ..functional.head import azimuth_from_itd
-from ..functional.metrics import OBJECTIVES, angular_error, frame_counts, objectives_from_counts, scores
+from ..functional.metrics import (
+    OBJECTIVES,
+    angular_error,
+    frame_counts,
+    objectives_from_counts,
+    scores,
+    speech_turns,
+)
 from ..functional.voice import select_frames
 from ..io.columns import TRACK_HEADER
 from ..io.config import Params
@@ -163,10 +170,27 @@ def history_length(params: Params, sample_rate: int) -> int:
     return geometry_of(params, sample_rate).history_length
 
 
-def score_track(track: Track, rec: Recording) -> RecordingResult:
-    """Per-recording metrics of a track against the recording's labels."""
+def frame_errors(track: Track, rec: Recording) -> Tuple[Tensor, Tensor, Tensor]:
+    """Each frame's speech flag, azimuth error (rad, estimate minus truth) and front-back
+    confusion against the recording's labels, each ``(frames,)``."""
     speech, truth = rec.labels.frames(track.times)
     error, confused = angular_error(track.azimuth.to(torch.float64), truth)
+    return speech, error, confused
+
+
+def kept_turn_errors(track: Track, rec: Recording) -> Tuple[Tensor, Tensor]:
+    """The absolute errors (deg) of the good speech frames, the frames the MAE is taken
+    over, and their talker turns (:func:`~torchdoa.functional.metrics.speech_turns`), each
+    ``(kept,)``: what :func:`~torchdoa.functional.metrics.paired_turn_bootstrap` takes."""
+    speech, error, _ = frame_errors(track, rec)
+    kept = track.good & speech
+    turns = speech_turns(track.times, rec.labels.start_s, rec.labels.end_s)
+    return torch.rad2deg(error[kept].abs()), turns[kept]
+
+
+def score_track(track: Track, rec: Recording) -> RecordingResult:
+    """Per-recording metrics of a track against the recording's labels."""
+    speech, error, confused = frame_errors(track, rec)
     counts = frame_counts(track.good, speech, error, confused)
     s = scores(counts["n_good"], counts["n_speech"], counts["tp"], counts["sse"])
     tp = int(counts["tp"])
@@ -189,4 +213,5 @@ def objectives_of(results: Sequence[RecordingResult], frame_s: float,
 
 
 __all__ = ["Pipeline", "Track", "history_length", "Evaluation", "RecordingResult", "score_track",
+           "frame_errors", "kept_turn_errors",
            "objectives_of", "load_track_csv", "json_number"]

@@ -19,6 +19,12 @@ def add_arguments(p) -> None:
     p.add_argument("--track", action="store_true",
                    help="also run the talker tracker (yaw from REC.yaw.csv) and score its track: "
                         "RMSE over speech, coverage, false tracks, onset to track, front-back")
+    p.add_argument("--baseline", type=Path, metavar="CONFIG",
+                   help="also evaluate this configuration (its ear distance, else the one "
+                        "above) and give each recording's MAE minus the baseline's, with a 95 %% "
+                        "interval from a paired bootstrap over the recording's talker turns "
+                        "(e.g. configs/robot_noise.toml against plain PHAT on recordings no "
+                        "choice has seen)")
 
 
 def run(args) -> int:
@@ -34,6 +40,7 @@ def run(args) -> int:
               f"(+- {cal.std_m:.4f})", file=sys.stderr)
     recs = ds.split(args.split)
     ev = Pipeline(params, ds.sample_rate).evaluate(recs, args.lam)
+    baseline = None if args.baseline is None else _baseline(args.baseline, params, recs, ds, args.lam, ev)
     tracked = None
     if args.track or params.track:
         from ...core.tracking import recording_track, score_recording_track, weighted_track_metrics
@@ -50,12 +57,16 @@ def run(args) -> int:
             for entry, m in zip(report["recordings"], tracked[1], strict=True):
                 entry["track"] = m
             report["track"] = tracked[2]
+        if baseline is not None:
+            report["baseline"] = baseline
         print(json.dumps(jsonable(report)))
     else:
         print(f"dataset {ds.name}, split {args.split}, parameters: {params.to_dict()}")
         print(ev.table())
         if tracked is not None:
             print(track_table(recs, tracked[1], tracked[2]))
+        if baseline is not None:
+            print(baseline_table(recs, ev, baseline))
     if args.plot_dir:
         from ...io.plots import plot_track
 
@@ -67,6 +78,39 @@ def run(args) -> int:
                               yaw_deg=None if yaw is None else yaw.at(track.times))
             print(f"wrote {path}", file=sys.stderr)
     return 0
+
+
+def _baseline(path, params, recs, ds, lam, ev) -> dict:
+    """The baseline configuration's evaluation and each recording's MAE difference,
+    ``[ours - baseline, low, high]`` (deg, a paired turn bootstrap)."""
+    from ...core.pipeline import Pipeline, kept_turn_errors
+    from ...functional.metrics import paired_turn_bootstrap
+    from ...io.config import Params, params_table
+
+    table = dict(params_table(path))
+    table.setdefault("ear_distance_m", params.ear_distance_m)
+    base = Params.from_dict(table)
+    bev = Pipeline(base, ds.sample_rate).evaluate(recs, lam)
+    diff = {rec.id: list(paired_turn_bootstrap(*kept_turn_errors(ours, rec), *kept_turn_errors(theirs, rec)))
+            for rec, ours, theirs in zip(recs, ev.tracks, bev.tracks, strict=True)}
+    report = bev.to_json()
+    return {"config": str(path), "params": base.to_dict(), "objectives": report["objectives"],
+            "recordings": report["recordings"], "mae_difference_by_recording": diff}
+
+
+def baseline_table(recs, ev, baseline) -> str:
+    """Each recording's MAE, the baseline's and the difference with its interval (``*``:
+    the interval excludes 0), as text."""
+    theirs = {r["id"]: r for r in baseline["recordings"]}
+    lines = ["", f"against the baseline {baseline['config']} (MAE in deg; difference: ours minus "
+                 f"the baseline's, 95 % interval over talker turns, * where it excludes 0)",
+             f"{'id':8} {'mae':>7} {'baseline':>8} {'difference':>26}"]
+    for rec, r in zip(recs, ev.recordings, strict=True):
+        d, lo, hi = baseline["mae_difference_by_recording"][rec.id]
+        mark = "*" if lo > 0 or hi < 0 else " "
+        lines.append(f"{rec.id:8} {r.mae_deg:7.2f} {theirs[rec.id]['mae_deg']:8.2f} "
+                     f"{d:+9.2f} [{lo:+6.2f}, {hi:+6.2f}]{mark}")
+    return "\n".join(lines)
 
 
 def track_table(recs, per, weighted) -> str:
