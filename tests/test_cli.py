@@ -118,6 +118,8 @@ def test_evaluate_against_a_baseline_gives_each_recordings_mae_difference(capsys
         assert lo <= d <= hi and lo < hi
     same = _evaluate_json(capsys, "--config", scot, "--baseline", scot)
     assert all(v == [0.0, 0.0, 0.0] for v in same["baseline"]["mae_difference_by_recording"].values())
-    assert main(["evaluate", "--config", str(CONFIGS / "paper_best.toml"), "--baseline", str(scot)]) == 0
+    assert main(["evaluate", "--config", str(CONFIGS / "paper_best.toml"), "--baseline", str(scot),
+                 "--plot-dir", str(tmp_path / "plots")]) == 0
     text = capsys.readouterr().out
     assert "against the baseline" in text and all(r["id"] in text for r in ours["recordings"])
+    assert (tmp_path / "plots" / "baseline.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -239,36 +239,36 @@ def plot_compare(rows, path: Union[str, Path]) -> Path:
     return _save(fig, path)
 
 
-def plot_mae_differences(rows, baseline: str, path: Union[str, Path]) -> Path:
-    """Each recording's held-out MAE minus the baseline weighting's, with its 95 %
-    paired-bootstrap interval (``mae_difference_by_recording`` of
-    :func:`torchdoa.experiments.compare.compare_weightings`), one marker per weighting
-    and frame size: left of 0 the weighting is better there, right of it worse; an
-    interval across 0 is what the recording's turns cannot tell apart."""
+def plot_mae_differences(series: dict, baseline: str, path: Union[str, Path],
+                         scored: str = "held out") -> Path:
+    """Each recording's MAE minus the baseline's, with its 95 % paired-bootstrap
+    interval, one marker per labelled series ``{label: {recording: [difference, low,
+    high]}}`` (``mae_difference_by_recording`` of
+    :func:`torchdoa.experiments.compare.compare_weightings` or of ``evaluate
+    --baseline``): left of 0 the series is better there, right of it worse; an interval
+    across 0 is what the recording's turns cannot tell apart. ``scored`` says how the
+    MAEs were scored (the axis label)."""
     plt = _pyplot()
-    shown = [r for r in rows if r.mae_difference_by_recording]
-    if not shown:
-        raise ValueError(f"no row has MAE differences against {baseline}: give {baseline} "
-                         "among the weightings")
-    recordings = list(shown[0].mae_difference_by_recording)
-    fig, ax = plt.subplots(figsize=(7, 0.45 * len(recordings) * len(shown) + 1.5))
-    offsets = torch.linspace(-0.25, 0.25, len(shown)).tolist() if len(shown) > 1 else [0.0]
-    for row, dy in zip(shown, offsets, strict=True):
+    if not series:
+        raise ValueError(f"no MAE differences against {baseline} to draw")
+    recordings = list(next(iter(series.values())))
+    fig, ax = plt.subplots(figsize=(7, 0.45 * len(recordings) * len(series) + 1.5))
+    offsets = torch.linspace(-0.25, 0.25, len(series)).tolist() if len(series) > 1 else [0.0]
+    for (label, differences), dy in zip(series.items(), offsets, strict=True):
         y, x, lo, hi = [], [], [], []
         for i, rec in enumerate(recordings):
-            diff, low, high = row.mae_difference_by_recording[rec]
+            diff, low, high = differences[rec]
             if diff != diff:
                 continue  # a recording where either kept no frame
             y.append(i + dy)
             x.append(diff)
             lo.append(diff - low if low == low else 0.0)
             hi.append(high - diff if high == high else 0.0)
-        ax.errorbar(x, y, xerr=[lo, hi], fmt="o", capsize=3,
-                    label=f"{row.weighting} ({row.frame_s:.2f} s)")
+        ax.errorbar(x, y, xerr=[lo, hi], fmt="o", capsize=3, label=label)
     ax.axvline(0.0, color="k", lw=1)
     ax.set_yticks(range(len(recordings)), recordings)
     ax.invert_yaxis()
-    ax.set_xlabel(f"MAE minus {baseline}'s (deg, held out; 95 % interval over talker turns)")
+    ax.set_xlabel(f"MAE minus {baseline}'s (deg, {scored})\n95 % interval over talker turns")
     ax.grid(alpha=0.3, axis="x")
     ax.legend(fontsize=8)
     return _save(fig, path)

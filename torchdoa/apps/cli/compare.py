@@ -205,7 +205,9 @@ def _weightings(args, ds, base) -> int:
     if args.plot:
         from ...io.plots import plot_mae_differences
 
-        print(f"wrote {plot_mae_differences(rows, args.mae_baseline, args.plot)}", file=sys.stderr)
+        series = {f"{r.weighting} ({r.frame_s:.2f} s)": r.mae_difference_by_recording
+                  for r in rows if r.mae_difference_by_recording}
+        print(f"wrote {plot_mae_differences(series, args.mae_baseline, args.plot)}", file=sys.stderr)
     if args.write_config:
         _write_config(args, recs, base.replace(timing=names[0], frame_s=frames[0]), rows[0])
     return 0

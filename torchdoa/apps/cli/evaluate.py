@@ -24,7 +24,7 @@ def add_arguments(p) -> None:
                         "above) and give each recording's MAE minus the baseline's, with a 95 %% "
                         "interval from a paired bootstrap over the recording's talker turns "
                         "(e.g. configs/robot_noise.toml against plain PHAT on recordings no "
-                        "choice has seen)")
+                        "choice has seen); with --plot-dir, drawn in DIR/baseline.png")
 
 
 def run(args) -> int:
@@ -67,6 +67,14 @@ def run(args) -> int:
             print(track_table(recs, tracked[1], tracked[2]))
         if baseline is not None:
             print(baseline_table(recs, ev, baseline))
+    if args.plot_dir and baseline is not None:
+        from ...io.plots import plot_mae_differences
+
+        name = Path(args.config).stem if args.config else "these parameters"
+        path = plot_mae_differences({name: baseline["mae_difference_by_recording"]},
+                                    Path(args.baseline).stem, Path(args.plot_dir) / "baseline.png",
+                                    scored=f"{ds.name}, split {args.split}")
+        print(f"wrote {path}", file=sys.stderr)
     if args.plot_dir:
         from ...io.plots import plot_track
 
