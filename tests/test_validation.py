@@ -485,3 +485,67 @@ def test_optimize_fallback_recall_reports_each_folds_floor(example, tmp_path, ca
     assert "--fallback-recall must be" in capsys.readouterr().err
     assert main(["optimize", "--method", "tpe", "--trials", "2", "--fallback-recall", "0.5"]) == 2
     assert "--fallback-recall" in capsys.readouterr().err
+
+
+def test_training_only_recordings_join_every_fit_and_are_never_held_out(example):
+    """grid_search(extra=k): the last k recordings are in the ranking's, every fold's and
+    every nested inner fold's training and never held out. Each outer fold's nested
+    choice equals a cross-validated search on its training recordings plus the extras
+    with folds that hold out only the former (the extras: the example's recordings
+    again, renamed and weighted 2)."""
+    recs = example.split("all")
+    extras = [dataclasses.replace(r, id=r.id + "x", weight=2.0) for r in recs]
+    space = SearchSpace(voice=("srmr", "po"), timing=("phat", "xcorr"), frame_s=(0.2, 0.3, 0.1),
+                        step=(0.5, 1.0, 0.5), low=(0.0, 2.0, 0.5), high=(2.0, 5.0, 1.5))
+    base = Params(ear_distance_m=example.ear_distance_m)
+    folds = parse_validate("loo", len(recs))
+    res = grid_search(recs + extras, space, base, dtype=torch.float64, progress=False,
+                      folds=folds, nested=True, extra=len(extras))
+    without = grid_search(recs, space, base, dtype=torch.float64, progress=False, folds=folds)
+    assert not torch.equal(res.held_out["joint"], without.held_out["joint"])  # the extras count
+    nested = res.nested("joint")
+    assert nested["recordings"].tolist() == list(range(len(recs)))
+    chosen = []
+    for o, rec in enumerate(recs):
+        train = [r for j, r in enumerate(recs) if j != o]
+        inner = grid_search(train + extras, space, base, dtype=torch.float64, progress=False,
+                            folds=[[j] for j in range(len(train))])
+        # every configuration's inner value, not only the choice: the inner folds hold out
+        # the fold's own recordings alone
+        ref_inner = torch.where(torch.isfinite(inner.best["joint"]), inner.held_out["joint"],
+                                torch.full_like(inner.held_out["joint"], math.inf))
+        torch.testing.assert_close(res.inner["joint"][..., o], ref_inner, rtol=1e-9, atol=0)
+        at = inner.best_index("joint", held_out=True)
+        assert tuple(nested["choice"][o].tolist()) == at
+        p = inner.argbest("joint", held_out=True)  # thresholds fitted on train + extras
+        low, high = res.pairs[int(nested["pairs"][o])].tolist()
+        assert (round(low, 10), round(high, 10)) == (p.low, p.high)
+        chosen.append(Pipeline(p, example.sample_rate, torch.float64).evaluate([rec]).recordings[0])
+    ref = objectives_of(chosen, 0.2)
+    for key in ("joint", "classification", "doa"):
+        assert float(nested[key]) == pytest.approx(ref[key], rel=1e-9)
+    with pytest.raises(ValueError, match="training-only"):
+        grid_search(recs + extras, space, base, progress=False, folds=[[0], [len(recs)]],
+                    extra=len(extras))
+
+
+def test_optimize_train_extra_trains_every_fold_and_scores_none_of_them(example, tmp_path, capsys):
+    from torchdoa.cli import main
+    from torchdoa.io.config import load_space
+
+    out = run_optimize(tmp_path, capsys, "--validate", "loo", "--train-extra", str(example_path()))
+    v = out["validation"]
+    ids = [r.id for r in example.recordings]
+    assert v["train_extra"] == ids and v["folds"] == [[i] for i in ids]
+    assert set(v["held_out"]["recordings"]) == set(ids)
+    recs = example.split("all")
+    res = grid_search(recs + recs, load_space(tmp_path / "space.toml"),
+                      Params(ear_distance_m=example.ear_distance_m), progress=False,
+                      folds=parse_validate("loo", len(recs)), min_recall=0.7, smooth_pairs=2,
+                      extra=len(recs))
+    p = res.argbest("joint", held_out=True)
+    assert {k: out["best"]["params"][k] for k in ("voice", "timing", "frame_s", "step", "low", "high")} == {
+        k: getattr(p, k) for k in ("voice", "timing", "frame_s", "step", "low", "high")}
+    assert main(["optimize", "--method", "tpe", "--trials", "2", "--train-extra", str(example_path()),
+                 "--json", "--no-progress"]) == 2
+    assert "--train-extra works with --method grid and track" in capsys.readouterr().err

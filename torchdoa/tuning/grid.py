@@ -278,7 +278,8 @@ class GridTable:
                  folds: Optional[List[List[int]]] = None, nested: bool = False,
                  n_recordings: int = 0, min_f1: float = 0.0, min_recall: float = 0.0,
                  neighbours: Optional[torch.Tensor] = None,
-                 quantiles: Optional[Dict[str, torch.Tensor]] = None):
+                 quantiles: Optional[Dict[str, torch.Tensor]] = None, extra: int = 0):
+        self.extra = extra
         self.best = {o: torch.full(shape, math.inf, dtype=torch.float64) for o in OBJECTIVES}
         self.best_pair = {o: torch.zeros(shape, dtype=torch.long) for o in OBJECTIVES}
         self.mean_finite = {o: torch.full(shape, math.nan, dtype=torch.float64)
@@ -352,7 +353,7 @@ class GridTable:
         if self.inner is None:
             return
         inner = nested_values(counts, weights, frame_s, lam, self.folds, self.min_f1,
-                              self.min_recall, self.neighbours, self.quantiles)
+                              self.min_recall, self.neighbours, self.quantiles, self.extra)
         for o in OBJECTIVES:
             # An outer fold can take this configuration only where its thresholds can be
             # fitted on the fold's training recordings (the inner folds' fits may all exist
@@ -371,7 +372,7 @@ def grid_search(recordings: Sequence[Recording], space: SearchSpace = SearchSpac
                 folds: Optional[List[List[int]]] = None, nested: bool = False,
                 min_f1: float = 0.0, min_recall: float = 0.0, smooth_pairs: int = 0,
                 threshold_quantiles: int = 0, smooth_framing: int = 0,
-                fallback_recall: Optional[float] = None) -> GridResult:
+                fallback_recall: Optional[float] = None, extra: int = 0) -> GridResult:
     """Every combination of the grid, none sampled or skipped.
 
     ``base`` gives everything the space does not vary: the ear distance, speed of
@@ -405,13 +406,21 @@ def grid_search(recordings: Sequence[Recording], space: SearchSpace = SearchSpac
     under ``min_recall`` on the recordings a choice is fitted on (all of them for the
     ranking, an outer fold's training recordings for the nested estimate), that choice
     is made under this floor instead (:func:`with_fallback`; the same counts, scored
-    twice); ``recall_floors`` says which each used.
+    twice); ``recall_floors`` says which each used. The last ``extra`` recordings are
+    training only (e.g. simulated scenes, ``optimize --train-extra``): in every fit, the
+    ranking's, each fold's and each nested inner fold's, and never held out; ``folds``
+    must not name them.
     """
     if not recordings:
         raise ValueError("no recordings to search on (is the split empty?)")
     if smooth_framing < 0 or (smooth_framing and not folds):
         raise ValueError("smooth_framing takes R >= 0 and smooths the cross-validated ranking "
                          f"(it needs folds), got {smooth_framing}")
+    if not 0 <= extra < len(recordings):
+        raise ValueError(f"extra: 0 to {len(recordings) - 1} training-only recordings of "
+                         f"{len(recordings)}, got {extra}")
+    if folds and any(i >= len(recordings) - extra for held in folds for i in held):
+        raise ValueError("the folds hold out a training-only (extra) recording")
     t0 = time.perf_counter()
     fs = recordings[0].sample_rate
     voices, timings = list(space.voice), list(space.timing)
@@ -427,7 +436,8 @@ def grid_search(recordings: Sequence[Recording], space: SearchSpace = SearchSpac
     tables = [GridTable((len(voices), len(timings), len(frames_s), len(steps)), len(pairs),
                         keep_all, folds, nested, len(recordings), min_f1, r,
                         pair_neighbours(pairs, smooth_pairs) if smooth_pairs > 0 else None,
-                        quantile_rule(pairs, threshold_quantiles) if threshold_quantiles else None)
+                        quantile_rule(pairs, threshold_quantiles) if threshold_quantiles else None,
+                        extra)
               for r in rules]
     audio = [r.audio.to(dtype) for r in recordings]
     bar = tqdm(total=len(frames_s) * len(recordings), desc="grid: features", unit="rec",

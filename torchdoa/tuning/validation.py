@@ -352,11 +352,13 @@ def cross_validate(counts: Dict[str, torch.Tensor], weights: torch.Tensor, frame
 def nested_values(counts: Dict[str, torch.Tensor], weights: torch.Tensor, frame_s: float,
                   lam: float, folds: Sequence[Sequence[int]], min_f1: float = 0.0,
                   min_recall: float = 0.0, neighbours: Optional[torch.Tensor] = None,
-                  quantiles: Optional[Dict[str, torch.Tensor]] = None
+                  quantiles: Optional[Dict[str, torch.Tensor]] = None, extra: int = 0
                   ) -> Dict[str, torch.Tensor]:
     """The inner loop of nested cross-validation for one configuration: for each outer
     fold, the configuration's leave-one-recording-out objective on that fold's
-    training recordings alone (the held-out recordings take no part).
+    training recordings alone (the held-out recordings take no part). The last
+    ``extra`` recordings are training only (e.g. simulated scenes): in every inner
+    fold's training, never held out.
 
     Returns per objective ``(folds,)`` inner values; the outer fold's search ranks the
     configurations by them (:func:`nested_choice`).
@@ -368,8 +370,8 @@ def nested_values(counts: Dict[str, torch.Tensor], weights: torch.Tensor, frame_
         sub = {k: counts[k][..., train] for k in ("n_good", "tp", "sse")}
         sub["n_speech"] = counts["n_speech"][train]
         inner = cross_validate(sub, weights[train], frame_s, lam,
-                               [[j] for j in range(len(train))], min_f1, min_recall, neighbours,
-                               quantiles)
+                               [[j] for j, i in enumerate(train.tolist()) if i < n - extra],
+                               min_f1, min_recall, neighbours, quantiles)
         for o in OBJECTIVES:
             out[o].append(inner[o][o])
     return {o: torch.stack(v) for o, v in out.items()}

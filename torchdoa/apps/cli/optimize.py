@@ -42,9 +42,11 @@ def add_arguments(p) -> None:
                         "head turn, until the talker crosses the interaural axis with the head "
                         "still (front_back_resolved; recordings with REC.yaw.csv; default 0, off)")
     p.add_argument("--train-extra", action="append", type=Path, metavar="DATASET",
-                   help="track: recordings in every fold's training, never held out (e.g. "
-                        "torchdoa simulate scenes with head turns, configs/simulate/"
-                        "front_back.toml); repeatable")
+                   help="grid and track: recordings in every fold's training (and the "
+                        "ranking's, and every nested inner fold's), never held out nor "
+                        "scored (e.g. torchdoa simulate scenes: with robot noise, configs/"
+                        "simulate/table1_front.toml; with head turns, front_back.toml); "
+                        "repeatable")
     p.add_argument("--trials", type=int, default=1000,
                    help="tpe: the trials this run adds (a resumed study keeps its earlier "
                         "ones and gains N more)")
@@ -139,12 +141,13 @@ def _grid(args, recs, space, base):
     from ...tuning.validation import parse_validate
 
     folds = parse_validate(args.validate or "auto", len(recs), [r.split for r in recs])
-    res = grid_search(recs, space, base, args.lam, progress=not args.no_progress,
+    extra = args.extra
+    res = grid_search(recs + extra, space, base, args.lam, progress=not args.no_progress,
                       folds=folds or None, nested=args.nested, min_f1=args.min_f1,
                       min_recall=args.min_recall, smooth_pairs=args.smooth_pairs,
                       threshold_quantiles=args.threshold_quantiles,
                       smooth_framing=args.smooth_framing if folds else 0,
-                      fallback_recall=args.fallback_recall)
+                      fallback_recall=args.fallback_recall, extra=len(extra))
     held = bool(folds)
     # The objective asked for must have a best (argbest's error says why not); another
     # objective with no admissible configuration is left out of the table.
@@ -152,6 +155,8 @@ def _grid(args, recs, space, base):
              if name == args.objective or res.has_best(name, held)]
     if held:
         args.validation = _validation_report(args, res, recs, folds)
+        if extra:
+            args.validation["train_extra"] = [r.id for r in extra]
     if args.plots:
         from ...io.plots import plot_grid
 
@@ -360,6 +365,9 @@ def run(args) -> int:
     _threshold_rule(args)
     if args.method == "track":
         return _track(args, recs, base, ds)
+    if args.train_extra and args.method != "grid":
+        raise ValueError("--train-extra works with --method grid and track so far")
+    args.extra = extra_recordings(args.train_extra, ds, "--train-extra")
     space = load_space(args.space) if args.space else SearchSpace()
     t0 = time.perf_counter()
     args.validation = None
