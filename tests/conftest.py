@@ -125,16 +125,32 @@ def assert_trials_equal_pipeline(recordings, trials, base, objective="joint", re
     return n_finite
 
 
+CONFIDENCE_COLUMN = 5  # the rows' peak ratio, after time, ITD, azimuth, ratio, good
+
+
 def assert_rows_close(rows, ref, rtol: float, params) -> None:
     """Stream rows against ``estimate``'s: every column within ``rtol`` and 1e-6 (the
     ITD in s), the azimuth within the same 1e-6 s of ITD carried through the head model
     (``c / D`` rad per s, the Woodworth slope's least), so that a float32 difference of
-    the refined peak is not counted twice as strictly in the azimuth as in the ITD."""
+    the refined peak is not counted twice as strictly in the azimuth as in the ITD.
+
+    The confidence, the peak ratio ``r = p1 / p2``, is within ``rtol * (1 + r)`` of its
+    value: each peak's float32 error is relative to the correlation's largest value
+    (``p1``, the FFT's error scales with the whole spectrum), so the second peak's is
+    ``r`` times its own size and the ratio's relative error ``(1 + r)`` times one
+    peak's."""
     az = [2]
-    other = [c for c in range(ref.size(1)) if c not in az]
+    conf = [CONFIDENCE_COLUMN] if ref.size(1) > CONFIDENCE_COLUMN else []
+    other = [c for c in range(ref.size(1)) if c not in az + conf]
     torch.testing.assert_close(rows[:, other], ref[:, other], rtol=rtol, atol=1e-6)
     torch.testing.assert_close(rows[:, az], ref[:, az], rtol=rtol,
                                atol=1e-6 * params.c / params.ear_distance_m)
+    for c in conf:
+        assert torch.equal(torch.isfinite(rows[:, c]), torch.isfinite(ref[:, c]))
+        r = ref[:, c].abs()
+        bad = (rows[:, c] - ref[:, c]).abs() > rtol * (1 + r) * r + 1e-6
+        assert not bool(bad.any()), (f"confidence column: {int(bad.sum())} of {len(r)} rows "
+                                     f"differ, rows {bad.nonzero().flatten()[:5].tolist()}")
 
 
 def assert_stream_rows_equal_estimate(params, audio, sample_rate: int, rtol: float = 1e-5
