@@ -13,9 +13,9 @@ from ..functional.metrics import (
     OBJECTIVES,
     angular_error,
     frame_counts,
+    kept_turn_errors,
     objectives_from_counts,
     scores,
-    speech_turns,
 )
 from ..functional.voice import select_frames
 from ..io.columns import TRACK_HEADER
@@ -178,14 +178,13 @@ def frame_errors(track: Track, rec: Recording) -> Tuple[Tensor, Tensor, Tensor]:
     return speech, error, confused
 
 
-def kept_turn_errors(track: Track, rec: Recording) -> Tuple[Tensor, Tensor]:
+def recording_turn_errors(track: Track, rec: Recording) -> Tuple[Tensor, Tensor]:
     """The absolute errors (deg) of the good speech frames, the frames the MAE is taken
-    over, and their talker turns (:func:`~torchdoa.functional.metrics.speech_turns`), each
-    ``(kept,)``: what :func:`~torchdoa.functional.metrics.paired_turn_bootstrap` takes."""
+    over, and their talker turns, each ``(kept,)``
+    (:func:`~torchdoa.functional.metrics.kept_turn_errors`)."""
     speech, error, _ = frame_errors(track, rec)
-    kept = track.good & speech
-    turns = speech_turns(track.times, rec.labels.start_s, rec.labels.end_s)
-    return torch.rad2deg(error[kept].abs()), turns[kept]
+    return kept_turn_errors(error, track.good & speech, track.times, rec.labels.start_s,
+                            rec.labels.end_s)
 
 
 def score_track(track: Track, rec: Recording) -> RecordingResult:
@@ -213,5 +212,5 @@ def objectives_of(results: Sequence[RecordingResult], frame_s: float,
 
 
 __all__ = ["Pipeline", "Track", "history_length", "Evaluation", "RecordingResult", "score_track",
-           "frame_errors", "kept_turn_errors",
+           "frame_errors", "recording_turn_errors",
            "objectives_of", "load_track_csv", "json_number"]

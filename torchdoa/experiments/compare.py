@@ -24,7 +24,12 @@ import torch
 from ..core.pipeline import Pipeline
 from ..core.tracking import weighted_track_metrics
 from ..functional.framing import frame_geometry
-from ..functional.metrics import frame_counts, objectives_from_counts, paired_turn_bootstrap, speech_turns
+from ..functional.metrics import (
+    frame_counts,
+    kept_turn_errors,
+    objectives_from_counts,
+    paired_turn_bootstrap,
+)
 from ..functional.tracking import TRACK_OPTIONS
 from ..functional.voice import OPEN_HIGH
 from ..io.columns import AZIMUTH, GOOD, ROW_COLUMNS, TIME
@@ -493,8 +498,8 @@ def compare_weightings(recordings: Sequence[Recording], params: Params, weightin
                 kept = g & b["speech"]
                 mae[rec.id] = (math.degrees(float(b["error"][kept].abs().mean()))
                                if bool(kept.any()) else math.inf)
-                turns = speech_turns(b["times"], rec.labels.start_s, rec.labels.end_s)
-                kept_errors[w, frame_s][rec.id] = (torch.rad2deg(b["error"][kept].abs()), turns[kept])
+                kept_errors[w, frame_s][rec.id] = kept_turn_errors(b["error"], kept, b["times"],
+                                                                   rec.labels.start_s, rec.labels.end_s)
             threads = torch.get_num_threads()
             torch.set_num_threads(1)
             try:

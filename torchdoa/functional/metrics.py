@@ -253,6 +253,22 @@ def speech_turns(times: Tensor, start_s: Tensor, end_s: Tensor, joined_s: float 
     return torch.where(_in_rows(t, row, start[safe], end[safe]), turn_of_row[safe], torch.full_like(safe, -1))
 
 
+def kept_turn_errors(error: Tensor, kept: Tensor, times: Tensor, start_s: Tensor,
+                     end_s: Tensor) -> Tuple[Tensor, Tensor]:
+    """The absolute errors (deg) of the kept frames and their talker turns
+    (:func:`speech_turns`), each ``(kept,)``: what :func:`paired_turn_bootstrap` takes.
+
+    Args:
+        error: ``(frames,)`` azimuth error in rad.
+        kept: bool ``(frames,)``, speech frames only (the good speech frames an MAE is
+            taken over).
+        times: ``(frames,)`` frame centres in seconds.
+        start_s, end_s: ``(rows,)`` sorted label rows.
+    """
+    turns = speech_turns(times, start_s, end_s)
+    return torch.rad2deg(error[kept].abs()), turns[kept]
+
+
 def paired_turn_bootstrap(abs_error_a: Tensor, turn_a: Tensor, abs_error_b: Tensor, turn_b: Tensor,
                           draws: int = 2000, level: float = 0.95,
                           seed: int = 0) -> Tuple[float, float, float]:

@@ -91,7 +91,7 @@ def run(args) -> int:
 def _baseline(path, params, recs, ds, lam, ev) -> dict:
     """The baseline configuration's evaluation and each recording's MAE difference,
     ``[ours - baseline, low, high]`` (deg, a paired turn bootstrap)."""
-    from ...core.pipeline import Pipeline, kept_turn_errors
+    from ...core.pipeline import Pipeline, recording_turn_errors
     from ...functional.metrics import paired_turn_bootstrap
     from ...io.config import Params, params_table
 
@@ -99,7 +99,8 @@ def _baseline(path, params, recs, ds, lam, ev) -> dict:
     table.setdefault("ear_distance_m", params.ear_distance_m)
     base = Params.from_dict(table)
     bev = Pipeline(base, ds.sample_rate).evaluate(recs, lam)
-    diff = {rec.id: list(paired_turn_bootstrap(*kept_turn_errors(ours, rec), *kept_turn_errors(theirs, rec)))
+    diff = {rec.id: list(paired_turn_bootstrap(*recording_turn_errors(ours, rec),
+                                               *recording_turn_errors(theirs, rec)))
             for rec, ours, theirs in zip(recs, ev.tracks, bev.tracks, strict=True)}
     report = bev.to_json()
     return {"config": str(path), "params": base.to_dict(), "objectives": report["objectives"],
