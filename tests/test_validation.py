@@ -549,3 +549,110 @@ def test_optimize_train_extra_trains_every_fold_and_scores_none_of_them(example,
     assert main(["optimize", "--method", "tpe", "--trials", "2", "--train-extra", str(example_path()),
                  "--json", "--no-progress"]) == 2
     assert "--train-extra works with --method grid and track" in capsys.readouterr().err
+
+
+def test_weighted_standard_error_and_the_one_se_rule_by_hand():
+    from torchdoa.tuning.validation import one_se_choice, weighted_standard_error
+
+    x = np.array([0.2, 0.5, 0.9, 1.4])
+    # equal weights: the sample standard deviation over sqrt(n)
+    got = weighted_standard_error(torch.tensor(x), torch.ones(4))
+    assert float(got) == pytest.approx(np.std(x, ddof=1) / math.sqrt(4), rel=1e-12)
+    # w = (1, 1, 2), x = (1, 3, 5): mean 3.5, sum w^2 (x - m)^2 = 6.25 + 0.25 + 9 = 15.5,
+    # times 3 / 2 = 23.25; sqrt / sum w = 4.82183 / 4
+    got = weighted_standard_error(torch.tensor([1.0, 3.0, 5.0]), torch.tensor([1.0, 1.0, 2.0]))
+    assert float(got) == pytest.approx(math.sqrt(23.25) / 4, rel=1e-12)
+    assert math.isinf(float(weighted_standard_error(torch.tensor([1.0, math.inf]), torch.ones(2))))
+    assert float(weighted_standard_error(torch.tensor([2.0]), torch.ones(1))) == 0.0
+
+    # best 0.30 (se 0.05): 0.32 and 0.35 are within one standard error, 0.36 is not;
+    # of those the highest F1 (0.8, the first of two) wins; +inf never does.
+    values = torch.tensor([0.32, 0.30, 0.35, 0.36, math.inf, 0.35], dtype=torch.float64)
+    se = torch.tensor([0.5, 0.05, 0.5, 0.5, 0.0, 0.5], dtype=torch.float64)
+    f1 = torch.tensor([0.7, 0.6, 0.8, 0.95, 1.0, 0.8], dtype=torch.float64)
+    assert int(one_se_choice(values, se, f1)) == 2
+    # batched over folds (C, folds); a fold with nothing admissible keeps the argmin
+    v2 = torch.stack([values, torch.full_like(values, math.inf)], 1)
+    got = one_se_choice(v2, torch.stack([se, se], 1), torch.stack([f1, f1], 1))
+    assert got.tolist() == [2, 0]
+    # with no spread the rule is the argmin, but for a tie on the value
+    assert int(one_se_choice(values, torch.zeros_like(se), f1)) == 1
+
+
+def test_one_se_ranks_the_cross_validated_grid_by_hand(example):
+    """grid_search(one_se=True): the held-out ranking is the one-standard-error rule over
+    each configuration's held-out recordings, evaluated by the pipeline at the
+    thresholds its folds fitted (the standard error and F1 by numpy); each nested outer
+    fold's choice is that of the same rule searched on its training recordings alone."""
+    recs = example.split("all")
+    space = SearchSpace(voice=("srmr", "po"), timing=("phat", "xcorr"), frame_s=(0.2, 0.3, 0.1),
+                        step=(0.5, 1.0, 0.5), low=(0.0, 2.0, 0.5), high=(2.0, 5.0, 1.5))
+    base = Params(ear_distance_m=example.ear_distance_m)
+    folds = parse_validate("loo", len(recs))
+    plain = grid_search(recs, space, base, dtype=torch.float64, progress=False, folds=folds,
+                        nested=True)
+    res = grid_search(recs, space, base, dtype=torch.float64, progress=False, folds=folds,
+                      nested=True, one_se=True)
+    torch.testing.assert_close(res.held_out["joint"], plain.held_out["joint"])
+    w = np.array([r.weight for r in recs])
+    pairs = threshold_pairs(space).tolist()
+    cells, values, ses, f1s = [], [], [], []
+    for vi, v in enumerate(res.voices):
+        for ti, t in enumerate(res.timings):
+            for fi, f in enumerate(res.frames):
+                for si, s in enumerate(res.steps):
+                    at = (vi, ti, fi, si)
+                    rows = []
+                    for k, rec in enumerate(recs):
+                        lo, hi = pairs[int(res.held_out_pair["joint"][at + (k,)])]
+                        p = base.replace(voice=v, timing=t, frame_s=f, step=s, low=lo, high=hi)
+                        rows.append(Pipeline(p, example.sample_rate, torch.float64)
+                                    .evaluate([rec]).recordings[0])
+                    x = np.array([r.mse / r.f1 if r.f1 > 0 else math.inf for r in rows])
+                    value = float(res.held_out["joint"][at])
+                    if math.isfinite(value):
+                        assert value == pytest.approx(float((w * x).sum() / w.sum()), rel=1e-9)
+                    m = (w * x).sum() / w.sum()
+                    se = math.sqrt(len(x) / (len(x) - 1) * (w ** 2 * (x - m) ** 2).sum()) / w.sum()
+                    cells.append(at)
+                    values.append(float(res._ranking("joint", True)[at]))
+                    ses.append(se)
+                    f1s.append(float((w * np.array([r.f1 for r in rows])).sum() / w.sum()))
+    best = int(np.argmin(values))
+    near = [i for i in range(len(cells)) if values[i] <= values[best] + ses[best] + 1e-12]
+    want = cells[max(near, key=lambda i: (f1s[i], -i))]
+    assert res.best_index("joint", held_out=True) == want
+    nested = res.nested("joint")
+    for o in range(len(recs)):
+        train = [r for j, r in enumerate(recs) if j != o]
+        inner = grid_search(train, space, base, dtype=torch.float64, progress=False,
+                            folds=parse_validate("loo", len(train)), one_se=True)
+        assert tuple(nested["choice"][o].tolist()) == inner.best_index("joint", held_out=True)
+    # The rule changes a choice somewhere in this small grid, else the test says little.
+    assert (res.best_index("joint", held_out=True) != plain.best_index("joint", held_out=True)
+            or not torch.equal(nested["choice"], plain.nested("joint")["choice"]))
+    with pytest.raises(ValueError, match="folds"):
+        grid_search(recs, space, base, progress=False, one_se=True)
+
+
+def test_optimize_one_se_reports_its_rule(example, tmp_path, capsys):
+    """optimize --one-se: the configuration grid_search's rule ranks first under the same
+    threshold rule (the grid's default), and the rule in the JSON; refused without folds."""
+    from torchdoa.cli import main
+    from torchdoa.tuning.validation import ROBUST_MIN_RECALL, ROBUST_SMOOTH_PAIRS
+
+    out = run_optimize(tmp_path, capsys, "--validate", "loo", "--one-se")
+    assert out["threshold_rule"]["one_se"] is True
+    res = grid_search(example.split("all"), load_space_text(tmp_path),
+                      Params(ear_distance_m=example.ear_distance_m), progress=False,
+                      folds=parse_validate("loo", len(example.recordings)),
+                      min_recall=ROBUST_MIN_RECALL, smooth_pairs=ROBUST_SMOOTH_PAIRS, one_se=True)
+    p = res.argbest("joint", held_out=True)
+    got = out["best"]["params"]
+    assert (got["voice"], got["timing"]) == (p.voice, p.timing)
+    assert (got["frame_s"], got["step"]) == pytest.approx((p.frame_s, p.step))
+    assert "one_se" not in run_optimize(tmp_path, capsys, "--validate", "loo")["threshold_rule"]
+    assert main(["optimize", "--method", "grid", "--validate", "none", "--one-se"]) == 2
+    assert "--one-se" in capsys.readouterr().err
+    assert main(["optimize", "--method", "tpe", "--trials", "2", "--one-se"]) == 2
+    assert "--one-se" in capsys.readouterr().err

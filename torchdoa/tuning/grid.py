@@ -28,10 +28,13 @@ from .validation import (
     cross_validate,
     floor_f1,
     framing_mean,
-    nested_values,
+    nested_scores,
+    one_se_choice,
     pair_neighbours,
     pick_pairs,
     quantile_rule,
+    recording_values,
+    weighted_standard_error,
 )
 
 
@@ -71,6 +74,15 @@ class GridResult:
     # search used ("nested", per fold).
     nested_pair: Optional[Dict[str, torch.Tensor]] = None
     recall_floors: Optional[Dict[str, dict]] = None
+    # With folds: objective -> the (V, T, F, S) held-out values' standard error over the
+    # held-out recordings and their held-out F1; with nested, -> the same (V, T, F, S,
+    # folds) of the inner values. ``one_se``: the cross-validated rankings, held out and
+    # nested, by the one-standard-error rule (validation.one_se_choice), not the argmin.
+    held_out_se: Optional[Dict[str, torch.Tensor]] = None
+    held_out_f1: Optional[Dict[str, torch.Tensor]] = None
+    inner_se: Optional[Dict[str, torch.Tensor]] = None
+    inner_f1: Optional[Dict[str, torch.Tensor]] = None
+    one_se: bool = False
 
     def nested(self, objective: str, lam: float = 0.5) -> Dict[str, torch.Tensor]:
         """Nested cross-validation of the whole search for ``objective``: each outer
@@ -91,7 +103,11 @@ class GridResult:
         shape = self.inner[objective].shape[:-1]
         inner = framing_mean(self.inner[objective], self.smooth_framing).reshape(-1, len(self.folds))
         outer = {k: v.reshape(-1, v.size(-1)) for k, v in self.outer_counts[objective].items()}
-        held = nested_choice(inner, outer, self.folds)
+        pick = None
+        if self.one_se:
+            pick = one_se_choice(inner, self.inner_se[objective].reshape(-1, len(self.folds)),
+                                 self.inner_f1[objective].reshape(-1, len(self.folds)))
+        held = nested_choice(inner, outer, self.folds, pick)
         # A fold whose inner search admits no configuration has no choice (argmin's
         # first index is no choice): the procedure fails there.
         failed = [f for f, ok in enumerate(self.folds_admitting(objective).tolist()) if not ok]
@@ -133,7 +149,8 @@ class GridResult:
 
     def best_index(self, objective: str, held_out: bool = False) -> tuple:
         """``(v, t, f, s)`` of the best configuration: by the in-sample value, or by
-        the cross-validated one (``held_out``; its framing mean with ``smooth_framing``).
+        the cross-validated one (``held_out``; its framing mean with ``smooth_framing``;
+        with ``one_se``, :func:`~torchdoa.tuning.validation.one_se_choice` of it).
         Raises ``ValueError`` where no configuration has a finite value (there is no
         best to name)."""
         arr = self._ranking(objective, held_out)
@@ -143,7 +160,11 @@ class GridResult:
                 + (" in every fold" if held_out else "") + ": every value is +inf (the F1 or recall "
                 "floor, --min-f1 or --min-recall, is out of reach, or a recording has no good "
                 "speech frame at any pair); lower the floor or widen the space")
-        flat = int(torch.argmin(arr.flatten()))
+        if held_out and self.one_se:
+            flat = int(one_se_choice(arr.flatten(), self.held_out_se[objective].flatten(),
+                                     self.held_out_f1[objective].flatten()))
+        else:
+            flat = int(torch.argmin(arr.flatten()))
         return tuple(int(i) for i in torch.unravel_index(torch.tensor(flat), arr.shape))
 
     def params_at(self, objective: str, index: tuple, pair: Optional[int] = None) -> Params:
@@ -172,10 +193,13 @@ def with_fallback(primary: GridResult, fallback: GridResult, floors: Sequence[fl
     fallback. Both are the same grid, scored from the same counts
     (:func:`grid_search`'s ``fallback_recall``)."""
     held = primary.folds is not None
-    out = {k: {} for k in ("best", "best_pair", "mean_finite", "held_out", "held_out_pair")}
+    out = {k: {} for k in ("best", "best_pair", "mean_finite", "held_out", "held_out_pair",
+                           "held_out_se", "held_out_f1")}
     inner = {} if primary.inner is not None else None
     outer = {} if primary.outer_counts is not None else None
     nested_pair = {} if primary.inner is not None else None
+    inner_se = {} if primary.inner is not None else None
+    inner_f1 = {} if primary.inner is not None else None
     used: Dict[str, dict] = {}
     for o in OBJECTIVES:
         top = primary if primary.has_best(o, held) else fallback
@@ -186,6 +210,8 @@ def with_fallback(primary: GridResult, fallback: GridResult, floors: Sequence[fl
         if inner is None:
             continue
         inner[o] = primary.inner[o].clone()
+        inner_se[o] = primary.inner_se[o].clone()
+        inner_f1[o] = primary.inner_f1[o].clone()
         outer[o] = {k: v.clone() for k, v in primary.outer_counts[o].items()}
         nested_pair[o] = primary.held_out_pair[o].clone()
         admits = primary.folds_admitting(o).tolist()
@@ -196,13 +222,17 @@ def with_fallback(primary: GridResult, fallback: GridResult, floors: Sequence[fl
                 continue
             fold_floors.append(floors[1])
             inner[o][..., f] = fallback.inner[o][..., f]
+            inner_se[o][..., f] = fallback.inner_se[o][..., f]
+            inner_f1[o][..., f] = fallback.inner_f1[o][..., f]
             nested_pair[o][..., f] = fallback.held_out_pair[o][..., f]
             for k in outer[o]:
                 outer[o][k][..., members] = fallback.outer_counts[o][k][..., members]
         used[o]["nested"] = fold_floors
     return replace(primary, best=out["best"], best_pair=out["best_pair"], mean_finite=out["mean_finite"],
                    held_out=out["held_out"] or None, held_out_pair=out["held_out_pair"] or None,
-                   inner=inner, outer_counts=outer, nested_pair=nested_pair, recall_floors=used)
+                   held_out_se=out["held_out_se"] or None, held_out_f1=out["held_out_f1"] or None,
+                   inner=inner, inner_se=inner_se, inner_f1=inner_f1, outer_counts=outer,
+                   nested_pair=nested_pair, recall_floors=used)
 
 
 def threshold_pairs(space: SearchSpace, dtype=torch.float64) -> torch.Tensor:
@@ -296,12 +326,20 @@ class GridTable:
                          if folds else None)
         self.held_out_pair = ({o: torch.zeros(tuple(shape) + (len(folds),), dtype=torch.long)
                                for o in OBJECTIVES} if folds else None)
-        self.inner = self.outer_counts = None
+        self.held_out_se = ({o: torch.full(shape, math.inf, dtype=torch.float64) for o in OBJECTIVES}
+                            if folds else None)
+        self.held_out_f1 = ({o: torch.zeros(shape, dtype=torch.float64) for o in OBJECTIVES}
+                            if folds else None)
+        self.inner = self.outer_counts = self.inner_se = self.inner_f1 = None
         if nested:
             if not folds:
                 raise ValueError("nested cross-validation needs folds (--validate)")
             self.inner = {o: torch.full(tuple(shape) + (len(folds),), math.inf,
                                         dtype=torch.float64) for o in OBJECTIVES}
+            self.inner_se = {o: torch.full(tuple(shape) + (len(folds),), math.inf,
+                                           dtype=torch.float64) for o in OBJECTIVES}
+            self.inner_f1 = {o: torch.zeros(tuple(shape) + (len(folds),), dtype=torch.float64)
+                             for o in OBJECTIVES}
             self.outer_counts = {o: {k: torch.zeros(tuple(shape) + (n_recordings,),
                                                     dtype=torch.float64)
                                      for k in ("n_good", "tp", "sse", "n_speech")}
@@ -350,11 +388,17 @@ class GridTable:
         for o in OBJECTIVES:
             self.held_out[o][at] = cv[o][o]
             self.held_out_pair[o][at] = cv[o]["picks"]
+            self.held_out_se[o][at] = weighted_standard_error(recording_values(cv[o], o),
+                                                              weights[cv[o]["recordings"]])
+            self.held_out_f1[o][at] = -cv[o]["classification"]
         if self.inner is None:
             return
-        inner = nested_values(counts, weights, frame_s, lam, self.folds, self.min_f1,
-                              self.min_recall, self.neighbours, self.quantiles, self.extra)
+        scores = nested_scores(counts, weights, frame_s, lam, self.folds, self.min_f1,
+                               self.min_recall, self.neighbours, self.quantiles, self.extra)
+        inner = {o: scores[o]["value"] for o in OBJECTIVES}
         for o in OBJECTIVES:
+            self.inner_se[o][at] = scores[o]["se"]
+            self.inner_f1[o][at] = scores[o]["f1"]
             # An outer fold can take this configuration only where its thresholds can be
             # fitted on the fold's training recordings (the inner folds' fits may all exist
             # where that one does not): else its pick would be the first pair, no fit.
@@ -372,7 +416,8 @@ def grid_search(recordings: Sequence[Recording], space: SearchSpace = SearchSpac
                 folds: Optional[List[List[int]]] = None, nested: bool = False,
                 min_f1: float = 0.0, min_recall: float = 0.0, smooth_pairs: int = 0,
                 threshold_quantiles: int = 0, smooth_framing: int = 0,
-                fallback_recall: Optional[float] = None, extra: int = 0) -> GridResult:
+                fallback_recall: Optional[float] = None, extra: int = 0,
+                one_se: bool = False) -> GridResult:
     """Every combination of the grid, none sampled or skipped.
 
     ``base`` gives everything the space does not vary: the ear distance, speed of
@@ -409,13 +454,19 @@ def grid_search(recordings: Sequence[Recording], space: SearchSpace = SearchSpac
     twice); ``recall_floors`` says which each used. The last ``extra`` recordings are
     training only (e.g. simulated scenes, ``optimize --train-extra``): in every fit, the
     ranking's, each fold's and each nested inner fold's, and never held out; ``folds``
-    must not name them.
+    must not name them. ``one_se`` (with ``folds``): the cross-validated rankings, held
+    out and each nested outer fold's, take the one-standard-error rule
+    (:func:`~torchdoa.tuning.validation.one_se_choice`: among the configurations within
+    one standard error, over the held-out recordings, of the best one, the one with the
+    highest held-out F1) instead of the best value.
     """
     if not recordings:
         raise ValueError("no recordings to search on (is the split empty?)")
     if smooth_framing < 0 or (smooth_framing and not folds):
         raise ValueError("smooth_framing takes R >= 0 and smooths the cross-validated ranking "
                          f"(it needs folds), got {smooth_framing}")
+    if one_se and not folds:
+        raise ValueError("one_se ranks the cross-validated values: it needs folds (--validate)")
     if not 0 <= extra < len(recordings):
         raise ValueError(f"extra: 0 to {len(recordings) - 1} training-only recordings of "
                          f"{len(recordings)}, got {extra}")
@@ -472,6 +523,8 @@ def grid_search(recordings: Sequence[Recording], space: SearchSpace = SearchSpac
     results = [GridResult(space, voices, timings, frames_s, steps, pairs, table.best,
                           table.best_pair, table.mean_finite, n_eval, time.perf_counter() - t0,
                           table.all_values, base, folds, table.held_out, table.held_out_pair,
-                          table.inner, table.outer_counts, weights, smooth_framing)
+                          table.inner, table.outer_counts, weights, smooth_framing,
+                          held_out_se=table.held_out_se, held_out_f1=table.held_out_f1,
+                          inner_se=table.inner_se, inner_f1=table.inner_f1, one_se=one_se)
                for table in tables]
     return results[0] if len(results) == 1 else with_fallback(results[0], results[1], rules)

@@ -349,6 +349,98 @@ def cross_validate(counts: Dict[str, torch.Tensor], weights: torch.Tensor, frame
     return out
 
 
+def recording_values(scored: Dict[str, torch.Tensor], objective: str) -> torch.Tensor:
+    """Each recording's share of an objective: ``(..., recordings)`` from
+    :func:`~torchdoa.functional.metrics.objectives_from_counts`' per-recording ``f1``,
+    ``mse`` and ``failed``, whose sigma-weighted mean the objective is (``-f1`` for
+    ``classification``, ``mse`` for ``doa``, ``mse / f1`` for ``joint``; ``joint_reg`` is
+    ``joint`` plus a constant, so its spread over recordings is ``joint``'s). ``+inf``
+    where a recording fails."""
+    f1, mse = scored["f1"].to(torch.float64), scored["mse"].to(torch.float64)
+    if objective == "classification":
+        value = -f1
+    elif objective == "doa":
+        value = mse
+    else:
+        value = mse / f1
+    return torch.where(scored["failed"], torch.full_like(value, math.inf), value)
+
+
+def weighted_standard_error(values: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+    """The standard error of a sigma-weighted mean over recordings, each recording one
+    unit: ``(..., R)`` values and ``(R,)`` (or ``(..., R)``) weights -> ``(...)``,
+    ``sqrt(R / (R - 1) sum_r w_r^2 (x_r - m)^2) / sum_r w_r`` with ``m`` the weighted
+    mean (``s / sqrt(R)`` for equal weights). ``+inf`` where a value is not finite; 0
+    with one recording (no spread to measure)."""
+    w = weights.to(torch.float64).expand_as(values)
+    finite = torch.isfinite(values).all(-1)
+    x = torch.where(torch.isfinite(values), values.to(torch.float64), torch.zeros_like(w))
+    total = w.sum(-1)
+    mean = (w * x).sum(-1, keepdim=True) / total.unsqueeze(-1)
+    n = values.size(-1)
+    var = (w.square() * (x - mean).square()).sum(-1) * (n / (n - 1) if n > 1 else 0.0)
+    se = var.sqrt() / total
+    return torch.where(finite, se, torch.full_like(se, math.inf))
+
+
+def one_se_choice(values: torch.Tensor, se: torch.Tensor, f1: torch.Tensor) -> torch.Tensor:
+    """The one-standard-error rule (Breiman et al. 1984, *Classification and Regression
+    Trees*, 3.4.3; Hastie, Tibshirani and Friedman, *The Elements of Statistical
+    Learning*, 7.10): among the configurations whose cross-validated value is within one
+    standard error of the best's, the most conservative, here the one that keeps the
+    talker's frames best (the highest held-out F1; the first of equal ones).
+
+    Why: ranking thousands of configurations by a value measured on a few recordings
+    favours the one the noise of those recordings flatters (issue 14's narrow bands);
+    the configurations that the recordings cannot tell from it are as good a guess, and
+    of those the one keeping the most speech frames degrades least on new recordings.
+
+    Args:
+        values: ``(C, ...)`` cross-validated values (lower is better; ``+inf``
+            inadmissible).
+        se: ``(C, ...)`` their standard errors over the held-out recordings
+            (:func:`weighted_standard_error`).
+        f1: ``(C, ...)`` their held-out sigma-weighted F1.
+
+    Returns ``(...)`` configuration indices; the ``argmin`` where nothing is admissible.
+    """
+    best = torch.argmin(values, 0)
+    low = values.gather(0, best.unsqueeze(0))
+    bound = low + se.gather(0, best.unsqueeze(0))
+    near = torch.isfinite(values) & (values <= bound)
+    key = torch.where(near, f1.to(torch.float64), torch.full_like(values, -math.inf, dtype=torch.float64))
+    choice = torch.argmax(key, 0)
+    return torch.where(torch.isfinite(low.squeeze(0)), choice, best)
+
+
+def nested_scores(counts: Dict[str, torch.Tensor], weights: torch.Tensor, frame_s: float,
+                  lam: float, folds: Sequence[Sequence[int]], min_f1: float = 0.0,
+                  min_recall: float = 0.0, neighbours: Optional[torch.Tensor] = None,
+                  quantiles: Optional[Dict[str, torch.Tensor]] = None, extra: int = 0
+                  ) -> Dict[str, Dict[str, torch.Tensor]]:
+    """:func:`nested_values` with, per objective, the inner values' standard errors
+    over the inner held-out recordings (``se``, :func:`weighted_standard_error`) and
+    their held-out F1 (``f1``): per objective ``{"value", "se", "f1"}``, each
+    ``(folds,)``, what :func:`one_se_choice` ranks an outer fold's configurations by."""
+    n = counts["n_good"].size(-1)
+    out: Dict[str, Dict[str, List[torch.Tensor]]] = {o: {"value": [], "se": [], "f1": []}
+                                                     for o in OBJECTIVES}
+    for held in folds:
+        train = torch.tensor([i for i in range(n) if i not in held])
+        sub = {k: counts[k][..., train] for k in ("n_good", "tp", "sse")}
+        sub["n_speech"] = counts["n_speech"][train]
+        inner = cross_validate(sub, weights[train], frame_s, lam,
+                               [[j] for j, i in enumerate(train.tolist()) if i < n - extra],
+                               min_f1, min_recall, neighbours, quantiles)
+        for o in OBJECTIVES:
+            res = inner[o]
+            out[o]["value"].append(res[o])
+            out[o]["se"].append(weighted_standard_error(recording_values(res, o),
+                                                        weights[train][res["recordings"]]))
+            out[o]["f1"].append(-res["classification"])
+    return {o: {k: torch.stack(v) for k, v in d.items()} for o, d in out.items()}
+
+
 def nested_values(counts: Dict[str, torch.Tensor], weights: torch.Tensor, frame_s: float,
                   lam: float, folds: Sequence[Sequence[int]], min_f1: float = 0.0,
                   min_recall: float = 0.0, neighbours: Optional[torch.Tensor] = None,
@@ -363,22 +455,14 @@ def nested_values(counts: Dict[str, torch.Tensor], weights: torch.Tensor, frame_
     Returns per objective ``(folds,)`` inner values; the outer fold's search ranks the
     configurations by them (:func:`nested_choice`).
     """
-    n = counts["n_good"].size(-1)
-    out: Dict[str, List[torch.Tensor]] = {o: [] for o in OBJECTIVES}
-    for held in folds:
-        train = torch.tensor([i for i in range(n) if i not in held])
-        sub = {k: counts[k][..., train] for k in ("n_good", "tp", "sse")}
-        sub["n_speech"] = counts["n_speech"][train]
-        inner = cross_validate(sub, weights[train], frame_s, lam,
-                               [[j] for j, i in enumerate(train.tolist()) if i < n - extra],
-                               min_f1, min_recall, neighbours, quantiles)
-        for o in OBJECTIVES:
-            out[o].append(inner[o][o])
-    return {o: torch.stack(v) for o, v in out.items()}
+    scores = nested_scores(counts, weights, frame_s, lam, folds, min_f1, min_recall, neighbours,
+                           quantiles, extra)
+    return {o: scores[o]["value"] for o in OBJECTIVES}
 
 
 def nested_choice(inner: torch.Tensor, outer: Dict[str, torch.Tensor],
-                  folds: Sequence[Sequence[int]]) -> Dict[str, torch.Tensor]:
+                  folds: Sequence[Sequence[int]], choice: Optional[torch.Tensor] = None
+                  ) -> Dict[str, torch.Tensor]:
     """Each outer fold's pick and the counts of its held-out recordings under it.
 
     Args:
@@ -386,10 +470,14 @@ def nested_choice(inner: torch.Tensor, outer: Dict[str, torch.Tensor],
         outer: ``n_good``, ``tp``, ``sse``, ``n_speech`` ``(configurations, R)``: each
             recording's counts at the thresholds its (outer) fold fitted on the others.
 
+        choice: ``(folds,)`` each fold's configuration, where another rule than the
+            ``argmin`` of ``inner`` chose it (:func:`one_se_choice`).
+
     Returns ``choice`` ``(folds,)`` configuration indices and the ``(R,)`` counts of the
     recordings the folds hold out, each under its fold's choice (``recordings``).
     """
-    choice = torch.argmin(inner, 0)
+    if choice is None:
+        choice = torch.argmin(inner, 0)
     out = held_out_counts(outer, choice, folds)
     out["choice"] = choice
     return out

@@ -116,6 +116,12 @@ def add_arguments(p) -> None:
                         "(and nested) objective over the frame sizes and steps within R grid "
                         "steps of each (a choice next to worse ones loses, so the folds' "
                         "choices scatter less; default 0: each its own)")
+    p.add_argument("--one-se", action="store_true",
+                   help="grid with --validate: the one-standard-error rule for the "
+                        "cross-validated rankings (held out and nested): among the "
+                        "configurations whose held-out objective is within one standard "
+                        "error (over the held-out recordings) of the best, the one with the "
+                        "highest held-out F1 (default: the best value)")
     p.add_argument("--threshold-quantiles", type=int, default=0, metavar="K",
                    help="grid: only threshold pairs whose low and high are the grid values "
                         "at K-quantiles of the fitting recordings' speech-frame ratios (K = "
@@ -147,7 +153,8 @@ def _grid(args, recs, space, base):
                       min_recall=args.min_recall, smooth_pairs=args.smooth_pairs,
                       threshold_quantiles=args.threshold_quantiles,
                       smooth_framing=args.smooth_framing if folds else 0,
-                      fallback_recall=args.fallback_recall, extra=len(extra))
+                      fallback_recall=args.fallback_recall, extra=len(extra),
+                      one_se=args.one_se and bool(folds))
     held = bool(folds)
     # The objective asked for must have a best (argbest's error says why not); another
     # objective with no admissible configuration is left out of the table.
@@ -397,7 +404,10 @@ def run(args) -> int:
                   + (" (--paper-thresholds: Eq. 15 as it is)" if args.min_recall or args.smooth_pairs
                      else "")
                   + (f"; configurations ranked by the mean over +-{args.smooth_framing} frame "
-                     "and step grid steps" if args.smooth_framing else "") + "\n")
+                     "and step grid steps" if args.smooth_framing else "")
+                  + ("; the one-standard-error rule: the highest held-out F1 within one "
+                     "standard error of the best" if args.one_se and args.validation is not None
+                     else "") + "\n")
         print(_table(summary))
         if args.validation is not None:
             print(_validation_table(args.validation, args.objective))
@@ -428,6 +438,9 @@ def _threshold_rule(args) -> None:
     if args.smooth_framing and args.validate == "none":
         raise ValueError("--smooth-framing smooths the cross-validated ranking: it needs "
                          "--validate loo, kfold:K or split, not none")
+    if args.one_se and (args.method != "grid" or args.validate == "none"):
+        raise ValueError("--one-se ranks the grid's cross-validated values: it works with "
+                         "--method grid and --validate loo, kfold:K, split or auto, not none")
     if args.threshold_quantiles and (args.method != "grid" or args.threshold_quantiles < 2):
         raise ValueError("--threshold-quantiles K takes K >= 2 and works with --method grid "
                          f"(its threshold pairs), got {args.threshold_quantiles}")
@@ -495,6 +508,8 @@ def _json(args, best, summary, n_eval: int, wall: float) -> dict:
                                  "smooth_pairs": args.smooth_pairs,
                                  "threshold_quantiles": args.threshold_quantiles,
                                  "smooth_framing": args.smooth_framing}
+        if args.one_se:  # named only where used: without it the output is as before
+            out["threshold_rule"]["one_se"] = True
     return out
 
 
