@@ -1,12 +1,12 @@
 """Configuration-choice rules side by side, nested, from one cross-validated grid.
 
     python benchmarks/bench_rules.py --dataset DIR [--space configs/table2.toml]
-        [--objective joint_reg] [--min-recall 0.7 --smooth-pairs 2]
+        [--objective joint_reg] [--min-recall 0.7 --smooth-pairs 2] [--fallback-recall F]
 
 One nested leave-one-recording-out grid (``optimize --method grid --validate loo
 --nested``'s, the same counts), then each outer fold's configuration chosen by each
-rule: the best inner value (``optimize``'s default) and the one-standard-error rule
-(``optimize --one-se``, ``validation.one_se_choice``). Printed per rule: the nested F1
+rule: the best inner value (``optimize --rank best``) and the one-standard-error rule
+(``--rank one-se``, the default; ``validation.one_se_choice``). Printed per rule: the nested F1
 (and its lowest recording), MSE, Eq. 15's joint and Eq. 16's joint_reg, and per
 recording F1 / RMSE with the configuration its fold chose. Accuracy only: every figure
 is of recordings the choice never saw.
@@ -50,6 +50,8 @@ def main():
     ap.add_argument("--lam", type=float, default=0.5)
     ap.add_argument("--min-recall", type=float, default=ROBUST_MIN_RECALL)
     ap.add_argument("--smooth-pairs", type=int, default=ROBUST_SMOOTH_PAIRS)
+    ap.add_argument("--fallback-recall", type=float, default=None,
+                    help="as optimize --fallback-recall (with --min-recall above it)")
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args()
     torch.set_flush_denormal(True)  # as the command line does
@@ -60,13 +62,16 @@ def main():
     t0 = time.perf_counter()
     res = grid_search(recs, space, base, args.lam, progress=not args.no_progress,
                       folds=parse_validate("loo", len(recs)), nested=True,
-                      min_recall=args.min_recall, smooth_pairs=args.smooth_pairs)
+                      min_recall=args.min_recall, smooth_pairs=args.smooth_pairs,
+                      fallback_recall=args.fallback_recall)
     wall = time.perf_counter() - t0
-    rules = {"best inner value (the default)": dataclasses.replace(res, one_se=False),
-             "one-standard-error rule (--one-se)": dataclasses.replace(res, one_se=True)}
+    rules = {"best inner value (--rank best)": dataclasses.replace(res, one_se=False),
+             "one-standard-error rule (--rank one-se)": dataclasses.replace(res, one_se=True)}
     rows = {name: rule_rows(r, args.objective, recs, args.lam) for name, r in rules.items()}
+    fallback = "" if args.fallback_recall is None else f" (falling back to {args.fallback_recall:g})"
     print(f"{ds.name}: nested leave-one-recording-out, {args.objective}, recall floor "
-          f"{args.min_recall:g}, pairs smoothed over {args.smooth_pairs}; one grid, {wall:.0f} s\n")
+          f"{args.min_recall:g}{fallback}, pairs smoothed over {args.smooth_pairs}; one grid, "
+          f"{wall:.0f} s\n")
     print("| rule, nested | F1 (lowest recording) | MSE (rad^2) | joint (Eq. 15) | joint_reg (Eq. 16) |")
     print("|---|---|---|---|---|")
     for name, r in rows.items():

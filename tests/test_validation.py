@@ -542,7 +542,7 @@ def test_optimize_train_extra_trains_every_fold_and_scores_none_of_them(example,
     res = grid_search(recs + recs, load_space(tmp_path / "space.toml"),
                       Params(ear_distance_m=example.ear_distance_m), progress=False,
                       folds=parse_validate("loo", len(recs)), min_recall=0.7, smooth_pairs=2,
-                      extra=len(recs))
+                      extra=len(recs), one_se=True)
     p = res.argbest("joint", held_out=True)
     assert {k: out["best"]["params"][k] for k in ("voice", "timing", "frame_s", "step", "low", "high")} == {
         k: getattr(p, k) for k in ("voice", "timing", "frame_s", "step", "low", "high")}
@@ -635,24 +635,27 @@ def test_one_se_ranks_the_cross_validated_grid_by_hand(example):
         grid_search(recs, space, base, progress=False, one_se=True)
 
 
-def test_optimize_one_se_reports_its_rule(example, tmp_path, capsys):
-    """optimize --one-se: the configuration grid_search's rule ranks first under the same
-    threshold rule (the grid's default), and the rule in the JSON; refused without folds."""
+@pytest.mark.parametrize("flags, one_se", [((), True), (("--rank", "one-se"), True),
+                                           (("--rank", "best"), False)])
+def test_optimize_rank_chooses_by_its_rule(example, tmp_path, capsys, flags, one_se):
+    """optimize --rank (default one-se under cross-validation): the configuration
+    grid_search's rule ranks first under the same threshold rule (the grid's default),
+    and the rule in the JSON; one-se refused without folds."""
     from torchdoa.cli import main
     from torchdoa.tuning.validation import ROBUST_MIN_RECALL, ROBUST_SMOOTH_PAIRS
 
-    out = run_optimize(tmp_path, capsys, "--validate", "loo", "--one-se")
-    assert out["threshold_rule"]["one_se"] is True
+    out = run_optimize(tmp_path, capsys, "--validate", "loo", *flags)
+    assert out["threshold_rule"]["rank"] == ("one-se" if one_se else "best")
+    assert out["validation"].get("ranking") == ("one_se" if one_se else None)
     res = grid_search(example.split("all"), load_space_text(tmp_path),
                       Params(ear_distance_m=example.ear_distance_m), progress=False,
                       folds=parse_validate("loo", len(example.recordings)),
-                      min_recall=ROBUST_MIN_RECALL, smooth_pairs=ROBUST_SMOOTH_PAIRS, one_se=True)
+                      min_recall=ROBUST_MIN_RECALL, smooth_pairs=ROBUST_SMOOTH_PAIRS, one_se=one_se)
     p = res.argbest("joint", held_out=True)
     got = out["best"]["params"]
     assert (got["voice"], got["timing"]) == (p.voice, p.timing)
     assert (got["frame_s"], got["step"]) == pytest.approx((p.frame_s, p.step))
-    assert "one_se" not in run_optimize(tmp_path, capsys, "--validate", "loo")["threshold_rule"]
-    assert main(["optimize", "--method", "grid", "--validate", "none", "--one-se"]) == 2
-    assert "--one-se" in capsys.readouterr().err
-    assert main(["optimize", "--method", "tpe", "--trials", "2", "--one-se"]) == 2
-    assert "--one-se" in capsys.readouterr().err
+    assert main(["optimize", "--method", "grid", "--validate", "none", "--rank", "one-se"]) == 2
+    assert "--rank one-se" in capsys.readouterr().err
+    assert main(["optimize", "--method", "tpe", "--trials", "2", "--rank", "one-se"]) == 2
+    assert "--rank one-se" in capsys.readouterr().err

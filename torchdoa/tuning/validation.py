@@ -25,6 +25,13 @@ SCHEMES = ("loo", "kfold", "split", "none")
 # configuration. ``--paper-thresholds`` (both 0) is Eq. 15's choice as it is.
 ROBUST_MIN_RECALL = 0.7
 ROBUST_SMOOTH_PAIRS = 2
+# The grid's default ranking under cross-validation (``optimize --rank``): the
+# one-standard-error rule (:func:`one_se_choice`), taken from the literature and tried
+# once, not chosen among variants. Nested on kemar-dev and on two seeds of fresh scenes
+# of its layout (benchmarks/README.md, "The one-standard-error rule") it raised F1 and
+# lowered MSE and Eq. 15's joint on all three against the best held-out value ("best",
+# the function's default as the paper's choice).
+ROBUST_RANK = "one-se"
 
 
 def parse_validate(text: str, n_recordings: int, splits: Optional[Sequence[str]] = None

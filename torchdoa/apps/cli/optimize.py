@@ -8,7 +8,7 @@ from pathlib import Path
 from ...io.config import save_params
 from ...io.reports import jsonable
 from ...selectors import get_selector
-from ...tuning.validation import ROBUST_MIN_RECALL, ROBUST_SMOOTH_PAIRS
+from ...tuning.validation import ROBUST_MIN_RECALL, ROBUST_RANK, ROBUST_SMOOTH_PAIRS
 from ...weightings import get_weighting
 from .parser import OBJECTIVE_NAMES, extra_recordings, load_dataset_arg, resolve_params
 
@@ -116,12 +116,14 @@ def add_arguments(p) -> None:
                         "(and nested) objective over the frame sizes and steps within R grid "
                         "steps of each (a choice next to worse ones loses, so the folds' "
                         "choices scatter less; default 0: each its own)")
-    p.add_argument("--one-se", action="store_true",
-                   help="grid with --validate: the one-standard-error rule for the "
-                        "cross-validated rankings (held out and nested): among the "
-                        "configurations whose held-out objective is within one standard "
-                        "error (over the held-out recordings) of the best, the one with the "
-                        "highest held-out F1 (default: the best value)")
+    p.add_argument("--rank", choices=("one-se", "best"), default=None,
+                   help="grid with --validate: how the cross-validated rankings (held out "
+                        "and each nested outer fold's) choose a configuration. one-se (the "
+                        "default): the one-standard-error rule, among the configurations "
+                        "whose held-out objective is within one standard error (over the "
+                        "held-out recordings) of the best, the one with the highest held-out "
+                        "F1; best: the best held-out value. Under --validate none the "
+                        "in-sample best, as the paper")
     p.add_argument("--threshold-quantiles", type=int, default=0, metavar="K",
                    help="grid: only threshold pairs whose low and high are the grid values "
                         "at K-quantiles of the fitting recordings' speech-frame ratios (K = "
@@ -154,7 +156,7 @@ def _grid(args, recs, space, base):
                       threshold_quantiles=args.threshold_quantiles,
                       smooth_framing=args.smooth_framing if folds else 0,
                       fallback_recall=args.fallback_recall, extra=len(extra),
-                      one_se=args.one_se and bool(folds))
+                      one_se=args.rank == "one-se" and bool(folds))
     held = bool(folds)
     # The objective asked for must have a best (argbest's error says why not); another
     # objective with no admissible configuration is left out of the table.
@@ -205,6 +207,8 @@ def _validation_report(args, res, recs, folds) -> dict:
         lambda f: res.params_at(o, index, int(res.held_out_pair[o][index + (f,)])))
     if res.recall_floors is not None:
         out["recall_floor"] = res.recall_floors[o]["ranking"]
+    if res.one_se:
+        out["ranking"] = "one_se"
     if args.nested:
         out["nested"] = _nested_report(args, res, recs, folds)
     return out
@@ -406,7 +410,7 @@ def run(args) -> int:
                   + (f"; configurations ranked by the mean over +-{args.smooth_framing} frame "
                      "and step grid steps" if args.smooth_framing else "")
                   + ("; the one-standard-error rule: the highest held-out F1 within one "
-                     "standard error of the best" if args.one_se and args.validation is not None
+                     "standard error of the best" if args.rank == "one-se" and args.validation is not None
                      else "") + "\n")
         print(_table(summary))
         if args.validation is not None:
@@ -438,9 +442,12 @@ def _threshold_rule(args) -> None:
     if args.smooth_framing and args.validate == "none":
         raise ValueError("--smooth-framing smooths the cross-validated ranking: it needs "
                          "--validate loo, kfold:K or split, not none")
-    if args.one_se and (args.method != "grid" or args.validate == "none"):
-        raise ValueError("--one-se ranks the grid's cross-validated values: it works with "
+    in_sample = args.method != "grid" or args.validate == "none"
+    if args.rank == "one-se" and in_sample:
+        raise ValueError("--rank one-se ranks the grid's cross-validated values: it works with "
                          "--method grid and --validate loo, kfold:K, split or auto, not none")
+    if args.rank is None:
+        args.rank = "best" if in_sample else ROBUST_RANK
     if args.threshold_quantiles and (args.method != "grid" or args.threshold_quantiles < 2):
         raise ValueError("--threshold-quantiles K takes K >= 2 and works with --method grid "
                          f"(its threshold pairs), got {args.threshold_quantiles}")
@@ -448,8 +455,10 @@ def _threshold_rule(args) -> None:
 
 def _validation_table(v: dict, objective: str) -> str:
     ins, out = v["in_sample"], v["held_out"]
+    ranked = ("chosen by the one-standard-error rule over held-out " if v.get("ranking") == "one_se"
+              else "ranked best by held-out ")
     lines = [f"\nvalidation {v['scheme']} ({len(v['folds'])} folds): the configuration "
-             f"ranked best by held-out {objective}, its thresholds fitted on each fold's "
+             f"{ranked}{objective}, its thresholds fitted on each fold's "
              f"training recordings (held out) or on all (in-sample)",
              "| recording | F1 in-sample | F1 held-out | RMSE in-sample (deg) | "
              "RMSE held-out (deg) | held-out thresholds |", "|---|---|---|---|---|---|"]
@@ -508,8 +517,8 @@ def _json(args, best, summary, n_eval: int, wall: float) -> dict:
                                  "smooth_pairs": args.smooth_pairs,
                                  "threshold_quantiles": args.threshold_quantiles,
                                  "smooth_framing": args.smooth_framing}
-        if args.one_se:  # named only where used: without it the output is as before
-            out["threshold_rule"]["one_se"] = True
+        if args.validation is not None:  # a ranking of held-out values (absent in-sample)
+            out["threshold_rule"]["rank"] = args.rank
     return out
 
 
