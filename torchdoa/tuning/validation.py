@@ -425,10 +425,17 @@ def nested_scores(counts: Dict[str, torch.Tensor], weights: torch.Tensor, frame_
                   min_recall: float = 0.0, neighbours: Optional[torch.Tensor] = None,
                   quantiles: Optional[Dict[str, torch.Tensor]] = None, extra: int = 0
                   ) -> Dict[str, Dict[str, torch.Tensor]]:
-    """:func:`nested_values` with, per objective, the inner values' standard errors
-    over the inner held-out recordings (``se``, :func:`weighted_standard_error`) and
-    their held-out F1 (``f1``): per objective ``{"value", "se", "f1"}``, each
-    ``(folds,)``, what :func:`one_se_choice` ranks an outer fold's configurations by."""
+    """The inner loop of nested cross-validation for one configuration: for each outer
+    fold, the configuration's leave-one-recording-out objective on that fold's
+    training recordings alone (the held-out recordings take no part). The last
+    ``extra`` recordings are training only (e.g. simulated scenes): in every inner
+    fold's training, never held out.
+
+    Returns per objective ``{"value", "se", "f1"}``, each ``(folds,)``: the inner
+    values, which the outer fold's search ranks the configurations by
+    (:func:`nested_choice`), their standard errors over the inner held-out recordings
+    (:func:`weighted_standard_error`) and their held-out F1, which
+    :func:`one_se_choice` takes as well."""
     n = counts["n_good"].size(-1)
     out: Dict[str, Dict[str, List[torch.Tensor]]] = {o: {"value": [], "se": [], "f1": []}
                                                      for o in OBJECTIVES}
@@ -448,32 +455,13 @@ def nested_scores(counts: Dict[str, torch.Tensor], weights: torch.Tensor, frame_
     return {o: {k: torch.stack(v) for k, v in d.items()} for o, d in out.items()}
 
 
-def nested_values(counts: Dict[str, torch.Tensor], weights: torch.Tensor, frame_s: float,
-                  lam: float, folds: Sequence[Sequence[int]], min_f1: float = 0.0,
-                  min_recall: float = 0.0, neighbours: Optional[torch.Tensor] = None,
-                  quantiles: Optional[Dict[str, torch.Tensor]] = None, extra: int = 0
-                  ) -> Dict[str, torch.Tensor]:
-    """The inner loop of nested cross-validation for one configuration: for each outer
-    fold, the configuration's leave-one-recording-out objective on that fold's
-    training recordings alone (the held-out recordings take no part). The last
-    ``extra`` recordings are training only (e.g. simulated scenes): in every inner
-    fold's training, never held out.
-
-    Returns per objective ``(folds,)`` inner values; the outer fold's search ranks the
-    configurations by them (:func:`nested_choice`).
-    """
-    scores = nested_scores(counts, weights, frame_s, lam, folds, min_f1, min_recall, neighbours,
-                           quantiles, extra)
-    return {o: scores[o]["value"] for o in OBJECTIVES}
-
-
 def nested_choice(inner: torch.Tensor, outer: Dict[str, torch.Tensor],
                   folds: Sequence[Sequence[int]], choice: Optional[torch.Tensor] = None
                   ) -> Dict[str, torch.Tensor]:
     """Each outer fold's pick and the counts of its held-out recordings under it.
 
     Args:
-        inner: ``(configurations, folds)`` inner values (:func:`nested_values`).
+        inner: ``(configurations, folds)`` inner values (:func:`nested_scores`).
         outer: ``n_good``, ``tp``, ``sse``, ``n_speech`` ``(configurations, R)``: each
             recording's counts at the thresholds its (outer) fold fitted on the others.
 
