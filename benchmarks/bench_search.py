@@ -3,10 +3,12 @@
     python benchmarks/bench_search.py [--dataset ...] [--tpe-trials 1000 5000] [--sample 200]
         [--validate loo [--fallback]] [--storages 300] [--smoothing]
 
-With ``--validate`` the grid runs a second time with that cross-validation (the same
-features, thresholds fitted per fold from the counts): the row gives its time and
-its ratio to the plain grid's, and the held-out joint_reg of the configuration it
-ranks first; TPE likewise (each trial's value held out).
+With ``--validate`` the grid runs again with that cross-validation (the same
+features, thresholds fitted per fold from the counts), once as the function's plain
+argmin and once under ``optimize``'s default rule (recall floor, smoothed pairs, the
+one-standard-error ranking): each row gives its time and its ratio to the plain
+grid's, and the held-out joint_reg of the configuration it ranks first; TPE likewise
+(each trial's value held out).
 
 ``--smoothing``: the threshold pairs' smoothing of one nested fold batch of the Table 2
 grid (``--smooth-pairs 2``: 7 folds x 171 configurations of a frame size x 7556 pairs),
@@ -70,9 +72,14 @@ def main():
         rows.append(("grid, every combination", res.n_evaluated, res.wall_s,
                      res.n_evaluated / res.wall_s, best, value))
         if args.validate:
-            from torchdoa.tuning.validation import parse_validate
+            from torchdoa.tuning.validation import ROBUST_MIN_RECALL, ROBUST_SMOOTH_PAIRS, parse_validate
 
-            rules = [("", {})]
+            rules = [("", {}),
+                     # what `optimize --method grid` runs by default: the recall floor, the
+                     # pairs' smoothing and the one-standard-error ranking
+                     (f", optimize's default rule (recall floor {ROBUST_MIN_RECALL:g}, pairs "
+                      f"smoothed over {ROBUST_SMOOTH_PAIRS}, --rank one-se)",
+                      dict(min_recall=ROBUST_MIN_RECALL, smooth_pairs=ROBUST_SMOOTH_PAIRS, one_se=True))]
             if args.fallback:
                 # the recall floor with its fallback: the folds' fits scored twice
                 rules.append((", recall floor 0.8 falling back to 0.7",
