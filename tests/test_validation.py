@@ -620,8 +620,15 @@ def test_one_se_ranks_the_cross_validated_grid_by_hand(example):
                     f1s.append(float((w * np.array([r.f1 for r in rows])).sum() / w.sum()))
     best = int(np.argmin(values))
     near = [i for i in range(len(cells)) if values[i] <= values[best] + ses[best] + 1e-12]
-    want = cells[max(near, key=lambda i: (f1s[i], -i))]
+    chosen = max(near, key=lambda i: (f1s[i], -i))
+    want = cells[chosen]
     assert res.best_index("joint", held_out=True) == want
+    summary = res.one_se_summary("joint")
+    assert summary["within"] == len(near)
+    assert summary["best_value"] == pytest.approx(values[best], rel=1e-12)
+    assert summary["standard_error"] == pytest.approx(ses[best], rel=1e-9)
+    assert (summary["chosen_value"], summary["chosen_f1"]) == pytest.approx((values[chosen], f1s[chosen]),
+                                                                            rel=1e-9)
     nested = res.nested("joint")
     for o in range(len(recs)):
         train = [r for j, r in enumerate(recs) if j != o]
@@ -647,6 +654,10 @@ def test_optimize_rank_chooses_by_its_rule(example, tmp_path, capsys, flags, one
     out = run_optimize(tmp_path, capsys, "--validate", "loo", *flags)
     assert out["threshold_rule"]["rank"] == ("one-se" if one_se else "best")
     assert out["validation"].get("ranking") == ("one_se" if one_se else None)
+    if one_se:  # the rule's own figures: the choice within one standard error, its F1 the top
+        r = out["validation"]["one_se"]
+        assert r["within"] >= 1 and r["chosen_f1"] >= r["best_f1"]
+        assert r["best_value"] <= r["chosen_value"] <= r["best_value"] + r["standard_error"]
     res = grid_search(example.split("all"), load_space_text(tmp_path),
                       Params(ear_distance_m=example.ear_distance_m), progress=False,
                       folds=parse_validate("loo", len(example.recordings)),

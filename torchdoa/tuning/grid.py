@@ -167,6 +167,21 @@ class GridResult:
             flat = int(torch.argmin(arr.flatten()))
         return tuple(int(i) for i in torch.unravel_index(torch.tensor(flat), arr.shape))
 
+    def one_se_summary(self, objective: str) -> Dict[str, float]:
+        """What the one-standard-error rule saw in the held-out ranking: the best value,
+        its standard error, how many configurations lie within it (``within``) and the
+        value and held-out F1 of the one chosen (:meth:`best_index` with ``one_se``)."""
+        arr = self._ranking(objective, True).flatten()
+        best = int(torch.argmin(arr))
+        se = float(self.held_out_se[objective].flatten()[best])
+        near = torch.isfinite(arr) & (arr <= arr[best] + se)
+        chosen = int(one_se_choice(arr, self.held_out_se[objective].flatten(),
+                                   self.held_out_f1[objective].flatten()))
+        f1 = self.held_out_f1[objective].flatten()
+        return {"best_value": float(arr[best]), "standard_error": se, "within": int(near.sum()),
+                "best_f1": float(f1[best]), "chosen_value": float(arr[chosen]),
+                "chosen_f1": float(f1[chosen])}
+
     def params_at(self, objective: str, index: tuple, pair: Optional[int] = None) -> Params:
         """The configuration at ``index`` with its in-sample best pair for ``objective``
         (all recordings; or the pair index ``pair``)."""

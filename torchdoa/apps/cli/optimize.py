@@ -209,6 +209,7 @@ def _validation_report(args, res, recs, folds) -> dict:
         out["recall_floor"] = res.recall_floors[o]["ranking"]
     if res.one_se:
         out["ranking"] = "one_se"
+        out["one_se"] = res.one_se_summary(o)
     if args.nested:
         out["nested"] = _nested_report(args, res, recs, folds)
     return out
@@ -469,6 +470,12 @@ def _validation_table(v: dict, objective: str) -> str:
                      f"{h['rmse_deg']:.2f} | {lo:.2f} < r < {hi:.2f} |")
     lines.append(f"| {objective} | {ins['objectives'][objective]:.4f} | "
                  f"{out['objectives'][objective]:.4f} | | | |")
+    if "one_se" in v:
+        r = v["one_se"]
+        lines.append(f"\none-standard-error rule: best held-out {objective} {r['best_value']:.4f} "
+                     f"(F1 {r['best_f1']:.3f}), standard error {r['standard_error']:.4f}; "
+                     f"{r['within']} configurations within it; chosen: {r['chosen_value']:.4f} "
+                     f"(F1 {r['chosen_f1']:.3f})")
     if "selection" in v:
         lines.append(f"\nheld out: {v['selection']}")
     if "nested" in v:
