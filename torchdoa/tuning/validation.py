@@ -30,7 +30,8 @@ ROBUST_SMOOTH_PAIRS = 2
 # once, not chosen among variants. Nested on kemar-dev and on two seeds of fresh scenes
 # of its layout (benchmarks/README.md, "The one-standard-error rule") it raised F1 and
 # lowered MSE and Eq. 15's joint on all three against the best held-out value ("best",
-# the function's default as the paper's choice).
+# the function's default as the paper's choice); on a third seed, run after the choice,
+# it raised F1 and lost MSE (one fold took PHAT, which a fan in the head defeats).
 ROBUST_RANK = "one-se"
 
 
