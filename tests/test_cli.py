@@ -123,3 +123,9 @@ def test_evaluate_against_a_baseline_gives_each_recordings_mae_difference(capsys
     text = capsys.readouterr().out
     assert "against the baseline" in text and all(r["id"] in text for r in ours["recordings"])
     assert (tmp_path / "plots" / "baseline.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # A bad baseline file fails before any evaluation, naming the file.
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[params]\ntimingg = "phat"\n')
+    assert main(["evaluate", "--baseline", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert str(bad) in err and "timingg" in err

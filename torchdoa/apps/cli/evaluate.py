@@ -39,8 +39,10 @@ def run(args) -> int:
         print(f"calibrated ear distance on split train: {cal.ear_distance_m:.4f} m "
               f"(+- {cal.std_m:.4f})", file=sys.stderr)
     recs = ds.split(args.split)
+    # the baseline's file is read before any work, so a bad one fails at once
+    base = None if args.baseline is None else baseline_params(args.baseline, params)
     ev = Pipeline(params, ds.sample_rate).evaluate(recs, args.lam)
-    baseline = None if args.baseline is None else _baseline(args.baseline, params, recs, ds, args.lam, ev)
+    baseline = None if base is None else _baseline(args.baseline, base, recs, ds, args.lam, ev)
     tracked = None
     if args.track or params.track:
         from ...core.tracking import recording_track, score_recording_track, weighted_track_metrics
@@ -88,16 +90,23 @@ def run(args) -> int:
     return 0
 
 
-def _baseline(path, params, recs, ds, lam, ev) -> dict:
+def baseline_params(path, params):
+    """The ``--baseline`` file's parameters (its errors naming the file), with the ear
+    distance of the configuration it is compared with where the file has none: the
+    command's flags are for that configuration, not the baseline."""
+    from ...io.config import params_from_table, params_table
+
+    table = dict(params_table(path))
+    table.setdefault("ear_distance_m", params.ear_distance_m)
+    return params_from_table(table, path)
+
+
+def _baseline(path, base, recs, ds, lam, ev) -> dict:
     """The baseline configuration's evaluation and each recording's MAE difference,
     ``[ours - baseline, low, high]`` (deg, a paired turn bootstrap)."""
     from ...core.pipeline import Pipeline, recording_turn_errors
     from ...functional.metrics import paired_turn_bootstrap
-    from ...io.config import Params, params_table
 
-    table = dict(params_table(path))
-    table.setdefault("ear_distance_m", params.ear_distance_m)
-    base = Params.from_dict(table)
     bev = Pipeline(base, ds.sample_rate).evaluate(recs, lam)
     diff = {rec.id: list(paired_turn_bootstrap(*recording_turn_errors(ours, rec),
                                                *recording_turn_errors(theirs, rec)))
