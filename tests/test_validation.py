@@ -624,6 +624,8 @@ def test_one_se_ranks_the_cross_validated_grid_by_hand(example):
     want = cells[chosen]
     assert res.best_index("joint", held_out=True) == want
     summary = res.one_se_summary("joint")
+    assert res.within_one_se("joint") == [cells[i] for i in near]  # cells are in C order
+    assert res.best_held_out_index("joint") == cells[best]
     assert summary["within"] == len(near)
     assert summary["best_value"] == pytest.approx(values[best], rel=1e-12)
     assert summary["standard_error"] == pytest.approx(ses[best], rel=1e-9)

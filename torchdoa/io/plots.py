@@ -170,6 +170,21 @@ def _plot_held_out_gap(plt, res, objective: str, path: Path) -> Path:
         ax.set_title(f"{title} {objective}")
     axes[0].set_ylabel("frame size (s)")
     fig.colorbar(cs, ax=axes, label=objective)
+    if res.held_out_se is not None and bool(torch.isfinite(res.held_out[objective]).any()):
+        # Where the cross-validated choice could fall: the configurations the recordings
+        # cannot tell from the best (one standard error), the best, and the one chosen.
+        near = res.within_one_se(objective)
+        axes[1].scatter([res.steps[c[3]] for c in near], [res.frames[c[2]] for c in near], s=22,
+                        facecolors="none", edgecolors="white",
+                        label=f"within one standard error of the best ({len(near)})")
+        best = res.best_held_out_index(objective)
+        axes[1].scatter([res.steps[best[3]]], [res.frames[best[2]]], marker="x", c="red", s=50,
+                        label="best held-out value")
+        if res.one_se:
+            chosen = res.best_index(objective, held_out=True)
+            axes[1].scatter([res.steps[chosen[3]]], [res.frames[chosen[2]]], marker="*", c="orange",
+                            s=120, label="chosen (one-standard-error rule)")
+        axes[1].legend(loc="upper right", fontsize=7)
     return _save(fig, path)
 
 

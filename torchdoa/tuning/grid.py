@@ -167,6 +167,22 @@ class GridResult:
             flat = int(torch.argmin(arr.flatten()))
         return tuple(int(i) for i in torch.unravel_index(torch.tensor(flat), arr.shape))
 
+    def best_held_out_index(self, objective: str) -> tuple:
+        """``(v, t, f, s)`` of the best cross-validated value (``--rank best``'s choice,
+        whatever the rule)."""
+        arr = self._ranking(objective, True)
+        return tuple(int(i) for i in torch.unravel_index(torch.argmin(arr.flatten()), arr.shape))
+
+    def within_one_se(self, objective: str) -> List[tuple]:
+        """``(v, t, f, s)`` of every configuration whose held-out ranking value is within
+        one standard error of the best's: those the one-standard-error rule chooses among."""
+        arr = self._ranking(objective, True)
+        flat = arr.flatten()
+        best = int(torch.argmin(flat))
+        bound = flat[best] + self.held_out_se[objective].flatten()[best]
+        near = torch.nonzero(torch.isfinite(flat) & (flat <= bound)).flatten()
+        return [tuple(int(i) for i in torch.unravel_index(j, arr.shape)) for j in near]
+
     def one_se_summary(self, objective: str) -> Dict[str, float]:
         """What the one-standard-error rule saw in the held-out ranking: the best value,
         its standard error, how many configurations lie within it (``within``) and the
@@ -174,7 +190,7 @@ class GridResult:
         arr = self._ranking(objective, True).flatten()
         best = int(torch.argmin(arr))
         se = float(self.held_out_se[objective].flatten()[best])
-        near = torch.isfinite(arr) & (arr <= arr[best] + se)
+        near = torch.tensor(len(self.within_one_se(objective)))
         chosen = int(one_se_choice(arr, self.held_out_se[objective].flatten(),
                                    self.held_out_f1[objective].flatten()))
         f1 = self.held_out_f1[objective].flatten()
