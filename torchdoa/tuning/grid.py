@@ -28,13 +28,12 @@ from .validation import (
     cross_validate,
     floor_f1,
     framing_mean,
+    held_out_spread,
     nested_scores,
     one_se_choice,
     pair_neighbours,
     pick_pairs,
     quantile_rule,
-    recording_values,
-    weighted_standard_error,
 )
 
 
@@ -161,11 +160,16 @@ class GridResult:
                 "floor, --min-f1 or --min-recall, is out of reach, or a recording has no good "
                 "speech frame at any pair); lower the floor or widen the space")
         if held_out and self.one_se:
-            flat = int(one_se_choice(arr.flatten(), self.held_out_se[objective].flatten(),
-                                     self.held_out_f1[objective].flatten()))
-        else:
-            flat = int(torch.argmin(arr.flatten()))
+            return self._one_se_index(objective)
+        flat = int(torch.argmin(arr.flatten()))
         return tuple(int(i) for i in torch.unravel_index(torch.tensor(flat), arr.shape))
+
+    def _one_se_index(self, objective: str) -> tuple:
+        """``(v, t, f, s)`` the one-standard-error rule takes in the held-out ranking."""
+        arr = self._ranking(objective, True)
+        flat = one_se_choice(arr.flatten(), self.held_out_se[objective].flatten(),
+                             self.held_out_f1[objective].flatten())
+        return tuple(int(i) for i in torch.unravel_index(flat, arr.shape))
 
     def best_held_out_index(self, objective: str) -> tuple:
         """``(v, t, f, s)`` of the best cross-validated value (``--rank best``'s choice,
@@ -177,26 +181,19 @@ class GridResult:
         """``(v, t, f, s)`` of every configuration whose held-out ranking value is within
         one standard error of the best's: those the one-standard-error rule chooses among."""
         arr = self._ranking(objective, True)
-        flat = arr.flatten()
-        best = int(torch.argmin(flat))
-        bound = flat[best] + self.held_out_se[objective].flatten()[best]
-        near = torch.nonzero(torch.isfinite(flat) & (flat <= bound)).flatten()
-        return [tuple(int(i) for i in torch.unravel_index(j, arr.shape)) for j in near]
+        best = self.best_held_out_index(objective)
+        near = torch.isfinite(arr) & (arr <= arr[best] + self.held_out_se[objective][best])
+        return [tuple(int(i) for i in row) for row in torch.nonzero(near)]
 
     def one_se_summary(self, objective: str) -> Dict[str, float]:
         """What the one-standard-error rule saw in the held-out ranking: the best value,
         its standard error, how many configurations lie within it (``within``) and the
-        value and held-out F1 of the one chosen (:meth:`best_index` with ``one_se``)."""
-        arr = self._ranking(objective, True).flatten()
-        best = int(torch.argmin(arr))
-        se = float(self.held_out_se[objective].flatten()[best])
-        near = torch.tensor(len(self.within_one_se(objective)))
-        chosen = int(one_se_choice(arr, self.held_out_se[objective].flatten(),
-                                   self.held_out_f1[objective].flatten()))
-        f1 = self.held_out_f1[objective].flatten()
-        return {"best_value": float(arr[best]), "standard_error": se, "within": int(near.sum()),
-                "best_f1": float(f1[best]), "chosen_value": float(arr[chosen]),
-                "chosen_f1": float(f1[chosen])}
+        value and held-out F1 of the one it takes."""
+        arr, f1 = self._ranking(objective, True), self.held_out_f1[objective]
+        best, chosen = self.best_held_out_index(objective), self._one_se_index(objective)
+        return {"best_value": float(arr[best]), "standard_error": float(self.held_out_se[objective][best]),
+                "within": len(self.within_one_se(objective)), "best_f1": float(f1[best]),
+                "chosen_value": float(arr[chosen]), "chosen_f1": float(f1[chosen])}
 
     def params_at(self, objective: str, index: tuple, pair: Optional[int] = None) -> Params:
         """The configuration at ``index`` with its in-sample best pair for ``objective``
@@ -419,9 +416,7 @@ class GridTable:
         for o in OBJECTIVES:
             self.held_out[o][at] = cv[o][o]
             self.held_out_pair[o][at] = cv[o]["picks"]
-            self.held_out_se[o][at] = weighted_standard_error(recording_values(cv[o], o),
-                                                              weights[cv[o]["recordings"]])
-            self.held_out_f1[o][at] = -cv[o]["classification"]
+            self.held_out_se[o][at], self.held_out_f1[o][at] = held_out_spread(cv[o], o, weights)
         if self.inner is None:
             return
         scores = nested_scores(counts, weights, frame_s, lam, self.folds, self.min_f1,

@@ -391,6 +391,16 @@ def weighted_standard_error(values: torch.Tensor, weights: torch.Tensor) -> torc
     return torch.where(finite, se, torch.full_like(se, math.inf))
 
 
+def held_out_spread(scored: Dict[str, torch.Tensor], objective: str,
+                    weights: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+    """What :func:`one_se_choice` needs of one cross-validated ``objective`` beside its
+    value: the standard error over the held-out recordings and the held-out F1, from
+    :func:`cross_validate`'s result for it (``weights``: the sigma of the recordings it
+    indexes, ``scored["recordings"]``)."""
+    se = weighted_standard_error(recording_values(scored, objective), weights[scored["recordings"]])
+    return se, -scored["classification"]
+
+
 def one_se_choice(values: torch.Tensor, se: torch.Tensor, f1: torch.Tensor) -> torch.Tensor:
     """The one-standard-error rule (Breiman et al. 1984, *Classification and Regression
     Trees*, 3.4.3; Hastie, Tibshirani and Friedman, *The Elements of Statistical
@@ -448,11 +458,10 @@ def nested_scores(counts: Dict[str, torch.Tensor], weights: torch.Tensor, frame_
                                [[j] for j, i in enumerate(train.tolist()) if i < n - extra],
                                min_f1, min_recall, neighbours, quantiles)
         for o in OBJECTIVES:
-            res = inner[o]
-            out[o]["value"].append(res[o])
-            out[o]["se"].append(weighted_standard_error(recording_values(res, o),
-                                                        weights[train][res["recordings"]]))
-            out[o]["f1"].append(-res["classification"])
+            se, f1 = held_out_spread(inner[o], o, weights[train])
+            out[o]["value"].append(inner[o][o])
+            out[o]["se"].append(se)
+            out[o]["f1"].append(f1)
     return {o: {k: torch.stack(v) for k, v in d.items()} for o, d in out.items()}
 
 
@@ -465,7 +474,6 @@ def nested_choice(inner: torch.Tensor, outer: Dict[str, torch.Tensor],
         inner: ``(configurations, folds)`` inner values (:func:`nested_scores`).
         outer: ``n_good``, ``tp``, ``sse``, ``n_speech`` ``(configurations, R)``: each
             recording's counts at the thresholds its (outer) fold fitted on the others.
-
         choice: ``(folds,)`` each fold's configuration, where another rule than the
             ``argmin`` of ``inner`` chose it (:func:`one_se_choice`).
 
