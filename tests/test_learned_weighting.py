@@ -23,6 +23,7 @@ from torchdoa.functional.tf_weighting import (
 from torchdoa.io.config import Params, load_params
 from torchdoa.io.dataset import Labels, Recording, example_path, load_dataset
 from torchdoa.tuning.weighting_training import (
+    fit_weighting,
     frame_correlations,
     frame_errors,
     noise_only,
@@ -401,3 +402,53 @@ def test_cli_extra_datasets_join_the_training(tmp_path, capsys):
                  "--weighting-steps", "5", "--weighting-extra", str(tmp_path / "none"),
                  "--no-progress"]) == 2
     assert "none" in capsys.readouterr().err
+
+
+def test_a_model_refuses_audio_of_another_rate(tmp_path, capsys):
+    from torchdoa.selectors.learned import FrameSelector, load_selector, save_selector
+
+    # The packaged models were trained on kemar-dev and simulated scenes, all at 16 kHz.
+    assert load_weighting().sample_rate == 16000 and load_selector().sample_rate == 16000
+    save_weighting(BandWeightNet(hidden=8, sample_rate=16000), tmp_path / "w.pt")
+    save_selector(FrameSelector(hidden=8, sample_rate=16000), tmp_path / "s.pt")
+    assert load_weighting(tmp_path / "w.pt").sample_rate == 16000
+    assert load_selector(tmp_path / "s.pt").sample_rate == 16000
+    weighting = Params(timing="learned_phat", weighting_model=str(tmp_path / "w.pt"))
+    selector = Params(voice="learned", selector_model=str(tmp_path / "s.pt"))
+    for params in (weighting, selector):
+        Pipeline(params, 16000)
+        with pytest.raises(ValueError, match=r"trained on 16000 Hz audio and this audio is "
+                                             r"48000 Hz.*--resample 16000"):
+            Pipeline(params, 48000)
+    # A file written before the rate was recorded: unknown, and not checked.
+    for name in ("w.pt", "s.pt"):
+        data = torch.load(tmp_path / name, weights_only=True)
+        del data["sample_rate"]
+        torch.save(data, tmp_path / f"old_{name}")
+    assert load_weighting(tmp_path / "old_w.pt").sample_rate == 0
+    Pipeline(weighting.replace(weighting_model=str(tmp_path / "old_w.pt")), 48000)
+    Pipeline(selector.replace(selector_model=str(tmp_path / "old_s.pt")), 48000)
+    # Training records the rate of its recordings.
+    ds = load_dataset(example_path())
+    net = fit_weighting(ds.recordings[:2], Params(), [0.2], snrs_db=(), steps=2, hidden=4,
+                        early_stopping=False)
+    assert net.sample_rate == 16000
+    save_weighting(net, tmp_path / "trained.pt")
+    assert load_weighting(tmp_path / "trained.pt").sample_rate == 16000
+    # The CLI: the example dataset at 48 kHz is refused under the packaged network with
+    # the flag to pass, and runs with it.
+    import soundfile as sf
+    import torchaudio.functional as AF
+
+    root = tmp_path / "ex48"
+    root.mkdir()
+    manifest = json.loads((example_path() / "dataset.json").read_text())
+    manifest["sample_rate"] = 48000
+    (root / "dataset.json").write_text(json.dumps(manifest))
+    for rec in ds.recordings:
+        (root / f"{rec.id}.csv").write_text((example_path() / f"{rec.id}.csv").read_text())
+        sf.write(root / f"{rec.id}.flac", AF.resample(rec.audio.float(), 16000, 48000).T.numpy(), 48000)
+    capsys.readouterr()
+    assert main(["evaluate", str(root), "--timing", "learned_phat"]) == 2
+    assert "--resample 16000" in capsys.readouterr().err
+    assert main(["evaluate", str(root), "--timing", "learned_phat", "--resample", "16000"]) == 0

@@ -126,7 +126,7 @@ def compare_selectors(recordings: Sequence[Recording], params: Params = Params()
             for j in range(i, n_rec) if nested else [i]:
                 keep = (data.recording != i) & (data.recording != j)
                 models[(i, j)] = models[(j, i)] = train_selector(
-                    data.features[keep], data.targets[keep], epochs=selector_epochs)
+                    data.features[keep], data.targets[keep], epochs=selector_epochs, sample_rate=fs)
             if progress is not None:
                 progress(f"learned selector: models of fold {i + 1}/{n_rec} trained")
     rows = []

@@ -9,7 +9,6 @@ weights travel as a list of tensors so that the streaming module scripts them.
 Training lives in :mod:`torchdoa.learn`.
 """
 import copy
-import json
 from pathlib import Path
 from typing import List, Optional, Union
 
@@ -19,6 +18,7 @@ from torch import Tensor, nn
 from ..functional.framing import FrameGeometry
 from ..functional.itd import gcc_from_spectra
 from ..functional.voice import frame_power, srmr_band_energies, srmr_spectral_kernels
+from ..io.models import check_sample_rate, load_model_file, model_meta, save_model_file
 from .base import Selector, onset_with_previous
 
 RAW_FEATURES = ("log_srmr", "share_0", "share_1", "share_2", "share_3", "share_4", "share_5",
@@ -78,10 +78,13 @@ def selector_probability(features: Tensor, weights: List[Tensor]) -> Tensor:
 
 
 class FrameSelector(nn.Module):
-    """The selector's weights: input standardisation and an MLP ``F -> h -> h -> 1``."""
+    """The selector's weights: input standardisation and an MLP ``F -> h -> h -> 1``.
+    ``sample_rate``: of the audio it was trained on (Hz; 0 unknown), which
+    ``learned`` checks."""
 
-    def __init__(self, n_features: int = len(FEATURES), hidden: int = 48):
+    def __init__(self, n_features: int = len(FEATURES), hidden: int = 48, sample_rate: int = 0):
         super().__init__()
+        self.sample_rate = int(sample_rate)
         self.register_buffer("mean", torch.zeros(n_features))
         self.register_buffer("std", torch.ones(n_features))
         self.net = nn.Sequential(nn.Linear(n_features, hidden), nn.ReLU(),
@@ -104,31 +107,23 @@ class FrameSelector(nn.Module):
 
 def save_selector(selector: FrameSelector, path: Union[str, Path], meta: Optional[dict] = None
                   ) -> None:
-    """A ``.pt`` state dict plus the architecture and ``meta`` (how it was trained)."""
-    hidden = selector.net[0].out_features
-    torch.save({"state_dict": selector.state_dict(), "hidden": hidden,
-                "features": list(FEATURES), "meta": meta or {}}, path)
+    """A ``.pt`` state dict plus the architecture, the training audio's sample rate and
+    ``meta`` (how it was trained)."""
+    save_model_file(path, selector.state_dict(), FEATURES, selector.sample_rate, meta,
+                    hidden=selector.net[0].out_features)
 
 
 def load_selector(path: Union[str, Path, None] = None) -> FrameSelector:
     """A selector saved by :func:`save_selector`; the packaged one when ``path`` is empty."""
-    path = Path(path) if path else DEFAULT_MODEL
-    try:
-        data = torch.load(path, map_location="cpu", weights_only=True)
-    except FileNotFoundError as exc:
-        raise ValueError(f"{path}: selector model not found") from exc
-    if list(data.get("features", [])) != list(FEATURES):
-        raise ValueError(f"{path}: selector trained on features {data.get('features')}, "
-                         f"this version computes {list(FEATURES)}")
-    sel = FrameSelector(len(FEATURES), int(data["hidden"]))
+    data = load_model_file(Path(path) if path else DEFAULT_MODEL, "selector", FEATURES)
+    sel = FrameSelector(len(FEATURES), int(data["hidden"]), int(data["sample_rate"]))
     sel.load_state_dict(data["state_dict"])
     sel.eval()
     return sel
 
 
 def selector_meta(path: Union[str, Path, None] = None) -> dict:
-    path = Path(path) if path else DEFAULT_MODEL
-    return json.loads(json.dumps(torch.load(path, map_location="cpu", weights_only=True)["meta"]))
+    return model_meta(Path(path) if path else DEFAULT_MODEL)
 
 
 class LearnedSelector(Selector):
@@ -153,6 +148,7 @@ class LearnedSelector(Selector):
         self.n_raw = N_RAW
         # A frozen copy: the selector runs inference (train_selector fits a FrameSelector).
         model = copy.deepcopy(model) if model is not None else load_selector(selector_model)
+        check_sample_rate("selector", model.sample_rate, geometry.sample_rate, "train-selector")
         self.model = model.requires_grad_(False)
         self.register_buffer("history_kernels", srmr_spectral_kernels(
             geometry.history_length, geometry.sample_rate, torch.float64), persistent=False)

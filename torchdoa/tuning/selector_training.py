@@ -73,8 +73,9 @@ def selector_dataset(recordings: Sequence[Recording], params: Params,
 
 def train_selector(features: Tensor, targets: Tensor, hidden: int = 48, epochs: int = 400,
                    lr: float = 1e-2, weight_decay: float = 1e-4, seed: int = 0,
-                   sample_weight: Optional[Tensor] = None) -> FrameSelector:
-    """Fit a :class:`FrameSelector` by full-batch Adam on the binary cross-entropy.
+                   sample_weight: Optional[Tensor] = None, sample_rate: int = 0) -> FrameSelector:
+    """Fit a :class:`FrameSelector` by full-batch Adam on the binary cross-entropy;
+    ``sample_rate`` (Hz) is the training audio's, which the selector then checks.
 
     Args:
         features: ``(N, 14)``; targets: ``(N,)`` in ``{0, 1}``; sample_weight: ``(N,)``.
@@ -85,7 +86,7 @@ def train_selector(features: Tensor, targets: Tensor, hidden: int = 48, epochs: 
     if features.size(0) == 0:
         raise ValueError("no frames to train the selector on")
     gen = torch.Generator().manual_seed(seed)
-    sel = FrameSelector(features.size(1), hidden)
+    sel = FrameSelector(features.size(1), hidden, sample_rate)
     with torch.no_grad():
         for p in sel.net.parameters():
             if p.dim() == 2:

@@ -284,9 +284,12 @@ def fit_weighting(recordings: Sequence[Recording], params: Params,
     data = weighting_dataset([*recordings, *extra], params, frame_sizes, snrs_db, seed=seed,
                              progress=progress)
     if not early_stopping:
-        return train_weighting(data, hidden=hidden, steps=steps, seed=seed,
-                               band_floor=band_floor, progress=progress)
-    _, val = early_stopping_split(range(len(recordings)))
-    held = torch.isin(data.recording, torch.tensor(val))
-    return train_weighting(data.subset(~held), data.subset(held), hidden=hidden, steps=steps,
-                           seed=seed, band_floor=band_floor, progress=progress)
+        net = train_weighting(data, hidden=hidden, steps=steps, seed=seed,
+                              band_floor=band_floor, progress=progress)
+    else:
+        _, val = early_stopping_split(range(len(recordings)))
+        held = torch.isin(data.recording, torch.tensor(val))
+        net = train_weighting(data.subset(~held), data.subset(held), hidden=hidden, steps=steps,
+                              seed=seed, band_floor=band_floor, progress=progress)
+    net.sample_rate = rates[0]
+    return net

@@ -10,7 +10,6 @@ trained on kemar-dev (``torchdoa/models/weighting.pt``); ``torchdoa train-weight
 retrains it on a user's labelled recordings (:mod:`torchdoa.tuning.weighting_training`).
 """
 import copy
-import json
 from pathlib import Path
 from typing import Optional, Union
 
@@ -26,6 +25,7 @@ from ..functional.tf_weighting import (
     band_weighted_phat,
     floored_weights,
 )
+from ..io.models import check_sample_rate, load_model_file, model_meta, save_model_file
 from .noise import NOISE_OPTIONS, NoiseAware
 
 DEFAULT_MODEL = Path(__file__).parents[1] / "models" / "weighting.pt"
@@ -35,11 +35,14 @@ START_BIAS = 4.0
 
 class BandWeightNet(nn.Module):
     """Input standardisation and an MLP ``F -> h -> h -> 1`` applied to every band:
-    ``(..., B, F)`` features -> ``(..., B)`` weights in ``(0, 1)``."""
+    ``(..., B, F)`` features -> ``(..., B)`` weights in ``(0, 1)``. ``sample_rate``: of
+    the audio it was trained on (Hz; 0 unknown), which ``learned_phat`` checks."""
 
-    def __init__(self, n_features: int = len(FEATURES), hidden: int = 48, bands: int = BANDS):
+    def __init__(self, n_features: int = len(FEATURES), hidden: int = 48, bands: int = BANDS,
+                 sample_rate: int = 0):
         super().__init__()
         self.bands = int(bands)
+        self.sample_rate = int(sample_rate)
         self.register_buffer("mean", torch.zeros(n_features))
         self.register_buffer("std", torch.ones(n_features))
         self.net = nn.Sequential(nn.Linear(n_features, hidden), nn.ReLU(),
@@ -53,30 +56,24 @@ class BandWeightNet(nn.Module):
 
 
 def save_weighting(net: BandWeightNet, path: Union[str, Path], meta: Optional[dict] = None) -> None:
-    """A ``.pt`` state dict with the architecture and ``meta`` (how it was trained)."""
-    torch.save({"state_dict": net.state_dict(), "hidden": net.net[0].out_features,
-                "bands": net.bands, "features": list(FEATURES), "meta": meta or {}}, path)
+    """A ``.pt`` state dict with the architecture, the training audio's sample rate and
+    ``meta`` (how it was trained)."""
+    save_model_file(path, net.state_dict(), FEATURES, net.sample_rate, meta,
+                    hidden=net.net[0].out_features, bands=net.bands)
 
 
 def load_weighting(path: Union[str, Path, None] = None) -> BandWeightNet:
     """A network saved by :func:`save_weighting`; the packaged one when ``path`` is empty."""
-    path = Path(path) if path else DEFAULT_MODEL
-    try:
-        data = torch.load(path, map_location="cpu", weights_only=True)
-    except FileNotFoundError as exc:
-        raise ValueError(f"{path}: weighting model not found") from exc
-    if list(data.get("features", [])) != list(FEATURES):
-        raise ValueError(f"{path}: weighting trained on features {data.get('features')}, "
-                         f"this version computes {list(FEATURES)}")
-    net = BandWeightNet(len(FEATURES), int(data["hidden"]), int(data["bands"]))
+    data = load_model_file(Path(path) if path else DEFAULT_MODEL, "weighting", FEATURES)
+    net = BandWeightNet(len(FEATURES), int(data["hidden"]), int(data["bands"]),
+                        int(data["sample_rate"]))
     net.load_state_dict(data["state_dict"])
     return net.eval()
 
 
 def weighting_meta(path: Union[str, Path, None] = None) -> dict:
     """What :func:`save_weighting` recorded of the training (the packaged model's by default)."""
-    path = Path(path) if path else DEFAULT_MODEL
-    return json.loads(json.dumps(torch.load(path, map_location="cpu", weights_only=True)["meta"]))
+    return model_meta(Path(path) if path else DEFAULT_MODEL)
 
 
 class LearnedPHAT(NoiseAware):
@@ -98,6 +95,7 @@ class LearnedPHAT(NoiseAware):
         self.band_floor = float(band_floor)
         # A frozen copy: the weighting runs inference (train_weighting fits the network).
         net = copy.deepcopy(model) if model is not None else load_weighting(weighting_model)
+        check_sample_rate("weighting", net.sample_rate, geometry.sample_rate, "train-weighting")
         self.net = net.eval().requires_grad_(False)
         self.bands = int(net.bands)
         self.register_buffer("band_of_bin", band_index(self.bins, self.bands), persistent=False)

@@ -35,7 +35,7 @@ def run(args) -> int:
                               progress=not args.no_progress) for st in steps]
     x = torch.cat([d.features for d in parts])
     y = torch.cat([d.targets for d in parts])
-    sel = train_selector(x, y, epochs=args.epochs, seed=args.seed)
+    sel = train_selector(x, y, epochs=args.epochs, seed=args.seed, sample_rate=recs[0].sample_rate)
     meta = {"dataset": ds.name, "split": args.split, "frames_s": frames, "steps": steps,
             "tolerance_deg": args.tolerance, "epochs": args.epochs, "seed": args.seed,
             "history_s": base.history_s, "timing": base.timing, "n_frames": int(y.numel()),
