@@ -5,8 +5,8 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1] / "torchdoa"
 # Lowest first; folders of one rank do not import each other.
-RANKS = {"functional": 0, "selectors": 1, "weightings": 1, "io": 2, "core": 3, "simulation": 3, "tuning": 4,
-         "experiments": 5, "apps": 6}
+RANKS = {"functional": 0, "models": 0, "selectors": 1, "weightings": 1, "io": 2, "core": 3,
+         "simulation": 3, "tuning": 4, "experiments": 5, "apps": 6}
 
 
 def layered_modules():

@@ -29,6 +29,10 @@ class Params:
     c: float = 343.0
     head: str = "woodworth"
     scot_width: int = 4
+    # The FFT timings (all but xcorr): the band of frequencies their correlation sums, in Hz
+    # (max_freq_hz 0: up to the Nyquist frequency); the whole band by default, as METHOD.md.
+    min_freq_hz: float = 0.0
+    max_freq_hz: float = 0.0
     # srmr_causal and learned: the length of the window ending with each frame.
     history_s: float = 0.5
     # learned: path of a saved selector; empty means the one shipped in the package.
@@ -173,6 +177,13 @@ class Params:
             raise ValueError(f"agree_lags must be >= 0, got {self.agree_lags}")
         if self.scot_width < 0:
             raise ValueError(f"scot_width must be >= 0, got {self.scot_width}")
+        for name in ("min_freq_hz", "max_freq_hz"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0.0):
+                raise ValueError(f"{name} must be a number >= 0, got {v!r}")
+        if self.max_freq_hz and self.max_freq_hz <= self.min_freq_hz:
+            raise ValueError(f"max_freq_hz ({self.max_freq_hz:g}) must be above min_freq_hz "
+                             f"({self.min_freq_hz:g}), or 0 for the Nyquist frequency")
         if not (math.isfinite(self.history_s) and self.history_s > 0):
             raise ValueError(f"history_s must be a positive number, got {self.history_s!r}")
         if self.timing == "phat_beta" and not self.phat_beta:

@@ -18,7 +18,7 @@ from torch import Tensor, nn
 from ..functional.framing import FrameGeometry
 from ..functional.itd import gcc_from_spectra
 from ..functional.voice import frame_power, srmr_band_energies, srmr_spectral_kernels
-from ..io.models import check_sample_rate, load_model_file, model_meta, save_model_file
+from ..models.files import check_sample_rate, load_model_file, model_meta, save_model_file
 from .base import Selector, onset_with_previous
 
 RAW_FEATURES = ("log_srmr", "share_0", "share_1", "share_2", "share_3", "share_4", "share_5",

@@ -25,7 +25,7 @@ from ..functional.tf_weighting import (
     band_weighted_phat,
     floored_weights,
 )
-from ..io.models import check_sample_rate, load_model_file, model_meta, save_model_file
+from ..models.files import check_sample_rate, load_model_file, model_meta, save_model_file
 from .noise import NOISE_OPTIONS, NoiseAware
 
 DEFAULT_MODEL = Path(__file__).parents[1] / "models" / "weighting.pt"
