@@ -219,3 +219,56 @@ def test_peak_ratio_separates_one_source_from_two(speech):
     r_one = float(itd.peak_ratio(itd.gcc_phat(one, K)))
     r_two = float(itd.peak_ratio(itd.gcc_phat(two, K)))
     assert r_one > 10.0 and r_two < 2.0
+
+
+def test_frequency_band_limits_the_correlation_to_its_bins():
+    from torchdoa.functional.itd import frequency_band, gcc_from_spectra, lag_basis
+
+    rng = np.random.default_rng(5)
+    fr = rng.standard_normal((3, 2, 600))
+    n, fs = 1200, 48000
+    band = frequency_band(n, fs, 300.0, 8000.0)
+    f = np.fft.rfftfreq(n, 1 / fs)
+    np.testing.assert_array_equal(band.numpy(), ((f >= 300) & (f <= 8000)).astype(float))
+    np.testing.assert_array_equal(frequency_band(n, fs).numpy(), np.ones(n // 2 + 1))
+    spectra = itd.frame_spectra(torch.from_numpy(fr))
+    got = gcc_from_spectra(spectra, lag_basis(n, 10, torch.float64, band), "phat").numpy()
+    for i in range(3):
+        x, y = np.fft.rfft(fr[i, 0], n), np.fft.rfft(fr[i, 1], n)
+        g = x * np.conj(y)
+        g = np.where((f >= 300) & (f <= 8000), g / (np.abs(g) + 1e-12), 0.0)
+        r = np.fft.irfft(g, n)
+        np.testing.assert_allclose(got[i], [r[(-j) % n] for j in range(-10, 11)], rtol=1e-9, atol=1e-12)
+    for lo, hi in ((0.0, 30000.0), (9000.0, 8000.0), (-1.0, 0.0)):
+        with pytest.raises(ValueError, match="band"):
+            frequency_band(n, fs, lo, hi)
+    with pytest.raises(ValueError, match="no frequency bin"):
+        frequency_band(n, fs, 100.0, 110.0)
+
+
+@pytest.mark.parametrize("timing", ["phat", "scot", "whitened_gcc"])
+def test_a_band_finds_a_talker_whose_upper_band_holds_only_noise(timing):
+    """At 48 kHz, a talker band-limited to 6 kHz at a known delay, and above 9 kHz only a
+    faint hiss common to both channels (lag 0, as crosstalk on a shared converter gives),
+    30 dB below the talker: PHAT's equal weight per bin hands the hiss's bins, two thirds
+    of the band, the peak; summed below 8 kHz the talker's delay comes back."""
+    from torchdoa.core.pipeline import Pipeline
+    from torchdoa.io.config import Params
+
+    fs, delay = 48000, 12
+    rng = np.random.default_rng(7)
+    src = ss.sosfiltfilt(ss.butter(8, 6000, fs=fs, output="sos"), rng.standard_normal(3 * fs))
+    hiss = ss.sosfiltfilt(ss.butter(8, 9000, "highpass", fs=fs, output="sos"),
+                          rng.standard_normal(3 * fs - delay))
+    # tau > 0 when the left ear hears it first: the left channel leads by `delay` samples.
+    audio = np.stack([src[delay:], src[:-delay]]) + 0.03 * hiss * src.std() / hiss.std()
+    audio = torch.from_numpy(audio + 1e-4 * src.std() * rng.standard_normal(audio.shape))
+    broad = Pipeline(Params(timing=timing), fs).estimate(audio)
+    band = Pipeline(Params(timing=timing, max_freq_hz=8000.0), fs).estimate(audio)
+    assert torch.all((band.itd * fs - delay).abs() < 0.5), band.itd * fs
+    if timing != "whitened_gcc":  # whose noise estimate already takes the hiss from some frames
+        assert torch.all((broad.itd * fs).abs() < 0.5), broad.itd * fs
+    else:
+        assert torch.sum((broad.itd * fs).abs() < 0.5) >= 3, broad.itd * fs
+    with pytest.raises(ValueError, match="Nyquist"):
+        Pipeline(Params(timing=timing, max_freq_hz=30000.0), fs)

@@ -28,7 +28,7 @@ import torch
 from torch import Tensor, nn
 
 from ..functional.framing import FrameGeometry, check_finite, frame_signal, history_frames
-from ..functional.itd import frame_spectra, lag_basis, max_lag, peak_lag
+from ..functional.itd import frame_spectra, frequency_band, lag_basis, max_lag, peak_lag
 from ..functional.voice import mono_mix
 from ..io.config import Params
 from ..selectors import get_selector
@@ -100,8 +100,8 @@ class FrameModel(nn.Module):
 
         self.row_widths: List[int] = [int(s.width()) for s in self.selectors]
         self.state_widths: List[int] = [int(w.state_width()) for w in self.weightings]
-        self.register_buffer("basis", lag_basis(2 * geometry.frame_length, geometry.max_lag,
-                                                torch.float64), persistent=False)
+        self.register_buffer("basis", correlation_basis(geometry, params, torch.float64),
+                             persistent=False)
         # What at_hop rebuilds from; the weightings' options, for the lattice's cache keys.
         self.params = params
         self.models = models
@@ -323,6 +323,19 @@ class FrameModel(nn.Module):
         lead = list(frames.shape[:-3]) + [frames.size(-3)]
         ratio = torch.stack(ratios) if ratios else frames.new_zeros([0] + lead)
         return tau, ratio, confidence
+
+
+def correlation_basis(geometry: FrameGeometry, params: Any = None,
+                      dtype: torch.dtype = torch.float32) -> Tensor:
+    """``(2, L + 1, 2K + 1)``: :func:`~torchdoa.functional.itd.lag_basis` of the frames of
+    ``geometry``, over the frequency band of ``params`` (``min_freq_hz``, ``max_freq_hz``;
+    the whole band without them): the one basis every correlation of a pipeline, its
+    stream and its training is taken through."""
+    n_fft = 2 * geometry.frame_length
+    low = float(getattr(params, "min_freq_hz", 0.0) or 0.0)
+    high = float(getattr(params, "max_freq_hz", 0.0) or 0.0)
+    band = frequency_band(n_fft, geometry.sample_rate, low, high) if low or high else None
+    return lag_basis(n_fft, geometry.max_lag, dtype, band)
 
 
 def geometry_of(params: Any, sample_rate: int) -> FrameGeometry:

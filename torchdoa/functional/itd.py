@@ -111,12 +111,15 @@ def smooth_spectrum(power: Tensor, width: int = SCOT_WIDTH) -> Tensor:
     return total / count
 
 
-def lag_basis(n_fft: int, max_lag: int, dtype: torch.dtype = torch.float32) -> Tensor:
+def lag_basis(n_fft: int, max_lag: int, dtype: torch.dtype = torch.float32,
+              band: Optional[Tensor] = None) -> Tensor:
     """Inverse real DFT evaluated only at lags ``-K..K``, as a matrix.
 
     ``c[j] = sum_k (a_k / n) (Re Y_k cos(2 pi k j / n) + Im Y_k sin(2 pi k j / n))``
     equals ``irfft(Y, n)[-j mod n]`` (``a_k = 1`` at DC and Nyquist, else 2): a matrix
-    product with ``2K + 1`` columns is cheaper than the whole inverse FFT.
+    product with ``2K + 1`` columns is cheaper than the whole inverse FFT. ``band``
+    ``(n_fft // 2 + 1,)`` (:func:`frequency_band`) multiplies each bin's rows, so every
+    correlation taken through the basis sums only the bins of the band.
 
     Returns:
         ``(2, n_fft // 2 + 1, 2K + 1)``: the real-part and imaginary-part rows.
@@ -128,8 +131,34 @@ def lag_basis(n_fft: int, max_lag: int, dtype: torch.dtype = torch.float32) -> T
     a[0] = 1.0
     if n_fft % 2 == 0:
         a[-1] = 1.0
+    if band is not None:
+        a = a * band.to(torch.float64).reshape(bins, 1)
     phase = (2.0 * math.pi / n_fft) * k * j
     return torch.stack([a * torch.cos(phase), a * torch.sin(phase)]).div(n_fft).to(dtype)
+
+
+def frequency_band(n_fft: int, sample_rate: float, min_freq_hz: float = 0.0,
+                   max_freq_hz: float = 0.0) -> Tensor:
+    """``(n_fft // 2 + 1,)`` float64: 1 at the bins whose frequency ``k fs / n`` lies in
+    ``[min_freq_hz, max_freq_hz]`` (``max_freq_hz`` 0: the Nyquist frequency), 0 elsewhere.
+
+    PHAT gives every bin the same weight, so where the talker leaves part of the band
+    empty (speech above 8 kHz at 48 kHz, or a band the robot's own noise fills) that part
+    adds only the noise's correlation; restricting the sum to the band is the usual
+    remedy (HARK's and pyroomacoustics' frequency ranges).
+    """
+    nyquist = 0.5 * float(sample_rate)
+    high = nyquist if max_freq_hz == 0.0 else float(max_freq_hz)
+    if not (0.0 <= min_freq_hz < high <= nyquist):
+        raise ValueError(f"the frequency band needs 0 <= min_freq_hz < max_freq_hz <= the "
+                         f"Nyquist frequency {nyquist:g} Hz (max_freq_hz 0: Nyquist), got "
+                         f"{min_freq_hz:g} and {max_freq_hz:g} Hz")
+    f = torch.arange(n_fft // 2 + 1, dtype=torch.float64) * (float(sample_rate) / n_fft)
+    band = ((f >= min_freq_hz) & (f <= high)).to(torch.float64)
+    if not bool(band.any()):
+        raise ValueError(f"the band {min_freq_hz:g}-{high:g} Hz holds no frequency bin of a "
+                         f"{n_fft}-point FFT at {sample_rate:g} Hz: widen it")
+    return band
 
 
 def frame_spectra(frames: Tensor) -> Tensor:

@@ -194,8 +194,10 @@ def whitened_gcc(spectra: Tensor, noise: Tensor, basis: Tensor, loading: Tensor,
     bins = spectra.size(-1)
     k = (basis.size(-1) - 1) // 2
     weight = basis[0, :, k]
-    cos = basis[0] / weight.unsqueeze(-1)
-    sin = basis[1] / weight.unsqueeze(-1)
+    # A bin outside the basis's frequency band has weight 0 and no term.
+    unit = torch.where(weight != 0.0, weight, torch.ones_like(weight)).unsqueeze(-1)
+    cos = basis[0] / unit
+    sin = basis[1] / unit
     ar = spectra[..., 0, 0, :]
     ai = spectra[..., 0, 1, :]
     br = spectra[..., 1, 0, :]

@@ -26,7 +26,14 @@ from ..core.frame_model import geometry_of, method_options
 from ..core.pipeline import Pipeline
 from ..functional.framing import frame_signal, frame_times
 from ..functional.head import azimuth_from_itd
-from ..functional.itd import frame_spectra, gcc_from_spectra, lag_basis, max_lag, soft_peak_lag
+from ..functional.itd import (
+    frame_spectra,
+    frequency_band,
+    gcc_from_spectra,
+    lag_basis,
+    max_lag,
+    soft_peak_lag,
+)
 from ..functional.metrics import frontal_azimuth, soft_scores, weighted_objectives
 from ..functional.voice import soft_select_frames
 from ..io.config import Params
@@ -115,19 +122,22 @@ def soft_objectives(data: Sequence[TuningFrames], sample_rate: int, beta: Option
                     ear_distance: Tensor, log_low: Tensor, log_high: Tensor, frame_s: float,
                     c: float = 343.0, head: str = "woodworth", lam: float = 0.5,
                     lag_temperature: float = 0.05, select_temperature: float = 0.1,
-                    weighting: Optional[torch.nn.Module] = None) -> Dict[str, Tensor]:
+                    weighting: Optional[torch.nn.Module] = None,
+                    band_hz: Tuple[float, float] = (0.0, 0.0)) -> Dict[str, Tensor]:
     """The four weighted objectives of the soft pipeline, differentiable in ``beta``
     ``(B,)``, ``ear_distance``, ``log_low`` and ``log_high`` (scalars); with a
     noise-aware ``weighting`` instead of ``beta`` (None), in the tensors
     :func:`set_noise_options` put into it.
 
-    The lag range is the hard pipeline's for the current ``D``.
+    The lag range is the hard pipeline's for the current ``D``, the frequency band
+    ``band_hz`` its ``(min_freq_hz, max_freq_hz)``.
     """
     k = max_lag(float(ear_distance.detach()), sample_rate, c)
     f1s, mses = [], []
     for d in data:
         bins = d.spectra.size(-1)
-        basis = lag_basis(2 * (bins - 1), k, d.spectra.dtype)
+        band = (frequency_band(2 * (bins - 1), sample_rate, *band_hz) if any(band_hz) else None)
+        basis = lag_basis(2 * (bins - 1), k, d.spectra.dtype, band)
         if weighting is not None:
             corr = noise_correlations(d, weighting, basis)
         else:
@@ -251,7 +261,8 @@ def gradient_tune(recordings: Sequence[Recording], params: Params = Params(),
             set_noise_options(weighting, noise_option_values(noise_theta, params.timing), hop_s)
         obj = soft_objectives(data, fs, None if noisy else torch.sigmoid(theta), ear, log_low,
                               log_high, params.frame_s, params.c, params.head, lam,
-                              lag_temperature, select_temperature, weighting)[objective]
+                              lag_temperature, select_temperature, weighting,
+                              (params.min_freq_hz, params.max_freq_hz))[objective]
         obj.backward()
         opt.step()
         with torch.no_grad():

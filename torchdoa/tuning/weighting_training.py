@@ -28,10 +28,10 @@ import torch
 from torch import Tensor
 from tqdm.auto import tqdm
 
-from ..core.frame_model import geometry_of
+from ..core.frame_model import correlation_basis, geometry_of
 from ..functional.framing import frame_signal, frame_times
 from ..functional.head import azimuth_from_itd
-from ..functional.itd import frame_spectra, lag_basis, peak_lag
+from ..functional.itd import frame_spectra, peak_lag
 from ..functional.metrics import frontal_azimuth
 from ..functional.tf_weighting import BANDS, band_features, band_index, band_partials, floored_weights
 from ..io.config import Params
@@ -125,7 +125,7 @@ def recording_weighting_frames(audio: Tensor, rec: Recording, params: Params,
     frames = frame_signal(audio.to(torch.float32), geometry.frame_length, geometry.hop)
     times = frame_times(frames.size(0), geometry.frame_length, geometry.hop, fs)
     speech, truth = rec.labels.frames(times)
-    basis = lag_basis(2 * geometry.frame_length, geometry.max_lag, torch.float64).float()
+    basis = correlation_basis(geometry, params, torch.float64).float()
     index = band_index(geometry.frame_length + 1, bands)
     state = torch.zeros(noise.state_width())
     feats, partials = [], []

@@ -37,6 +37,11 @@ PARAM_FLAGS = {
     "--head": ("head", str, "head model: woodworth or free_field"),
     "--speed-of-sound": ("c", float, "speed of sound in m/s"),
     "--scot-width": ("scot_width", int, "SCOT smoothing half-width in bins"),
+    "--min-freq": ("min_freq_hz", float, "the FFT timings' correlation sums the bins from this "
+                   "frequency in Hz (default 0; xcorr stays broadband, cc is its band-limited form)"),
+    "--max-freq": ("max_freq_hz", float, "... up to this frequency in Hz (default 0: Nyquist); "
+                   "e.g. 8000 for speech recorded at 48 kHz, where PHAT's empty upper bins "
+                   "add only noise"),
     "--history": ("history_s", float, "window of srmr_causal and learned in seconds"),
     "--selector-model": ("selector_model", str, "learned selector file (default: packaged)"),
     "--min-confidence": ("min_confidence", float,
