@@ -108,20 +108,32 @@ def main():
         print(f"grid per combination {res.wall_s / res.n_evaluated * 1e6:.2f} us, single {per * 1e3:.0f} ms:"
               f" {per / (res.wall_s / res.n_evaluated):.0f}x; single extrapolated to the grid: "
               f"{per * res.n_evaluated / 86400:.0f} days")
-    runs = [(n, True, None) for n in args.tpe_trials] + ([(args.continuous, False, None)]
-                                                         if args.continuous else [])
+    runs = [(n, True, None, {}) for n in args.tpe_trials] + ([(args.continuous, False, None, {})]
+                                                             if args.continuous else [])
     if args.validate and args.tpe_trials:
-        from torchdoa.tuning.validation import parse_validate
+        from torchdoa.tuning.validation import (
+            ROBUST_MIN_RECALL,
+            ROBUST_SMOOTH_PAIRS,
+            parse_validate,
+        )
 
-        runs.append((args.tpe_trials[0], True, parse_validate(args.validate, len(recs))))
-    for n, on_grid, folds in runs:
+        folds = parse_validate(args.validate, len(recs))
+        runs.append((args.tpe_trials[0], True, folds, {}))
+        # what `optimize --method tpe --validate` runs by default: the grid's rule
+        runs.append((args.tpe_trials[0], True, folds,
+                     dict(min_recall=ROBUST_MIN_RECALL, smooth_pairs=ROBUST_SMOOTH_PAIRS, one_se=True)))
+    for n, on_grid, folds, rule in runs:
         with tempfile.TemporaryDirectory() as tmp:
             r = tpe_search(recs, "joint_reg", space, Params(ear_distance_m=D), n_trials=n,
                            storage=str(Path(tmp) / "s.journal"), study_name=f"bench{n}",
-                           on_grid=on_grid, folds=folds)
+                           on_grid=on_grid, folds=folds, **rule)
         kind = f"on the grid, {r.n_framings} framings tried" if on_grid else "continuous"
         if folds:
-            kind += f", {args.validate} cross-validated; value held out"
+            kind += f", {args.validate} cross-validated"
+            if rule:
+                kind += (f", optimize's default rule (recall floor {rule['min_recall']:g}, pairs "
+                         f"smoothed over {rule['smooth_pairs']}, --rank one-se)")
+            kind += "; value held out"
         rows.append((f"TPE ({kind}), {n} trials", r.n_evaluated, r.wall_s,
                      r.n_evaluated / r.wall_s, r.best_params, r.best_value))
     if args.storages:

@@ -120,8 +120,8 @@ def test_optimize_tpe_validate_and_nested(example, tmp_path, capsys):
     space.write_text('[grid]\nvoice = ["srmr"]\ntiming = ["phat", "whitened_gcc"]\n'
                      'frame_s = {min = 0.3, max = 0.4, step = 0.1}\n'
                      'step = {min = 0.5, max = 1.0, step = 0.5}\n'
-                     'low = {min = 1.0, max = 3.0, step = 0.5}\n'
-                     'high = {min = 3.0, max = 8.0, step = 1.0}\n'
+                     'low = {min = 0.2, max = 2.0, step = 0.3}\n'
+                     'high = {min = 2.0, max = 14.0, step = 2.0}\n'
                      '[tpe.options]\nnoise_tc_s = {min = 0.5, max = 5.0, log = true}\n')
     assert main(["optimize", str(example_path()), "--method", "tpe", "--trials", "4",
                  "--space", str(space), "--objective", "joint", "--validate", "loo",
@@ -131,6 +131,10 @@ def test_optimize_tpe_validate_and_nested(example, tmp_path, capsys):
     v = out["validation"]
     best = out["best"]["params"]
     assert v["scheme"] == "loo" and "optimistic" in v["selection"]
+    # A cross-validated tpe fits and chooses by the grid's default rule.
+    assert out["threshold_rule"] == {"min_f1": 0.0, "min_recall": 0.7, "smooth_pairs": 2,
+                                     "rank": "one-se"}
+    assert v["ranking"] == "one_se" and v["one_se"]["within"] >= 1
     base = Params(ear_distance_m=example.ear_distance_m)
     for rec in example.recordings:
         lo, hi = v["thresholds"][rec.id]
@@ -143,3 +147,55 @@ def test_optimize_tpe_validate_and_nested(example, tmp_path, capsys):
         assert v["nested"]["recordings"][rec.id]["f1"] == pytest.approx(n.f1)
         if c["timing"] == "whitened_gcc":
             assert "noise_tc_s" in c
+
+
+def test_cross_validated_tpe_fits_by_the_grids_rule_and_chooses_by_one_se(example, tmp_path):
+    """Under the grid's default rule (recall floor, pairs by their neighbours' mean) every
+    trial's held-out value is the grid's for its configuration; the chosen trial is the
+    one-standard-error rule's among the trials, applied here by hand to the grid's
+    standard errors and F1 (both checked against numpy and the pipeline in
+    test_validation.py); a rule that took the best trial fails it."""
+    from torchdoa.tuning.grid import grid_search
+
+    recs = example.split("train")
+    space = SearchSpace(voice=("srmr", "po"), timing=("phat", "xcorr"), frame_s=(0.2, 0.4, 0.1),
+                        step=(0.5, 1.0, 0.5), low=(0.2, 2.0, 0.3), high=(2.0, 14.0, 2.0))
+    base = Params(ear_distance_m=example.ear_distance_m)
+    folds = [[0], [1], [2]]
+    rule = dict(min_recall=0.6, smooth_pairs=1)
+    res = tpe_search(recs, "joint_reg", space, base, n_trials=16, seed=1,
+                     storage=str(tmp_path / "cv.journal"), progress=False, folds=folds,
+                     one_se=True, **rule)
+    grid = grid_search(recs, space, base, progress=False, folds=folds, **rule)
+
+    def index(t):
+        p = t.params
+        return (grid.voices.index(p["voice"]), grid.timings.index(p["timing"]),
+                [round(f, 6) for f in grid.frames].index(round(p["frame_s"], 6)),
+                [round(s, 6) for s in grid.steps].index(round(p["step"], 6)))
+
+    values, se, f1 = [], [], []
+    for t in res.trials:
+        i = index(t)
+        held = float(grid.held_out["joint_reg"][i])
+        assert t.value == pytest.approx(held, rel=1e-9) or (math.isinf(t.value) and math.isinf(held))
+        values.append(t.value)
+        se.append(float(grid.held_out_se["joint_reg"][i]))
+        f1.append(float(grid.held_out_f1["joint_reg"][i]))
+    best = int(np.argmin(values))
+    near = [k for k, v in enumerate(values) if math.isfinite(v) and v <= values[best] + se[best]]
+    chosen = max(near, key=lambda k: (f1[k], -k))  # the highest F1, the first of equal ones
+    t = res.trials[chosen]
+    assert (res.best_params.voice, res.best_params.timing) == (t.params["voice"], t.params["timing"])
+    assert res.best_params.frame_s == pytest.approx(t.params["frame_s"])
+    assert res.best_value == t.value
+    assert res.one_se["within"] == len(near) and res.one_se["chosen_f1"] == pytest.approx(f1[chosen])
+    assert res.one_se["best_value"] == pytest.approx(values[best])
+    # The chosen thresholds are the grid's in-sample pair for that configuration, under the rule.
+    ref = grid.params_at("joint_reg", index(t))
+    assert (res.best_params.low, res.best_params.high) == pytest.approx((ref.low, ref.high))
+    # The rule moved the choice off the best trial here (else the check says little).
+    assert f1[chosen] > f1[best]
+    with pytest.raises(ValueError, match="folds"):
+        tpe_search(recs, "joint_reg", space, base, n_trials=1, progress=False, one_se=True,
+                   storage=str(tmp_path / "x.journal"))

@@ -7,9 +7,11 @@ and sorted into the tables of :mod:`torchdoa.functional.counts`, so a trial that
 lands on a framing seen before costs two ``searchsorted`` per recording.
 
 With folds (``--validate``) a trial draws no thresholds: they are fitted on each
-fold's training recordings over the space's threshold grid, and the trial's value is
-its held-out objective (:func:`torchdoa.tuning.validation.cross_validate`), as the
-grid ranks its configurations.
+fold's training recordings over the space's threshold grid, by the grid's rule (F1 and
+recall floors, pairs chosen by their neighbours' mean), and the trial's value is its
+held-out objective (:func:`torchdoa.tuning.validation.cross_validate`), as the grid
+ranks its configurations. ``one_se`` chooses among the trials as the grid's ranking
+does: the highest held-out F1 within one standard error of the best value.
 """
 import math
 import time
@@ -36,7 +38,7 @@ from ..weightings import get_weighting
 from .grid import step_errors, threshold_pairs
 from .lattice import lattice_cache, lattice_step, step_lattice, step_ratio
 from .storage import HEARTBEAT_S, Heartbeat, fail_stale, open_storage
-from .validation import cross_validate, fold_fits
+from .validation import cross_validate, fold_fits, held_out_spread, one_se_choice, pair_neighbours
 
 
 def normal_quantile(q: float, mean: float, std: float) -> float:
@@ -54,6 +56,9 @@ class TPEResult:
     n_framings: int = 0  # (frame, step) pairs the trials landed on (on the grid)
     # With folds: the best trial's thresholds fitted on each fold's training recordings.
     fold_thresholds: Optional[List[Tuple[float, float]]] = None
+    # With one_se: what the rule saw (the grid's GridResult.one_se_summary keys, "within"
+    # counting trials).
+    one_se: Optional[Dict[str, float]] = None
 
 
 def suggest_options(trial, space: SearchSpace, voice: str, timing: str) -> dict:
@@ -111,13 +116,15 @@ class GridTables:
     recording).
 
     With ``folds`` a trial's value is its held-out objective, the thresholds fitted on
-    each fold's training recordings over the space's threshold grid (``min_f1`` as
-    the grid's); :attr:`fits` keeps, per trial key, the pair fitted on all recordings
-    and each fold's pick.
+    each fold's training recordings over the space's threshold grid (``min_f1``,
+    ``min_recall`` and ``smooth_pairs`` as the grid's); :attr:`fits` keeps, per trial
+    key, the pair fitted on all recordings, each fold's pick, and the held-out standard
+    error and F1 the one-standard-error rule reads.
     """
 
     def __init__(self, recordings: Sequence[Recording], space: SearchSpace, base: Params,
-                 folds: Optional[Sequence[Sequence[int]]] = None, min_f1: float = 0.0):
+                 folds: Optional[Sequence[Sequence[int]]] = None, min_f1: float = 0.0,
+                 min_recall: float = 0.0, smooth_pairs: int = 0):
         self.recordings = list(recordings)
         self.space = space
         self.base = base
@@ -126,7 +133,10 @@ class GridTables:
         self.weights = torch.tensor([r.weight for r in recordings], dtype=torch.float64)
         self.folds = [list(f) for f in folds] if folds else None
         self.min_f1 = min_f1
+        self.min_recall = min_recall
         self.pairs = threshold_pairs(space) if self.folds else None
+        self.neighbours = (pair_neighbours(self.pairs, smooth_pairs)
+                           if self.folds and smooth_pairs else None)
         self.caches: Dict[float, list] = {}  # frame size -> a LatticeCache per recording
         self.models: Dict[tuple, FrameModel] = {}  # (frame size, options) -> its methods
         self.tables: Dict[tuple, list] = {}  # (frame, step, voice, timing, options) -> per rec
@@ -202,14 +212,24 @@ class GridTables:
                    "sse": torch.stack([c["sse"][0] for c in counts], -1),
                    "n_speech": torch.stack([c["n_speech"] for c in counts])}
         cv = cross_validate(stacked, self.weights, kw["frame_s"], lam, self.folds,
-                            self.min_f1)[objective]
+                            self.min_f1, self.min_recall, self.neighbours)[objective]
         # The pair a user would deploy: fitted on every recording, by the same rule.
         full, value = fold_fits(stacked["n_good"], stacked["n_speech"], stacked["tp"],
                                 stacked["sse"], self.weights, kw["frame_s"], lam, [[]],
-                                self.min_f1)
+                                self.min_f1, self.min_recall, self.neighbours)
+        se, f1 = held_out_spread(cv, objective, self.weights)
         self.fits[self.key(kw)] = {"pair": int(full[objective][0]),
-                                   "picks": cv["picks"].tolist()}
+                                   "picks": cv["picks"].tolist(), "se": float(se), "f1": float(f1)}
         return float(cv[objective]) if bool(torch.isfinite(value[objective]).all()) else math.inf
+
+    def fit(self, kw: dict, objective: str, lam: float) -> dict:
+        """:attr:`fits` of a trial, computed where this process has not (a trial of an
+        earlier run of the study)."""
+        if self.key(kw) not in self.fits:
+            with ThreadPoolExecutor(1) as pool:
+                self.fill([kw], pool)
+            self.value(kw, objective, lam)
+        return self.fits[self.key(kw)]
 
     def thresholds(self, kw: dict) -> Tuple[Tuple[float, float], List[Tuple[float, float]]]:
         """With folds: the trial's pair fitted on all recordings, and each fold's."""
@@ -252,10 +272,12 @@ def _batch_values(trials, space, grid, pool, recordings, base, objective, lam, o
 
 
 def study_name_for(recordings: Sequence[Recording], objective: str, space: SearchSpace,
-                   base: Params, lam: float, folds, min_f1: float, on_grid: bool) -> str:
+                   base: Params, lam: float, folds, min_f1: float, on_grid: bool,
+                   min_recall: float = 0.0, smooth_pairs: int = 0) -> str:
     """``torchdoa-`` and 12 hex digits of a hash of the search problem: the recordings
     (ids, lengths, weights, labels and the sum of their samples), the objective, lambda,
-    the space, the base parameters, the folds, ``min_f1`` and ``on_grid``. A trial's value
+    the space, the base parameters, the folds, the threshold rule (``min_f1``, and
+    ``min_recall`` and ``smooth_pairs`` where set) and ``on_grid``. A trial's value
     means something only within one problem, and every study in a storage file shares
     its name space (a journal in the working directory by default)."""
     import hashlib
@@ -266,6 +288,11 @@ def study_name_for(recordings: Sequence[Recording], objective: str, space: Searc
     problem = {"recordings": recs, "objective": objective, "lam": lam, "space": repr(space),
                "base": base.to_dict(), "folds": [list(f) for f in folds] if folds else None,
                "min_f1": min_f1, "on_grid": on_grid}
+    # Only where set, so the studies of the rule before them keep their names.
+    if min_recall:
+        problem["min_recall"] = min_recall
+    if smooth_pairs:
+        problem["smooth_pairs"] = smooth_pairs
     digest = hashlib.sha256(json.dumps(problem, sort_keys=True, default=str).encode()).hexdigest()
     return f"torchdoa-{digest[:12]}"
 
@@ -288,7 +315,8 @@ def tpe_search(recordings: Sequence[Recording], objective: str = "joint_reg",
                study_name: Optional[str] = None, batch: int = 4, progress: bool = True,
                on_grid: bool = True, folds: Optional[Sequence[Sequence[int]]] = None,
                min_f1: float = 0.0, until: Optional[int] = None,
-               heartbeat_s: int = HEARTBEAT_S) -> TPEResult:
+               heartbeat_s: int = HEARTBEAT_S, min_recall: float = 0.0,
+               smooth_pairs: int = 0, one_se: bool = False) -> TPEResult:
     """TPE over Table 2 (and the space's ``options``) with optuna's ask/tell, ``batch``
     trials asked together.
 
@@ -300,8 +328,12 @@ def tpe_search(recordings: Sequence[Recording], objective: str = "joint_reg",
     each trial with the pipeline, the batch's trials side by side.
 
     ``folds`` (on the grid only): each trial's value is its cross-validated objective,
-    its thresholds fitted per fold (:class:`GridTables`); the best trial's parameters
-    carry the pair fitted on all recordings, and ``fold_thresholds`` each fold's.
+    its thresholds fitted per fold (:class:`GridTables`, under ``min_f1``,
+    ``min_recall`` and ``smooth_pairs`` as the grid's); the chosen trial's parameters
+    carry the pair fitted on all recordings, and ``fold_thresholds`` each fold's. The
+    chosen trial is the best one, or with ``one_se`` the one of the highest held-out F1
+    among the trials within one standard error of the best
+    (:func:`~torchdoa.tuning.validation.one_se_choice`, as the grid's ranking).
 
     The study lives in ``storage`` so it resumes after a crash and can be shared by
     several workers; its name is ``study_name`` or, by default, :func:`study_name_for`
@@ -317,15 +349,19 @@ def tpe_search(recordings: Sequence[Recording], objective: str = "joint_reg",
     if folds and not on_grid:
         raise ValueError("cross-validated TPE fits thresholds from the grid's tables: use "
                          "frame and step on the grid (no --continuous)")
+    if (one_se or min_recall or smooth_pairs) and not folds:
+        raise ValueError("one_se, min_recall and smooth_pairs are rules of the cross-validated "
+                         "TPE's threshold fits and choice: they need folds (--validate)")
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     t0 = time.perf_counter()
     sampler = optuna.samplers.TPESampler(seed=seed)
     if study_name is None:
-        study_name = study_name_for(recordings, objective, space, base, lam, folds, min_f1, on_grid)
+        study_name = study_name_for(recordings, objective, space, base, lam, folds, min_f1, on_grid,
+                                    min_recall, smooth_pairs)
     store = open_storage(storage, study_name, heartbeat_s)
     study = optuna.create_study(study_name=study_name, storage=store, sampler=sampler,
                                 direction="minimize", load_if_exists=True)
-    grid = GridTables(recordings, space, base, folds, min_f1) if on_grid else None
+    grid = GridTables(recordings, space, base, folds, min_f1, min_recall, smooth_pairs) if on_grid else None
 
     def remaining() -> int:
         if until is None:
@@ -360,47 +396,66 @@ def tpe_search(recordings: Sequence[Recording], objective: str = "joint_reg",
         torch.set_num_threads(threads)
         bar.close()
     finished = [t for t in study.trials if t.value is not None]
-    best_params, best_value, fold_thresholds = _best(finished, space, base, grid, folds,
-                                                     objective, lam)
-    return TPEResult(best_params, best_value, done, time.perf_counter() - t0, finished,
-                     grid.n_framings() if grid is not None else 0, fold_thresholds)
-
-
-def _best(finished, space: SearchSpace, base: Params, grid: Optional[GridTables], folds,
-          objective: str, lam: float):
-    """The best trial's parameters (options and thresholds included), its value and,
-    with folds, each fold's thresholds."""
     best = min(finished, key=lambda t: t.value)
     if folds and not math.isfinite(best.value):
         raise ValueError(f"no trial of {len(finished)} gave a finite {objective}: every one "
                          "left a recording without a good speech frame")
-    p = best.params
+    summary = None
+    if one_se:
+        best, summary = _one_se_trial(finished, space, grid, objective, lam)
+    best_params, best_value, fold_thresholds = _chosen(best, space, base, grid, folds, objective,
+                                                       lam)
+    return TPEResult(best_params, best_value, done, time.perf_counter() - t0, finished,
+                     grid.n_framings() if grid is not None else 0, fold_thresholds, summary)
+
+
+def _trial_kw(trial, space: SearchSpace) -> dict:
+    """A finished trial's configuration, as :class:`GridTables` keys it."""
+    p = trial.params
     options = {o[0]: p[o[0]] for o in space.options if o[0] in p}
-    best_params = base.replace(voice=p["voice"], timing=p["timing"],
-                               frame_s=round(p["frame_s"], 10), step=round(p["step"], 10),
-                               low=best.user_attrs["low"], high=best.user_attrs["high"],
-                               **options)
+    return dict(voice=p["voice"], timing=p["timing"], frame_s=round(p["frame_s"], 10),
+                step=round(p["step"], 10), **options)
+
+
+def _one_se_trial(finished, space: SearchSpace, grid: GridTables, objective: str, lam: float):
+    """The trial the one-standard-error rule takes among ``finished`` and what it saw
+    (the grid's :meth:`~torchdoa.tuning.grid.GridResult.one_se_summary` keys)."""
+    fits = [grid.fit(_trial_kw(t, space), objective, lam) for t in finished]
+    values = torch.tensor([t.value for t in finished], dtype=torch.float64)
+    se = torch.tensor([f["se"] for f in fits], dtype=torch.float64)
+    f1 = torch.tensor([f["f1"] for f in fits], dtype=torch.float64)
+    chosen = int(one_se_choice(values, se, f1))
+    best = int(torch.argmin(values))
+    within = int((torch.isfinite(values) & (values <= values[best] + se[best])).sum())
+    return finished[chosen], {"best_value": float(values[best]), "standard_error": float(se[best]),
+                              "within": within, "best_f1": float(f1[best]),
+                              "chosen_value": float(values[chosen]), "chosen_f1": float(f1[chosen])}
+
+
+def _chosen(trial, space: SearchSpace, base: Params, grid: Optional[GridTables], folds,
+            objective: str, lam: float):
+    """The chosen trial's parameters (options and thresholds included), its value and,
+    with folds, each fold's thresholds."""
+    kw = _trial_kw(trial, space)
+    best_params = base.replace(**kw, low=trial.user_attrs["low"], high=trial.user_attrs["high"])
     fold_thresholds = None
     if folds and grid is not None:
-        kw = dict(voice=best_params.voice, timing=best_params.timing,
-                  frame_s=best_params.frame_s, step=best_params.step, **options)
-        if grid.key(kw) not in grid.fits:  # a trial of an earlier run of the study
-            with ThreadPoolExecutor(1) as pool:
-                grid.fill([kw], pool)
-            grid.value(kw, objective, lam)
+        grid.fit(kw, objective, lam)  # a trial of an earlier run of the study
         fold_thresholds = grid.thresholds(kw)[1]
-    return best_params, best.value, fold_thresholds
+    return best_params, trial.value, fold_thresholds
 
 
 def nested_tpe(recordings: Sequence[Recording], objective: str, space: SearchSpace,
                base: Params, folds: Sequence[Sequence[int]], lam: float = 0.5,
                n_trials: int = 200, seed: int = 0, min_f1: float = 0.0,
-               progress: bool = True) -> List[Params]:
+               progress: bool = True, min_recall: float = 0.0, smooth_pairs: int = 0,
+               one_se: bool = False) -> List[Params]:
     """Nested cross-validation of the cross-validated TPE: for each outer fold, the
     parameters (thresholds included) that a leave-one-recording-out TPE of
     ``n_trials`` on the other recordings alone chooses. Scoring each fold's held-out
     recordings with its choice is an honest estimate of the whole procedure: neither
-    the trials' proposals nor the choice saw them.
+    the trials' proposals nor the choice saw them. The threshold rule and ``one_se`` are
+    :func:`tpe_search`'s.
 
     Returns one :class:`Params` per outer fold. Costs ``len(folds)`` searches.
     """
@@ -413,6 +468,7 @@ def nested_tpe(recordings: Sequence[Recording], objective: str, space: SearchSpa
             res = tpe_search(train, objective, space, base, lam, n_trials, seed,
                              str(Path(tmp) / "nested.journal"), f"nested-{f}",
                              progress=progress, folds=[[j] for j in range(len(train))],
-                             min_f1=min_f1)
+                             min_f1=min_f1, min_recall=min_recall, smooth_pairs=smooth_pairs,
+                             one_se=one_se)
         chosen.append(res.best_params)
     return chosen

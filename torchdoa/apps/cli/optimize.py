@@ -99,26 +99,28 @@ def add_arguments(p) -> None:
                         "sigma-weighted F1 (on the recordings it is fitted on) is below this "
                         "can be chosen (default 0: the paper's objective as it is)")
     p.add_argument("--min-recall", type=float, default=None,
-                   help="grid: no threshold pair whose sigma-weighted recall of the speech "
-                        "frames (on the recordings it is fitted on) is below this can be "
-                        f"chosen (grid default {ROBUST_MIN_RECALL:g}; 0: no floor)")
+                   help="grid and cross-validated tpe: no threshold pair whose sigma-weighted "
+                        "recall of the speech frames (on the recordings it is fitted on) is "
+                        f"below this can be chosen (their default {ROBUST_MIN_RECALL:g}; 0: no floor)")
     p.add_argument("--fallback-recall", type=float, default=None, metavar="F",
                    help="grid: where no configuration meets --min-recall on the recordings a "
                         "choice is fitted on (all of them, or a nested outer fold's training "
                         "recordings), choose under this lower floor instead (e.g. --min-recall "
                         "0.8 --fallback-recall 0.7; default: none, such a fold fails)")
     p.add_argument("--smooth-pairs", type=int, default=None, metavar="R",
-                   help="grid: choose a threshold pair by the mean objective of the pairs "
-                        "within R grid steps of it in low and high (a pair next to a worse "
-                        f"one loses; grid default {ROBUST_SMOOTH_PAIRS}; 0: its own value)")
+                   help="grid and cross-validated tpe: choose a threshold pair by the mean "
+                        "objective of the pairs within R grid steps of it in low and high (a "
+                        f"pair next to a worse one loses; their default {ROBUST_SMOOTH_PAIRS}; "
+                        "0: its own value)")
     p.add_argument("--smooth-framing", type=int, default=0, metavar="R",
                    help="grid with --validate: rank the configurations by the mean held-out "
                         "(and nested) objective over the frame sizes and steps within R grid "
                         "steps of each (a choice next to worse ones loses, so the folds' "
                         "choices scatter less; default 0: each its own)")
     p.add_argument("--rank", choices=("one-se", "best"), default=None,
-                   help="grid with --validate: how the cross-validated rankings (held out "
-                        "and each nested outer fold's) choose a configuration. one-se (the "
+                   help="grid and tpe with --validate: how the cross-validated rankings (held "
+                        "out and each nested outer fold's; tpe: among its trials) choose a "
+                        "configuration. one-se (the "
                         "default): the one-standard-error rule, among the configurations "
                         "whose held-out objective is within one standard error (over the "
                         "held-out recordings) of the best, the one with the highest held-out "
@@ -269,9 +271,13 @@ def _tpe_validation_report(args, res, recs, folds, space, base) -> dict:
     out = _held_out_report(args, recs, folds, best,
                            lambda f: best.replace(low=res.fold_thresholds[f][0],
                                                   high=res.fold_thresholds[f][1]))
-    out["selection"] = (f"the best of {len(res.trials)} trials by this held-out objective: "
+    rule = ("the one-standard-error rule's choice among" if res.one_se is not None else "the best of")
+    out["selection"] = (f"{rule} {len(res.trials)} trials by this held-out objective: "
                         f"optimistic by that choice" + ("" if args.nested else
                                                         " (--nested gives the honest estimate)"))
+    if res.one_se is not None:
+        out["ranking"] = "one_se"
+        out["one_se"] = {**res.one_se, "counted": "trials"}
     if args.nested:
         out["nested"] = _tpe_nested_report(args, recs, folds, space, base)
     return out
@@ -284,7 +290,9 @@ def _tpe_nested_report(args, recs, folds, space, base) -> dict:
     from ...tuning.tpe import nested_tpe
 
     chosen = nested_tpe(recs, args.objective, space, base, folds, args.lam, args.trials,
-                        args.seed, args.min_f1, progress=not args.no_progress)
+                        args.seed, args.min_f1, progress=not args.no_progress,
+                        min_recall=args.min_recall, smooth_pairs=args.smooth_pairs,
+                        one_se=args.rank == "one-se")
     rows, params = _score_folds(recs, folds, lambda f: chosen[f], args.lam)
     # joint_reg's frame term: the sigma-weighted mean of the frames the folds chose.
     frame = sum(r.weight * p.frame_s for r, p in zip(rows, params, strict=True)) / sum(
@@ -346,17 +354,21 @@ def _tpe(args, recs, space, base):
     from ...tuning.tpe import tpe_search
     from ...tuning.validation import parse_validate
 
-    if args.min_recall > 0 or args.smooth_pairs > 0 or args.fallback_recall is not None:
-        raise ValueError("--min-recall, --fallback-recall and --smooth-pairs work with --method grid so far "
-                         "(its threshold pairs); tpe takes --min-f1")
-
     folds = parse_validate(args.validate or "none", len(recs), [r.split for r in recs])
+    if args.fallback_recall is not None:
+        raise ValueError("--fallback-recall works with --method grid so far; tpe takes --min-f1, "
+                         "and with --validate --min-recall, --smooth-pairs and --rank")
+    if (args.min_recall > 0 or args.smooth_pairs > 0) and not folds:
+        raise ValueError("--min-recall and --smooth-pairs are rules of the thresholds a "
+                         "cross-validated tpe fits: they need --validate (in-sample tpe draws "
+                         "its thresholds)")
     if args.nested and not folds:
         raise ValueError("--nested needs --validate (loo, kfold:K or split)")
     res = tpe_search(recs, args.objective, space, base, args.lam, args.trials, args.seed,
                      args.storage, args.study, args.batch, progress=not args.no_progress,
                      on_grid=not args.continuous, folds=folds or None, min_f1=args.min_f1,
-                     until=args.until, heartbeat_s=args.heartbeat)
+                     until=args.until, heartbeat_s=args.heartbeat, min_recall=args.min_recall,
+                     smooth_pairs=args.smooth_pairs, one_se=args.rank == "one-se")
     if folds:
         args.validation = _tpe_validation_report(args, res, recs, folds, space, base)
     if args.plots:
@@ -413,6 +425,12 @@ def run(args) -> int:
                   + ("; the one-standard-error rule: the highest held-out F1 within one "
                      "standard error of the best" if args.rank == "one-se" and args.validation is not None
                      else "") + "\n")
+        if args.method == "tpe" and args.validation is not None:
+            print(f"threshold pairs fitted per fold: F1 floor {args.min_f1:g}, recall floor "
+                  f"{args.min_recall:g}, chosen by the mean over +-{args.smooth_pairs} grid steps"
+                  + ("; the one-standard-error rule among the trials: the highest held-out F1 "
+                     "within one standard error of the best" if args.rank == "one-se" else "")
+                  + "\n")
         print(_table(summary))
         if args.validation is not None:
             print(_validation_table(args.validation, args.objective))
@@ -420,9 +438,11 @@ def run(args) -> int:
 
 
 def _threshold_rule(args) -> None:
-    """``--min-recall`` and ``--smooth-pairs`` as given, else the grid's default rule
-    (0 under ``--paper-thresholds`` and for the other methods)."""
-    robust = args.method == "grid" and not args.paper_thresholds
+    """``--min-recall``, ``--smooth-pairs`` and ``--rank`` as given, else the default rule:
+    the grid's, and that of a cross-validated tpe, whose thresholds are fitted as the
+    grid's are (0 and ``best`` under ``--paper-thresholds`` and for the other methods)."""
+    validated_tpe = args.method == "tpe" and args.validate not in (None, "none")
+    robust = (args.method == "grid" or validated_tpe) and not args.paper_thresholds
     if args.paper_thresholds and (args.min_recall or args.smooth_pairs):
         raise ValueError("--paper-thresholds is --min-recall 0 --smooth-pairs 0: give one or the other")
     if args.min_recall is None:
@@ -443,10 +463,11 @@ def _threshold_rule(args) -> None:
     if args.smooth_framing and args.validate == "none":
         raise ValueError("--smooth-framing smooths the cross-validated ranking: it needs "
                          "--validate loo, kfold:K or split, not none")
-    in_sample = args.method != "grid" or args.validate == "none"
+    in_sample = not (args.method == "grid" and args.validate != "none" or validated_tpe)
     if args.rank == "one-se" and in_sample:
-        raise ValueError("--rank one-se ranks the grid's cross-validated values: it works with "
-                         "--method grid and --validate loo, kfold:K, split or auto, not none")
+        raise ValueError("--rank one-se ranks cross-validated values: it works with --method grid "
+                         "and --validate loo, kfold:K, split or auto (not none), and with "
+                         "--method tpe and --validate loo, kfold:K or split")
     if args.rank is None:
         args.rank = "best" if in_sample else ROBUST_RANK
     if args.threshold_quantiles and (args.method != "grid" or args.threshold_quantiles < 2):
@@ -474,7 +495,8 @@ def _validation_table(v: dict, objective: str) -> str:
         r = v["one_se"]
         lines.append(f"\none-standard-error rule: best held-out {objective} {r['best_value']:.4f} "
                      f"(F1 {r['best_f1']:.3f}), standard error {r['standard_error']:.4f}; "
-                     f"{r['within']} configurations within it; chosen: {r['chosen_value']:.4f} "
+                     f"{r['within']} {r.get('counted', 'configurations')} within it; chosen: "
+                     f"{r['chosen_value']:.4f} "
                      f"(F1 {r['chosen_f1']:.3f})")
     if "selection" in v:
         lines.append(f"\nheld out: {v['selection']}")
@@ -518,6 +540,9 @@ def _json(args, best, summary, n_eval: int, wall: float) -> dict:
                     "f1": -ev.objectives["classification"],
                     "mse": json_number(ev.objectives["doa"])},
            "n_evaluated": n_eval, "wall_s": wall}
+    if args.method == "tpe" and args.validation is not None:
+        out["threshold_rule"] = {"min_f1": args.min_f1, "min_recall": args.min_recall,
+                                 "smooth_pairs": args.smooth_pairs, "rank": args.rank}
     if args.method == "grid":
         out["threshold_rule"] = {"min_f1": args.min_f1, "min_recall": args.min_recall,
                                  "fallback_recall": args.fallback_recall,
