@@ -26,6 +26,7 @@ from torchdoa.tuning.weighting_training import (
     fit_weighting,
     frame_correlations,
     frame_errors,
+    frame_losses,
     noise_only,
     train_weighting,
     weighting_dataset,
@@ -452,3 +453,49 @@ def test_a_model_refuses_audio_of_another_rate(tmp_path, capsys):
     assert main(["evaluate", str(root), "--timing", "learned_phat"]) == 2
     assert "--resample 16000" in capsys.readouterr().err
     assert main(["evaluate", str(root), "--timing", "learned_phat", "--resample", "16000"]) == 0
+
+
+def test_phat_regret_adds_each_frames_excess_over_phat():
+    """The regret term against numpy: each frame's cross-entropy under the network and
+    under plain PHAT from the band partials, the softmax over lags at the training
+    temperature against the label's Gaussian over the lags' azimuths; and trained with
+    it, a network exceeds PHAT's loss on fewer of its frames' share than without."""
+    ds = load_dataset(example_path())
+    params = Params(frame_s=0.2, ear_distance_m=ds.ear_distance_m)
+    data = weighting_dataset(ds.recordings, params, [0.2], snrs_db=(0.0,))
+    net = train_weighting(data, steps=40, seed=2)  # weights moved off PHAT's
+    mu, temperature, spread = 2.0, 0.05, math.radians(5.0)
+
+    def ce(corr):
+        z = corr / (temperature * np.abs(corr).max(-1, keepdims=True))
+        log_p = z - z.max(-1, keepdims=True)
+        log_p = log_p - np.log(np.exp(log_p).sum(-1, keepdims=True))
+        err = (data.lag_azimuth.numpy()[None] - data.truth.numpy()[:, None]) / spread
+        q = np.exp(-0.5 * err ** 2)
+        q = q / q.sum(-1, keepdims=True)
+        return -(q * log_p).sum(-1)
+
+    partials = data.partials.double().numpy()
+    with torch.no_grad():
+        w = net(data.features).double().numpy()
+    ours = ce(np.einsum("nb,nbl->nl", w, partials))
+    phat = ce(partials.sum(1))
+    sigma = data.weight.double().numpy()
+    expected = (sigma * (ours + mu * np.maximum(ours - phat, 0.0))).sum() / sigma.sum()
+    with torch.no_grad():
+        got = float(weighting_loss(net, data, phat_regret=mu))
+        plain = float(weighting_loss(net, data))
+    assert got == pytest.approx(expected, rel=1e-4)
+    assert plain == pytest.approx((sigma * ours).sum() / sigma.sum(), rel=1e-4)
+    assert float(weighting_loss(None, data, phat_regret=mu)) == pytest.approx(
+        (sigma * phat).sum() / sigma.sum(), rel=1e-4)  # PHAT has no regret against itself
+
+    def excess(n):
+        with torch.no_grad():
+            mine = frame_losses(n, data)
+            return float((torch.relu(mine - frame_losses(None, data)) * data.weight).sum()
+                         / data.weight.sum())
+
+    without = train_weighting(data, steps=150, seed=0)
+    regret = train_weighting(data, steps=150, seed=0, phat_regret=4.0)
+    assert excess(regret) < excess(without)

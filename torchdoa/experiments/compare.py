@@ -411,7 +411,8 @@ def compare_weightings(recordings: Sequence[Recording], params: Params, weightin
                        track_space: TrackSpace = TRACKER_SPACE,
                        track_extra: Sequence[Recording] = (),
                        front_back_weight: float = 0.0,
-                       mae_baseline: Optional[str] = "phat") -> List[WeightingRow]:
+                       mae_baseline: Optional[str] = "phat",
+                       phat_regret: float = 0.0) -> List[WeightingRow]:
     """Timing methods side by side with ``params``' selector, leave-one-recording-out:
     the selector's thresholds fitted on the other recordings for each held-out one (a
     probability selector decides ``p > 0.5``), F1, MSE and MAE as in
@@ -441,7 +442,9 @@ def compare_weightings(recordings: Sequence[Recording], params: Params, weightin
     each recording's MAE minus the baseline's at the same frame size, with a 95 % paired
     bootstrap interval over the recording's talker turns
     (:func:`~torchdoa.functional.metrics.paired_turn_bootstrap`): whether a recording is
-    worse than with the baseline, or within what the turns it holds can tell."""
+    worse than with the baseline, or within what the turns it holds can tell.
+    ``phat_regret``: the fold networks' training loss adds that much of each frame's
+    excess over plain PHAT's (:func:`~torchdoa.tuning.weighting_training.weighting_loss`)."""
     from ..core.streaming import StreamingDOA, script
     from .latency import stream_recording
 
@@ -472,7 +475,7 @@ def compare_weightings(recordings: Sequence[Recording], params: Params, weightin
                 base, decided, folds = _trained_weighting_goods(
                     recordings, p, weights, objective, lam, weighting_steps, progress,
                     weighting_extra, fit_min_confidence, min_recall, floor_in_training,
-                    track_extra)
+                    track_extra, phat_regret)
             else:
                 base = [recording_selector_frames(rec, p) for rec in recordings]
                 ratios, gates = _decision_inputs(p, recordings, fit_min_confidence)
@@ -613,7 +616,7 @@ def _trained_weighting_goods(recordings: Sequence[Recording], p: Params, weights
                              progress: Optional[Callable[[str], None]],
                              extra: Sequence[Recording] = (), fit_min_confidence: bool = False,
                              min_recall: float = 0.0, floor_in_training: bool = False,
-                             track_extra: Sequence[Recording] = ()
+                             track_extra: Sequence[Recording] = (), phat_regret: float = 0.0
                              ) -> Tuple[List[Dict], List[Tuple[torch.Tensor, float]],
                                         List[Tuple[List[Dict], List[torch.Tensor]]]]:
     """Each recording's frames under the model trained without it, and its good flags
@@ -632,7 +635,8 @@ def _trained_weighting_goods(recordings: Sequence[Recording], p: Params, weights
     for i in range(len(recordings)):
         others = [r for j, r in enumerate(recordings) if j != i]
         net = fit_weighting(others, p, [p.frame_s], steps=steps, extra=extra,
-                            band_floor=p.band_floor if floor_in_training else 0.0)
+                            band_floor=p.band_floor if floor_in_training else 0.0,
+                            phat_regret=phat_regret)
         fold = [recording_selector_frames(r, p, net) for r in recordings]
         ratios, gates = shared if shared is not None else _decision_inputs(
             p, recordings, fit_min_confidence, net)

@@ -187,16 +187,31 @@ def frame_correlations(net: Optional[BandWeightNet], data: WeightingFrames,
     return (w.unsqueeze(-2) @ data.partials).squeeze(-2)
 
 
-def weighting_loss(net: Optional[BandWeightNet], data: WeightingFrames,
-                   temperature: float = 0.05, spread_deg: float = 5.0,
-                   band_floor: float = 0.0) -> Tensor:
-    """The sigma-weighted mean cross-entropy of ``data``'s frames (module docstring)."""
+def frame_losses(net: Optional[BandWeightNet], data: WeightingFrames,
+                 temperature: float = 0.05, spread_deg: float = 5.0,
+                 band_floor: float = 0.0) -> Tensor:
+    """``(N,)`` each frame's cross-entropy (module docstring); ``net`` None: plain PHAT's."""
     corr = frame_correlations(net, data, band_floor)
     scale = corr.abs().amax(-1, keepdim=True).clamp(min=1e-12)
     log_p = torch.log_softmax(corr / (temperature * scale), -1)
     err = (data.lag_azimuth.unsqueeze(0) - data.truth.unsqueeze(-1)) / math.radians(spread_deg)
     target = torch.softmax(-0.5 * err.square(), -1)
-    per_frame = -(target * log_p).sum(-1)
+    return -(target * log_p).sum(-1)
+
+
+def weighting_loss(net: Optional[BandWeightNet], data: WeightingFrames,
+                   temperature: float = 0.05, spread_deg: float = 5.0,
+                   band_floor: float = 0.0, phat_regret: float = 0.0) -> Tensor:
+    """The sigma-weighted mean cross-entropy of ``data``'s frames (module docstring),
+    plus ``phat_regret`` times each frame's excess over plain PHAT's cross-entropy,
+    ``max(0, CE_net - CE_phat)``: where PHAT already finds the talker, a network that does
+    worse pays twice, so it learns to leave those frames to PHAT's weights (issue 15's
+    "no recording worse than plain PHAT")."""
+    per_frame = frame_losses(net, data, temperature, spread_deg, band_floor)
+    if phat_regret > 0.0 and net is not None:
+        with torch.no_grad():
+            phat = frame_losses(None, data, temperature, spread_deg)
+        per_frame = per_frame + phat_regret * torch.relu(per_frame - phat)
     return (per_frame * data.weight).sum() / data.weight.sum().clamp(min=1e-12)
 
 
@@ -232,12 +247,13 @@ def train_weighting(data: WeightingFrames, validation: Optional[WeightingFrames]
                     hidden: int = 48, steps: int = 400, batch: int = 256, lr: float = 3e-3,
                     weight_decay: float = 1e-4, temperature: float = 0.05, seed: int = 0,
                     check_every: int = 20, band_floor: float = 0.0,
-                    progress: bool = False) -> BandWeightNet:
+                    progress: bool = False, phat_regret: float = 0.0) -> BandWeightNet:
     """Fit a :class:`BandWeightNet` by Adam on minibatches of ``data`` (module docstring);
     with ``validation`` frames, the network of the lowest validation loss (checked every
     ``check_every`` steps, the start included) is returned. ``band_floor``: the floor
     the network will run under (``learned_phat``'s option), in place during the fit, so
-    it learns the weights that work with the floor rather than without it."""
+    it learns the weights that work with the floor rather than without it.
+    ``phat_regret``: :func:`weighting_loss`'s, in the training and the validation loss."""
     if len(data) == 0:
         raise ValueError("no speech frames to train the weighting on")
     net = new_network(data, hidden, seed)
@@ -248,18 +264,21 @@ def train_weighting(data: WeightingFrames, validation: Optional[WeightingFrames]
     for step in bar:
         if validation is not None and step % check_every == 0:
             with torch.no_grad():
-                loss = float(weighting_loss(net, validation, temperature, band_floor=band_floor))
+                loss = float(weighting_loss(net, validation, temperature, band_floor=band_floor,
+                                            phat_regret=phat_regret))
             if loss < best:
                 best, best_state = loss, {k: v.clone() for k, v in net.state_dict().items()}
             bar.set_postfix(validation=f"{loss:.4f}")
         pick = torch.randint(0, len(data), (min(batch, len(data)),), generator=gen)
         opt.zero_grad()
-        loss = weighting_loss(net, data.subset(pick), temperature, band_floor=band_floor)
+        loss = weighting_loss(net, data.subset(pick), temperature, band_floor=band_floor,
+                              phat_regret=phat_regret)
         loss.backward()
         opt.step()
     if validation is not None:
         with torch.no_grad():
-            if float(weighting_loss(net, validation, temperature, band_floor=band_floor)) >= best:
+            if float(weighting_loss(net, validation, temperature, band_floor=band_floor,
+                                    phat_regret=phat_regret)) >= best:
                 net.load_state_dict(best_state)
     return net.eval()
 
@@ -268,7 +287,8 @@ def fit_weighting(recordings: Sequence[Recording], params: Params,
                   frame_sizes: Sequence[float], snrs_db: Sequence[float] = SNRS_DB,
                   steps: int = 400, hidden: int = 48, seed: int = 0,
                   early_stopping: bool = True, extra: Sequence[Recording] = (),
-                  band_floor: float = 0.0, progress: bool = False) -> BandWeightNet:
+                  band_floor: float = 0.0, progress: bool = False,
+                  phat_regret: float = 0.0) -> BandWeightNet:
     """A network trained on ``recordings`` (and their mixtures): with
     ``early_stopping``, every third recording's frames (:func:`early_stopping_split`)
     choose the checkpoint and the others are trained on.
@@ -276,7 +296,7 @@ def fit_weighting(recordings: Sequence[Recording], params: Params,
     ``extra`` recordings (e.g. ``torchdoa simulate`` scenes of the same head) are
     always trained on, their noise joins the mixtures' bank, and they never choose the
     checkpoint: early stopping stays on ``recordings``, the kind the model is for.
-    ``band_floor``: :func:`train_weighting`'s."""
+    ``band_floor``, ``phat_regret``: :func:`train_weighting`'s."""
     rates = sorted({r.sample_rate for r in [*recordings, *extra]})
     if len(rates) > 1:
         raise ValueError(f"the training and extra recordings must share one sample rate, got "
@@ -285,11 +305,12 @@ def fit_weighting(recordings: Sequence[Recording], params: Params,
                              progress=progress)
     if not early_stopping:
         net = train_weighting(data, hidden=hidden, steps=steps, seed=seed,
-                              band_floor=band_floor, progress=progress)
+                              band_floor=band_floor, progress=progress, phat_regret=phat_regret)
     else:
         _, val = early_stopping_split(range(len(recordings)))
         held = torch.isin(data.recording, torch.tensor(val))
         net = train_weighting(data.subset(~held), data.subset(held), hidden=hidden, steps=steps,
-                              seed=seed, band_floor=band_floor, progress=progress)
+                              seed=seed, band_floor=band_floor, progress=progress,
+                              phat_regret=phat_regret)
     net.sample_rate = rates[0]
     return net

@@ -49,6 +49,9 @@ def add_arguments(p) -> None:
                    help="--weightings learned_phat with --band-floor F: train each fold's network "
                         "with the floor in place (default: a network trained without it, the "
                         "floor added at inference)")
+    p.add_argument("--phat-regret", type=float, default=0.0, metavar="MU",
+                   help="--weightings learned_phat: each fold's network is trained on its loss "
+                        "plus MU times each frame's excess over plain PHAT's loss (default 0)")
     p.add_argument("--fit-min-confidence", action="store_true",
                    help="a confidence-gated --voice (srmr+confidence, srmr+confidence+silero): "
                         "fit its --min-confidence per fold with the thresholds (1, i.e. off, "
@@ -175,7 +178,8 @@ def _weightings(args, ds, base) -> int:
                               false_weight=args.false_weight,
                               track_extra=extra_recordings(args.track_extra, ds, "--track-extra"),
                               front_back_weight=args.front_back_weight,
-                              mae_baseline=args.mae_baseline, **space)
+                              mae_baseline=args.mae_baseline, phat_regret=args.phat_regret,
+                              **space)
     if args.json:
         print(json.dumps({"selector": base.voice, "rows": [jsonable(vars(r)) for r in rows]}))
     else:

@@ -24,6 +24,10 @@ def add_arguments(p) -> None:
     p.add_argument("--steps", type=int, default=400, help="Adam steps of 256 frames")
     p.add_argument("--hidden", type=int, default=48, help="hidden units of the per-band MLP")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--phat-regret", type=float, default=0.0, metavar="MU",
+                   help="add MU times each frame's excess over plain PHAT's loss to the "
+                        "training loss, so the network does no worse than PHAT where PHAT "
+                        "finds the talker (default 0)")
     p.add_argument("--no-early-stopping", action="store_true",
                    help="train on every recording, no checkpoint chosen on every third")
     p.add_argument("--holdout", help="recording ids left out of the training and reported as "
@@ -63,7 +67,8 @@ def run(args) -> int:
     net = fit_weighting(train, base, frames, snrs,
                         steps=args.steps, hidden=args.hidden, seed=args.seed,
                         early_stopping=not args.no_early_stopping, extra=extra,
-                        band_floor=base.band_floor, progress=not args.no_progress)
+                        band_floor=base.band_floor, progress=not args.no_progress,
+                        phat_regret=args.phat_regret)
     meta = {"dataset": ds.name, "split": args.split, "recordings": [r.id for r in train],
             "extra": [str(e) for e in args.extra or []],
             "extra_recordings": len(extra),
@@ -71,6 +76,7 @@ def run(args) -> int:
             "seed": args.seed, "early_stopping": not args.no_early_stopping,
             "noise_tc_s": base.noise_tc_s, "noise_window_s": base.noise_window_s,
             "noise_margin": base.noise_margin, "band_floor": base.band_floor,
+            "phat_regret": args.phat_regret,
             "ear_distance_m": base.ear_distance_m}
     save_weighting(net, args.output, meta)
     rows, curves = [], {}
