@@ -166,3 +166,13 @@ def test_default_study_is_per_problem(example, tmp_path):
     assert name != study_name_for(recs[:1], "doa", SearchSpace(), Params(), 0.5, None, 0.0, True)
     assert {s.study_name for s in optuna.get_all_study_summaries(open_storage(path, "x"))} == {
         name, study_name_for(recs[1:2], "joint", SearchSpace(), Params(), 0.5, None, 0.0, True)}
+    # The cross-validated threshold rule names its own study where it is set, and leaves
+    # the names of the studies before it as they were.
+    folds = [[0]]
+    plain = study_name_for(recs[:1], "joint", SearchSpace(), Params(), 0.5, folds, 0.0, True)
+    assert plain == study_name_for(recs[:1], "joint", SearchSpace(), Params(), 0.5, folds, 0.0,
+                                   True, 0.0, 0)
+    assert len({plain, study_name_for(recs[:1], "joint", SearchSpace(), Params(), 0.5, folds, 0.0,
+                                      True, 0.7, 0),
+                study_name_for(recs[:1], "joint", SearchSpace(), Params(), 0.5, folds, 0.0,
+                               True, 0.0, 2)}) == 3
