@@ -239,6 +239,9 @@ def test_frequency_band_limits_the_correlation_to_its_bins():
         g = np.where((f >= 300) & (f <= 8000), g / (np.abs(g) + 1e-12), 0.0)
         r = np.fft.irfft(g, n)
         np.testing.assert_allclose(got[i], [r[(-j) % n] for j in range(-10, 11)], rtol=1e-9, atol=1e-12)
+    # gcc takes the band too, as the pipeline's basis does.
+    np.testing.assert_allclose(itd.gcc(torch.from_numpy(fr), 10, "phat", band=band).numpy(), got,
+                               rtol=1e-12, atol=1e-15)
     for lo, hi in ((0.0, 30000.0), (9000.0, 8000.0), (-1.0, 0.0)):
         with pytest.raises(ValueError, match="band"):
             frequency_band(n, fs, lo, hi)

@@ -248,7 +248,8 @@ def lags_from_cross_spectrum(gr: Tensor, gi: Tensor, basis: Tensor) -> Tensor:
 
 
 def gcc(frames: Tensor, max_lag: int, weighting: str = "phat",
-        scot_width: int = SCOT_WIDTH, eps: float = EPS, beta: Optional[Tensor] = None) -> Tensor:
+        scot_width: int = SCOT_WIDTH, eps: float = EPS, beta: Optional[Tensor] = None,
+        band: Optional[Tensor] = None) -> Tensor:
     """Generalised cross-correlation (Eq. 2-6) at lags ``-K..K``.
 
     ``G_xy = X_left conj(X_right)`` from FFTs of length ``2L``; the correlation is
@@ -260,6 +261,7 @@ def gcc(frames: Tensor, max_lag: int, weighting: str = "phat",
         frames: ``(..., 2, L)``.
         max_lag: ``K``.
         weighting: ``cc``, ``phat``, ``scot`` or ``phat_beta`` (with ``beta (B,)``).
+        band: ``(L + 1,)`` of :func:`frequency_band`: only its bins are summed (None: all).
 
     Returns:
         ``(..., 2K + 1)``, index ``i`` is lag ``i - K``.
@@ -267,7 +269,7 @@ def gcc(frames: Tensor, max_lag: int, weighting: str = "phat",
     Autograd and TorchScript.
     """
     _check_frames(frames, max_lag)
-    basis = lag_basis(2 * frames.size(-1), max_lag, frames.dtype).to(frames.device)
+    basis = lag_basis(2 * frames.size(-1), max_lag, frames.dtype, band).to(frames.device)
     return gcc_from_spectra(frame_spectra(frames), basis, weighting, scot_width, eps, beta)
 
 
