@@ -231,6 +231,8 @@ def test_frequency_band_limits_the_correlation_to_its_bins():
     f = np.fft.rfftfreq(n, 1 / fs)
     np.testing.assert_array_equal(band.numpy(), ((f >= 300) & (f <= 8000)).astype(float))
     np.testing.assert_array_equal(frequency_band(n, fs).numpy(), np.ones(n // 2 + 1))
+    # The band up to Nyquist keeps the Nyquist bin at a frame size where fs / n rounds up.
+    assert frequency_band(10880, 16000).all() and frequency_band(10880, 16000, 100.0)[-1] == 1
     spectra = itd.frame_spectra(torch.from_numpy(fr))
     got = gcc_from_spectra(spectra, lag_basis(n, 10, torch.float64, band), "phat").numpy()
     for i in range(3):

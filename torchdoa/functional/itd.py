@@ -153,7 +153,9 @@ def frequency_band(n_fft: int, sample_rate: float, min_freq_hz: float = 0.0,
         raise ValueError(f"the frequency band needs 0 <= min_freq_hz < max_freq_hz <= the "
                          f"Nyquist frequency {nyquist:g} Hz (max_freq_hz 0: Nyquist), got "
                          f"{min_freq_hz:g} and {max_freq_hz:g} Hz")
-    f = torch.arange(n_fft // 2 + 1, dtype=torch.float64) * (float(sample_rate) / n_fft)
+    # k fs / n in that order: exact in float64, so the Nyquist bin is at fs / 2 to the bit
+    # (fs / n first puts it a rounding above, outside a band that ends there).
+    f = torch.arange(n_fft // 2 + 1, dtype=torch.float64) * float(sample_rate) / n_fft
     band = ((f >= min_freq_hz) & (f <= high)).to(torch.float64)
     if not bool(band.any()):
         raise ValueError(f"the band {min_freq_hz:g}-{high:g} Hz holds no frequency bin of a "
