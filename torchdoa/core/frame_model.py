@@ -332,9 +332,8 @@ def correlation_basis(geometry: FrameGeometry, params: Any = None,
     the whole band without them): the one basis every correlation of a pipeline, its
     stream and its training is taken through."""
     n_fft = 2 * geometry.frame_length
-    low = float(getattr(params, "min_freq_hz", 0.0) or 0.0)
-    high = float(getattr(params, "max_freq_hz", 0.0) or 0.0)
-    band = frequency_band(n_fft, geometry.sample_rate, low, high) if low or high else None
+    band = frequency_band(n_fft, geometry.sample_rate, float(getattr(params, "min_freq_hz", 0.0)),
+                          float(getattr(params, "max_freq_hz", 0.0)))
     return lag_basis(n_fft, geometry.max_lag, dtype, band)
 
 

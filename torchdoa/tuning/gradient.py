@@ -136,8 +136,8 @@ def soft_objectives(data: Sequence[TuningFrames], sample_rate: int, beta: Option
     f1s, mses = [], []
     for d in data:
         bins = d.spectra.size(-1)
-        band = (frequency_band(2 * (bins - 1), sample_rate, *band_hz) if any(band_hz) else None)
-        basis = lag_basis(2 * (bins - 1), k, d.spectra.dtype, band)
+        basis = lag_basis(2 * (bins - 1), k, d.spectra.dtype,
+                          frequency_band(2 * (bins - 1), sample_rate, *band_hz))
         if weighting is not None:
             corr = noise_correlations(d, weighting, basis)
         else:
