@@ -31,9 +31,11 @@ from .validation import (
     held_out_spread,
     nested_scores,
     one_se_choice,
+    one_se_summary,
     pair_neighbours,
     pick_pairs,
     quantile_rule,
+    within_one_se,
 )
 
 
@@ -181,19 +183,16 @@ class GridResult:
         """``(v, t, f, s)`` of every configuration whose held-out ranking value is within
         one standard error of the best's: those the one-standard-error rule chooses among."""
         arr = self._ranking(objective, True)
-        best = self.best_held_out_index(objective)
-        near = torch.isfinite(arr) & (arr <= arr[best] + self.held_out_se[objective][best])
+        near = within_one_se(arr.flatten(), self.held_out_se[objective].flatten()).reshape(arr.shape)
         return [tuple(int(i) for i in row) for row in torch.nonzero(near)]
 
     def one_se_summary(self, objective: str) -> Dict[str, float]:
         """What the one-standard-error rule saw in the held-out ranking: the best value,
         its standard error, how many configurations lie within it (``within``) and the
         value and held-out F1 of the one it takes."""
-        arr, f1 = self._ranking(objective, True), self.held_out_f1[objective]
-        best, chosen = self.best_held_out_index(objective), self._one_se_index(objective)
-        return {"best_value": float(arr[best]), "standard_error": float(self.held_out_se[objective][best]),
-                "within": len(self.within_one_se(objective)), "best_f1": float(f1[best]),
-                "chosen_value": float(arr[chosen]), "chosen_f1": float(f1[chosen])}
+        return one_se_summary(self._ranking(objective, True).flatten(),
+                              self.held_out_se[objective].flatten(),
+                              self.held_out_f1[objective].flatten())
 
     def params_at(self, objective: str, index: tuple, pair: Optional[int] = None) -> Params:
         """The configuration at ``index`` with its in-sample best pair for ``objective``

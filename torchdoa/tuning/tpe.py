@@ -38,7 +38,14 @@ from ..weightings import get_weighting
 from .grid import step_errors, threshold_pairs
 from .lattice import lattice_cache, lattice_step, step_lattice, step_ratio
 from .storage import HEARTBEAT_S, Heartbeat, fail_stale, open_storage
-from .validation import cross_validate, fold_fits, held_out_spread, one_se_choice, pair_neighbours
+from .validation import (
+    cross_validate,
+    fold_fits,
+    held_out_spread,
+    one_se_choice,
+    one_se_summary,
+    pair_neighbours,
+)
 
 
 def normal_quantile(q: float, mean: float, std: float) -> float:
@@ -419,17 +426,12 @@ def _trial_kw(trial, space: SearchSpace) -> dict:
 
 def _one_se_trial(finished, space: SearchSpace, grid: GridTables, objective: str, lam: float):
     """The trial the one-standard-error rule takes among ``finished`` and what it saw
-    (the grid's :meth:`~torchdoa.tuning.grid.GridResult.one_se_summary` keys)."""
+    (:func:`~torchdoa.tuning.validation.one_se_summary`)."""
     fits = [grid.fit(_trial_kw(t, space), objective, lam) for t in finished]
     values = torch.tensor([t.value for t in finished], dtype=torch.float64)
     se = torch.tensor([f["se"] for f in fits], dtype=torch.float64)
     f1 = torch.tensor([f["f1"] for f in fits], dtype=torch.float64)
-    chosen = int(one_se_choice(values, se, f1))
-    best = int(torch.argmin(values))
-    within = int((torch.isfinite(values) & (values <= values[best] + se[best])).sum())
-    return finished[chosen], {"best_value": float(values[best]), "standard_error": float(se[best]),
-                              "within": within, "best_f1": float(f1[best]),
-                              "chosen_value": float(values[chosen]), "chosen_f1": float(f1[chosen])}
+    return finished[int(one_se_choice(values, se, f1))], one_se_summary(values, se, f1)
 
 
 def _chosen(trial, space: SearchSpace, base: Params, grid: Optional[GridTables], folds,

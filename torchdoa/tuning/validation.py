@@ -431,6 +431,23 @@ def one_se_choice(values: torch.Tensor, se: torch.Tensor, f1: torch.Tensor) -> t
     return torch.where(torch.isfinite(low.squeeze(0)), choice, best)
 
 
+def within_one_se(values: torch.Tensor, se: torch.Tensor) -> torch.Tensor:
+    """``(C,)`` bool: the admissible configurations whose value is within one standard
+    error of the best's (:func:`one_se_choice` chooses among them)."""
+    best = torch.argmin(values)
+    return torch.isfinite(values) & (values <= values[best] + se[best])
+
+
+def one_se_summary(values: torch.Tensor, se: torch.Tensor, f1: torch.Tensor) -> Dict[str, float]:
+    """What :func:`one_se_choice` sees among ``(C,)`` values, standard errors and held-out
+    F1: the best value, its standard error, how many lie within it (``within``) and the
+    value and F1 of the one it takes."""
+    best, chosen = int(torch.argmin(values)), int(one_se_choice(values, se, f1))
+    return {"best_value": float(values[best]), "standard_error": float(se[best]),
+            "within": int(within_one_se(values, se).sum()), "best_f1": float(f1[best]),
+            "chosen_value": float(values[chosen]), "chosen_f1": float(f1[chosen])}
+
+
 def nested_scores(counts: Dict[str, torch.Tensor], weights: torch.Tensor, frame_s: float,
                   lam: float, folds: Sequence[Sequence[int]], min_f1: float = 0.0,
                   min_recall: float = 0.0, neighbours: Optional[torch.Tensor] = None,
