@@ -222,6 +222,66 @@ def test_band_floor_lifts_every_band_between_the_network_and_phat():
         LearnedPHAT(geometry, model=net, band_floor=-0.1)
 
 
+def test_an_snr_floor_lifts_only_the_bands_above_the_noise():
+    """band_floor_snr beta: each band's floor is f max(1 - beta N / P, 0), P and N the
+    band's frame and noise powers (numpy here, from the spectra and the noise estimate);
+    beta 0 is the floor alike. With a network that gives every band nothing, the floor
+    alone decides: alike, it is plain PHAT and returns the louder fan's delay; scaled by
+    the SNR (beta 3, snr_weighted_phat's default), the fan's bands get no floor and the
+    talker's delay comes back."""
+    from torchdoa.core.frame_model import geometry_of
+    from torchdoa.functional.framing import frame_signal
+    from torchdoa.functional.noise import POWER_EPS
+    from torchdoa.weightings.learned_phat import LearnedPHAT
+
+    net = load_weighting()
+    params = Params(timing="learned_phat", frame_s=0.1, step=0.5)
+    geometry = geometry_of(params, FS)
+    audio = fan_scene(0.0, 3.0, -2.0)
+    frames = frame_signal(audio, geometry.frame_length, geometry.hop)
+    spectra = frame_spectra(frames)
+    basis = lag_basis(2 * geometry.frame_length, geometry.max_lag, torch.float64)
+    plain = LearnedPHAT(geometry, model=net).double()
+    state = frames.new_zeros(plain.state_width())
+    noise, _ = plain.estimate(frames, spectra, state)
+    w = plain.band_weights(spectra, noise).numpy()
+    bins = spectra.size(-1)
+    index = band_index(bins, net.bands).numpy()
+    sp = spectra.numpy()
+    power = 0.5 * (sp[..., 0, :, :] ** 2 + sp[..., 1, :, :] ** 2).sum(-2)  # (frames, bins)
+    noise_power = 0.5 * (noise[..., :bins] + noise[..., bins:2 * bins]).numpy()
+    band_p = np.stack([np.bincount(index, row, net.bands) for row in power])
+    band_n = np.stack([np.bincount(index, row, net.bands) for row in noise_power])
+    inverse_snr = np.exp(-np.clip(np.log(band_p + POWER_EPS) - np.log(band_n + POWER_EPS), -10, 15))
+    assert 0.05 < float((inverse_snr > 1 / 3).mean()) < 0.95  # both kinds of band occur
+    for beta in (0.0, 1.0, 3.0):
+        f = 0.3 * np.maximum(1 - beta * inverse_snr, 0.0)
+        lifted = LearnedPHAT(geometry, model=net, band_floor=0.3, band_floor_snr=beta).double()
+        got, _ = lifted.sequence(frames, spectra, basis, state)
+        want = band_weighted_phat(spectra, torch.from_numpy(f + (1 - f) * w),
+                                  torch.from_numpy(index), basis)
+        torch.testing.assert_close(got, want, rtol=1e-9, atol=1e-12)
+
+    silent = BandWeightNet(sample_rate=FS)
+    with torch.no_grad():
+        silent.net[-1].weight.zero_()
+        silent.net[-1].bias.fill_(-30.0)  # every band's weight 1e-13
+    audio = fan_scene(0.0, 3.4, -6.0, seed=99, quiet_s=1.0, talk_s=1.5)
+    lags = {}
+    for beta in (0.0, 3.0):
+        p = Params(timing="learned_phat", frame_s=0.2, step=0.5, band_floor=0.5, band_floor_snr=beta)
+        track = Pipeline(p, FS, torch.float64, weighting=silent).estimate(audio)
+        inside = track.times.numpy() - 0.1 >= 1.0
+        lags[beta] = track.itd.numpy()[inside] * FS
+    assert lags[0.0].size >= 10
+    assert np.all(np.abs(lags[0.0] + 6.0) < 0.5), lags[0.0]
+    assert np.all(np.abs(lags[3.0] - 3.4) < 1.0) and np.median(np.abs(lags[3.0] - 3.4)) < 0.5, lags[3.0]
+    with pytest.raises(ValueError, match="band_floor_snr must be"):
+        Params(band_floor_snr=-1.0)
+    with pytest.raises(ValueError, match="band_floor_snr must be"):
+        LearnedPHAT(geometry, model=net, band_floor_snr=float("nan"))
+
+
 def test_training_runs_the_network_under_its_band_floor():
     """train_weighting(band_floor=f): the training correlation is the partials weighted
     by f + (1 - f) w (by hand), PHAT's at f = 1, so at f = 1
@@ -239,6 +299,12 @@ def test_training_runs_the_network_under_its_band_floor():
     torch.testing.assert_close(floored_weights(w, 0.3), 0.3 + 0.7 * w)
     torch.testing.assert_close(frame_correlations(net, data, 1.0).detach(),
                                frame_correlations(None, data), rtol=1e-5, atol=1e-6)
+    # Under band_floor_snr, the floor of each band scaled by max(1 - beta N / P, 0), N / P
+    # from the features' log SNR (their first column).
+    inverse_snr = torch.exp(-data.features[..., 0])
+    f = 0.3 * torch.clamp(1 - 3.0 * inverse_snr, min=0.0)
+    torch.testing.assert_close(frame_correlations(net, data, 0.3, 3.0).detach(),
+                               ((f + (1 - f) * w).unsqueeze(-2) @ data.partials).squeeze(-2))
 
     def moved(floor):
         start = train_weighting(data, steps=0, seed=3)
@@ -250,12 +316,14 @@ def test_training_runs_the_network_under_its_band_floor():
     assert moved(0.3) > 1e-4
 
 
-@pytest.mark.parametrize("timing,floor", [("learned_phat", 0.0), ("learned_phat+integrated", 0.0),
-                                          ("learned_phat", 0.01)])
-def test_stream_rows_equal_estimate(kemar, timing, floor):
+@pytest.mark.parametrize("timing,floor,floor_snr", [("learned_phat", 0.0, 0.0),
+                                                    ("learned_phat+integrated", 0.0, 0.0),
+                                                    ("learned_phat", 0.01, 0.0),
+                                                    ("agree_phat_learned_phat", 0.03, 3.0)])
+def test_stream_rows_equal_estimate(kemar, timing, floor, floor_snr):
     rec = kemar.recordings[4]  # r05: robot motion noise
     params = Params(timing=timing, frame_s=0.2, step=0.5, ear_distance_m=kemar.ear_distance_m,
-                    band_floor=floor)
+                    band_floor=floor, band_floor_snr=floor_snr)
     # The network reads logs and ratios of the float32 noise sums (a block's matrix
     # product against frame by frame): its weights move by ~1e-6, the peak by ~5e-5.
     assert_stream_rows_equal_estimate(params, rec.audio[:, :8 * FS].float(), FS, 1e-4)

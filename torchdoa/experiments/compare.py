@@ -636,7 +636,7 @@ def _trained_weighting_goods(recordings: Sequence[Recording], p: Params, weights
         others = [r for j, r in enumerate(recordings) if j != i]
         net = fit_weighting(others, p, [p.frame_s], steps=steps, extra=extra,
                             band_floor=p.band_floor if floor_in_training else 0.0,
-                            phat_regret=phat_regret)
+                            phat_regret=phat_regret, floor_snr=p.band_floor_snr)
         fold = [recording_selector_frames(r, p, net) for r in recordings]
         ratios, gates = shared if shared is not None else _decision_inputs(
             p, recordings, fit_min_confidence, net)

@@ -149,6 +149,14 @@ def noise_subtracted_phat(spectra: Tensor, noise: Tensor, basis: Tensor,
     return lags_from_cross_spectrum(gr * inv, gi * inv, basis)
 
 
+def snr_gain(inverse_snr: Tensor, oversubtraction: Tensor, floor: Tensor) -> Tensor:
+    """``max(1 - beta / gamma, floor)`` of the a-posteriori SNRs ``gamma``, given as
+    ``1 / gamma = N / P`` (any shape): :func:`snr_weighted_phat`'s gain per bin, and the
+    scale of ``learned_phat``'s floor per band
+    (:func:`~torchdoa.functional.tf_weighting.floored_weights`)."""
+    return torch.maximum(1.0 - oversubtraction * inverse_snr, floor)
+
+
 def snr_weighted_phat(spectra: Tensor, noise: Tensor, basis: Tensor, floor: Tensor,
                       oversubtraction: Tensor, width: int = SCOT_WIDTH,
                       eps: float = EPS) -> Tensor:
@@ -167,7 +175,7 @@ def snr_weighted_phat(spectra: Tensor, noise: Tensor, basis: Tensor, floor: Tens
     entries = spectral_entries(spectra)
     power = smooth_spectrum(entries[..., :bins] + entries[..., bins:2 * bins], width)
     noise_power = smooth_spectrum(noise[..., :bins] + noise[..., bins:2 * bins], width)
-    gain = torch.maximum(1.0 - oversubtraction * noise_power / (power + eps), floor)
+    gain = snr_gain(noise_power / (power + eps), oversubtraction, floor)
     gr, gi = entries[..., 2 * bins:3 * bins], entries[..., 3 * bins:]
     inv = gain / (torch.hypot(gr, gi) + eps)
     return lags_from_cross_spectrum(gr * inv, gi * inv, basis)

@@ -24,13 +24,13 @@ correlations ``M_b`` of :func:`band_partials`: training steps the weights agains
 All of it is element-wise work per bin and one index-add into bands: TorchScript-able,
 ``torch.export``-able and differentiable in the spectra, the noise and the weights.
 """
-from typing import Tuple
+from typing import Optional, Tuple
 
 import torch
 from torch import Tensor
 
 from .itd import EPS, cross_spectrum, lags_from_cross_spectrum
-from .noise import POWER_EPS, spectral_entries
+from .noise import POWER_EPS, snr_gain, spectral_entries
 
 BANDS = 256
 FEATURES = ("log_snr", "log_level", "log_noise_level", "coherence", "noise_coherence",
@@ -103,10 +103,29 @@ def phat_cross_spectrum(spectra: Tensor, eps: float = EPS) -> Tuple[Tensor, Tens
     return gr * inv, gi * inv
 
 
-def floored_weights(weights: Tensor, floor: float) -> Tensor:
-    """``(..., B)`` -> ``(..., B)``: ``floor + (1 - floor) w``, every band lifted toward
-    PHAT's 1 (``floor`` 0: the weights as they are; 1: plain PHAT)."""
-    return floor + (1.0 - floor) * weights
+def floored_weights(weights: Tensor, floor: float, inverse_snr: Optional[Tensor] = None,
+                    oversubtraction: float = 0.0) -> Tensor:
+    """``(..., B)`` -> ``(..., B)``: ``f + (1 - f) w``, every band lifted toward PHAT's 1
+    (``floor`` 0: the weights as they are; 1: plain PHAT).
+
+    ``f`` is ``floor`` in every band, or, given the bands' ``(..., B)`` inverse
+    a-posteriori SNRs ``N / P`` against the noise estimate and an ``oversubtraction``
+    ``beta > 0``, ``floor`` times ``snr_weighted_phat``'s gain ``max(1 - beta N / P, 0)``
+    (:func:`~torchdoa.functional.noise.snr_gain`): a band a steady noise explains (a fan)
+    gets no floor, so the floor lets back only bands where the frame stands above its
+    noise. ``beta`` of a few, as there: a band of noise alone still reads ``P / N`` a few
+    tenths above 1 by chance, and the many such bands would otherwise outvote the talker's."""
+    if inverse_snr is None or oversubtraction <= 0.0:
+        return floor + (1.0 - floor) * weights
+    f = floor * snr_gain(inverse_snr, inverse_snr.new_full((), oversubtraction),
+                         inverse_snr.new_zeros(()))
+    return f + (1.0 - f) * weights
+
+
+def band_inverse_snr(features: Tensor) -> Tensor:
+    """``(..., B, F)`` :func:`band_features` -> ``(..., B)`` ``N / P`` of each band (from
+    its clamped log SNR, so a band before any noise frame reads as clean)."""
+    return torch.exp(-features[..., 0])
 
 
 def band_weighted_phat(spectra: Tensor, weights: Tensor, index: Tensor, basis: Tensor,

@@ -63,6 +63,9 @@ class Params:
     # learned_phat: the least weight of a band, w' = band_floor + (1 - band_floor) w (0: the
     # network's weights; 1: plain PHAT), applied to the network's output, not in training.
     band_floor: float = 0.0
+    # learned_phat: beta > 0 scales each band's floor by max(1 - beta N / P, 0) against the
+    # noise estimate, so a band a steady noise explains gets none (0: the floor alike).
+    band_floor_snr: float = 0.0
     # agree_phat_<timing>: PHAT's correlation where its peak lag is within this many lags
     # of the timing's (1: the same lag or its neighbour, one peak), the timing's elsewhere.
     agree_lags: int = 1
@@ -171,6 +174,8 @@ class Params:
             raise ValueError(f"track_ego_suppress must be in [0, 1], got {self.track_ego_suppress!r}")
         if not 0.0 <= self.band_floor <= 1.0:
             raise ValueError(f"band_floor must be in [0, 1], got {self.band_floor!r}")
+        if not (math.isfinite(self.band_floor_snr) and self.band_floor_snr >= 0.0):
+            raise ValueError(f"band_floor_snr must be a number >= 0, got {self.band_floor_snr!r}")
         if not 0.0 <= self.track_min_weight <= 1.0:
             raise ValueError(f"track_min_weight must be in [0, 1], got {self.track_min_weight!r}")
         if self.agree_lags < 0:

@@ -9,7 +9,8 @@ body, so they move relative to the head when it turns) in motion bursts or throu
 a cooling fan inside the head, and diffuse room noise. Every level is set from a
 signal-to-noise ratio against the talker's power at the ears during the labelled
 turns. The distribution is a TOML file (``configs/simulate/*.toml``, keys as in
-:data:`DEFAULTS`); the same seed gives the same dataset.
+:data:`DEFAULTS`); the same seed gives the same dataset at the same sample rate (the
+noises are drawn sample by sample, so another rate draws other scenes).
 """
 from __future__ import annotations
 

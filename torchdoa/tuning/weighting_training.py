@@ -33,7 +33,14 @@ from ..functional.framing import frame_signal, frame_times
 from ..functional.head import azimuth_from_itd
 from ..functional.itd import frame_spectra, peak_lag
 from ..functional.metrics import frontal_azimuth
-from ..functional.tf_weighting import BANDS, band_features, band_index, band_partials, floored_weights
+from ..functional.tf_weighting import (
+    BANDS,
+    band_features,
+    band_index,
+    band_inverse_snr,
+    band_partials,
+    floored_weights,
+)
 from ..io.config import Params
 from ..io.dataset import Recording
 from ..weightings.learned_phat import START_BIAS, BandWeightNet
@@ -178,20 +185,29 @@ def weighting_dataset(recordings: Sequence[Recording], params: Params,
 
 
 def frame_correlations(net: Optional[BandWeightNet], data: WeightingFrames,
-                       band_floor: float = 0.0) -> Tensor:
+                       band_floor: float = 0.0, floor_snr: float = 0.0) -> Tensor:
     """``(N, 2K + 1)`` each frame's weighted correlation (``net`` None: plain PHAT), the
-    network's band weights lifted by ``band_floor`` as ``learned_phat`` lifts them."""
+    network's band weights lifted by ``band_floor`` (scaled by ``floor_snr``) as
+    ``learned_phat`` lifts them."""
     if net is None:
         return data.partials.sum(-2)
-    w = floored_weights(net(data.features), band_floor)
+    w = band_weights_floored(net, data.features, band_floor, floor_snr)
     return (w.unsqueeze(-2) @ data.partials).squeeze(-2)
+
+
+def band_weights_floored(net: BandWeightNet, features: Tensor, band_floor: float = 0.0,
+                         floor_snr: float = 0.0) -> Tensor:
+    """``(..., B, F)`` features -> ``(..., B)``: the network's band weights under
+    ``learned_phat``'s floor ``band_floor`` and ``band_floor_snr``
+    (:func:`~torchdoa.functional.tf_weighting.floored_weights`)."""
+    return floored_weights(net(features), band_floor, band_inverse_snr(features), floor_snr)
 
 
 def frame_losses(net: Optional[BandWeightNet], data: WeightingFrames,
                  temperature: float = 0.05, spread_deg: float = 5.0,
-                 band_floor: float = 0.0) -> Tensor:
+                 band_floor: float = 0.0, floor_snr: float = 0.0) -> Tensor:
     """``(N,)`` each frame's cross-entropy (module docstring); ``net`` None: plain PHAT's."""
-    corr = frame_correlations(net, data, band_floor)
+    corr = frame_correlations(net, data, band_floor, floor_snr)
     scale = corr.abs().amax(-1, keepdim=True).clamp(min=1e-12)
     log_p = torch.log_softmax(corr / (temperature * scale), -1)
     err = (data.lag_azimuth.unsqueeze(0) - data.truth.unsqueeze(-1)) / math.radians(spread_deg)
@@ -201,13 +217,14 @@ def frame_losses(net: Optional[BandWeightNet], data: WeightingFrames,
 
 def weighting_loss(net: Optional[BandWeightNet], data: WeightingFrames,
                    temperature: float = 0.05, spread_deg: float = 5.0,
-                   band_floor: float = 0.0, phat_regret: float = 0.0) -> Tensor:
+                   band_floor: float = 0.0, phat_regret: float = 0.0,
+                   floor_snr: float = 0.0) -> Tensor:
     """The sigma-weighted mean cross-entropy of ``data``'s frames (module docstring),
     plus ``phat_regret`` times each frame's excess over plain PHAT's cross-entropy,
     ``max(0, CE_net - CE_phat)``: where PHAT already finds the talker, a network that does
     worse pays twice, so it learns to leave those frames to PHAT's weights (issue 15's
     "no recording worse than plain PHAT")."""
-    per_frame = frame_losses(net, data, temperature, spread_deg, band_floor)
+    per_frame = frame_losses(net, data, temperature, spread_deg, band_floor, floor_snr)
     if phat_regret > 0.0 and net is not None:
         with torch.no_grad():
             phat = frame_losses(None, data, temperature, spread_deg)
@@ -218,9 +235,10 @@ def weighting_loss(net: Optional[BandWeightNet], data: WeightingFrames,
 def frame_errors(net: Optional[BandWeightNet], data: WeightingFrames, params: Params,
                  sample_rate: int) -> Tensor:
     """``(N,)`` absolute azimuth error (rad) of each frame's refined peak, the network's
-    weights under ``params.band_floor``."""
+    weights under ``params.band_floor`` and ``params.band_floor_snr``."""
     with torch.no_grad():
-        lag = peak_lag(frame_correlations(net, data, params.band_floor).double())
+        lag = peak_lag(frame_correlations(net, data, params.band_floor,
+                                          params.band_floor_snr).double())
     az = azimuth_from_itd(lag / sample_rate, params.ear_distance_m, params.c, params.head)
     return (az - data.truth.double()).abs()
 
@@ -247,12 +265,14 @@ def train_weighting(data: WeightingFrames, validation: Optional[WeightingFrames]
                     hidden: int = 48, steps: int = 400, batch: int = 256, lr: float = 3e-3,
                     weight_decay: float = 1e-4, temperature: float = 0.05, seed: int = 0,
                     check_every: int = 20, band_floor: float = 0.0,
-                    progress: bool = False, phat_regret: float = 0.0) -> BandWeightNet:
+                    progress: bool = False, phat_regret: float = 0.0,
+                    floor_snr: float = 0.0) -> BandWeightNet:
     """Fit a :class:`BandWeightNet` by Adam on minibatches of ``data`` (module docstring);
     with ``validation`` frames, the network of the lowest validation loss (checked every
     ``check_every`` steps, the start included) is returned. ``band_floor``: the floor
     the network will run under (``learned_phat``'s option), in place during the fit, so
-    it learns the weights that work with the floor rather than without it.
+    it learns the weights that work with the floor rather than without it; ``floor_snr``
+    its over-subtraction per band (``learned_phat``'s ``band_floor_snr``).
     ``phat_regret``: :func:`weighting_loss`'s, in the training and the validation loss."""
     if len(data) == 0:
         raise ValueError("no speech frames to train the weighting on")
@@ -265,20 +285,20 @@ def train_weighting(data: WeightingFrames, validation: Optional[WeightingFrames]
         if validation is not None and step % check_every == 0:
             with torch.no_grad():
                 loss = float(weighting_loss(net, validation, temperature, band_floor=band_floor,
-                                            phat_regret=phat_regret))
+                                            phat_regret=phat_regret, floor_snr=floor_snr))
             if loss < best:
                 best, best_state = loss, {k: v.clone() for k, v in net.state_dict().items()}
             bar.set_postfix(validation=f"{loss:.4f}")
         pick = torch.randint(0, len(data), (min(batch, len(data)),), generator=gen)
         opt.zero_grad()
         loss = weighting_loss(net, data.subset(pick), temperature, band_floor=band_floor,
-                              phat_regret=phat_regret)
+                              phat_regret=phat_regret, floor_snr=floor_snr)
         loss.backward()
         opt.step()
     if validation is not None:
         with torch.no_grad():
             if float(weighting_loss(net, validation, temperature, band_floor=band_floor,
-                                    phat_regret=phat_regret)) >= best:
+                                    phat_regret=phat_regret, floor_snr=floor_snr)) >= best:
                 net.load_state_dict(best_state)
     return net.eval()
 
@@ -288,7 +308,7 @@ def fit_weighting(recordings: Sequence[Recording], params: Params,
                   steps: int = 400, hidden: int = 48, seed: int = 0,
                   early_stopping: bool = True, extra: Sequence[Recording] = (),
                   band_floor: float = 0.0, progress: bool = False,
-                  phat_regret: float = 0.0) -> BandWeightNet:
+                  phat_regret: float = 0.0, floor_snr: float = 0.0) -> BandWeightNet:
     """A network trained on ``recordings`` (and their mixtures): with
     ``early_stopping``, every third recording's frames (:func:`early_stopping_split`)
     choose the checkpoint and the others are trained on.
@@ -296,7 +316,7 @@ def fit_weighting(recordings: Sequence[Recording], params: Params,
     ``extra`` recordings (e.g. ``torchdoa simulate`` scenes of the same head) are
     always trained on, their noise joins the mixtures' bank, and they never choose the
     checkpoint: early stopping stays on ``recordings``, the kind the model is for.
-    ``band_floor``, ``phat_regret``: :func:`train_weighting`'s."""
+    ``band_floor``, ``phat_regret``, ``floor_snr``: :func:`train_weighting`'s."""
     rates = sorted({r.sample_rate for r in [*recordings, *extra]})
     if len(rates) > 1:
         raise ValueError(f"the training and extra recordings must share one sample rate, got "
@@ -305,12 +325,13 @@ def fit_weighting(recordings: Sequence[Recording], params: Params,
                              progress=progress)
     if not early_stopping:
         net = train_weighting(data, hidden=hidden, steps=steps, seed=seed,
-                              band_floor=band_floor, progress=progress, phat_regret=phat_regret)
+                              band_floor=band_floor, progress=progress, phat_regret=phat_regret,
+                              floor_snr=floor_snr)
     else:
         _, val = early_stopping_split(range(len(recordings)))
         held = torch.isin(data.recording, torch.tensor(val))
         net = train_weighting(data.subset(~held), data.subset(held), hidden=hidden, steps=steps,
                               seed=seed, band_floor=band_floor, progress=progress,
-                              phat_regret=phat_regret)
+                              phat_regret=phat_regret, floor_snr=floor_snr)
     net.sample_rate = rates[0]
     return net

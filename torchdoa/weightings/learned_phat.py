@@ -22,6 +22,7 @@ from ..functional.tf_weighting import (
     FEATURES,
     band_features,
     band_index,
+    band_inverse_snr,
     band_weighted_phat,
     floored_weights,
 )
@@ -80,19 +81,25 @@ class LearnedPHAT(NoiseAware):
     """``learned_phat`` (module docstring). ``model``: a :class:`BandWeightNet` (default:
     ``weighting_model``'s file, or the packaged one); ``band_floor``: every band's weight
     is ``band_floor + (1 - band_floor) w`` of the network's ``w`` (0: the network's, 1:
-    plain PHAT), at inference only; the noise options are :class:`NoiseAware`'s, and
-    should be the ones the model was trained with."""
+    plain PHAT), at inference only; ``band_floor_snr`` ``beta > 0`` scales each band's
+    floor by ``max(1 - beta N / P, 0)`` against the noise estimate
+    (:func:`~torchdoa.functional.tf_weighting.floored_weights`); the noise options are
+    :class:`NoiseAware`'s, and should be the ones the model was trained with."""
 
     name = "learned_phat"
     needs_model = True
-    options = NOISE_OPTIONS + ("weighting_model", "band_floor")
+    options = NOISE_OPTIONS + ("weighting_model", "band_floor", "band_floor_snr")
 
     def __init__(self, geometry: FrameGeometry, weighting_model: str = "",
-                 model: Optional[BandWeightNet] = None, band_floor: float = 0.0, **noise_options):
+                 model: Optional[BandWeightNet] = None, band_floor: float = 0.0,
+                 band_floor_snr: float = 0.0, **noise_options):
         super().__init__(geometry, **noise_options)
         if not 0.0 <= band_floor <= 1.0:
             raise ValueError(f"band_floor must be in [0, 1], got {band_floor!r}")
+        if not band_floor_snr >= 0.0:
+            raise ValueError(f"band_floor_snr must be >= 0, got {band_floor_snr!r}")
         self.band_floor = float(band_floor)
+        self.band_floor_snr = float(band_floor_snr)
         # A frozen copy: the weighting runs inference (train_weighting fits the network).
         net = copy.deepcopy(model) if model is not None else load_weighting(weighting_model)
         check_sample_rate("weighting", net.sample_rate, geometry.sample_rate, "train-weighting")
@@ -102,10 +109,11 @@ class LearnedPHAT(NoiseAware):
 
     def band_weights(self, spectra: Tensor, noise: Tensor) -> Tensor:
         """``(..., 2, 2, bins)`` spectra and ``(..., 4 bins)`` noise -> ``(..., B)``."""
-        w = self.net(band_features(spectra, noise, self.band_of_bin, self.bands))
+        features = band_features(spectra, noise, self.band_of_bin, self.bands)
+        w = self.net(features)
         # The network keeps a few bands and sends the rest near 0; a floor lets every band
         # speak a little, so a clear peak outside the network's bands still counts.
-        return floored_weights(w, self.band_floor)
+        return floored_weights(w, self.band_floor, band_inverse_snr(features), self.band_floor_snr)
 
     def weigh(self, spectra: Tensor, noise: Tensor, basis: Tensor) -> Tensor:
         return band_weighted_phat(spectra, self.band_weights(spectra, noise), self.band_of_bin,

@@ -75,6 +75,9 @@ PARAM_FLAGS = {
                           "(default: packaged; torchdoa train-weighting makes one)"),
     "--band-floor": ("band_floor", float, "learned_phat: the least weight of a band, "
                      "floor + (1 - floor) * the network's (0: the network; 1: PHAT)"),
+    "--band-floor-snr": ("band_floor_snr", float, "learned_phat: beta > 0 scales each band's "
+                         "floor by max(1 - beta N / P, 0) against the noise estimate, so a band "
+                         "a steady noise explains gets none (default 0: the floor alike)"),
     "--integrate-tc": ("integrate_tc_s", float, "<timing>+integrated: time constant of "
                        "the sum over frames in seconds"),
     "--track-hold": ("track_hold_s", float, "--track: seconds a track is held without a measurement"),

@@ -25,8 +25,12 @@ def add_arguments(p) -> None:
                         "used, for the robot's motors (default: synthetic servos)")
     p.add_argument("--config", type=Path, help="scene distribution TOML (configs/simulate/*.toml)")
     p.add_argument("--scenes", type=int, default=8, help="recordings to render (default 8)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--sample-rate", type=int, default=16000)
+    p.add_argument("--seed", type=int, default=0,
+                   help="the same seed, config and sample rate give the same scenes (default 0)")
+    p.add_argument("--sample-rate", type=int, default=16000,
+                   help="Hz (default 16000); the noises are drawn sample by sample, so another "
+                        "rate with the same seed draws other scenes, not the same ones resampled "
+                        "(for those: evaluate --resample)")
 
 
 def run(args) -> int:

@@ -45,9 +45,13 @@ def add_arguments(p) -> None:
 def run(args) -> int:
     import torch
 
-    from ...functional.tf_weighting import floored_weights
     from ...io.config import save_params
-    from ...tuning.weighting_training import fit_weighting, frame_errors, weighting_dataset
+    from ...tuning.weighting_training import (
+        band_weights_floored,
+        fit_weighting,
+        frame_errors,
+        weighting_dataset,
+    )
     from ...weightings.learned_phat import save_weighting
 
     ds = load_dataset_arg(args)
@@ -68,7 +72,7 @@ def run(args) -> int:
                         steps=args.steps, hidden=args.hidden, seed=args.seed,
                         early_stopping=not args.no_early_stopping, extra=extra,
                         band_floor=base.band_floor, progress=not args.no_progress,
-                        phat_regret=args.phat_regret)
+                        phat_regret=args.phat_regret, floor_snr=base.band_floor_snr)
     meta = {"dataset": ds.name, "split": args.split, "recordings": [r.id for r in train],
             "extra": [str(e) for e in args.extra or []],
             "extra_recordings": len(extra),
@@ -76,6 +80,7 @@ def run(args) -> int:
             "seed": args.seed, "early_stopping": not args.no_early_stopping,
             "noise_tc_s": base.noise_tc_s, "noise_window_s": base.noise_window_s,
             "noise_margin": base.noise_margin, "band_floor": base.band_floor,
+            "band_floor_snr": base.band_floor_snr,
             "phat_regret": args.phat_regret,
             "ear_distance_m": base.ear_distance_m}
     save_weighting(net, args.output, meta)
@@ -89,7 +94,8 @@ def run(args) -> int:
             if frame_s == frames[0]:
                 with torch.no_grad():
                     curves[f"{rec.id}" + (" (held out)" if rec.id in held else "")] = \
-                        floored_weights(net(data.features), base.band_floor).mean(0).numpy()
+                        band_weights_floored(net, data.features, base.band_floor,
+                                             base.band_floor_snr).mean(0).numpy()
             phat = frame_errors(None, data, base, fs)
             learned = frame_errors(net, data, base, fs)
             rows.append({"recording": rec.id, "frame_s": frame_s,
