@@ -244,10 +244,12 @@ def test_integration_sums_the_confident_correlations_before_the_peak():
     np.testing.assert_allclose(track.itd.numpy(), ref, rtol=0, atol=1e-9)
 
 
-@pytest.mark.parametrize("name,timing,floor", [("robot_noise.toml", "learned_phat", 0.0),
-                                               ("robot_noise_floor.toml", "learned_phat", 0.03),
-                                               ("robot_noise_agree.toml", "agree_phat_learned_phat", 0.03)])
-def test_evaluate_robot_noise_config_on_the_example(name, timing, floor):
+@pytest.mark.parametrize("name,timing,floor,floor_snr", [
+    ("robot_noise.toml", "learned_phat", 0.0, 0.0),
+    ("robot_noise_floor.toml", "learned_phat", 0.03, 0.0),
+    ("robot_noise_agree.toml", "agree_phat_learned_phat", 0.03, 0.0),
+    ("robot_noise_snr.toml", "agree_phat_learned_phat", 0.03, 3.0)])
+def test_evaluate_robot_noise_config_on_the_example(name, timing, floor, floor_snr):
     """configs/robot_noise.toml (and its band-floored siblings) runs on the packaged
     example, the ear distance from the dataset or --ear-distance, and gives what the
     pipeline gives."""
@@ -268,7 +270,8 @@ def test_evaluate_robot_noise_config_on_the_example(name, timing, floor):
         assert out.returncode == 0, out.stderr
         got = json.loads(out.stdout)
         params = load_params(CONFIGS / name).replace(ear_distance_m=d)
-        assert (params.timing, params.confidence_timing, params.band_floor) == (timing, "own", floor)
+        assert (params.timing, params.confidence_timing, params.band_floor,
+                params.band_floor_snr) == (timing, "own", floor, floor_snr)
         ref = Pipeline(params, ds.sample_rate).evaluate(ds.split("train"))
         assert [r["f1"] for r in got["recordings"]] == pytest.approx(
             [r.f1 for r in ref.recordings])
