@@ -73,16 +73,21 @@ def test_evaluate_kemar_split(kemar):
         main(["evaluate", str(KEMAR), "--split", "dev"])
 
 
-def test_version_and_examples_in_help():
+def test_version_and_examples_in_help(capsys):
     from torchdoa import __version__
 
-    out = run_cli("--version")
+    out = run_cli("--version")  # the installed entry point, in a process of its own
     assert out.returncode == 0 and out.stdout.strip() == f"torchdoa {__version__}"
     top = run_cli("--help").stdout
     assert "``" not in top and "example:  torchdoa evaluate" in top
-    for cmd in ("estimate", "evaluate", "calibrate", "optimize", "train-selector", "compare",
-                "export", "listen", "latency"):
-        text = run_cli(cmd, "--help").stdout
+    # Each command's help in this process: argparse prints it and exits 0.
+    for cmd in ("estimate", "evaluate", "calibrate", "optimize", "train-selector",
+                "train-weighting", "compare", "confidence", "export", "listen", "latency",
+                "simulate"):
+        with pytest.raises(SystemExit) as stop:
+            main([cmd, "--help"])
+        assert stop.value.code == 0, cmd
+        text = capsys.readouterr().out
         assert text.rstrip().splitlines()[-1].startswith(f"example:  torchdoa {cmd}"), cmd
 
 
