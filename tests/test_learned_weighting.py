@@ -185,26 +185,34 @@ def test_noise_only_leaves_out_the_speech_and_its_margin():
     assert t.size == pytest.approx((16.0 - 4.0 - 2.0) * FS, abs=4)
 
 
-def test_band_floor_lifts_every_band_between_the_network_and_phat():
-    """band_floor f: the correlation is band_weighted_phat with weights f + (1 - f) w of
-    the network's w (by hand here), f = 1 is plain PHAT, and the pipeline passes the
-    option through; a floor outside [0, 1] is refused."""
+def packaged_weights_on_a_fan_scene():
+    """The packaged network's unfloored band weights on 0.1 s frames of a fan scene, with
+    what the floor tests need beside them: ``(net, geometry, frames, spectra, basis,
+    state, noise, w)``, ``state`` a new stream's and ``noise`` its estimate per frame."""
     from torchdoa.core.frame_model import geometry_of
     from torchdoa.functional.framing import frame_signal
-    from torchdoa.functional.itd import gcc_from_spectra
     from torchdoa.weightings.learned_phat import LearnedPHAT
 
     net = load_weighting()  # the packaged network: most bands near 0, a few near 1
-    params = Params(timing="learned_phat", frame_s=0.1, step=0.5)
-    geometry = geometry_of(params, FS)
-    audio = fan_scene(0.0, 3.0, -2.0)
-    frames = frame_signal(audio, geometry.frame_length, geometry.hop)
+    geometry = geometry_of(Params(timing="learned_phat", frame_s=0.1, step=0.5), FS)
+    frames = frame_signal(fan_scene(0.0, 3.0, -2.0), geometry.frame_length, geometry.hop)
     spectra = frame_spectra(frames)
     basis = lag_basis(2 * geometry.frame_length, geometry.max_lag, torch.float64)
     plain = LearnedPHAT(geometry, model=net).double()
     state = frames.new_zeros(plain.state_width())
     noise, _ = plain.estimate(frames, spectra, state)
-    w = plain.band_weights(spectra, noise)
+    return net, geometry, frames, spectra, basis, state, noise, plain.band_weights(spectra, noise)
+
+
+def test_band_floor_lifts_every_band_between_the_network_and_phat():
+    """band_floor f: the correlation is band_weighted_phat with weights f + (1 - f) w of
+    the network's w (by hand here), f = 1 is plain PHAT, and the pipeline passes the
+    option through; a floor outside [0, 1] is refused."""
+    from torchdoa.functional.itd import gcc_from_spectra
+    from torchdoa.weightings.learned_phat import LearnedPHAT
+
+    net, geometry, frames, spectra, basis, state, noise, w = packaged_weights_on_a_fan_scene()
+    params = Params(timing="learned_phat", frame_s=0.1, step=0.5)
     assert float(w.min()) < 0.01 < 0.5 < float(w.max())
     for floor in (0.0, 0.3, 1.0):
         lifted = LearnedPHAT(geometry, model=net, band_floor=floor).double()
@@ -229,22 +237,11 @@ def test_an_snr_floor_lifts_only_the_bands_above_the_noise():
     alone decides: alike, it is plain PHAT and returns the louder fan's delay; scaled by
     the SNR (beta 3, snr_weighted_phat's default), the fan's bands get no floor and the
     talker's delay comes back."""
-    from torchdoa.core.frame_model import geometry_of
-    from torchdoa.functional.framing import frame_signal
     from torchdoa.functional.noise import POWER_EPS
     from torchdoa.weightings.learned_phat import LearnedPHAT
 
-    net = load_weighting()
-    params = Params(timing="learned_phat", frame_s=0.1, step=0.5)
-    geometry = geometry_of(params, FS)
-    audio = fan_scene(0.0, 3.0, -2.0)
-    frames = frame_signal(audio, geometry.frame_length, geometry.hop)
-    spectra = frame_spectra(frames)
-    basis = lag_basis(2 * geometry.frame_length, geometry.max_lag, torch.float64)
-    plain = LearnedPHAT(geometry, model=net).double()
-    state = frames.new_zeros(plain.state_width())
-    noise, _ = plain.estimate(frames, spectra, state)
-    w = plain.band_weights(spectra, noise).numpy()
+    net, geometry, frames, spectra, basis, state, noise, w = packaged_weights_on_a_fan_scene()
+    w = w.numpy()
     bins = spectra.size(-1)
     index = band_index(bins, net.bands).numpy()
     sp = spectra.numpy()
