@@ -370,6 +370,75 @@ def test_cli_trains_reports_held_out_and_writes_a_config(tmp_path, capsys):
     assert "r09" in capsys.readouterr().err
 
 
+def four_fan_scenes():
+    """Four labelled fan scenes of other talker and fan delays, with 1.5 s of the fan
+    alone first (a second and more of noise, as the training's mixtures need)."""
+    recs = []
+    for k, (snr, talker, noise) in enumerate([(0, 3, -6), (-5, -4, 5), (0, 2, 7), (-5, -5, -2)]):
+        audio = fan_scene(snr, talker, noise, k, quiet_s=1.5, talk_s=2.0).float()
+        az = math.degrees(float(azimuth_from_itd(torch.tensor(talker / FS, dtype=torch.float64), 0.18)))
+        recs.append(Recording(f"s{k}", audio, FS, Labels.from_rows([[1.5, 3.5, az, az]]), weight=1.0 + k % 2))
+    return recs
+
+
+def test_compare_chooses_the_floor_snr_inside_each_fold(tmp_path, capsys):
+    """compare --band-floor-snr-choices: fold i's inner score of each value is the
+    held-out objective of a plain compare over the other recordings at that value (their
+    own leave-one-out, networks trained without both), the fold takes the lowest, and the
+    held-out recording is scored as a plain compare at the value its fold chose scores
+    it; the value --write-config deploys is the best of the plain compares over all."""
+    from torchdoa.experiments.compare import compare_weightings
+
+    recs = four_fan_scenes()
+    p = Params(band_floor=0.6, ear_distance_m=0.18)
+    choices = (0.0, 3.0)
+    (row,) = compare_weightings(recs, p, ["learned_phat"], frames=(0.2,), weighting_steps=5,
+                                band_floor_snr_choices=choices)
+    inner = {b: [compare_weightings([r for r in recs if r.id != held.id], p.replace(band_floor_snr=b),
+                                    ["learned_phat"], frames=(0.2,), weighting_steps=5)[0]
+                 for held in recs] for b in choices}
+    outer = {b: compare_weightings(recs, p.replace(band_floor_snr=b), ["learned_phat"], frames=(0.2,),
+                                   weighting_steps=5)[0] for b in choices}
+    for i, rec in enumerate(recs):
+        scores = row.band_floor_snr_scores_by_recording[rec.id]
+        for b in choices:
+            assert math.isfinite(scores[f"{b:g}"])
+            assert scores[f"{b:g}"] == pytest.approx(inner[b][i].held_out_objective, rel=1e-12)
+        best = min(choices, key=lambda b: inner[b][i].held_out_objective)
+        assert row.band_floor_snr_by_recording[rec.id] == best
+        assert row.mae_by_recording[rec.id] == pytest.approx(outer[best].mae_by_recording[rec.id], rel=1e-12)
+    for b in choices:
+        assert row.band_floor_snr_scores[f"{b:g}"] == pytest.approx(outer[b].held_out_objective, rel=1e-12)
+    deployed = min(choices, key=lambda b: outer[b].held_out_objective)
+    assert row.band_floor_snr_deployed == deployed
+    # the values matter here: a fold's two scores differ, so the choice is not a tie
+    assert any(abs(inner[0.0][i].held_out_objective - inner[3.0][i].held_out_objective) > 1e-6
+               for i in range(len(recs)))
+
+    from torchdoa.io.dataset import Dataset, write_dataset
+
+    write_dataset(Dataset("scenes", FS, recs, ear_distance_m=0.18), tmp_path / "scenes")
+    cfg = tmp_path / "chosen.toml"
+    capsys.readouterr()
+    assert main(["compare", str(tmp_path / "scenes"), "--weightings", "learned_phat", "--frames", "0.2",
+                 "--weighting-steps", "5", "--band-floor", "0.6", "--band-floor-snr-choices", "0,3",
+                 "--write-config", str(cfg), "--json"]) == 0
+    (written,) = json.loads(capsys.readouterr().out)["rows"]
+    # the flac round trip moves the audio a little, so the CLI's run has its own scores
+    best = min(written["band_floor_snr_scores"], key=written["band_floor_snr_scores"].get)
+    assert load_params(cfg).band_floor_snr == written["band_floor_snr_deployed"] == float(best)
+    assert "--band-floor-snr-choices 0,3" in cfg.read_text()
+    with pytest.raises(ValueError, match="floor in training"):
+        compare_weightings(recs, p, ["learned_phat"], frames=(0.2,), band_floor_snr_choices=choices,
+                           floor_in_training=True)
+    with pytest.raises(ValueError, match="a timing with a model"):
+        compare_weightings(recs, p, ["phat"], frames=(0.2,), band_floor_snr_choices=choices)
+    with pytest.raises(ValueError, match="at least 3 recordings"):
+        compare_weightings(recs[:2], p, ["learned_phat"], frames=(0.2,), band_floor_snr_choices=choices)
+    with pytest.raises(ValueError, match="distinct numbers"):
+        compare_weightings(recs, p, ["learned_phat"], frames=(0.2,), band_floor_snr_choices=(3, 3))
+
+
 def test_compare_trains_each_fold_without_its_recording(monkeypatch):
     """compare --weightings learned_phat: each fold's network is trained on the other
     recordings alone (the real training, watched), never on the one it scores."""

@@ -317,6 +317,19 @@ def _fold_ratios(sel: str, p: Params, recordings: Sequence[Recording], base: Lis
     return out
 
 
+def decision_objectives(frames_of: Sequence[Dict[str, torch.Tensor]], goods: Sequence[torch.Tensor],
+                        weights: torch.Tensor, frame_s: float, lam: float = 0.5
+                        ) -> Tuple[Dict[str, torch.Tensor], Dict[str, torch.Tensor]]:
+    """The counts (:func:`~torchdoa.functional.metrics.frame_counts`, each
+    ``(recordings,)``) and the objectives of recordings' good flags ``goods`` over their
+    frames (speech flags and azimuth error, ``(frames,)`` each): what a held-out
+    selection scores, the fitted ``objective`` among them."""
+    counts = [frame_counts(g, fr["speech"], fr["error"]) for fr, g in zip(frames_of, goods, strict=True)]
+    total = {k: torch.stack([c[k] for c in counts]) for k in counts[0]}
+    return total, objectives_from_counts(total["n_good"], total["n_speech"], total["tp"], total["sse"],
+                                         weights, frame_s, lam)
+
+
 def score_decisions(name: str, frame_s: float, frame_length: int,
                     recordings: Sequence[Recording], frames_of: Sequence[Dict[str, torch.Tensor]],
                     goods: Sequence[torch.Tensor], weights: torch.Tensor, lam: float,
@@ -324,18 +337,15 @@ def score_decisions(name: str, frame_s: float, frame_length: int,
     """A :class:`CompareRow` from each recording's good flags and its frames (speech
     flags, azimuth error, times and azimuths, each ``(frames,)``)."""
     fs = recordings[0].sample_rate
-    counts, latencies = [], []
+    latencies = []
     for rec, fr, good in zip(recordings, frames_of, goods, strict=True):
-        counts.append(frame_counts(good, fr["speech"], fr["error"]))
         t = fr["times"].double().numpy()
         rows = np.zeros((t.size, len(ROW_COLUMNS)))
         rows[:, TIME], rows[:, AZIMUTH], rows[:, GOOD] = t, fr["azimuth"].double().numpy(), \
             good.double().numpy()
         run = StreamRun(rows, _availability(t, frame_length, fs, chunk_s), np.zeros(0))
         latencies.append(onset_latencies(run, rec.labels, frame_s, tolerance_deg))
-    total = {k: torch.stack([c[k] for c in counts]) for k in counts[0]}
-    obj = objectives_from_counts(total["n_good"], total["n_speech"], total["tp"], total["sse"],
-                                 weights, frame_s, lam)
+    total, obj = decision_objectives(frames_of, goods, weights, frame_s, lam)
     sae, tp = float(total["sae"].sum()), float(total["tp"].sum())
     lat = np.concatenate(latencies)
     found = lat[~np.isnan(lat)]
@@ -383,6 +393,15 @@ class WeightingRow:
     # mae_baseline: each recording's MAE minus the baseline weighting's at the same frame
     # size, and its 95 % interval (paired bootstrap over talker turns), deg: [diff, low, high]
     mae_difference_by_recording: Dict[str, List[float]] = field(default_factory=dict)
+    # the fitted objective (compare's --objective) of the held-out selections together
+    held_out_objective: float = math.nan
+    # band_floor_snr_choices: the value each recording's fold chose, the fold's inner
+    # held-out objective of every choice (keyed "%g"), and every choice's outer held-out
+    # objective with the one it picks (what --write-config deploys)
+    band_floor_snr_by_recording: Dict[str, float] = field(default_factory=dict)
+    band_floor_snr_scores_by_recording: Dict[str, Dict[str, float]] = field(default_factory=dict)
+    band_floor_snr_scores: Dict[str, float] = field(default_factory=dict)
+    band_floor_snr_deployed: float = math.nan
 
     def markdown(self, focus: Sequence[str]) -> str:
         each = " | ".join(f"{self.mae_by_recording.get(r, math.nan):.2f}" for r in focus)
@@ -412,7 +431,8 @@ def compare_weightings(recordings: Sequence[Recording], params: Params, weightin
                        track_extra: Sequence[Recording] = (),
                        front_back_weight: float = 0.0,
                        mae_baseline: Optional[str] = "phat",
-                       phat_regret: float = 0.0) -> List[WeightingRow]:
+                       phat_regret: float = 0.0,
+                       band_floor_snr_choices: Sequence[float] = ()) -> List[WeightingRow]:
     """Timing methods side by side with ``params``' selector, leave-one-recording-out:
     the selector's thresholds fitted on the other recordings for each held-out one (a
     probability selector decides ``p > 0.5``), F1, MSE and MAE as in
@@ -444,7 +464,12 @@ def compare_weightings(recordings: Sequence[Recording], params: Params, weightin
     (:func:`~torchdoa.functional.metrics.paired_turn_bootstrap`): whether a recording is
     worse than with the baseline, or within what the turns it holds can tell.
     ``phat_regret``: the fold networks' training loss adds that much of each frame's
-    excess over plain PHAT's (:func:`~torchdoa.tuning.weighting_training.weighting_loss`)."""
+    excess over plain PHAT's (:func:`~torchdoa.tuning.weighting_training.weighting_loss`).
+    ``band_floor_snr_choices``: each fold of a timing with a model that reads
+    ``band_floor_snr`` chooses it among these values by a leave-one-recording-out nested
+    in the fold's training recordings (a network per pair of held-out recordings, n (n - 1)
+    / 2 more trainings; see :func:`_trained_weighting_goods`), the other timings keep
+    ``params``'."""
     from ..core.streaming import StreamingDOA, script
     from .latency import stream_recording
 
@@ -464,6 +489,19 @@ def compare_weightings(recordings: Sequence[Recording], params: Params, weightin
                          "track_candidates N >= 2")
     if not front_back_weight >= 0:
         raise ValueError(f"front_back_weight must be >= 0, got {front_back_weight}")
+    choices = [float(b) for b in band_floor_snr_choices]
+    if choices:
+        if not all(math.isfinite(b) and b >= 0 for b in choices) or len(set(choices)) != len(choices):
+            raise ValueError(f"band_floor_snr choices must be distinct numbers >= 0, got {choices}")
+        if not any(_chooses_floor_snr(w) for w in weightings):
+            raise ValueError("band_floor_snr choices need a timing with a model that reads it "
+                             "(learned_phat, agree_phat_learned_phat...) among the weightings")
+        if floor_in_training:
+            raise ValueError("band_floor_snr choices with the floor in training would train a "
+                             "network per choice: choose at inference only")
+        if len(recordings) < 3:
+            raise ValueError("choosing band_floor_snr per fold needs at least 3 recordings (a "
+                             "leave-one-out inside each fold's training recordings)")
     fs = recordings[0].sample_rate
     weights = torch.tensor([r.weight for r in recordings], dtype=torch.float64)
     rows = []
@@ -471,11 +509,12 @@ def compare_weightings(recordings: Sequence[Recording], params: Params, weightin
     for frame_s in frames:
         for w in weightings:
             p = params.replace(timing=w, frame_s=frame_s)
+            chosen: Dict = {}
             if get_weighting(w).needs_model:
-                base, decided, folds = _trained_weighting_goods(
+                base, decided, folds, chosen = _trained_weighting_goods(
                     recordings, p, weights, objective, lam, weighting_steps, progress,
                     weighting_extra, fit_min_confidence, min_recall, floor_in_training,
-                    track_extra, phat_regret)
+                    track_extra, phat_regret, choices if _chooses_floor_snr(w) else ())
             else:
                 base = [recording_selector_frames(rec, p) for rec in recordings]
                 ratios, gates = _decision_inputs(p, recordings, fit_min_confidence)
@@ -517,10 +556,15 @@ def compare_weightings(recordings: Sequence[Recording], params: Params, weightin
                                                 front_back_weight)
             elif track:
                 tracked = held_out_tracks(recordings, p, base, goods) + ({},)
+            _, held_obj = decision_objectives(base, goods, weights, frame_s, lam)
             rows.append(WeightingRow(w, frame_s, r.f1, r.mse, r.mae_deg, r.latency_mean_s,
                                      r.n_onsets, r.n_detected, mae,
                                      float(np.median(compute)), float(np.percentile(compute, 99)),
-                                     fitted, *tracked))
+                                     fitted, *tracked, held_out_objective=float(held_obj[objective]),
+                                     band_floor_snr_by_recording=chosen.get("by_recording", {}),
+                                     band_floor_snr_scores_by_recording=chosen.get("scores_by_recording", {}),
+                                     band_floor_snr_scores=chosen.get("scores", {}),
+                                     band_floor_snr_deployed=chosen.get("deployed", math.nan)))
             if progress is not None:
                 progress(f"{w} at {frame_s:.2f} s: F1 {r.f1:.3f}, MSE {r.mse:.4f}")
     for row in rows:
@@ -529,6 +573,13 @@ def compare_weightings(recordings: Sequence[Recording], params: Params, weightin
             row.mae_difference_by_recording = {
                 rec.id: list(paired_turn_bootstrap(*ours[rec.id], *theirs[rec.id])) for rec in recordings}
     return rows
+
+
+def _chooses_floor_snr(weighting: str) -> bool:
+    """Whether the timing ``weighting`` has a model trained per fold and reads
+    ``band_floor_snr``, so a fold can choose it."""
+    cls = get_weighting(weighting)
+    return cls.needs_model and "band_floor_snr" in cls.options
 
 
 def held_out_tracks(recordings: Sequence[Recording], p: Params, base: Sequence[Dict],
@@ -616,45 +667,109 @@ def _trained_weighting_goods(recordings: Sequence[Recording], p: Params, weights
                              progress: Optional[Callable[[str], None]],
                              extra: Sequence[Recording] = (), fit_min_confidence: bool = False,
                              min_recall: float = 0.0, floor_in_training: bool = False,
-                             track_extra: Sequence[Recording] = (), phat_regret: float = 0.0
+                             track_extra: Sequence[Recording] = (), phat_regret: float = 0.0,
+                             floor_snr_choices: Sequence[float] = ()
                              ) -> Tuple[List[Dict], List[Tuple[torch.Tensor, float]],
-                                        List[Tuple[List[Dict], List[torch.Tensor]]]]:
+                                        List[Tuple[List[Dict], List[torch.Tensor]]], Dict]:
     """Each recording's frames under the model trained without it, and its good flags
     and fitted gate (:func:`fold_decision`) under thresholds fitted on the fold's
     training recordings (their errors under the fold's model; their ratios too where
     the selector reads the model's own confidence or the gate is fitted); and per fold
     every recording's frames under its model and good flags under its rule, then those of
-    each ``track_extra`` recording (the fold's rule applied to them, never fitted on them)."""
+    each ``track_extra`` recording (the fold's rule applied to them, never fitted on them).
+
+    ``floor_snr_choices``: each fold picks its ``band_floor_snr`` among them by a
+    leave-one-recording-out nested in its training recordings (networks and rules fitted
+    without both the fold's and the inner held-out recording, the inner held-out
+    selections scored together by ``objective``), so the
+    held-out recording reaches neither the network, the thresholds nor the choice. The
+    last value returned then holds each fold's choice and scores, every choice's outer
+    held-out objective and the choice it picks (what a deployment takes); else ``{}``."""
     from ..tuning.weighting_training import fit_weighting
 
     per_fold = fit_min_confidence or reads_timing_confidence(p)
     shared = None if per_fold else _decision_inputs(p, recordings, False)
     ex_shared = (None if per_fold or not track_extra
                  else _decision_inputs(p, track_extra, False))
-    base, decided, folds = [], [], []
-    for i in range(len(recordings)):
-        others = [r for j, r in enumerate(recordings) if j != i]
-        net = fit_weighting(others, p, [p.frame_s], steps=steps, extra=extra,
-                            band_floor=p.band_floor if floor_in_training else 0.0,
-                            phat_regret=phat_regret, floor_snr=p.band_floor_snr)
-        fold = [recording_selector_frames(r, p, net) for r in recordings]
+
+    def train(without: Sequence[int]):
+        return fit_weighting([r for j, r in enumerate(recordings) if j not in without], p,
+                             [p.frame_s], steps=steps, extra=extra,
+                             band_floor=p.band_floor if floor_in_training else 0.0,
+                             phat_regret=phat_regret, floor_snr=p.band_floor_snr)
+
+    def decide(q: Params, net, held: int, among: Sequence[int]):
+        """Frames of every recording under ``net`` at ``q``, and the good flags under the
+        rule fitted on ``among`` but ``held`` (indices into ``recordings``), with the rule."""
+        fold = [recording_selector_frames(r, q, net) for r in recordings]
         ratios, gates = shared if shared is not None else _decision_inputs(
-            p, recordings, fit_min_confidence, net)
+            q, recordings, fit_min_confidence, net)
+        pick = list(among)
+        sub_gates = [gates[k] for k in pick] if gates is not None else None
+        rule = fold_rule(q.voice, pick.index(held), [ratios[k] for k in pick],
+                         [fold[k]["speech"] for k in pick], [fold[k]["error"].square() for k in pick],
+                         weights[pick], q.frame_s, objective, lam, sub_gates, min_recall)
+        return fold, ratios, gates, rule, apply_rule(rule, ratios, gates)
+
+    everyone = range(len(recordings))
+    nets = {}
+    inner = {}  # (pair of held-out indices, choice) -> (frames, good flags) of every recording
+    chosen: Dict = {}
+    if floor_snr_choices:
+        for a in everyone:
+            for b in range(a + 1, len(recordings)):
+                nets[a, b] = train((a, b))
+                if progress is not None:
+                    progress(f"{p.timing} at {p.frame_s:.2f} s: network without "
+                             f"{recordings[a].id} and {recordings[b].id} trained")
+        chosen = {"by_recording": {}, "scores_by_recording": {}}
+    base, decided, folds, outer = [], [], [], {}
+    for i in everyone:
+        net = train((i,))
+        q = p
+        if floor_snr_choices:
+            scores = {}
+            for beta in floor_snr_choices:
+                qb = p.replace(band_floor_snr=float(beta))
+                held_frames, held_goods = [], []
+                others = [k for k in everyone if k != i]
+                for j in others:
+                    key = (min(i, j), max(i, j))
+                    # the rule is fitted without i and j either way, so (i, j) and (j, i) share it
+                    if (key, beta) not in inner:
+                        fold, _, _, _, goods = decide(qb, nets[key], j, others)
+                        inner[key, beta] = (fold, goods)
+                    fold, goods = inner[key, beta]
+                    held_frames.append(fold[j])
+                    held_goods.append(goods[j])
+                _, obj = decision_objectives(held_frames, held_goods, weights[others], p.frame_s, lam)
+                scores[f"{beta:g}"] = float(obj[objective])
+                # every choice's outer fold, for the deployment's choice
+                fold, _, _, _, goods = decide(qb, net, i, everyone)
+                outer.setdefault(f"{beta:g}", []).append((fold[i], goods[i]))
+            # ties go to the first listed
+            best = min(floor_snr_choices, key=lambda b: scores[f"{b:g}"])
+            q = p.replace(band_floor_snr=float(best))
+            chosen["by_recording"][recordings[i].id] = float(best)
+            chosen["scores_by_recording"][recordings[i].id] = scores
+        fold, ratios, gates, rule, goods = decide(q, net, i, everyone)
         base.append(fold[i])
-        rule = fold_rule(p.voice, i, ratios, [b["speech"] for b in fold],
-                         [b["error"].square() for b in fold], weights, p.frame_s, objective, lam,
-                         gates, min_recall)
-        goods = apply_rule(rule, ratios, gates)
         decided.append((goods[i], rule[2]))
         if track_extra:
             ex_ratios, ex_gates = ex_shared if ex_shared is not None else _decision_inputs(
-                p, track_extra, fit_min_confidence, net)
-            fold = fold + [recording_selector_frames(r, p, net) for r in track_extra]
+                q, track_extra, fit_min_confidence, net)
+            fold = fold + [recording_selector_frames(r, q, net) for r in track_extra]
             goods = goods + apply_rule(rule, ex_ratios, ex_gates)
         folds.append((fold, goods))
         if progress is not None:
-            progress(f"{p.timing} at {p.frame_s:.2f} s: fold {i + 1}/{len(recordings)} trained")
-    return base, decided, folds
+            picked = (f", band_floor_snr {q.band_floor_snr:g} chosen" if floor_snr_choices else "")
+            progress(f"{p.timing} at {p.frame_s:.2f} s: fold {i + 1}/{len(recordings)} trained{picked}")
+    if floor_snr_choices:
+        chosen["scores"] = {k: float(decision_objectives([f for f, _ in v], [g for _, g in v], weights,
+                                                         p.frame_s, lam)[1][objective])
+                            for k, v in outer.items()}
+        chosen["deployed"] = float(min(floor_snr_choices, key=lambda b: chosen["scores"][f"{b:g}"]))
+    return base, decided, folds, chosen
 
 
 def deployed_params(recordings: Sequence[Recording], p: Params, objective: str = "joint",
