@@ -248,7 +248,7 @@ def test_integration_sums_the_confident_correlations_before_the_peak():
     ("robot_noise.toml", "learned_phat", 0.0, 0.0),
     ("robot_noise_floor.toml", "learned_phat", 0.03, 0.0),
     ("robot_noise_agree.toml", "agree_phat_learned_phat", 0.03, 0.0),
-    ("robot_noise_snr.toml", "agree_phat_learned_phat", 0.03, 3.0)])
+    ("robot_noise_snr.toml", "agree_phat_learned_phat", 0.03, 2.0)])
 def test_evaluate_robot_noise_config_on_the_example(name, timing, floor, floor_snr):
     """configs/robot_noise.toml (and its band-floored siblings) runs on the packaged
     example, the ear distance from the dataset or --ear-distance, and gives what the
