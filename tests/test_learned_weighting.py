@@ -382,7 +382,7 @@ def four_fan_scenes():
 
 
 def test_compare_chooses_the_floor_snr_inside_each_fold(tmp_path, capsys):
-    """compare --band-floor-snr-choices: fold i's inner score of each value is the
+    """compare --choose band_floor_snr=...: fold i's inner score of each value is the
     held-out objective of a plain compare over the other recordings at that value (their
     own leave-one-out, networks trained without both), the fold takes the lowest, and the
     held-out recording is scored as a plain compare at the value its fold chose scores
@@ -393,24 +393,24 @@ def test_compare_chooses_the_floor_snr_inside_each_fold(tmp_path, capsys):
     p = Params(band_floor=0.6, ear_distance_m=0.18)
     choices = (0.0, 3.0)
     (row,) = compare_weightings(recs, p, ["learned_phat"], frames=(0.2,), weighting_steps=5,
-                                band_floor_snr_choices=choices)
+                                choices=("band_floor_snr", choices))
     inner = {b: [compare_weightings([r for r in recs if r.id != held.id], p.replace(band_floor_snr=b),
                                     ["learned_phat"], frames=(0.2,), weighting_steps=5)[0]
                  for held in recs] for b in choices}
     outer = {b: compare_weightings(recs, p.replace(band_floor_snr=b), ["learned_phat"], frames=(0.2,),
                                    weighting_steps=5)[0] for b in choices}
     for i, rec in enumerate(recs):
-        scores = row.band_floor_snr_scores_by_recording[rec.id]
+        scores = row.choice_scores_by_recording[rec.id]
         for b in choices:
             assert math.isfinite(scores[f"{b:g}"])
             assert scores[f"{b:g}"] == pytest.approx(inner[b][i].held_out_objective, rel=1e-12)
         best = min(choices, key=lambda b: inner[b][i].held_out_objective)
-        assert row.band_floor_snr_by_recording[rec.id] == best
+        assert row.chosen_by_recording[rec.id] == best
         assert row.mae_by_recording[rec.id] == pytest.approx(outer[best].mae_by_recording[rec.id], rel=1e-12)
     for b in choices:
-        assert row.band_floor_snr_scores[f"{b:g}"] == pytest.approx(outer[b].held_out_objective, rel=1e-12)
+        assert row.choice_scores[f"{b:g}"] == pytest.approx(outer[b].held_out_objective, rel=1e-12)
     deployed = min(choices, key=lambda b: outer[b].held_out_objective)
-    assert row.band_floor_snr_deployed == deployed
+    assert row.chosen_option == "band_floor_snr" and row.choice_deployed == deployed
     # the values matter here: a fold's two scores differ, so the choice is not a tie
     assert any(abs(inner[0.0][i].held_out_objective - inner[3.0][i].held_out_objective) > 1e-6
                for i in range(len(recs)))
@@ -421,22 +421,27 @@ def test_compare_chooses_the_floor_snr_inside_each_fold(tmp_path, capsys):
     cfg = tmp_path / "chosen.toml"
     capsys.readouterr()
     assert main(["compare", str(tmp_path / "scenes"), "--weightings", "learned_phat", "--frames", "0.2",
-                 "--weighting-steps", "5", "--band-floor", "0.6", "--band-floor-snr-choices", "0,3",
+                 "--weighting-steps", "5", "--band-floor", "0.6", "--choose", "band_floor_snr=0,3",
                  "--write-config", str(cfg), "--json"]) == 0
     (written,) = json.loads(capsys.readouterr().out)["rows"]
     # the flac round trip moves the audio a little, so the CLI's run has its own scores
-    best = min(written["band_floor_snr_scores"], key=written["band_floor_snr_scores"].get)
-    assert load_params(cfg).band_floor_snr == written["band_floor_snr_deployed"] == float(best)
-    assert "--band-floor-snr-choices 0,3" in cfg.read_text()
+    best = min(written["choice_scores"], key=written["choice_scores"].get)
+    assert load_params(cfg).band_floor_snr == written["choice_deployed"] == float(best)
+    assert "--choose band_floor_snr=0,3" in cfg.read_text()
     with pytest.raises(ValueError, match="floor in training"):
-        compare_weightings(recs, p, ["learned_phat"], frames=(0.2,), band_floor_snr_choices=choices,
+        compare_weightings(recs, p, ["learned_phat"], frames=(0.2,), choices=("band_floor_snr", choices),
                            floor_in_training=True)
     with pytest.raises(ValueError, match="a timing with a model"):
-        compare_weightings(recs, p, ["phat"], frames=(0.2,), band_floor_snr_choices=choices)
-    with pytest.raises(ValueError, match="at least 3 recordings"):
-        compare_weightings(recs[:2], p, ["learned_phat"], frames=(0.2,), band_floor_snr_choices=choices)
-    with pytest.raises(ValueError, match="distinct numbers"):
-        compare_weightings(recs, p, ["learned_phat"], frames=(0.2,), band_floor_snr_choices=(3, 3))
+        compare_weightings(recs, p, ["phat"], frames=(0.2,), choices=("band_floor_snr", choices))
+    with pytest.raises(ValueError, match="at least 4 recordings"):
+        compare_weightings(recs[:3], p, ["learned_phat"], frames=(0.2,), choices=("band_floor_snr", choices))
+    with pytest.raises(ValueError, match="read at inference only"):
+        compare_weightings(recs, p, ["learned_phat"], frames=(0.2,), choices=("noise_tc_s", choices))
+    with pytest.raises(ValueError, match=r"disagree_confidence must be in \(0, 1\]"):
+        compare_weightings(recs, p, ["agree_phat_learned_phat"], frames=(0.2,),
+                           choices=("disagree_confidence", (0.5, 2.0)))
+    with pytest.raises(ValueError, match="two or more distinct numbers"):
+        compare_weightings(recs, p, ["learned_phat"], frames=(0.2,), choices=("band_floor_snr", (3, 3)))
 
 
 def test_compare_trains_each_fold_without_its_recording(monkeypatch):

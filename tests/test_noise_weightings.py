@@ -335,15 +335,28 @@ def test_agree_phat_takes_phat_where_the_two_peaks_agree():
     np.testing.assert_allclose(based.confidence.numpy(), alone.confidence.numpy(), rtol=1e-12)
     with pytest.raises(ValueError, match="switch_confidence"):
         Params(switch_confidence="phat")
+    # disagree_confidence s: where the two disagree the confidence r becomes 1 + s (r - 1);
+    # the ITDs and the agreeing frames' confidences stay as they were.
+    for switch, ref in (("chosen", chosen), ("base", alone.confidence.numpy())):
+        shrunk = Pipeline(Params(timing=f"agree_phat_{base}", switch_confidence=switch,
+                                 disagree_confidence=0.25, **options), FS, torch.float64).estimate(audio)
+        np.testing.assert_allclose(shrunk.itd.numpy(), both.itd.numpy(), rtol=0, atol=0)
+        np.testing.assert_allclose(shrunk.confidence.numpy(), np.where(agree, ref, 1 + 0.25 * (ref - 1)),
+                                   rtol=1e-12)
+    for bad in (0.0, 1.5):
+        with pytest.raises(ValueError, match="disagree_confidence"):
+            Params(disagree_confidence=bad)
 
 
 @pytest.mark.parametrize("timing,switch_confidence", [
     ("phat_or_whitened_gcc", "chosen"), ("phat_or_learned_phat", "base"),
     ("agree_phat_whitened_gcc", "chosen"), ("agree_phat_learned_phat", "chosen"),
-    ("agree_phat_learned_phat", "base")])
+    ("agree_phat_learned_phat", "base"), ("agree_phat_learned_phat", "shrunk")])
 def test_phat_or_stream_rows_equal_estimate(timing, switch_confidence, kemar):
     rec = kemar.recordings[4]
+    # "shrunk": the base's confidence with disagreeing frames' shrunk toward 1
     params = Params(timing=timing, frame_s=0.2, step=0.5, ear_distance_m=kemar.ear_distance_m,
-                    switch_confidence=switch_confidence)
+                    switch_confidence="base" if switch_confidence == "shrunk" else switch_confidence,
+                    disagree_confidence=0.5 if switch_confidence == "shrunk" else 1.0)
     # As for the bases alone: float32 noise sums, block against frame by frame.
     assert_stream_rows_equal_estimate(params, rec.audio[:, :8 * FS].float(), FS, 1e-4)

@@ -395,13 +395,14 @@ class WeightingRow:
     mae_difference_by_recording: Dict[str, List[float]] = field(default_factory=dict)
     # the fitted objective (compare's --objective) of the held-out selections together
     held_out_objective: float = math.nan
-    # band_floor_snr_choices: the value each recording's fold chose, the fold's inner
-    # held-out objective of every choice (keyed "%g"), and every choice's outer held-out
+    # choices: the option chosen per fold, the value each recording's fold chose, the fold's
+    # inner held-out objective of every value (keyed "%g"), and every value's outer held-out
     # objective with the one it picks (what --write-config deploys)
-    band_floor_snr_by_recording: Dict[str, float] = field(default_factory=dict)
-    band_floor_snr_scores_by_recording: Dict[str, Dict[str, float]] = field(default_factory=dict)
-    band_floor_snr_scores: Dict[str, float] = field(default_factory=dict)
-    band_floor_snr_deployed: float = math.nan
+    chosen_option: str = ""
+    chosen_by_recording: Dict[str, float] = field(default_factory=dict)
+    choice_scores_by_recording: Dict[str, Dict[str, float]] = field(default_factory=dict)
+    choice_scores: Dict[str, float] = field(default_factory=dict)
+    choice_deployed: float = math.nan
 
     def markdown(self, focus: Sequence[str]) -> str:
         each = " | ".join(f"{self.mae_by_recording.get(r, math.nan):.2f}" for r in focus)
@@ -432,7 +433,7 @@ def compare_weightings(recordings: Sequence[Recording], params: Params, weightin
                        front_back_weight: float = 0.0,
                        mae_baseline: Optional[str] = "phat",
                        phat_regret: float = 0.0,
-                       band_floor_snr_choices: Sequence[float] = ()) -> List[WeightingRow]:
+                       choices: Optional[Tuple[str, Sequence[float]]] = None) -> List[WeightingRow]:
     """Timing methods side by side with ``params``' selector, leave-one-recording-out:
     the selector's thresholds fitted on the other recordings for each held-out one (a
     probability selector decides ``p > 0.5``), F1, MSE and MAE as in
@@ -465,10 +466,11 @@ def compare_weightings(recordings: Sequence[Recording], params: Params, weightin
     worse than with the baseline, or within what the turns it holds can tell.
     ``phat_regret``: the fold networks' training loss adds that much of each frame's
     excess over plain PHAT's (:func:`~torchdoa.tuning.weighting_training.weighting_loss`).
-    ``band_floor_snr_choices``: each fold of a timing with a model that reads
-    ``band_floor_snr`` chooses it among these values by a leave-one-recording-out nested
-    in the fold's training recordings (a network per pair of held-out recordings, n (n - 1)
-    / 2 more trainings; see :func:`_trained_weighting_goods`), the other timings keep
+    ``choices``: ``(option, values)``, an option of :data:`CHOOSABLE` (read at inference
+    only, so one network serves every value) that each fold of a timing with a model
+    reading it chooses among ``values`` by a leave-one-recording-out nested in the fold's
+    training recordings (a network per pair of held-out recordings, n (n - 1) / 2 more
+    trainings; see :func:`_trained_weighting_goods`); the other timings keep
     ``params``'."""
     from ..core.streaming import StreamingDOA, script
     from .latency import stream_recording
@@ -489,19 +491,9 @@ def compare_weightings(recordings: Sequence[Recording], params: Params, weightin
                          "track_candidates N >= 2")
     if not front_back_weight >= 0:
         raise ValueError(f"front_back_weight must be >= 0, got {front_back_weight}")
-    choices = [float(b) for b in band_floor_snr_choices]
+    option, values = choices if choices else ("", ())
     if choices:
-        if not all(math.isfinite(b) and b >= 0 for b in choices) or len(set(choices)) != len(choices):
-            raise ValueError(f"band_floor_snr choices must be distinct numbers >= 0, got {choices}")
-        if not any(_chooses_floor_snr(w) for w in weightings):
-            raise ValueError("band_floor_snr choices need a timing with a model that reads it "
-                             "(learned_phat, agree_phat_learned_phat...) among the weightings")
-        if floor_in_training:
-            raise ValueError("band_floor_snr choices with the floor in training would train a "
-                             "network per choice: choose at inference only")
-        if len(recordings) < 3:
-            raise ValueError("choosing band_floor_snr per fold needs at least 3 recordings (a "
-                             "leave-one-out inside each fold's training recordings)")
+        check_choices(option, values, weightings, floor_in_training, len(recordings))
     fs = recordings[0].sample_rate
     weights = torch.tensor([r.weight for r in recordings], dtype=torch.float64)
     rows = []
@@ -514,7 +506,7 @@ def compare_weightings(recordings: Sequence[Recording], params: Params, weightin
                 base, decided, folds, chosen = _trained_weighting_goods(
                     recordings, p, weights, objective, lam, weighting_steps, progress,
                     weighting_extra, fit_min_confidence, min_recall, floor_in_training,
-                    track_extra, phat_regret, choices if _chooses_floor_snr(w) else ())
+                    track_extra, phat_regret, (option, values) if _chooses(w, option) else None)
             else:
                 base = [recording_selector_frames(rec, p) for rec in recordings]
                 ratios, gates = _decision_inputs(p, recordings, fit_min_confidence)
@@ -561,10 +553,11 @@ def compare_weightings(recordings: Sequence[Recording], params: Params, weightin
                                      r.n_onsets, r.n_detected, mae,
                                      float(np.median(compute)), float(np.percentile(compute, 99)),
                                      fitted, *tracked, held_out_objective=float(held_obj[objective]),
-                                     band_floor_snr_by_recording=chosen.get("by_recording", {}),
-                                     band_floor_snr_scores_by_recording=chosen.get("scores_by_recording", {}),
-                                     band_floor_snr_scores=chosen.get("scores", {}),
-                                     band_floor_snr_deployed=chosen.get("deployed", math.nan)))
+                                     chosen_option=option if chosen else "",
+                                     chosen_by_recording=chosen.get("by_recording", {}),
+                                     choice_scores_by_recording=chosen.get("scores_by_recording", {}),
+                                     choice_scores=chosen.get("scores", {}),
+                                     choice_deployed=chosen.get("deployed", math.nan)))
             if progress is not None:
                 progress(f"{w} at {frame_s:.2f} s: F1 {r.f1:.3f}, MSE {r.mse:.4f}")
     for row in rows:
@@ -575,11 +568,43 @@ def compare_weightings(recordings: Sequence[Recording], params: Params, weightin
     return rows
 
 
-def _chooses_floor_snr(weighting: str) -> bool:
+#: The options a fold may choose (``compare --choose``): read by a timing with a model at
+#: inference alone, so the networks trained for one value serve every value.
+CHOOSABLE = ("band_floor", "band_floor_snr", "agree_lags", "disagree_confidence")
+
+
+def _chooses(weighting: str, option: str) -> bool:
     """Whether the timing ``weighting`` has a model trained per fold and reads
-    ``band_floor_snr``, so a fold can choose it."""
+    ``option``, so a fold can choose it."""
     cls = get_weighting(weighting)
-    return cls.needs_model and "band_floor_snr" in cls.options
+    return bool(option) and cls.needs_model and option in cls.options
+
+
+def check_choices(option: str, values: Sequence[float], weightings: Sequence[str],
+                  floor_in_training: bool, n_recordings: int) -> None:
+    """A clear error unless a fold can choose ``option`` among ``values``."""
+    if option not in CHOOSABLE:
+        raise ValueError(f"a fold chooses one of {', '.join(CHOOSABLE)} (options read at "
+                         f"inference only), not {option!r}")
+    vals = [float(v) for v in values]
+    if len(vals) < 2 or len(set(vals)) != len(vals) or not all(math.isfinite(v) for v in vals):
+        raise ValueError(f"{option} choices must be two or more distinct numbers, got {list(values)}")
+    for v in vals:
+        Params().replace(**{option: option_value(option, v)})  # the option's own check
+    if not any(_chooses(w, option) for w in weightings):
+        raise ValueError(f"{option} choices need a timing with a model that reads it "
+                         f"(learned_phat, agree_phat_learned_phat...) among the weightings")
+    if floor_in_training and option in ("band_floor", "band_floor_snr"):
+        raise ValueError(f"{option} choices with the floor in training would train a network "
+                         "per choice: choose at inference only")
+    if n_recordings < 4:
+        raise ValueError("choosing an option per fold needs at least 4 recordings (a "
+                         "leave-one-out inside each fold's training recordings, of two or more)")
+
+
+def option_value(option: str, value: float):
+    """``value`` as ``Params``' field ``option`` holds it (an int option as an int)."""
+    return int(value) if isinstance(getattr(Params(), option), int) else float(value)
 
 
 def held_out_tracks(recordings: Sequence[Recording], p: Params, base: Sequence[Dict],
@@ -668,7 +693,7 @@ def _trained_weighting_goods(recordings: Sequence[Recording], p: Params, weights
                              extra: Sequence[Recording] = (), fit_min_confidence: bool = False,
                              min_recall: float = 0.0, floor_in_training: bool = False,
                              track_extra: Sequence[Recording] = (), phat_regret: float = 0.0,
-                             floor_snr_choices: Sequence[float] = ()
+                             choices: Optional[Tuple[str, Sequence[float]]] = None
                              ) -> Tuple[List[Dict], List[Tuple[torch.Tensor, float]],
                                         List[Tuple[List[Dict], List[torch.Tensor]]], Dict]:
     """Each recording's frames under the model trained without it, and its good flags
@@ -678,7 +703,7 @@ def _trained_weighting_goods(recordings: Sequence[Recording], p: Params, weights
     every recording's frames under its model and good flags under its rule, then those of
     each ``track_extra`` recording (the fold's rule applied to them, never fitted on them).
 
-    ``floor_snr_choices``: each fold picks its ``band_floor_snr`` among them by a
+    ``choices`` ``(option, values)``: each fold picks its ``option`` among ``values`` by a
     leave-one-recording-out nested in its training recordings (networks and rules fitted
     without both the fold's and the inner held-out recording, the inner held-out
     selections scored together by ``objective``), so the
@@ -715,7 +740,8 @@ def _trained_weighting_goods(recordings: Sequence[Recording], p: Params, weights
     nets = {}
     inner = {}  # (pair of held-out indices, choice) -> (frames, good flags) of every recording
     chosen: Dict = {}
-    if floor_snr_choices:
+    option, values = choices if choices else ("", ())
+    if choices:
         for a in everyone:
             for b in range(a + 1, len(recordings)):
                 nets[a, b] = train((a, b))
@@ -727,10 +753,10 @@ def _trained_weighting_goods(recordings: Sequence[Recording], p: Params, weights
     for i in everyone:
         net = train((i,))
         q = p
-        if floor_snr_choices:
+        if choices:
             scores = {}
-            for beta in floor_snr_choices:
-                qb = p.replace(band_floor_snr=float(beta))
+            for beta in values:
+                qb = p.replace(**{option: option_value(option, beta)})
                 held_frames, held_goods = [], []
                 others = [k for k in everyone if k != i]
                 for j in others:
@@ -748,8 +774,8 @@ def _trained_weighting_goods(recordings: Sequence[Recording], p: Params, weights
                 fold, _, _, _, goods = decide(qb, net, i, everyone)
                 outer.setdefault(f"{beta:g}", []).append((fold[i], goods[i]))
             # ties go to the first listed
-            best = min(floor_snr_choices, key=lambda b: scores[f"{b:g}"])
-            q = p.replace(band_floor_snr=float(best))
+            best = min(values, key=lambda b: scores[f"{b:g}"])
+            q = p.replace(**{option: option_value(option, best)})
             chosen["by_recording"][recordings[i].id] = float(best)
             chosen["scores_by_recording"][recordings[i].id] = scores
         fold, ratios, gates, rule, goods = decide(q, net, i, everyone)
@@ -762,13 +788,13 @@ def _trained_weighting_goods(recordings: Sequence[Recording], p: Params, weights
             goods = goods + apply_rule(rule, ex_ratios, ex_gates)
         folds.append((fold, goods))
         if progress is not None:
-            picked = (f", band_floor_snr {q.band_floor_snr:g} chosen" if floor_snr_choices else "")
+            picked = f", {option} {getattr(q, option):g} chosen" if choices else ""
             progress(f"{p.timing} at {p.frame_s:.2f} s: fold {i + 1}/{len(recordings)} trained{picked}")
-    if floor_snr_choices:
+    if choices:
         chosen["scores"] = {k: float(decision_objectives([f for f, _ in v], [g for _, g in v], weights,
                                                          p.frame_s, lam)[1][objective])
                             for k, v in outer.items()}
-        chosen["deployed"] = float(min(floor_snr_choices, key=lambda b: chosen["scores"][f"{b:g}"]))
+        chosen["deployed"] = float(min(values, key=lambda b: chosen["scores"][f"{b:g}"]))
     return base, decided, folds, chosen
 
 

@@ -12,7 +12,7 @@ from ..selectors import SELECTORS
 from ..selectors.confidence import check_confidence_timing
 from ..selectors.gated import MIN_CONFIDENCE, MIN_SPEECH_PROBABILITY
 from ..weightings import WEIGHTINGS
-from ..weightings.sure_phat import check_switch_confidence
+from ..weightings.sure_phat import check_disagree_confidence, check_switch_confidence
 
 
 @dataclass(frozen=True)
@@ -73,6 +73,9 @@ class Params:
     # what an own gate reads): "chosen", the peak ratio of the correlation taken; "base", the
     # timing's own on every frame.
     switch_confidence: str = "chosen"
+    # agree_phat_<timing>: a frame where the two disagree reports 1 + s (r - 1) for its
+    # confidence r, so a gate asks more of a frame only the timing supports (1: as it is).
+    disagree_confidence: float = 1.0
     # <timing>+integrated: the time constant of the sum of confident frames' correlations.
     integrate_tc_s: float = 1.0
     # The talker tracker (functional/tracking.py): hold through pauses, random walk of a
@@ -201,6 +204,7 @@ class Params:
                              f"got {self.min_speech_probability!r}")
         check_confidence_timing(self.confidence_timing)
         check_switch_confidence(self.switch_confidence)
+        check_disagree_confidence(self.disagree_confidence)
         if not (math.isfinite(self.noise_margin) and self.noise_margin >= 1.0):
             raise ValueError(f"noise_margin must be a number >= 1, got {self.noise_margin!r}")
         if not (math.isfinite(self.snr_floor) and 0.0 <= self.snr_floor <= 1.0):

@@ -101,26 +101,56 @@ def phat_or(base: Type[Weighting]) -> Type[Weighting]:
                    f"PHATOr{base.__name__}", needs_spectra=True, stateful=base.stateful)
 
 
+def check_disagree_confidence(value: float) -> None:
+    """A clear error unless ``value`` is in ``(0, 1]``."""
+    if not 0.0 < value <= 1.0:
+        raise ValueError(f"disagree_confidence must be in (0, 1] (1: a disagreeing frame's "
+                         f"confidence as it is), got {value!r}")
+
+
 class AgreePHAT(PHATSwitch):
-    """Base of the ``agree_phat_<timing>`` methods; :func:`agree_phat` makes one per timing."""
+    """Base of the ``agree_phat_<timing>`` methods; :func:`agree_phat` makes one per timing.
+
+    ``disagree_confidence`` ``s`` in ``(0, 1]``: on a frame where the two disagree (the
+    other timing's correlation taken) the confidence is ``1 + s (r - 1)`` for its peak
+    ratio ``r``, so a gate on the confidence asks more of a frame that only the other
+    timing supports. Why: held out on kemar-dev, the quiet r01's loss against PHAT is two
+    such frames of weak speech, the network's peak ratio 1.2-1.3 against PHAT's clear
+    peak on the talker (benchmarks/README.md). 1, the default, leaves it as it is."""
 
     def __init__(self, geometry: FrameGeometry, agree_lags: int = 1,
-                 switch_confidence: str = "chosen", **base_options):
+                 switch_confidence: str = "chosen", disagree_confidence: float = 1.0,
+                 **base_options):
         super().__init__(geometry, switch_confidence, **base_options)
+        check_disagree_confidence(disagree_confidence)
         self.agree_lags = float(agree_lags)
+        self.disagree_confidence = float(disagree_confidence)
+
+    def agreement(self, phat: Tensor, other: Tensor) -> Tensor:
+        """``(..., frames)`` whether PHAT's refined peak lag is within ``agree_lags`` of
+        ``other``'s, from the two ``(..., frames, 2K + 1)`` correlations."""
+        return (peak_lag(phat) - peak_lag(other)).abs() <= self.agree_lags + 1e-6
 
     def choose(self, spectra: Tensor, basis: Tensor, other: Tensor) -> Tensor:
         """PHAT's correlation where its refined peak lag is within ``agree_lags`` of
         ``other``'s, ``other`` elsewhere."""
         phat = gcc_from_spectra(spectra, basis, "phat")
-        agree = (peak_lag(phat) - peak_lag(other)).abs() <= self.agree_lags + 1e-6
-        return torch.where(agree.unsqueeze(-1), phat, other)
+        return torch.where(self.agreement(phat, other).unsqueeze(-1), phat, other)
+
+    def scored_sequence(self, frames: Tensor, spectra: Tensor, basis: Tensor,
+                        state: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
+        corr, carried = self.base_sequence(frames, spectra, basis, state)
+        phat = gcc_from_spectra(spectra, basis, "phat")
+        agree = self.agreement(phat, corr)
+        chosen = torch.where(agree.unsqueeze(-1), phat, corr)
+        ratio = peak_ratio(corr if self.base_confidence else chosen)
+        return chosen, torch.where(agree, ratio, 1.0 + self.disagree_confidence * (ratio - 1.0)), carried
 
 
 def agree_phat(base: Type[Weighting]) -> Type[Weighting]:
     """The timing ``agree_phat_<base.name>`` (module docstring)."""
     return wrapped(AgreePHAT, base, f"agree_phat_{base.name}",
-                   ("agree_lags", "switch_confidence"),
+                   ("agree_lags", "switch_confidence", "disagree_confidence"),
                    f"PHAT where it agrees with ``{base.name}``, ``{base.name}`` elsewhere "
                    "(module docstring).", f"AgreePHAT{base.__name__}", needs_spectra=True,
                    stateful=base.stateful)

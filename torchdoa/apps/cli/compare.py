@@ -52,12 +52,14 @@ def add_arguments(p) -> None:
     p.add_argument("--phat-regret", type=float, default=0.0, metavar="MU",
                    help="--weightings learned_phat: each fold's network is trained on its loss "
                         "plus MU times each frame's excess over plain PHAT's loss (default 0)")
-    p.add_argument("--band-floor-snr-choices", metavar="B1,B2,...",
+    p.add_argument("--choose", metavar="OPTION=V1,V2,...",
                    help="--weightings learned_phat (or another timing with a network): each fold "
-                        "chooses --band-floor-snr among these by a leave-one-recording-out inside "
-                        "its training recordings (a network per pair of held-out recordings: "
-                        "n(n-1)/2 more trainings); --write-config takes the value the outer "
-                        "folds score best")
+                        "chooses OPTION (band_floor, band_floor_snr, agree_lags, "
+                        "disagree_confidence: read at inference only) among the values by a "
+                        "leave-one-recording-out inside its training recordings (a network per "
+                        "pair of held-out recordings: n(n-1)/2 more trainings); --write-config "
+                        "takes the value the outer folds score best, e.g. "
+                        "--choose band_floor_snr=0,2,3")
     p.add_argument("--fit-min-confidence", action="store_true",
                    help="a confidence-gated --voice (srmr+confidence, srmr+confidence+silero): "
                         "fit its --min-confidence per fold with the thresholds (1, i.e. off, "
@@ -185,9 +187,7 @@ def _weightings(args, ds, base) -> int:
                               track_extra=extra_recordings(args.track_extra, ds, "--track-extra"),
                               front_back_weight=args.front_back_weight,
                               mae_baseline=args.mae_baseline, phat_regret=args.phat_regret,
-                              band_floor_snr_choices=number_list(args.band_floor_snr_choices,
-                                                                 "--band-floor-snr-choices")
-                              if args.band_floor_snr_choices else (),
+                              choices=_choices(args.choose),
                               **space)
     if args.json:
         print(json.dumps({"selector": base.voice, "rows": [jsonable(vars(r)) for r in rows]}))
@@ -206,14 +206,14 @@ def _weightings(args, ds, base) -> int:
                 print(f"| {r.weighting} | {r.frame_s:.2f} | " + " | ".join(
                     _difference_cell(*r.mae_difference_by_recording[x.id]) for x in recs) + " |")
         for r in rows:
-            if r.band_floor_snr_by_recording:
+            if r.chosen_by_recording:
                 each = ", ".join(f"{k} {v:g} (" + " / ".join(
-                    f"{b}: {o:.5g}" for b, o in r.band_floor_snr_scores_by_recording[k].items()) + ")"
-                    for k, v in r.band_floor_snr_by_recording.items())
-                outer = " / ".join(f"{b}: {o:.5g}" for b, o in r.band_floor_snr_scores.items())
-                print(f"{r.weighting} at {r.frame_s:.2f} s: band_floor_snr chosen per fold "
-                      f"(inner held-out {args.objective} of each choice): {each}; every fold at "
-                      f"each choice: {outer}, deployed {r.band_floor_snr_deployed:g}")
+                    f"{b}: {o:.5g}" for b, o in r.choice_scores_by_recording[k].items()) + ")"
+                    for k, v in r.chosen_by_recording.items())
+                outer = " / ".join(f"{b}: {o:.5g}" for b, o in r.choice_scores.items())
+                print(f"{r.weighting} at {r.frame_s:.2f} s: {r.chosen_option} chosen per fold "
+                      f"(inner held-out {args.objective} of each value): {each}; every fold at "
+                      f"each value: {outer}, deployed {r.choice_deployed:g}")
             if r.min_confidence_by_recording:
                 gates = ", ".join(f"{k} {v:.3g}" for k, v in r.min_confidence_by_recording.items())
                 print(f"{r.weighting} at {r.frame_s:.2f} s: min_confidence fitted per fold: {gates}")
@@ -232,6 +232,16 @@ def _weightings(args, ds, base) -> int:
     if args.write_config:
         _write_config(args, recs, base.replace(timing=names[0], frame_s=frames[0]), rows[0])
     return 0
+
+
+def _choices(text):
+    """``--choose OPTION=V1,V2,...`` as ``(option, values)``, or ``None``."""
+    if not text:
+        return None
+    option, sep, values = text.partition("=")
+    if not sep or not option.strip():
+        raise ValueError(f"--choose takes OPTION=V1,V2,..., e.g. band_floor_snr=0,2,3, got {text!r}")
+    return option.strip(), number_list(values, "--choose")
 
 
 def _difference_cell(diff: float, low: float, high: float) -> str:
@@ -265,12 +275,14 @@ def _option_flags(p) -> str:
 def _write_config(args, recs, p, row) -> None:
     import math
 
-    from ...experiments.compare import deployed_params
+    from ...experiments.compare import deployed_params, option_value
     from ...io.config import save_params
     from ...weightings import get_weighting
 
-    chose = bool(row.band_floor_snr_by_recording)
-    deployed = deployed_params(recs, p.replace(band_floor_snr=row.band_floor_snr_deployed) if chose else p,
+    chose = bool(row.chosen_by_recording)
+    option = row.chosen_option
+    deployed = deployed_params(recs, p.replace(**{option: option_value(option, row.choice_deployed)})
+                               if chose else p,
                                args.objective, args.lam, args.fit_min_confidence, args.min_recall)
     trained = get_weighting(p.timing).needs_model
     each = ", ".join(f"{k} {v:.2f}" for k, v in row.mae_by_recording.items())
@@ -280,7 +292,7 @@ def _write_config(args, recs, p, row) -> None:
              + (" --fit-min-confidence" if args.fit_min_confidence else "")
              + (f" --min-recall {args.min_recall:g}" if args.min_recall else "")
              + "".join(f" --weighting-extra {e}" for e in args.weighting_extra or [])
-             + (f" --band-floor-snr-choices {args.band_floor_snr_choices}" if chose else ""))
+             + (f" --choose {args.choose}" if chose else ""))
     fitted = "thresholds" + (", gate" if args.fit_min_confidence else "") + (
         " and network" if trained else "")
     save_params(deployed, args.write_config, "\n".join([
@@ -288,10 +300,10 @@ def _write_config(args, recs, p, row) -> None:
         f"Held out (leave-one-recording-out over {len(recs)} recordings, {fitted} fitted per fold):",
         f"  F1 {row.f1:.3f}, MSE {row.mse:.4f} rad^2 (RMSE {math.degrees(math.sqrt(row.mse)):.1f} "
         f"deg), MAE {row.mae_deg:.2f} deg; per recording: {each}.",
-        *([f"band_floor_snr {row.band_floor_snr_deployed:g}: the choice the folds scored best "
-           f"({', '.join(f'{b}: {o:.4g}' for b, o in row.band_floor_snr_scores.items())}); each "
+        *([f"{option} {row.choice_deployed:g}: the value the folds scored best "
+           f"({', '.join(f'{b}: {o:.4g}' for b, o in row.choice_scores.items())}); each "
            f"fold's own, chosen inside it: "
-           + ", ".join(f"{k} {v:g}" for k, v in row.band_floor_snr_by_recording.items()) + "."]
+           + ", ".join(f"{k} {v:g}" for k, v in row.chosen_by_recording.items()) + "."]
           if chose else []),
         "The thresholds" + (" and min_confidence" if args.fit_min_confidence else "")
         + " below are fitted on all of them by the same rule"

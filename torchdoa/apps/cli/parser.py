@@ -54,6 +54,10 @@ PARAM_FLAGS = {
                             "phat_or_<timing>, agree_phat_<timing>: the confidence they report "
                             "(what --confidence-timing own reads): chosen (the peak ratio of the "
                             "correlation taken, default) or base (the timing's own on every frame)"),
+    "--disagree-confidence": ("disagree_confidence", float,
+                              "agree_phat_<timing>: where PHAT and the timing disagree the "
+                              "confidence r becomes 1 + S (r - 1), S in (0, 1] (default 1: as it "
+                              "is), so a gate asks more of a frame only the timing supports"),
     "--min-speech-probability": ("min_speech_probability", float,
                                  "srmr+silero, srmr+confidence+silero: the silero-vad speech "
                                  "probability a frame must exceed (default 0.5)"),
