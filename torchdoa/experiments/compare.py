@@ -721,7 +721,8 @@ def _trained_weighting_goods(recordings: Sequence[Recording], p: Params, weights
         return fit_weighting([r for j, r in enumerate(recordings) if j not in without], p,
                              [p.frame_s], steps=steps, extra=extra,
                              band_floor=p.band_floor if floor_in_training else 0.0,
-                             phat_regret=phat_regret, floor_snr=p.band_floor_snr)
+                             phat_regret=phat_regret,
+                             floor_snr=p.band_floor_snr if floor_in_training else 0.0)
 
     def decide(q: Params, net, held: int, among: Sequence[int]):
         """Frames of every recording under ``net`` at ``q``, and the good flags under the
