@@ -118,11 +118,13 @@ def test_gradients_reach_the_spectra_the_noise_and_the_weights():
     assert torch.autograd.gradcheck(lambda a, b: band_weighted_phat(a, b, index, basis), (s, wr))
 
 
-def scene_recording(rid: str, snr_db: float, talker: float, noise: float, seed: int) -> Recording:
-    """A fan_scene with its label: the talker from 1 s to the end at the azimuth of its delay."""
-    audio = fan_scene(snr_db, talker, noise, seed, quiet_s=1.0, talk_s=2.0).float()
+def scene_recording(rid: str, snr_db: float, talker: float, noise: float, seed: int,
+                    quiet_s: float = 1.0, weight: float = 1.0) -> Recording:
+    """A fan_scene with its label: the talker from ``quiet_s`` to the end (2 s later) at
+    the azimuth of its delay."""
+    audio = fan_scene(snr_db, talker, noise, seed, quiet_s=quiet_s, talk_s=2.0).float()
     az = math.degrees(float(azimuth_from_itd(torch.tensor(talker / FS, dtype=torch.float64), 0.18)))
-    return Recording(rid, audio, FS, Labels.from_rows([[1.0, 3.0, az, az]]))
+    return Recording(rid, audio, FS, Labels.from_rows([[quiet_s, quiet_s + 2.0, az, az]]), weight=weight)
 
 
 def test_trained_weighting_finds_the_talker_beside_a_louder_fan():
@@ -373,12 +375,8 @@ def test_cli_trains_reports_held_out_and_writes_a_config(tmp_path, capsys):
 def four_fan_scenes():
     """Four labelled fan scenes of other talker and fan delays, with 1.5 s of the fan
     alone first (a second and more of noise, as the training's mixtures need)."""
-    recs = []
-    for k, (snr, talker, noise) in enumerate([(0, 3, -6), (-5, -4, 5), (0, 2, 7), (-5, -5, -2)]):
-        audio = fan_scene(snr, talker, noise, k, quiet_s=1.5, talk_s=2.0).float()
-        az = math.degrees(float(azimuth_from_itd(torch.tensor(talker / FS, dtype=torch.float64), 0.18)))
-        recs.append(Recording(f"s{k}", audio, FS, Labels.from_rows([[1.5, 3.5, az, az]]), weight=1.0 + k % 2))
-    return recs
+    return [scene_recording(f"s{k}", snr, talker, noise, k, quiet_s=1.5, weight=1.0 + k % 2)
+            for k, (snr, talker, noise) in enumerate([(0, 3, -6), (-5, -4, 5), (0, 2, 7), (-5, -5, -2)])]
 
 
 def test_compare_chooses_the_floor_snr_inside_each_fold(tmp_path, capsys):

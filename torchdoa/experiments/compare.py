@@ -754,12 +754,13 @@ def _trained_weighting_goods(recordings: Sequence[Recording], p: Params, weights
     for i in everyone:
         net = train((i,))
         q = p
+        decision = None
         if choices:
-            scores = {}
+            scores, outer_decisions = {}, {}
+            others = [k for k in everyone if k != i]
             for beta in values:
                 qb = p.replace(**{option: option_value(option, beta)})
                 held_frames, held_goods = [], []
-                others = [k for k in everyone if k != i]
                 for j in others:
                     key = (min(i, j), max(i, j))
                     # the rule is fitted without i and j either way, so (i, j) and (j, i) share it
@@ -772,14 +773,16 @@ def _trained_weighting_goods(recordings: Sequence[Recording], p: Params, weights
                 _, obj = decision_objectives(held_frames, held_goods, weights[others], p.frame_s, lam)
                 scores[f"{beta:g}"] = float(obj[objective])
                 # every choice's outer fold, for the deployment's choice
-                fold, _, _, _, goods = decide(qb, net, i, everyone)
+                outer_decisions[beta] = decide(qb, net, i, everyone)
+                fold, goods = outer_decisions[beta][0], outer_decisions[beta][4]
                 outer.setdefault(f"{beta:g}", []).append((fold[i], goods[i]))
             # ties go to the first listed
             best = min(values, key=lambda b: scores[f"{b:g}"])
             q = p.replace(**{option: option_value(option, best)})
+            decision = outer_decisions[best]
             chosen["by_recording"][recordings[i].id] = float(best)
             chosen["scores_by_recording"][recordings[i].id] = scores
-        fold, ratios, gates, rule, goods = decide(q, net, i, everyone)
+        fold, ratios, gates, rule, goods = decision if decision is not None else decide(q, net, i, everyone)
         base.append(fold[i])
         decided.append((goods[i], rule[2]))
         if track_extra:

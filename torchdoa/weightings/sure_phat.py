@@ -58,9 +58,19 @@ class PHATSwitch(Wrapped):
     def state_width(self) -> int:
         return self.base_width
 
+    def switch(self, spectra: Tensor, basis: Tensor, other: Tensor) -> Tuple[Tensor, Tensor]:
+        """``(..., frames, 2K + 1)``: PHAT's correlation or ``other``, per frame, and
+        ``(..., frames)`` whether PHAT's was taken."""
+        raise NotImplementedError
+
     def choose(self, spectra: Tensor, basis: Tensor, other: Tensor) -> Tensor:
         """``(..., frames, 2K + 1)``: PHAT's correlation or ``other``, per frame."""
-        raise NotImplementedError
+        return self.switch(spectra, basis, other)[0]
+
+    def reported(self, ratio: Tensor, took_phat: Tensor) -> Tensor:
+        """The ``(..., frames)`` confidence reported for the peak ratios ``ratio`` (of the
+        chosen correlation or the base's), given where PHAT's was taken: ``ratio``."""
+        return ratio
 
     def correlation(self, frames: Tensor, spectra: Tensor, basis: Tensor) -> Tensor:
         return self.choose(spectra, basis, self.base.correlation(frames, spectra, basis))
@@ -73,8 +83,8 @@ class PHATSwitch(Wrapped):
     def scored_sequence(self, frames: Tensor, spectra: Tensor, basis: Tensor,
                         state: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
         corr, carried = self.base_sequence(frames, spectra, basis, state)
-        chosen = self.choose(spectra, basis, corr)
-        return chosen, peak_ratio(corr if self.base_confidence else chosen), carried
+        chosen, took_phat = self.switch(spectra, basis, corr)
+        return chosen, self.reported(peak_ratio(corr if self.base_confidence else chosen), took_phat), carried
 
 
 class SurePHAT(PHATSwitch):
@@ -85,12 +95,12 @@ class SurePHAT(PHATSwitch):
         super().__init__(geometry, switch_confidence, **base_options)
         self.min_confidence = float(min_confidence)
 
-    def choose(self, spectra: Tensor, basis: Tensor, other: Tensor) -> Tensor:
+    def switch(self, spectra: Tensor, basis: Tensor, other: Tensor) -> Tuple[Tensor, Tensor]:
         """PHAT's correlation where its peak ratio exceeds ``min_confidence``, ``other``
         elsewhere."""
         phat = gcc_from_spectra(spectra, basis, "phat")
         sure = peak_ratio(phat) > self.min_confidence
-        return torch.where(sure.unsqueeze(-1), phat, other)
+        return torch.where(sure.unsqueeze(-1), phat, other), sure
 
 
 def phat_or(base: Type[Weighting]) -> Type[Weighting]:
@@ -126,25 +136,16 @@ class AgreePHAT(PHATSwitch):
         self.agree_lags = float(agree_lags)
         self.disagree_confidence = float(disagree_confidence)
 
-    def agreement(self, phat: Tensor, other: Tensor) -> Tensor:
-        """``(..., frames)`` whether PHAT's refined peak lag is within ``agree_lags`` of
-        ``other``'s, from the two ``(..., frames, 2K + 1)`` correlations."""
-        return (peak_lag(phat) - peak_lag(other)).abs() <= self.agree_lags + 1e-6
-
-    def choose(self, spectra: Tensor, basis: Tensor, other: Tensor) -> Tensor:
+    def switch(self, spectra: Tensor, basis: Tensor, other: Tensor) -> Tuple[Tensor, Tensor]:
         """PHAT's correlation where its refined peak lag is within ``agree_lags`` of
         ``other``'s, ``other`` elsewhere."""
         phat = gcc_from_spectra(spectra, basis, "phat")
-        return torch.where(self.agreement(phat, other).unsqueeze(-1), phat, other)
+        agree = (peak_lag(phat) - peak_lag(other)).abs() <= self.agree_lags + 1e-6
+        return torch.where(agree.unsqueeze(-1), phat, other), agree
 
-    def scored_sequence(self, frames: Tensor, spectra: Tensor, basis: Tensor,
-                        state: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
-        corr, carried = self.base_sequence(frames, spectra, basis, state)
-        phat = gcc_from_spectra(spectra, basis, "phat")
-        agree = self.agreement(phat, corr)
-        chosen = torch.where(agree.unsqueeze(-1), phat, corr)
-        ratio = peak_ratio(corr if self.base_confidence else chosen)
-        return chosen, torch.where(agree, ratio, 1.0 + self.disagree_confidence * (ratio - 1.0)), carried
+    def reported(self, ratio: Tensor, took_phat: Tensor) -> Tensor:
+        """``ratio`` where the two agree, ``1 + disagree_confidence (ratio - 1)`` elsewhere."""
+        return torch.where(took_phat, ratio, 1.0 + self.disagree_confidence * (ratio - 1.0))
 
 
 def agree_phat(base: Type[Weighting]) -> Type[Weighting]:
