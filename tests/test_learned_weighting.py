@@ -636,3 +636,23 @@ def test_phat_regret_adds_each_frames_excess_over_phat():
     without = train_weighting(data, steps=150, seed=0)
     regret = train_weighting(data, steps=150, seed=0, phat_regret=4.0)
     assert excess(regret) < excess(without)
+
+
+def test_choices_are_refused_with_a_clear_error():
+    """compare --choose's checks, before any network is trained: an option read in
+    training, repeated values, a whole-number option given a fraction (refused, not
+    truncated to the integer below), a value the option's own check rejects."""
+    from torchdoa.experiments.compare import check_choices, option_value
+
+    ok = dict(weightings=["agree_phat_learned_phat"], floor_in_training=False, n_recordings=8)
+    check_choices("agree_lags", [0, 1, 2], **ok)
+    assert option_value("agree_lags", 2.0) == 2 and isinstance(option_value("agree_lags", 2.0), int)
+    assert option_value("band_floor", 1) == 1.0 and isinstance(option_value("band_floor", 1), float)
+    with pytest.raises(ValueError, match="whole numbers, got 1.5"):
+        check_choices("agree_lags", [1, 1.5], **ok)
+    with pytest.raises(ValueError, match="options read at inference only"):
+        check_choices("frame_s", [0.2, 0.34], **ok)
+    with pytest.raises(ValueError, match="two or more distinct"):
+        check_choices("band_floor", [0.1, 0.1], **ok)
+    with pytest.raises(ValueError, match="disagree_confidence"):
+        check_choices("disagree_confidence", [0.5, 2.0], **ok)

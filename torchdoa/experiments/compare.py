@@ -603,8 +603,14 @@ def check_choices(option: str, values: Sequence[float], weightings: Sequence[str
 
 
 def option_value(option: str, value: float):
-    """``value`` as ``Params``' field ``option`` holds it (an int option as an int)."""
-    return int(value) if isinstance(getattr(Params(), option), int) else float(value)
+    """``value`` as ``Params``' field ``option`` holds it (an int option as an int; a
+    value with a fraction is refused there rather than truncated, so 1.5 is not
+    silently 1)."""
+    if not isinstance(getattr(Params(), option), int):
+        return float(value)
+    if float(value) != int(value):
+        raise ValueError(f"{option} takes whole numbers, got {value}")
+    return int(value)
 
 
 def held_out_tracks(recordings: Sequence[Recording], p: Params, base: Sequence[Dict],
