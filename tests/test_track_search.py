@@ -374,3 +374,36 @@ def test_the_weight_power_is_the_weight_read_as_one_minus_confidence_to_the_minu
     # with weights under min_weight no track is born; the power lifts them over it
     assert not run_tracker(t, az, w, ok, yaw, min_weight=0.2)[:, 4].any()
     assert run_tracker(t, az, w, ok, yaw, weight_power=12.0, min_weight=0.2)[:, 4].any()
+
+
+def test_the_tracker_spaces_of_configs_load_and_draw_inside_their_ranges():
+    """Every configs/track_space*.toml loads (a misspelt option is refused by
+    TrackSpace.from_dict), and the candidates it draws keep the base options it leaves
+    out and stay inside the ranges the file writes; those without a framing pass
+    compare's check of a tracker-only space."""
+    from torchdoa.experiments.compare import check_tracker_space
+    from torchdoa.io.config import Params
+    from torchdoa.tuning.track import load_track_space, sample_candidates
+
+    base = Params(track_hold_s=4.0, track_walk_deg_s=12.0, track_still_walk_deg_s=3.0)
+    paths = sorted((Path(__file__).parents[1] / "configs").glob("track_space*.toml"))
+    assert any(p.name == "track_space_hold.toml" for p in paths)
+    for path in paths:
+        with open(path, "rb") as f:
+            table = tomllib.load(f)["track"]
+        space = load_track_space(path)
+        drawn = sample_candidates(space, 17, base)
+        assert drawn[0] == base
+        for cand in drawn[1:]:
+            for key in ("hold_s", "walk_deg_s", "still_walk_deg_s"):
+                value = getattr(cand, "track_" + key)
+                if key in table:
+                    assert table[key][0] <= value <= table[key][1], (path.name, key)
+                else:
+                    assert value == getattr(base, "track_" + key), (path.name, key)
+            assert cand.track_birth_count in table.get("birth_count", [1, 2, 3, 4])
+        if "frame_s" not in table and "low" not in table and "voice" not in table:
+            check_tracker_space(space)
+        else:
+            with pytest.raises(ValueError, match="tracker's options alone"):
+                check_tracker_space(space)
