@@ -325,6 +325,65 @@ def test_compare_track_flags_on_the_command_line(capsys):
     assert "leave out frame_s, step, low, width" in capsys.readouterr().err
 
 
+def test_compare_write_config_deploys_the_tracker_the_folds_rule_picks_on_all(tmp_path, capsys):
+    """compare --write-config --track-candidates N: the written tracker is the candidate
+    with the lowest track cost on every recording, under the thresholds and gate fitted
+    on every recording (worked out here without the search's code: each candidate's
+    tracker run on the deployed pipeline's frames), and evaluate --config scores it as
+    the search did."""
+    from torchdoa import Params, Pipeline, load_dataset
+    from torchdoa.cli import main
+    from torchdoa.core.tracking import recording_track, score_recording_track
+    from torchdoa.dataset import example_path
+    from torchdoa.experiments.compare import gate_inputs
+    from torchdoa.functional.tracking import TRACK_OPTIONS
+    from torchdoa.io.config import load_params
+    from torchdoa.tuning.thresholds import fit_gated_thresholds, track_frames
+    from torchdoa.tuning.track import TRACKER_SPACE, sample_candidates, track_cost
+
+    out = tmp_path / "tracked.toml"
+    n, seed = 6, 1
+    assert main(["compare", "--weightings", "scot", "--frames", "0.2", "--step", "0.5",
+                 "--voice", "srmr+confidence", "--confidence-timing", "own", "--track-min-weight", "0",
+                 "--fit-min-confidence", "--track-candidates", str(n), "--track-seed", str(seed),
+                 "--false-weight", "2", "--write-config", str(out), "--no-progress", "--json"]) == 0
+    held = json.loads(capsys.readouterr().out)["rows"][0]["track"]
+    written = load_params(out)
+    ds = load_dataset(example_path())
+    recs = ds.recordings
+    base = Params(ear_distance_m=ds.ear_distance_m, step=0.5, voice="srmr+confidence",
+                  confidence_timing="own", timing="scot", frame_s=0.2, track_min_weight=0.0)
+    ratios, gates = gate_inputs(base, recs)
+    frames = [track_frames(Pipeline(base, r.sample_rate).estimate(r.audio), r) for r in recs]
+    weights = torch.tensor([r.weight for r in recs], dtype=torch.float64)
+    low, high, c = fit_gated_thresholds(ratios, gates, [f["speech"] for f in frames],
+                                        [f["error"].square() for f in frames], weights, 0.2, "joint")
+    deployed = base.replace(low=low, high=min(high, 1e9), min_confidence=c)
+    assert (written.low, written.min_confidence) == pytest.approx((deployed.low, c))
+    tracks = [Pipeline(deployed, r.sample_rate).estimate(r.audio) for r in recs]
+    candidates = sample_candidates(TRACKER_SPACE, n, base, seed)
+    costs, metrics = [], []
+    for cand in candidates:
+        m = [score_recording_track(recording_track(tr, r, cand), tr.times, r, good=tr.good,
+                                   azimuth=tr.azimuth) for tr, r in zip(tracks, recs, strict=True)]
+        metrics.append(m)
+        costs.append(sum(r.weight * track_cost(x, 2.0) for r, x in zip(recs, m, strict=True)))
+    pick = min(range(n), key=costs.__getitem__)
+    assert pick != 0  # the deployed tracker is not simply the given one
+    for k in list(TRACK_OPTIONS) + ["birth_count"]:
+        assert getattr(written, f"track_{k}") == pytest.approx(getattr(candidates[pick], f"track_{k}")), k
+    assert written.track
+    text = out.read_text()
+    assert f"--track-candidates {n} --track-seed {seed}" in text.splitlines()[0]
+    assert f"held out, under each fold's own choice: coverage {held['coverage']:.3f}" in text
+    assert main(["evaluate", "--config", str(out), "--split", "all", "--track", "--json"]) == 0
+    got = json.loads(capsys.readouterr().out)["recordings"]
+    for rec, want in zip(recs, metrics[pick], strict=True):
+        (row,) = [g for g in got if g["id"] == rec.id]
+        assert row["track"]["coverage"] == pytest.approx(want["coverage"], abs=1e-9)
+        assert row["track"]["false_track_frac"] == pytest.approx(want["false_track_frac"], abs=1e-9)
+
+
 def test_compare_draws_the_tracker_candidates_from_the_given_space(monkeypatch):
     """compare's per-fold tracker search scores exactly the candidates of its
     track_space (configs/track_space_consistent.toml: births after two or more

@@ -42,9 +42,11 @@ from ..tuning.selector_training import recording_selector_frames, selector_datas
 from ..tuning.thresholds import fit_gated_without, fit_without, gated, track_frames
 from ..tuning.track import (
     TRACKER_SPACE,
+    TrackSearch,
     TrackSpace,
     candidates_on_frames,
     sample_candidates,
+    track_search,
     weighted_cost,
 )
 from ..weightings import get_weighting
@@ -834,3 +836,22 @@ def deployed_params(recordings: Sequence[Recording], p: Params, objective: str =
         low, high = fit_thresholds(ratios, speech, sq, weights, p.frame_s, objective, lam,
                                    min_recall=min_recall)
     return p.replace(low=max(low, 0.0), high=min(high, OPEN_HIGH))
+
+
+def deployed_tracker(recordings: Sequence[Recording], p: Params, n: int, seed: int = 0,
+                     space: TrackSpace = TRACKER_SPACE, false_weight: float = 1.0,
+                     front_back_weight: float = 0.0, extra: Sequence[Recording] = ()
+                     ) -> Tuple[Params, TrackSearch]:
+    """``p`` (a deployed configuration: :func:`deployed_params`) with the tracker options
+    that :func:`nested_tracker_search`'s rule picks on every recording and the ``extra``
+    ones at once: the same ``n`` candidates of ``space`` (``seed``), the lowest
+    sigma-weighted :func:`~torchdoa.tuning.track.track_cost`, on the frames ``p``'s own
+    model and thresholds select (``compare --write-config --track-candidates N``; the
+    folds' choices are the held-out figure, this one is what a user deploys). Returns the
+    configuration and the search (its in-sample metrics)."""
+    check_tracker_space(space)
+    found = track_search(recordings, p, space, n, seed=seed, false_weight=false_weight,
+                         front_back_weight=front_back_weight, extra=extra)
+    best = found.candidates[found.best]
+    options = {f"track_{k}": getattr(best, f"track_{k}") for k in list(TRACK_OPTIONS) + ["birth_count"]}
+    return p.replace(track=True, **options), found

@@ -70,7 +70,9 @@ def add_arguments(p) -> None:
     p.add_argument("--write-config", type=Path,
                    help="--weightings with one timing and one frame size: write that "
                         "configuration with its thresholds (and fitted gate) fitted on every "
-                        "recording by the folds' rule, the held-out figures in its header")
+                        "recording by the folds' rule, the held-out figures in its header; "
+                        "with --track-candidates, the tracker that rule picks among the "
+                        "candidates on every recording (and --track-extra) at once")
     p.add_argument("--track", action="store_true",
                    help="--weightings: also run the talker tracker (the --track-* options) "
                         "over each held-out recording with its fold's model and decisions, and "
@@ -171,6 +173,7 @@ def _weightings(args, ds, base) -> int:
         from ...tuning.track import load_track_space
 
         space = {"track_space": load_track_space(args.track_space)}
+    track_extra = extra_recordings(args.track_extra, ds, "--track-extra")
     top = max(r.weight for r in recs)
     focus = ([f.strip() for f in args.focus.split(",")] if args.focus
              else [r.id for r in recs if r.weight == top])
@@ -184,7 +187,7 @@ def _weightings(args, ds, base) -> int:
                               track=args.track or base.track or args.track_candidates > 0,
                               track_candidates=args.track_candidates, track_seed=args.track_seed,
                               false_weight=args.false_weight,
-                              track_extra=extra_recordings(args.track_extra, ds, "--track-extra"),
+                              track_extra=track_extra,
                               front_back_weight=args.front_back_weight,
                               mae_baseline=args.mae_baseline, phat_regret=args.phat_regret,
                               choices=_choices(args.choose),
@@ -230,7 +233,8 @@ def _weightings(args, ds, base) -> int:
                   for r in rows if r.mae_difference_by_recording}
         print(f"wrote {plot_mae_differences(series, args.mae_baseline, args.plot)}", file=sys.stderr)
     if args.write_config:
-        _write_config(args, recs, base.replace(timing=names[0], frame_s=frames[0]), rows[0])
+        _write_config(args, recs, base.replace(timing=names[0], frame_s=frames[0]), rows[0],
+                      space.get("track_space"), track_extra)
     return 0
 
 
@@ -272,10 +276,11 @@ def _option_flags(p) -> str:
     return "".join(out)
 
 
-def _write_config(args, recs, p, row) -> None:
+def _write_config(args, recs, p, row, track_space=None, track_extra=()) -> None:
     import math
 
-    from ...experiments.compare import deployed_params, option_value
+    from ...core.tracking import weighted_track_metrics
+    from ...experiments.compare import deployed_params, deployed_tracker, option_value
     from ...io.config import save_params
     from ...weightings import get_weighting
 
@@ -284,6 +289,26 @@ def _write_config(args, recs, p, row) -> None:
     deployed = deployed_params(recs, p.replace(**{option: option_value(option, row.choice_deployed)})
                                if chose else p,
                                args.objective, args.lam, args.fit_min_confidence, args.min_recall)
+    searched = []
+    if args.track_candidates > 1:
+        # The folds searched the tracker on their training recordings; the deployed one is
+        # searched by the same rule on all of them, under the deployed model and thresholds.
+        kw = {"space": track_space} if track_space is not None else {}
+        deployed, found = deployed_tracker(recs, deployed, args.track_candidates, args.track_seed,
+                                           false_weight=args.false_weight,
+                                           front_back_weight=args.front_back_weight,
+                                           extra=track_extra, **kw)
+        mine = weighted_track_metrics(found.in_sample()[:len(recs)], [r.weight for r in recs])
+        held = row.track or {}
+        searched = [
+            f"The tracker's options below: the lowest track cost of {args.track_candidates} candidates"
+            + (f" of {args.track_space}" if args.track_space else "")
+            + f" (seed {args.track_seed}) on all {len(recs)} recordings"
+            + (f" and {len(track_extra)} --track-extra ones" if track_extra else "")
+            + f", in-sample coverage {mine['coverage']:.3f}, false-track share "
+            f"{mine['false_track_frac']:.3f}; held out, under each fold's own choice: coverage "
+            f"{held.get('coverage', math.nan):.3f}, false-track share "
+            f"{held.get('false_track_frac', math.nan):.3f}."]
     trained = get_weighting(p.timing).needs_model
     each = ", ".join(f"{k} {v:.2f}" for k, v in row.mae_by_recording.items())
     flags = (f"--weightings {p.timing} --frames {p.frame_s:g} --voice {p.voice} "
@@ -292,7 +317,13 @@ def _write_config(args, recs, p, row) -> None:
              + (" --fit-min-confidence" if args.fit_min_confidence else "")
              + (f" --min-recall {args.min_recall:g}" if args.min_recall else "")
              + "".join(f" --weighting-extra {e}" for e in args.weighting_extra or [])
-             + (f" --choose {args.choose}" if chose else ""))
+             + (f" --choose {args.choose}" if chose else "")
+             + (f" --track-candidates {args.track_candidates} --track-seed {args.track_seed}"
+                + (f" --track-space {args.track_space}" if args.track_space else "")
+                + "".join(f" --track-extra {e}" for e in args.track_extra or [])
+                + (f" --false-weight {args.false_weight:g}" if args.false_weight != 1 else "")
+                + (f" --front-back-weight {args.front_back_weight:g}" if args.front_back_weight else "")
+                if searched else ""))
     fitted = "thresholds" + (", gate" if args.fit_min_confidence else "") + (
         " and network" if trained else "")
     save_params(deployed, args.write_config, "\n".join([
@@ -308,5 +339,6 @@ def _write_config(args, recs, p, row) -> None:
         "The thresholds" + (" and min_confidence" if args.fit_min_confidence else "")
         + " below are fitted on all of them by the same rule"
         + (" (the timing's own model file)." if trained else "."),
+        *searched,
     ]))
     print(f"wrote {args.write_config}", file=sys.stderr)
