@@ -460,7 +460,7 @@ def test_the_tracker_spaces_of_configs_load_and_draw_inside_their_ranges():
                     assert table[key][0] <= value <= table[key][1], (path.name, key)
                 else:
                     assert value == getattr(base, "track_" + key), (path.name, key)
-            assert cand.track_birth_count in table.get("birth_count", [1, 2, 3, 4])
+            assert cand.track_birth_count in table.get("birth_count", [base.track_birth_count])
         if "frame_s" not in table and "low" not in table and "voice" not in table:
             check_tracker_space(space)
         else:

@@ -45,7 +45,8 @@ TRACK_KEYS = ("rmse_deg", "coverage", "false_track_frac", "onset_to_track_s", "f
 @dataclass(frozen=True)
 class TrackSpace:
     """Ranges of :data:`~torchdoa.functional.tracking.TRACK_OPTIONS` (an option left out is
-    fixed at the base parameters' value), the birth counts to try, and optionally the
+    fixed at the base parameters' value), the birth counts to try (empty: the base's
+    alone), and optionally the
     framings (``frame_s`` and ``step`` lists, every pair), the ratio selector's
     thresholds (``low`` a range, ``width`` = high / low a range; both or neither) and the
     frame selectors to try (``voice``, registered names: e.g. the confidence gate with
@@ -64,7 +65,8 @@ class TrackSpace:
         """From a ``[track]`` table: ``option = [low, high]`` or ``[low, high, "log"]``,
         ``birth_count = [1, 2, 3]``, ``frame_s = [0.2, 0.34]``, ``step = [0.5, 0.9]``,
         ``low = [1.0, 8.0, "log"]``, ``width = [1.5, 30.0, "log"]``,
-        ``voice = ["srmr+confidence", "srmr+confidence+silero"]``."""
+        ``voice = ["srmr+confidence", "srmr+confidence+silero"]``. A table without
+        ``birth_count`` keeps the base's, as it keeps every option it leaves out."""
         ranges = {}
         lists = {}
         for key, value in d.items():
@@ -81,8 +83,8 @@ class TrackSpace:
             raise ValueError("[track] low and width come together (high = low * width)")
         if "width" in ranges and ranges["width"][0] <= 1.0:
             raise ValueError("[track] width must be above 1 (high = low * width)")
-        counts = tuple(int(c) for c in lists.get("birth_count", DEFAULT_BIRTH_COUNTS))
-        if min(counts) < 1:
+        counts = tuple(int(c) for c in lists.get("birth_count", ()))
+        if counts and min(counts) < 1:
             raise ValueError(f"[track] birth_count must list positive integers, got {counts!r}")
         frames = tuple(float(f) for f in lists.get("frame_s", ()))
         steps = tuple(float(f) for f in lists.get("step", ()))
@@ -158,7 +160,8 @@ def sample_candidates(space: TrackSpace, n: int, base: Params, seed: int = 0) ->
     for row in u:
         values = {"track_" + name: _draw(space.ranges[name], row[j]) for j, name in enumerate(names)}
         j = len(names)
-        values["track_birth_count"] = _pick(space.birth_counts, row[j])
+        if space.birth_counts:
+            values["track_birth_count"] = _pick(space.birth_counts, row[j])
         if space.frame_s:
             values["frame_s"] = _pick(space.frame_s, row[j + 1])
         if space.step:
