@@ -839,19 +839,18 @@ def deployed_params(recordings: Sequence[Recording], p: Params, objective: str =
 
 
 def deployed_tracker(recordings: Sequence[Recording], p: Params, n: int, seed: int = 0,
-                     space: TrackSpace = TRACKER_SPACE, false_weight: float = 1.0,
+                     track_space: TrackSpace = TRACKER_SPACE, false_weight: float = 1.0,
                      front_back_weight: float = 0.0, extra: Sequence[Recording] = ()
                      ) -> Tuple[Params, TrackSearch]:
     """``p`` (a deployed configuration: :func:`deployed_params`) with the tracker options
     that :func:`nested_tracker_search`'s rule picks on every recording and the ``extra``
-    ones at once: the same ``n`` candidates of ``space`` (``seed``), the lowest
+    ones at once: the same ``n`` candidates of ``track_space`` (``seed``), the lowest
     sigma-weighted :func:`~torchdoa.tuning.track.track_cost`, on the frames ``p``'s own
     model and thresholds select (``compare --write-config --track-candidates N``; the
     folds' choices are the held-out figure, this one is what a user deploys). Returns the
     configuration and the search (its in-sample metrics)."""
-    check_tracker_space(space)
-    found = track_search(recordings, p, space, n, seed=seed, false_weight=false_weight,
+    check_tracker_space(track_space)
+    found = track_search(recordings, p, track_space, n, seed=seed, false_weight=false_weight,
                          front_back_weight=front_back_weight, extra=extra)
-    best = found.candidates[found.best]
-    options = {f"track_{k}": getattr(best, f"track_{k}") for k in list(TRACK_OPTIONS) + ["birth_count"]}
-    return p.replace(track=True, **options), found
+    # A tracker-only space draws p with its tracker options replaced, nothing else.
+    return found.candidates[found.best].replace(track=True), found

@@ -234,7 +234,7 @@ def _weightings(args, ds, base) -> int:
         print(f"wrote {plot_mae_differences(series, args.mae_baseline, args.plot)}", file=sys.stderr)
     if args.write_config:
         _write_config(args, recs, base.replace(timing=names[0], frame_s=frames[0]), rows[0],
-                      space.get("track_space"), track_extra)
+                      space, track_extra)
     return 0
 
 
@@ -276,7 +276,7 @@ def _option_flags(p) -> str:
     return "".join(out)
 
 
-def _write_config(args, recs, p, row, track_space=None, track_extra=()) -> None:
+def _write_config(args, recs, p, row, space=None, track_extra=()) -> None:
     import math
 
     from ...core.tracking import weighted_track_metrics
@@ -293,11 +293,10 @@ def _write_config(args, recs, p, row, track_space=None, track_extra=()) -> None:
     if args.track_candidates > 1:
         # The folds searched the tracker on their training recordings; the deployed one is
         # searched by the same rule on all of them, under the deployed model and thresholds.
-        kw = {"space": track_space} if track_space is not None else {}
         deployed, found = deployed_tracker(recs, deployed, args.track_candidates, args.track_seed,
                                            false_weight=args.false_weight,
                                            front_back_weight=args.front_back_weight,
-                                           extra=track_extra, **kw)
+                                           extra=track_extra, **(space or {}))
         mine = weighted_track_metrics(found.in_sample()[:len(recs)], [r.weight for r in recs])
         held = row.track or {}
         searched = [
