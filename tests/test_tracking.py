@@ -468,9 +468,9 @@ def test_three_stages_give_the_same_rows_and_track_two_chunks_later():
 
 def test_pt2_tracker_step_loads_without_torchdoa_and_gives_the_offline_track(tmp_path):
     """``torchdoa export --track --format pt2`` (the constant-velocity model on, births
-    after a pause and the side kept): the per-frame program, with its state built from
-    ``torchdoa.json`` alone in a process that never imports torchdoa, reproduces the
-    offline tracker over a recording."""
+    after a pause, the side kept, young tracks, revival and support): the per-frame
+    program, with its state built from ``torchdoa.json`` alone in a process that never
+    imports torchdoa, reproduces the offline tracker over a recording."""
     from dataclasses import replace
 
     from torchdoa.core.pipeline import Pipeline
@@ -482,13 +482,14 @@ def test_pt2_tracker_step_loads_without_torchdoa_and_gives_the_offline_track(tmp
     plain = replace(Params(), track_max_speed_deg_s=30.0, track_walk_deg_s=6.0)
     params = replace(plain, track_pause_birth_s=1.0, track_keep_side=0.5, track_confirm_s=2.0,
                      track_young_hold_s=0.5, track_coast_s=0.5, track_young_yield=1.0,
-                     track_revive_s=1.0, track_still_walk_deg_s=2.0)
+                     track_revive_s=1.0, track_still_walk_deg_s=2.0, track_support_s=1.5)
     path = tmp_path / "track.pt2"
     done = subprocess.run([sys.executable, "-m", "torchdoa", "export", "--track", "--format", "pt2",
                            "--track-max-speed", "30", "--track-walk", "6", "--track-pause-birth", "1",
                            "--track-keep-side", "0.5", "--track-confirm", "2",
                            "--track-young-hold", "0.5", "--track-coast", "0.5", "--track-young-yield", "1",
-                           "--track-revive", "1", "--track-still-walk", "2", "-o", str(path)],
+                           "--track-revive", "1", "--track-still-walk", "2", "--track-support", "1.5",
+                           "-o", str(path)],
                           capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
     track = Pipeline(params).estimate(rec.audio)
@@ -508,7 +509,7 @@ for name, s in meta["state"].items():
     t = torch.zeros(s["shape"], dtype=dtype)
     if name == "belief":
         t = torch.full(s["shape"], 1.0 / t.numel(), dtype=dtype)
-    elif name in ("last_s", "cand_s"):
+    elif name in ("last_s", "cand_s", "heard_s"):
         t = torch.full(s["shape"], -1e9, dtype=dtype)
     state.append(t)
 d = torch.load({str(tmp_path / 'frames.pt')!r})
@@ -916,3 +917,48 @@ def test_coast_holds_a_walker_where_they_stopped_talking():
     p = replace(Params(), track_max_speed_deg_s=30.0, track_speed_tc_s=10.0, track_walk_deg_s=2.0,
                 track_coast_s=0.3)
     scripted_rows_and_bound(p, (t, meas, w, valid, yaw), held, "track_coast_s")
+
+
+def test_rejected_frames_the_track_expects_hold_it_up_to_the_support_time():
+    """A talker at 25 deg whose frames pass the selection sparsely (two frames at 0 s,
+    two at 1.2 s, two at 2.4 s), every frame between them rejected but still pointing at
+    the talker; then a foley burst at -50 deg (two frames at 5.0 s) whose rejected frames
+    after it point at the talker's old place, not at the burst; then, from 7.0 s, the
+    talker's rejected frames alone for 3 s."""
+    n = 100
+    t = torch.arange(n, dtype=torch.float64) * DT
+    truth = torch.full((n,), 25.0, dtype=torch.float64)
+    truth[50:52] = -50.0
+    valid = torch.zeros(n, dtype=torch.bool)
+    valid[[0, 1, 12, 13, 24, 25, 50, 51]] = True
+    t, meas, w, yaw = noisy_frames(truth, seed=4)
+    opts = dict(birth_count=2, hold_s=5.0, confirm_s=3.0, young_hold_s=0.5, pause_birth_s=0.8)
+    off = run_tracker(t, meas, w, valid, yaw, **opts)
+    on = run_tracker(t, meas, w, valid, yaw, support_s=2.0, **opts)
+    # without it: the young track dies 0.5 s after each pair, and each pair is a new one
+    assert off[7, 4] == 0 and off[19, 4] == 0 and off[:30, 2].unique().tolist() == [0.0, 1.0, 2.0, 3.0]
+    # with it: one track from the first frame to the burst, on the talker
+    assert (on[1:50, 4] == 1).all() and on[1:50, 2].unique().tolist() == [1.0]
+    assert err_deg(on[1:50, 0], 25.0).abs().max() < 5.0
+    # the track is still young (followed 2.5 s < 3 s), so the last support counts from the
+    # measurement at 2.5 s: the rejected frames hold it until 2.5 + 2.0 s, then its young
+    # hold of 0.5 s; at 5.0 s it is gone and the burst starts track 2
+    assert on[49, 4] == 1 and on[50, 4] == 1 and on[50, 2] == 2
+    # the burst's rejected frames point elsewhere (at 25 deg): nothing holds track 2 past its
+    # young hold, as without support
+    assert (on[57:70, 4] == 0).all() and (off[57:70, 4] == 0).all()
+    # off, the hold after the measured pairs is the young hold alone: 2.5 + 0.5 s
+    assert off[30, 4] == 1 and off[31, 4] == 0
+    # a frame rejected far from the track holds nothing: a track born at 0 s with every
+    # rejected frame at -50 deg dies after its young hold, support or not
+    far = meas.clone()
+    far[~valid] = torch.deg2rad(torch.tensor(-50.0, dtype=torch.float64))
+    lone = run_tracker(t, far, w, valid, yaw, support_s=2.0, **opts)
+    assert lone[5, 4] == 1 and (lone[7:12, 4] == 0).all()
+    from dataclasses import replace
+
+    from torchdoa.io.config import Params
+
+    p = replace(Params(), track_birth_count=2, track_hold_s=5.0, track_confirm_s=3.0,
+                track_young_hold_s=0.5, track_pause_birth_s=0.8, track_support_s=2.0)
+    scripted_rows_and_bound(p, (t, meas, w, valid, yaw), on, "track_support_s")

@@ -28,12 +28,16 @@ measurement (none accepted, none a candidate) is born alone: a talker who starts
 somewhere new is followed from the turn's first frame instead of its ``birth_count``-th.
 A track followed for less than ``confirm_s`` is young: it is held only ``young_hold_s``,
 with ``young_yield`` it gives way to a candidate elsewhere, and with ``revive_s`` it comes
-back (its id and age kept) on a frame it expects soon after it was dropped.
+back (its id and age kept) on a frame it expects soon after it was dropped. With
+``support_s``, a frame the selection rejected that the track still expects holds the
+track as a measurement would, without moving its belief, up to ``support_s`` after its
+last measurement.
 
 State (all tensors, batched over ``(...)``): ``belief (..., speeds, bins)``, ``active``,
 ``track_id``, ``last_s`` (time of the last accepted measurement), ``now_s`` (time of
-the last step), and the recent candidates' head-frame azimuths, yaws (rad) and times,
-each ``(..., birth_count)``. The options are tensors broadcast against the batch, so
+the last step), the recent candidates' head-frame azimuths, yaws (rad) and times,
+each ``(..., birth_count)``, the ego-noise map, the track's birth time and ``heard_s``
+(the last rejected frame that held it). The options are tensors broadcast against the batch, so
 one run steps many parameter sets (the search of :mod:`torchdoa.tuning.track`). Pure
 functions; the module in
 :mod:`torchdoa.core.tracking` carries the state for a stream and for TorchScript.
@@ -130,9 +134,10 @@ def track_summary(belief: Tensor, grid: Tensor, yaw: Tensor,
 def initial_state(batch: List[int], bins: int = 360, birth_count: int = 3, speeds: int = 1,
                   dtype: torch.dtype = torch.float64) -> List[Tensor]:
     """A stream with no track yet: ``[belief (..., speeds, bins), active, track_id,
-    last_s, now_s, cand_head, cand_yaw, cand_s, ego (..., bins), born_s]``; ``ego`` is the
-    map of the robot's own noise over head-frame azimuth, empty at the start; ``born_s``
-    the time the track was born."""
+    last_s, now_s, cand_head, cand_yaw, cand_s, ego (..., bins), born_s, heard_s]``;
+    ``ego`` is the map of the robot's own noise over head-frame azimuth, empty at the
+    start; ``born_s`` the time the track was born; ``heard_s`` the time of the last
+    rejected frame that held it (``support_s``)."""
     shape = list(batch)
     return [torch.full(shape + [speeds, bins], 1.0 / (bins * speeds), dtype=dtype),
             torch.zeros(shape, dtype=torch.bool),
@@ -143,7 +148,8 @@ def initial_state(batch: List[int], bins: int = 360, birth_count: int = 3, speed
             torch.zeros(shape + [birth_count], dtype=dtype),
             torch.full(shape + [birth_count], -1e9, dtype=dtype),
             torch.zeros(shape + [bins], dtype=dtype),
-            torch.zeros(shape, dtype=dtype)]
+            torch.zeros(shape, dtype=dtype),
+            torch.full(shape, -1e9, dtype=dtype)]
 
 
 def _agree(head: Tensor, yaw: Tensor, times: Tensor, now_s: Tensor, window_s: Tensor,
@@ -164,7 +170,7 @@ def _agree(head: Tensor, yaw: Tensor, times: Tensor, now_s: Tensor, window_s: Te
 TRACK_OPTIONS = ["walk_deg_s", "meas_std_deg", "gate", "birth_window_s", "birth_gate_deg",
                  "min_weight", "hold_s", "max_speed_deg_s", "speed_tc_s", "ego_tc_s", "ego_suppress",
                  "memory", "weight_power", "pause_birth_s", "keep_side", "confirm_s", "young_hold_s",
-                 "coast_s", "young_yield", "revive_s", "still_walk_deg_s"]
+                 "coast_s", "young_yield", "revive_s", "still_walk_deg_s", "support_s"]
 
 
 def track_step(state: List[Tensor], time_s: Tensor, head_az: Tensor, weight: Tensor, valid: Tensor,
@@ -173,7 +179,7 @@ def track_step(state: List[Tensor], time_s: Tensor, head_az: Tensor, weight: Ten
                max_speed_deg_s: Tensor, speed_tc_s: Tensor, ego_tc_s: Tensor, ego_suppress: Tensor,
                memory: Tensor, weight_power: Tensor, pause_birth_s: Tensor, keep_side: Tensor,
                confirm_s: Tensor, young_hold_s: Tensor, coast_s: Tensor, young_yield: Tensor,
-               revive_s: Tensor, still_walk_deg_s: Tensor, floor: float = 0.02,
+               revive_s: Tensor, still_walk_deg_s: Tensor, support_s: Tensor, floor: float = 0.02,
                ambiguous: float = 0.2, turn_deg: float = 20.0) -> Tuple[List[Tensor], Tensor]:
     """One frame of the tracker.
 
@@ -244,6 +250,16 @@ def track_step(state: List[Tensor], time_s: Tensor, head_az: Tensor, weight: Ten
             followed by a belief that stays put, so the front-back odds a head turn gave
             do not leak across the interaural axis where the two hypotheses lie close,
             while the other rows follow a walker. 0 (the default): off.
+            ``support_s``: where > 0, a frame the selection rejected (``valid`` false)
+            that the active track expects (its predicted likelihood at least ``gate``
+            times the uniform's, its weight at least ``min_weight``), within
+            ``support_s`` of the track's last accepted measurement, holds the track as an
+            accepted one would (the hold, young or confirmed, counts from it) without
+            moving its belief, confirming it or counting for a revival: a talker whose
+            frames pass the selection sparsely, as under the robot's motors, is still
+            heard between them, where a foley burst that passed is not heard again. The
+            bound keeps a noise fixed at the track's ITD (a fan behind a talker in front)
+            from holding it for ever. 0 (the default): off.
 
     Returns:
         The new state, and ``(..., 6)`` outputs in :data:`TRACK_COLUMNS` order (degrees;
@@ -253,7 +269,7 @@ def track_step(state: List[Tensor], time_s: Tensor, head_az: Tensor, weight: Ten
         to turn the head to tell them apart: ``turn_deg`` (Two!Ears turns about 20)
         toward the talker's side, positive to the left, else 0.
     """
-    belief, active, track_id, last_s, now_s, cand_head, cand_yaw, cand_s, ego, born_s = state
+    belief, active, track_id, last_s, now_s, cand_head, cand_yaw, cand_s, ego, born_s, heard_s = state
     dtype = belief.dtype
     # young before this frame's measurement can confirm it
     yields = (young_yield > 0) & active & ((last_s - born_s) < confirm_s)
@@ -291,6 +307,14 @@ def track_step(state: List[Tensor], time_s: Tensor, head_az: Tensor, weight: Ten
     ego = forget * ego + (1.0 - forget) * rejected.unsqueeze(-1) * head_meas * bins
     revive = (revive_s > 0) & ~active & (track_id > 0) & ((t - last_s) <= revive_s)
     accept = valid & (active | revive) & (expected >= gate)
+    # a rejected frame the live track expects holds it (support_s); the hold it must still
+    # be within is the one before this frame, the track's age as it was
+    young_hold = torch.minimum(young_hold_s, hold_s).to(dtype)
+    held = torch.where((last_s - born_s) >= confirm_s, hold_s.to(dtype), young_hold)
+    seen = torch.maximum(last_s, heard_s)
+    support = ((support_s > 0) & ~valid & active & (expected >= gate) & (w >= min_weight)
+               & ((t - last_s) <= support_s) & ((t - seen) <= held))
+    heard_s = torch.where(support, t, heard_s)
     # the pause before this frame, read before this frame's measurement is kept
     quiet = t - torch.maximum(last_s, cand_s[..., -1])
     after_pause = (pause_birth_s > 0) & (quiet >= pause_birth_s)
@@ -334,8 +358,9 @@ def track_step(state: List[Tensor], time_s: Tensor, head_az: Tensor, weight: Ten
     cand_s = torch.where(born.unsqueeze(-1), torch.full_like(cand_s, -1e9), cand_s)
     born_s = torch.where(born, t, born_s)
     confirmed = (last_s - born_s) >= confirm_s
-    hold = torch.where(confirmed, hold_s.to(dtype), torch.minimum(young_hold_s, hold_s).to(dtype))
-    active = (active | born | accept) & ((t - last_s) <= hold)
+    hold = torch.where(confirmed, hold_s.to(dtype), young_hold)
+    heard_s = torch.where(born, t, heard_s)
+    active = (active | born | accept) & ((t - torch.maximum(last_s, heard_s)) <= hold)
     az, std, p_front = track_summary(belief.sum(-2), grid, y)
     nan = torch.full_like(az, math.nan)
     unsure = active & (p_front > ambiguous) & (p_front < 1.0 - ambiguous)
@@ -346,7 +371,7 @@ def track_step(state: List[Tensor], time_s: Tensor, head_az: Tensor, weight: Ten
                        torch.where(active, p_front, torch.full_like(p_front, 0.5)),
                        active.to(dtype),
                        torch.where(unsure, turn_deg * side, torch.zeros_like(az))], -1)
-    return [belief, active, track_id, last_s, t, cand_head, cand_yaw, cand_s, ego, born_s], out
+    return [belief, active, track_id, last_s, t, cand_head, cand_yaw, cand_s, ego, born_s, heard_s], out
 
 
 #: The options' values when none is given (the :class:`~torchdoa.io.config.Params` defaults).
@@ -355,7 +380,7 @@ DEFAULT_OPTIONS = {"walk_deg_s": 12.0, "meas_std_deg": 8.0, "gate": 3.0, "birth_
                    "max_speed_deg_s": 0.0, "speed_tc_s": 2.0, "ego_tc_s": 30.0, "ego_suppress": 0.0,
                    "memory": 0.0, "weight_power": 1.0, "pause_birth_s": 0.0,
                    "keep_side": 0.0, "confirm_s": 0.0, "young_hold_s": 1.0, "coast_s": 0.0,
-                   "young_yield": 0.0, "revive_s": 0.0, "still_walk_deg_s": 0.0}
+                   "young_yield": 0.0, "revive_s": 0.0, "still_walk_deg_s": 0.0, "support_s": 0.0}
 
 
 def run_tracker(times: Tensor, head_az: Tensor, weight: Tensor, valid: Tensor, yaw: Tensor,

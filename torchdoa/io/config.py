@@ -126,6 +126,10 @@ class Params:
     # Where > 0: the belief keeps a still mode (speed 0) whose random walk is this, beside
     # the moving rows of track_walk_deg_s (0: off).
     track_still_walk_deg_s: float = 0.0
+    # Where > 0: a frame the selection rejected that the track expects holds it (as a
+    # measurement would, its belief unmoved) up to this many seconds after its last
+    # accepted measurement (0: off).
+    track_support_s: float = 0.0
     # The streaming module's chunks a frame's work is spread over (core/streaming.py): 1
     # all in the chunk that completes the frame; 2 its timing there and its selection in
     # the next chunk; 3 the tracker in the chunk after that. Each stage delays the rows
@@ -163,7 +167,7 @@ class Params:
         if not (math.isfinite(self.track_pause_birth_s) and self.track_pause_birth_s >= 0.0):
             raise ValueError(f"track_pause_birth_s must be >= 0 (0: off), got {self.track_pause_birth_s!r}")
         for name in ("track_confirm_s", "track_young_hold_s", "track_coast_s", "track_young_yield",
-                     "track_revive_s", "track_still_walk_deg_s"):
+                     "track_revive_s", "track_still_walk_deg_s", "track_support_s"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0.0):
                 raise ValueError(f"{name} must be a number >= 0, got {v!r}")

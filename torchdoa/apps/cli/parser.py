@@ -126,6 +126,10 @@ PARAM_FLAGS = {
                            "still mode whose random walk is this (deg per sqrt(s)) beside the moving "
                            "ones of --track-walk, so a talker standing still keeps the side a head "
                            "turn told (default 0: off)"),
+    "--track-support": ("track_support_s", float, "--track: where > 0, a frame the selection "
+                        "rejected that the track expects holds it, its belief unmoved, up to this "
+                        "many seconds after its last measurement (a talker whose frames pass "
+                        "sparsely, as under motor noise; default 0: off)"),
     "--track-keep-side": ("track_keep_side", float, "--track: in [0, 1), the share of a new "
                           "track's prior that keeps the old track's front/back odds (a talker "
                           "who moves between turns keeps the side a head turn told apart)"),
