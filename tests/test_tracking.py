@@ -366,13 +366,15 @@ torch.save(torch.stack(rows), {str(tmp_path / 'streamed.pt')!r})
     assert torch.allclose(streamed, offline, equal_nan=True)
 
 
-@pytest.mark.parametrize("config,stages", [(None, None), ("robot_track_silero.toml", None), (None, 3)])
-def test_exported_tracking_stream_gives_the_offline_rows_and_track(tmp_path, config, stages):
+@pytest.mark.parametrize("config,stages,support", [(None, None, 0.0), ("robot_track_silero.toml", None, 0.0),
+                                                  ("robot_track_silero.toml", None, 4.0), (None, 3, 0.0)])
+def test_exported_tracking_stream_gives_the_offline_rows_and_track(tmp_path, config, stages, support):
     """``torchdoa export --track`` (the defaults, the robot configuration with the
-    confidence and silero-vad gates and its three stages, and the defaults spread over
-    three chunks, ``--stream-stages 3``): loaded in a process that never imports torchdoa and fed 10
-    ms chunks, then flushed, its rows are the offline estimate's and its track rows the
-    offline tracker's."""
+    confidence and silero-vad gates and its three stages, with and without the hold of
+    the rejected frames silero calls speech, ``--track-support``, and the defaults spread
+    over three chunks, ``--stream-stages 3``): loaded in a process that never imports
+    torchdoa and fed 10 ms chunks, then flushed, its rows are the offline estimate's and
+    its track rows the offline tracker's."""
     from pathlib import Path
 
     from torchdoa.core.pipeline import Pipeline
@@ -389,6 +391,13 @@ def test_exported_tracking_stream_gives_the_offline_rows_and_track(tmp_path, con
         extra_args += ["--config", str(file)]
         params = load_params(file)
     params = params.replace(stream_stages=stages or params.stream_stages)
+    if support:
+        # a loose gate and every track young, so that silero's say changes the track of
+        # this short recording
+        extra_args += ["--track-support", str(support), "--track-gate", "0.3", "--track-confirm", "30",
+                       "--track-young-hold", "0.5", "--track-min-weight", "0"]
+        params = params.replace(track_support_s=support, track_gate=0.3, track_confirm_s=30.0,
+                                track_young_hold_s=0.5, track_min_weight=0.0)
     done = subprocess.run([sys.executable, "-m", "torchdoa", "export", "--track", "-o", str(path),
                            *extra_args], capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
@@ -421,6 +430,14 @@ torch.save((torch.cat(rows), torch.cat(tracks), meta["track_columns"]), {str(tmp
     offline = recording_track(track, rec, params)
     assert offline[:, 4].sum() > 0
     assert torch.allclose(tracks, offline, atol=1e-4, equal_nan=True)
+    if support:
+        # silero's say reached the tracker: it calls some frames speech and some not, and
+        # the hold it gates is not the ungated one
+        assert track.speech is not None and track.speech.any() and not track.speech.all()
+        from dataclasses import replace
+
+        ungated = recording_track(replace(track, speech=None), rec, params)
+        assert not torch.allclose(ungated, offline, equal_nan=True)
 
 
 def test_three_stages_give_the_same_rows_and_track_two_chunks_later():
@@ -962,3 +979,46 @@ def test_rejected_frames_the_track_expects_hold_it_up_to_the_support_time():
     p = replace(Params(), track_birth_count=2, track_hold_s=5.0, track_confirm_s=3.0,
                 track_young_hold_s=0.5, track_pause_birth_s=0.8, track_support_s=2.0)
     scripted_rows_and_bound(p, (t, meas, w, valid, yaw), on, "track_support_s")
+
+
+def test_only_rejected_frames_the_speech_detector_calls_speech_hold_the_track():
+    """A burst of a non-speech sound at -50 deg: two frames pass the selection (2.0 s),
+    and the sound goes on 1.5 s more, its frames rejected but pointing where it passed.
+    Without the detector's say every such frame holds the burst's track (``support_s``);
+    with it, the detector calls them no speech and the young track dies after its young
+    hold, as without support; a talker's rejected frames it calls speech still hold."""
+    n = 60
+    t = torch.arange(n, dtype=torch.float64) * DT
+    truth = torch.full((n,), -50.0, dtype=torch.float64)
+    truth[40:] = 30.0
+    valid = torch.zeros(n, dtype=torch.bool)
+    valid[[20, 21, 40, 41]] = True
+    t, meas, w, yaw = noisy_frames(truth, seed=5)
+    speech = torch.zeros(n, dtype=torch.bool)
+    speech[40:] = True  # the talker from 4.0 s
+    opts = dict(birth_count=2, hold_s=5.0, confirm_s=3.0, young_hold_s=0.5, pause_birth_s=0.8, support_s=2.0)
+    ungated = run_tracker(t, meas, w, valid, yaw, **opts)
+    gated = run_tracker(t, meas, w, valid, yaw, speech=speech, **opts)
+    plain = run_tracker(t, meas, w, valid, yaw, **{**opts, "support_s": 0.0})
+    # ungated, the burst's rejected frames hold its track to their end (3.5 s) and past
+    assert (ungated[21:36, 4] == 1).all()
+    # gated, it dies 0.5 s after its last frame (2.1 s), as without support
+    assert (gated[27:40, 4] == 0).all() and torch.equal(gated[:40, 4], plain[:40, 4])
+    # the talker's rejected frames, called speech, hold the talker's track to the end
+    assert (gated[41:, 4] == 1).all() and (plain[47:, 4] == 0).all()
+    assert err_deg(gated[41:, 0], 30.0).abs().max() < 5.0
+    # the scripted module takes the same say frame by frame
+    from dataclasses import replace
+
+    from torchdoa.core.tracking import TalkerTracker
+    from torchdoa.io.config import Params
+
+    p = replace(Params(), track_birth_count=2, track_hold_s=5.0, track_confirm_s=3.0,
+                track_young_hold_s=0.5, track_pause_birth_s=0.8, track_support_s=2.0)
+    m = torch.jit.script(TalkerTracker(p))
+    state = m.initial_state()
+    rows = []
+    for i in range(n):
+        o, state = m(t[i], meas[i], w[i], valid[i], yaw[i], state, speech[i])
+        rows.append(o)
+    assert torch.allclose(torch.stack(rows), gated, equal_nan=True)

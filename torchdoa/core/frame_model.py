@@ -27,7 +27,7 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 import torch
 from torch import Tensor, nn
 
-from ..functional.framing import FrameGeometry, check_finite, frame_signal, history_frames
+from ..functional.framing import FrameGeometry, check_finite, frame_signal, history_frames, num_frames
 from ..functional.itd import frame_spectra, frequency_band, lag_basis, max_lag, peak_lag
 from ..functional.voice import mono_mix
 from ..io.config import Params
@@ -92,6 +92,9 @@ class FrameModel(nn.Module):
                               or any(c.needs_spectra for c in s_classes))
         self.needs_history = any(c.needs_history for c in s_classes)
         self.stream_level = [bool(c.stream_level) for c in s_classes]
+        # the first selector's speech detector, the one the tracker reads (the pipeline's
+        # selection is the first's too)
+        self.detects_speech = bool(s_classes[0].detects_speech) if s_classes else False
         self.stateful = [bool(c.stateful) for c in w_classes]
         # Selectors whose rows hold the timing's own peak confidence (confidence_timing
         # "own"): their selection depends on the timing, computed with one timing at a
@@ -305,6 +308,23 @@ class FrameModel(nn.Module):
         """:meth:`sequence_ratio` of every selector (``hop`` default the model's)."""
         hop = self.hop if hop is None else hop
         return [self.sequence_ratio(i, r, hop) for i, r in enumerate(rows)]
+
+    def speech(self, starts: Tensor) -> Tensor:
+        """In a stream, the first selector's :meth:`~torchdoa.selectors.base.Selector.speech`
+        of the frames starting at ``starts`` ``(frames,)``: ``(frames,)`` bool, all true
+        without a detector."""
+        for i, s in enumerate(self.selectors):
+            if i == 0:
+                return s.speech(starts)
+        return torch.ones(starts.shape, dtype=torch.bool)
+
+    def offline_speech(self, audio: Tensor) -> Optional[Tensor]:
+        """The first selector's speech detector's say on every frame of ``(2, time)``
+        audio, ``(frames,)`` bool; None where it has no detector."""
+        if not self.detects_speech:
+            return None
+        frames = num_frames(audio.size(-1), self.frame_length, self.hop)
+        return self.selectors[0].offline_speech(audio, self.hop, frames)
 
     def offline(self, audio: Tensor, block: int = 0) -> Tuple[Tensor, Tensor, Tensor]:
         """``(..., 2, time)`` -> ``(timings, ..., frames)`` ITD in seconds,

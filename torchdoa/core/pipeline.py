@@ -36,6 +36,8 @@ class Track:
     ratio: Tensor
     good: Tensor
     confidence: Optional[Tensor] = None  # the ITD's peak_ratio; None where not computed
+    # the selector's speech detector's say (bool), kept or not; None without a detector
+    speech: Optional[Tensor] = None
     # more columns, each (frames,), written after the others (estimate --track's)
     extra: Dict[str, Tensor] = field(default_factory=dict)
 
@@ -147,7 +149,8 @@ class Pipeline:
         az = azimuth_from_itd(tau, p.ear_distance_m, p.c, p.head)
         good = select_frames(ratio, p.low, p.high)
         times = frame_times(tau.size(-1), self.frame_length, self.hop, self.sample_rate)
-        return Track(times, tau, az, ratio, good, confidences[0])
+        return Track(times, tau, az, ratio, good, confidences[0],
+                     speech=self.model.offline_speech(audio.to(self.dtype)))
 
     def evaluate(self, recordings: Sequence[Recording], lam: float = 0.5) -> Evaluation:
         """Metrics of METHOD.md per recording and the four weighted objectives."""

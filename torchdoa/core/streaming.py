@@ -104,6 +104,9 @@ class StreamingDOA(nn.Module):
         self.register_buffer("p_confidence", torch.zeros(0), persistent=False)
         self.register_buffer("p_carried", torch.zeros(0), persistent=False)
         self.register_buffer("p_has_previous", torch.zeros((), dtype=torch.bool), persistent=False)
+        # the selector's speech detector's say on the frames of the rows the last call
+        # returned (all true without a detector), for the tracker
+        self.register_buffer("row_speech", torch.zeros(0, dtype=torch.bool), persistent=False)
 
     @torch.jit.export
     def reset(self) -> None:
@@ -208,6 +211,7 @@ class StreamingDOA(nn.Module):
     def flush(self) -> Tensor:
         """The rows of the frames still waiting for their selection (``stream_stages >=
         2``: those the last chunk completed), ``(k, 6)``; call it at the end of a stream."""
+        self.row_speech = self.model.speech(self.p_starts)
         return self._finish_pending()
 
     def _check(self, chunk: Tensor) -> None:
@@ -223,6 +227,7 @@ class StreamingDOA(nn.Module):
         self._check(chunk)
         # Before this chunk reaches the selectors' stream state: the waiting frames read
         # what the chunk that completed them left there, as they would have then.
+        speech = [self.model.speech(self.p_starts)]
         waiting = self._finish_pending()
         if self.stream_level:
             for s in self.model.selectors:
@@ -255,6 +260,8 @@ class StreamingDOA(nn.Module):
             else:
                 rows, scores = self._rows(frames, history, starts, self.previous, self.counters)
                 self.previous.copy_(scores[k - 1])
+                speech.append(self.model.speech(starts))
+        self.row_speech = torch.cat(speech)
         self.tail.copy_(buf[:, n:])
         self.counters[0] += n
         self.counters[1] += k * self.hop

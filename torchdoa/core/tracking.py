@@ -12,7 +12,8 @@ from ..io.columns import AZIMUTH, CONFIDENCE, GOOD, TIME
 from ..io.config import Params
 
 __all__ = ["TalkerTracker", "ExportedTrackStep", "track_columns", "measurement_weight", "tracker_options",
-           "track_confidence_and_yaw", "track_confidence", "recording_yaw_deg", "track_reference",
+           "track_confidence_and_yaw", "track_confidence", "detected_speech", "recording_yaw_deg",
+           "track_reference",
            "score_recording_track",
            "save_tracker_program", "save_tracking_stream", "TRACK_COLUMNS", "STATE_NAMES"]
 
@@ -25,7 +26,8 @@ def measurement_weight(confidence: Tensor) -> Tensor:
 
 class TalkerTracker(nn.Module):
     """One talker's track, a frame at a time: ``forward(time_s, head_az, weight, valid,
-    yaw, state) -> (out, state)``, inputs ``(...)`` (s, rad, [0, 1], bool, rad),
+    yaw, state, speech=None) -> (out, state)``, inputs ``(...)`` (s, rad, [0, 1], bool,
+    rad; ``speech`` bool, the selector's speech detector's say, None for none),
     ``out`` ``(..., 6)`` in :data:`TRACK_COLUMNS` order. The options are ``params``' ``track_*``."""
 
     def __init__(self, params: Params = Params(), bins: int = 360):
@@ -43,11 +45,12 @@ class TalkerTracker(nn.Module):
         return initial_state([], self.bins, self.birth_count, self.speeds)
 
     def forward(self, time_s: Tensor, head_az: Tensor, weight: Tensor, valid: Tensor, yaw: Tensor,
-                state: List[Tensor]) -> Tuple[Tensor, List[Tensor]]:
+                state: List[Tensor], speech: Optional[Tensor] = None) -> Tuple[Tensor, List[Tensor]]:
         o = self.options
         state, out = track_step(state, time_s, head_az, weight, valid, yaw, self.grid,
                                 o[0], o[1], o[2], o[3], o[4], o[5], o[6], o[7], o[8], o[9], o[10], o[11],
-                                o[12], o[13], o[14], o[15], o[16], o[17], o[18], o[19], o[20], o[21])
+                                o[12], o[13], o[14], o[15], o[16], o[17], o[18], o[19], o[20], o[21],
+                                speech=speech)
         return out, state
 
 
@@ -68,9 +71,11 @@ def tracker_options(params: Params) -> Dict[str, Tensor]:
 
 
 def track_columns(times: Tensor, azimuth: Tensor, good: Tensor, confidence: Tensor,
-                  params: Params = Params(), yaw_deg: Optional[Tensor] = None) -> Tensor:
+                  params: Params = Params(), yaw_deg: Optional[Tensor] = None,
+                  speech: Optional[Tensor] = None) -> Tensor:
     """The tracker over one recording's frames (``(frames,)`` each: s, rad, bool, peak
-    ratio; the head's yaw in degrees at the frame times, 0 when not given):
+    ratio; the head's yaw in degrees at the frame times, 0 when not given; the
+    selector's speech detector's say, bool, None without one):
     ``(frames, 6)`` float64 in :data:`TRACK_COLUMNS` order."""
     tracker = TalkerTracker(params)
     yaw = torch.zeros_like(times, dtype=torch.float64) if yaw_deg is None else torch.deg2rad(yaw_deg.double())
@@ -79,7 +84,7 @@ def track_columns(times: Tensor, azimuth: Tensor, good: Tensor, confidence: Tens
     rows = []
     for i in range(times.numel()):
         out, state = tracker(times[i].double(), azimuth[i].double(), weight[i], good[i].bool(),
-                             yaw[i], state)
+                             yaw[i], state, None if speech is None else speech[i].bool())
         rows.append(out)
     if not rows:
         return torch.zeros(0, len(TRACK_COLUMNS), dtype=torch.float64)
@@ -92,6 +97,21 @@ def track_confidence_and_yaw(track, rec) -> Tuple[Tensor, Tensor]:
     where the track has none) and the head's yaw in degrees at the frame times (from
     ``rec``'s ``REC.yaw.csv``, 0 without one), each ``(frames,)``."""
     return track_confidence(track), recording_yaw_deg(rec, track.times)
+
+
+def detected_speech(rec, params: Params, frames: int) -> Optional[Tensor]:
+    """The speech detector's say on the first ``frames`` frames of ``rec``'s audio under
+    ``params``' selector and framing, as the pipeline's track holds it (``Track.speech``),
+    ``(frames,)`` bool; None where the selector has no detector."""
+    from ..selectors import get_selector
+
+    if not get_selector(params.voice).detects_speech:
+        return None
+    from .frame_model import FrameModel
+
+    # the detector alone: the timing is not read
+    model = FrameModel.from_params(params.replace(timing="phat"), rec.sample_rate)
+    return model.offline_speech(rec.audio.to(torch.float32))[:frames]
 
 
 def track_confidence(track) -> Tensor:
@@ -112,7 +132,7 @@ def recording_track(track, rec, params: Params = Params(), yaw_deg: Optional[Ten
     ``(frames,)`` is given: ``(frames, 6)``."""
     conf, rec_yaw = track_confidence_and_yaw(track, rec)
     return track_columns(track.times, track.azimuth, track.good, conf, params,
-                         rec_yaw if yaw_deg is None else yaw_deg)
+                         rec_yaw if yaw_deg is None else yaw_deg, track.speech)
 
 
 def track_reference(times: Tensor, rec) -> dict:
@@ -209,6 +229,7 @@ class TrackingDOA(nn.Module):
         # stream_stages 3: the stream's rows of the last call, tracked in the next, and the
         # yaw of the chunk that completed them; the yaw of the last call.
         self.register_buffer("p_rows", torch.zeros(0, self.stream.n_columns), persistent=False)
+        self.register_buffer("p_speech", torch.zeros(0, dtype=torch.bool), persistent=False)
         self.register_buffer("p_yaw", torch.zeros((), dtype=torch.float64), persistent=False)
         self.register_buffer("last_yaw", torch.zeros((), dtype=torch.float64), persistent=False)
 
@@ -226,18 +247,21 @@ class TrackingDOA(nn.Module):
         self.stream.reset()
         self._keep(self.tracker.initial_state())
         self.p_rows = torch.zeros(0, self.stream.n_columns)
+        self.p_speech = torch.zeros(0, dtype=torch.bool)
         self.p_yaw.zero_()
         self.last_yaw.zero_()
 
-    def _track(self, rows: Tensor, yaw: Tensor) -> Tensor:
+    def _track(self, rows: Tensor, yaw: Tensor, speech: Tensor) -> Tensor:
         """The tracker over ``(k, 6)`` stream rows, ``yaw`` the head's while the chunk
-        that completed them was recorded: ``(k, 6)`` track rows."""
+        that completed them was recorded, ``speech`` ``(k,)`` the selector's speech
+        detector's say on them: ``(k, 6)`` track rows."""
         state = self._state()
         out: List[Tensor] = []
         for i in range(rows.size(0)):
             r = rows[i].to(torch.float64)
             o, state = self.tracker(r[self.i_time], r[self.i_azimuth],
-                                    measurement_weight(r[self.i_confidence]), r[self.i_good] > 0, yaw, state)
+                                    measurement_weight(r[self.i_confidence]), r[self.i_good] > 0, yaw, state,
+                                    speech[i])
             out.append(o)
         self._keep(state)
         if len(out) == 0:
@@ -247,27 +271,31 @@ class TrackingDOA(nn.Module):
     def forward(self, chunk: Tensor, yaw: Tensor) -> Tuple[Tensor, Tensor]:
         y = yaw.to(torch.float64)
         rows = self.stream(chunk)
+        speech = self.stream.row_speech
         # With stream_stages >= 2 the stream's rows are of the frames the chunk before
         # completed, and the tracker reads the head's yaw of that chunk.
         row_yaw = self.last_yaw.clone() if self.stream.stages >= 2 else y
         self.last_yaw.copy_(y)
         if self.stream.stages >= 3:
             # The rows of the call before get their track now, these the next call.
-            done, done_yaw = self.p_rows, self.p_yaw.clone()
+            done, done_yaw, done_speech = self.p_rows, self.p_yaw.clone(), self.p_speech
             self.p_rows = rows
+            self.p_speech = speech
             self.p_yaw.copy_(row_yaw)
-            return done, self._track(done, done_yaw)
-        return rows, self._track(rows, row_yaw)
+            return done, self._track(done, done_yaw, done_speech)
+        return rows, self._track(rows, row_yaw, speech)
 
     @torch.jit.export
     def flush(self) -> Tuple[Tensor, Tensor]:
         """The rows and track rows still waiting (``stream_stages >= 2``); call it at the
         end of a stream."""
-        done, done_yaw = self.p_rows, self.p_yaw.clone()
+        done, done_yaw, done_speech = self.p_rows, self.p_yaw.clone(), self.p_speech
         self.p_rows = torch.zeros(0, self.stream.n_columns)
-        first = self._track(done, done_yaw)
+        self.p_speech = torch.zeros(0, dtype=torch.bool)
+        first = self._track(done, done_yaw, done_speech)
         rows = self.stream.flush()
-        return torch.cat([done, rows]), torch.cat([first, self._track(rows, self.last_yaw)])
+        last = self._track(rows, self.last_yaw, self.stream.row_speech)
+        return torch.cat([done, rows]), torch.cat([first, last])
 
 
 def save_tracking_stream(params: Params, path, sample_rate: int = 16000):

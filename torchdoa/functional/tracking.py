@@ -43,7 +43,7 @@ functions; the module in
 :mod:`torchdoa.core.tracking` carries the state for a stream and for TorchScript.
 """
 import math
-from typing import List, Tuple
+from typing import List, Optional, Tuple
 
 import torch
 from torch import Tensor
@@ -180,7 +180,8 @@ def track_step(state: List[Tensor], time_s: Tensor, head_az: Tensor, weight: Ten
                memory: Tensor, weight_power: Tensor, pause_birth_s: Tensor, keep_side: Tensor,
                confirm_s: Tensor, young_hold_s: Tensor, coast_s: Tensor, young_yield: Tensor,
                revive_s: Tensor, still_walk_deg_s: Tensor, support_s: Tensor, floor: float = 0.02,
-               ambiguous: float = 0.2, turn_deg: float = 20.0) -> Tuple[List[Tensor], Tensor]:
+               ambiguous: float = 0.2, turn_deg: float = 20.0,
+               speech: Optional[Tensor] = None) -> Tuple[List[Tensor], Tensor]:
     """One frame of the tracker.
 
     Args:
@@ -260,6 +261,10 @@ def track_step(state: List[Tensor], time_s: Tensor, head_az: Tensor, weight: Ten
             heard between them, where a foley burst that passed is not heard again. The
             bound keeps a noise fixed at the track's ITD (a fan behind a talker in front)
             from holding it for ever. 0 (the default): off.
+        speech: where given, ``(...)`` bool, the selector's speech detector's say on the
+            frame (e.g. silero-vad's, kept or not): only a rejected frame it calls speech
+            holds the track (``support_s``), so a non-speech sound that keeps pointing
+            where a burst of it passed the selection does not. None: every frame may.
 
     Returns:
         The new state, and ``(..., 6)`` outputs in :data:`TRACK_COLUMNS` order (degrees;
@@ -314,6 +319,8 @@ def track_step(state: List[Tensor], time_s: Tensor, head_az: Tensor, weight: Ten
     seen = torch.maximum(last_s, heard_s)
     support = ((support_s > 0) & ~valid & active & (expected >= gate) & (w >= min_weight)
                & ((t - last_s) <= support_s) & ((t - seen) <= held))
+    if speech is not None:
+        support = support & speech
     heard_s = torch.where(support, t, heard_s)
     # the pause before this frame, read before this frame's measurement is kept
     quiet = t - torch.maximum(last_s, cand_s[..., -1])
@@ -384,12 +391,14 @@ DEFAULT_OPTIONS = {"walk_deg_s": 12.0, "meas_std_deg": 8.0, "gate": 3.0, "birth_
 
 
 def run_tracker(times: Tensor, head_az: Tensor, weight: Tensor, valid: Tensor, yaw: Tensor,
-                bins: int = 360, birth_count: int = 3, speeds: int = 1, **options) -> Tensor:
-    """The tracker over whole sequences: inputs ``(..., frames)`` (rad, s), outputs
-    ``(..., frames, 6)`` in :data:`TRACK_COLUMNS` order, frame by frame as a stream
-    would give them. ``options``: any of :data:`TRACK_OPTIONS` (floats, or tensors that
-    broadcast against the batch ``(...)``: many parameter sets in one run), the others
-    at :data:`DEFAULT_OPTIONS`; and ``floor``, ``ambiguous``, ``turn_deg``."""
+                bins: int = 360, birth_count: int = 3, speeds: int = 1,
+                speech: Optional[Tensor] = None, **options) -> Tensor:
+    """The tracker over whole sequences: inputs ``(..., frames)`` (rad, s; ``speech``
+    bool or None, :func:`track_step`'s), outputs ``(..., frames, 6)`` in
+    :data:`TRACK_COLUMNS` order, frame by frame as a stream would give them.
+    ``options``: any of :data:`TRACK_OPTIONS` (floats, or tensors that broadcast against
+    the batch ``(...)``: many parameter sets in one run), the others at
+    :data:`DEFAULT_OPTIONS`; and ``floor``, ``ambiguous``, ``turn_deg``."""
     unknown = set(options) - set(TRACK_OPTIONS) - {"floor", "ambiguous", "turn_deg"}
     if unknown:
         raise TypeError(f"run_tracker: unknown options {sorted(unknown)}")
@@ -397,10 +406,12 @@ def run_tracker(times: Tensor, head_az: Tensor, weight: Tensor, valid: Tensor, y
     opts = [torch.as_tensor(options.get(k, DEFAULT_OPTIONS[k]), dtype=torch.float64) for k in TRACK_OPTIONS]
     batch = torch.broadcast_shapes(times.shape[:-1], *(o.shape for o in opts))
     inputs = [x.expand(batch + x.shape[-1:]) for x in (times, head_az, weight, valid, yaw)]
+    heard = None if speech is None else speech.bool().expand(batch + speech.shape[-1:])
     grid = bin_centres(bins)
     state = initial_state(list(batch), bins, birth_count, speeds)
     outs = []
     for i in range(times.shape[-1]):
-        state, out = track_step(state, *(x[..., i] for x in inputs), grid, *opts, **extra)
+        state, out = track_step(state, *(x[..., i] for x in inputs), grid, *opts, **extra,
+                                speech=None if heard is None else heard[..., i])
         outs.append(out)
     return torch.stack(outs, -2)

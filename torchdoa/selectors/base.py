@@ -31,7 +31,10 @@ class Selector(nn.Module):
     ``p > 0.5``); ``stream_level`` (the ratio comes from the whole stream, not from
     rows: :meth:`offline_ratio` and :meth:`observe`); ``needs_model`` (its
     ``__init__`` takes a ``model``, e.g. one trained in memory); ``options`` (names of the
-    ``Params`` fields passed to ``__init__`` as keywords).
+    ``Params`` fields passed to ``__init__`` as keywords); ``detects_speech`` (it holds a
+    speech detector whose say on every frame, kept or not, :meth:`speech` and
+    :meth:`offline_speech` give: the tracker holds a track through the frames it calls
+    speech).
     """
 
     name: str = ""
@@ -41,6 +44,7 @@ class Selector(nn.Module):
     probability: bool = False
     stream_level: bool = False
     needs_model: bool = False
+    detects_speech: bool = False
     options: Tuple[str, ...] = ()
 
     def __init__(self, geometry: FrameGeometry):
@@ -85,6 +89,17 @@ class Selector(nn.Module):
 
     def reset(self) -> None:
         """Forget the stream (a stream-level selector's state)."""
+
+    def speech(self, starts: Tensor) -> Tensor:
+        """In a stream, whether the selector's speech detector calls each frame that
+        starts at ``starts`` ``(frames,)`` speech, read as its ratio is (after the chunk
+        that completed the frames): ``(frames,)`` bool, all true without a detector."""
+        return torch.ones(starts.shape, dtype=torch.bool)
+
+    def offline_speech(self, audio: Tensor, hop: int, frames: int) -> Tensor:
+        """:meth:`speech` of the ``frames`` frames, ``hop`` apart, of ``(2, time)``
+        audio: ``(frames,)`` bool."""
+        return torch.ones(frames, dtype=torch.bool)
 
     def offline_ratio(self, audio: Tensor, hop: int, rows: Tensor) -> Tensor:
         """A stream-level selector's ratio of every frame, ``hop`` apart, of

@@ -104,6 +104,7 @@ class SileroGated(Selector):
 
     inner_class: Type[Selector] = Selector
     stream_level = True
+    detects_speech = True
     gate_options: Tuple[str, ...] = ("min_speech_probability",)
 
     def __init__(self, geometry: FrameGeometry, min_speech_probability: float = MIN_SPEECH_PROBABILITY,
@@ -137,6 +138,15 @@ class SileroGated(Selector):
     def offline_ratio(self, audio: Tensor, hop: int, rows: Tensor) -> Tensor:
         return self._gated(stream_start_ratio(self.inner, rows, hop),
                            self.vad_gate.offline_ratio(audio, hop, rows))
+
+    def speech(self, starts: Tensor) -> Tensor:
+        # the gate's own decision
+        p = self.vad_gate.ratio(torch.zeros(0), torch.zeros(0), torch.zeros((), dtype=torch.bool), starts)
+        return p > self.min_speech_probability
+
+    def offline_speech(self, audio: Tensor, hop: int, frames: int) -> Tensor:
+        p = self.vad_gate.offline_ratio(audio, hop, torch.zeros(0))[:frames]
+        return p > self.min_speech_probability
 
     @torch.jit.export
     def reset(self) -> None:

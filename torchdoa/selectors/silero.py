@@ -155,6 +155,7 @@ class SileroSelector(Selector):
     name = "silero"
     probability = True
     stream_level = True
+    detects_speech = True
 
     def __init__(self, geometry: FrameGeometry):
         super().__init__(geometry)
@@ -209,3 +210,11 @@ class SileroSelector(Selector):
               starts: Tensor) -> Tensor:
         return speech_probability_at(self.probs, self.first_chunk, self.chunk,
                                      self.frame_length, starts)
+
+    def speech(self, starts: Tensor) -> Tensor:
+        # silero's own decision, as the ratio's p > 0.5
+        return speech_probability_at(self.probs, self.first_chunk, self.chunk,
+                                     self.frame_length, starts) > 0.5
+
+    def offline_speech(self, audio: Tensor, hop: int, frames: int) -> Tensor:
+        return silero_ratio(audio, self.sample_rate, self.frame_length, hop)[:frames] > 0.5

@@ -192,15 +192,17 @@ def track_cost(metrics: dict, false_weight: float = 1.0, front_back_weight: floa
     return cost
 
 
-def _inputs(times, azimuth, confidence, ratio, recs):
+def _inputs(times, azimuth, confidence, ratio, recs, speech=None):
     """The recordings' frame inputs (per recording ``(frames,)`` times, azimuths,
-    confidences and ratios) padded to the longest, ``(recordings, frames)`` each; padded
-    frames have a NaN ratio, so no threshold selects them, and are never scored."""
+    confidences and ratios, and the speech detector's say or None) padded to the
+    longest, ``(recordings, frames)`` each; padded frames have a NaN ratio, so no
+    threshold selects them, and are never scored."""
     from ..core.tracking import measurement_weight, recording_yaw_deg
 
     n = max(int(t.numel()) for t in times)
-    rows = {k: [] for k in ("t", "az", "w", "ratio", "yaw")}
-    for tm, az, conf, rt, rec in zip(times, azimuth, confidence, ratio, recs, strict=True):
+    rows = {k: [] for k in ("t", "az", "w", "ratio", "yaw", "speech")}
+    speech = [None] * len(times) if speech is None else speech
+    for tm, az, conf, rt, rec, sp in zip(times, azimuth, confidence, ratio, recs, speech, strict=True):
         m = int(tm.numel())
         pad = n - m
         step = float(tm[1] - tm[0]) if m > 1 else 1.0
@@ -212,6 +214,8 @@ def _inputs(times, azimuth, confidence, ratio, recs):
         rows["w"].append(torch.cat([measurement_weight(conf), zeros]))
         rows["ratio"].append(torch.cat([rt.double(), zeros + math.nan]))
         rows["yaw"].append(torch.cat([yaw, yaw[-1:].expand(pad) if m else zeros]))
+        heard = torch.ones(m, dtype=torch.bool) if sp is None else sp.bool()
+        rows["speech"].append(torch.cat([heard, torch.zeros(pad, dtype=torch.bool)]))
     return {k: torch.stack(v) for k, v in rows.items()}
 
 
@@ -220,7 +224,8 @@ def _track_inputs(tracks, recs):
     from ..core.tracking import track_confidence
 
     return _inputs([tr.times for tr in tracks], [tr.azimuth for tr in tracks],
-                   [track_confidence(tr) for tr in tracks], [tr.ratio for tr in tracks], recs)
+                   [track_confidence(tr) for tr in tracks], [tr.ratio for tr in tracks], recs,
+                   [tr.speech for tr in tracks])
 
 
 def _groups(candidates: Sequence[Params], batch: int, by_framing: bool = True):
@@ -245,7 +250,7 @@ def _step_candidates(candidates: Sequence[Params], idx: List[int], x: Dict, vali
     opts = {k: torch.tensor([float(getattr(candidates[i], "track_" + k)) for i in idx],
                             dtype=torch.float64).unsqueeze(-1) for k in TRACK_OPTIONS}
     return run_tracker(x["t"], x["az"], x["w"], valid, x["yaw"], birth_count=birth,
-                       speeds=speeds, **opts)
+                       speeds=speeds, speech=x["speech"], **opts)
 
 
 def evaluate_candidates(candidates: Sequence[Params], recs, batch: int = 32,
@@ -295,11 +300,13 @@ def candidates_on_frames(candidates: Sequence[Params], recs, times: Sequence[tor
     estimated and selected (per recording ``(frames,)`` times, azimuths in rad, peak
     confidences and good flags; e.g. a fold's network and thresholds), ``[candidate]
     [recording]`` as :func:`evaluate_candidates`; the candidates' framings and
-    thresholds are not read."""
-    from ..core.tracking import score_recording_track, track_reference
+    thresholds are not read; the speech detector's say on the frames is their
+    selector's (:func:`~torchdoa.core.tracking.detected_speech`)."""
+    from ..core.tracking import detected_speech, score_recording_track, track_reference
 
     ratio = [torch.where(g.bool(), 1.0, math.nan).double() for g in good]
-    x = _inputs(times, azimuth, confidence, ratio, recs)
+    speech = [detected_speech(rec, candidates[0], t.numel()) for rec, t in zip(recs, times, strict=True)]
+    x = _inputs(times, azimuth, confidence, ratio, recs, speech)
     valid = (x["ratio"] == 1.0).unsqueeze(0)  # padded frames are NaN: never valid
     refs = [track_reference(t, rec) for t, rec in zip(times, recs, strict=True)]
     out: List[Optional[List[dict]]] = [None] * len(candidates)
