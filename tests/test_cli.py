@@ -134,3 +134,31 @@ def test_evaluate_against_a_baseline_gives_each_recordings_mae_difference(capsys
     assert main(["evaluate", "--baseline", str(bad)]) == 2
     err = capsys.readouterr().err
     assert str(bad) in err and "timingg" in err
+
+
+def test_a_config_leaves_out_the_ear_distance_only_where_it_came_from_the_dataset(tmp_path):
+    """``ear_distance_from_dataset``: true only when neither the config file nor
+    ``--ear-distance`` gives one and the dataset has one; ``save_params(omit=...)``
+    leaves the field out and ``load_params`` reads the default back."""
+    import argparse
+
+    from torchdoa.apps.cli.parser import ear_distance_from_dataset
+    from torchdoa.io.config import Params, load_params, save_params
+    from torchdoa.io.dataset import example_path, load_dataset
+
+    ds = load_dataset(example_path())
+    assert ds.ear_distance_m
+    with_d, without_d = tmp_path / "with.toml", tmp_path / "without.toml"
+    save_params(Params(ear_distance_m=0.2), with_d)
+    save_params(Params(ear_distance_m=0.2), without_d, omit=("ear_distance_m",))
+    assert "ear_distance_m" in with_d.read_text() and "ear_distance_m" not in without_d.read_text()
+    assert load_params(without_d).ear_distance_m == Params().ear_distance_m
+
+    def args(config=None, d=None):
+        return argparse.Namespace(config=config, ear_distance_m=d)
+
+    assert ear_distance_from_dataset(args(), ds)
+    assert ear_distance_from_dataset(args(without_d), ds)
+    assert not ear_distance_from_dataset(args(with_d), ds)
+    assert not ear_distance_from_dataset(args(None, 0.16), ds)
+    assert not ear_distance_from_dataset(args(), None)

@@ -405,12 +405,14 @@ def test_compare_write_config_fits_the_gate_on_every_recording(example, tmp_path
     assert (written.low, written.high, written.min_confidence) == pytest.approx((low, high, c))
     assert (written.timing, written.voice, written.confidence_timing) == ("scot", "srmr+confidence", "own")
     assert "Held out" in out.read_text()
+    # the ear distance was the dataset's: left out of the file, read back from the dataset
+    assert "ear_distance_m" not in out.read_text() and written.ear_distance_m == Params().ear_distance_m
     # The header's command gives the options that differ from the defaults, not the fits.
     command = out.read_text().splitlines()[0]
     assert "--step 0.5" in command and "--min-recall 0.5" in command and "--low" not in command
     assert main(["evaluate", "--config", str(out), "--split", "all", "--json"]) == 0
     got = json.loads(capsys.readouterr().out)
-    ref = Pipeline(written, recs[0].sample_rate).evaluate(recs)
+    ref = Pipeline(written.replace(ear_distance_m=example.ear_distance_m), recs[0].sample_rate).evaluate(recs)
     assert got["objectives"]["joint"] == pytest.approx(ref.objectives["joint"], rel=1e-9)
     assert main(["compare", "--weightings", "scot,phat", "--frames", "0.2",
                  "--write-config", str(out)]) != 0

@@ -212,6 +212,8 @@ def test_optimize_track_writes_a_config_that_evaluate_scores_the_same(tmp_path):
     with open(cfg, "rb") as f:
         written = tomllib.load(f)["params"]
     assert written["track"] is True
+    # the ear distance came from the dataset, so the file leaves it to the dataset it is used on
+    assert "ear_distance_m" not in written and "The ear distance is left out" in cfg.read_text()
     done = subprocess.run([sys.executable, "-m", "torchdoa", "evaluate", "--config", str(cfg), "--json"],
                           capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr

@@ -2,7 +2,7 @@
 import math
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
-from typing import Dict, List, Union
+from typing import Dict, List, Sequence, Union
 
 import tomli_w
 import tomllib
@@ -263,8 +263,12 @@ def load_params(path: Union[str, Path]) -> Params:
     return params_from_table(params_table(path), path)
 
 
-def save_params(params: Params, path: Union[str, Path], comment: str = "") -> None:
-    text = tomli_w.dumps({"params": params.to_dict()})
+def save_params(params: Params, path: Union[str, Path], comment: str = "",
+                omit: Sequence[str] = ()) -> None:
+    """``params`` as a TOML ``[params]`` table, ``comment`` above it as ``#`` lines;
+    the fields ``omit`` are left out (read back at their defaults, or, for the ear
+    distance, from the dataset)."""
+    text = tomli_w.dumps({"params": {k: v for k, v in params.to_dict().items() if k not in omit}})
     if comment:
         text = "".join(f"# {line}\n" for line in comment.splitlines()) + text
     Path(path).write_text(text)

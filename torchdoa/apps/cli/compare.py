@@ -4,7 +4,16 @@ import sys
 from pathlib import Path
 
 from ...io.config import params_from_table, params_table
-from .parser import OBJECTIVE_NAMES, extra_recordings, load_dataset_arg, number_list, resolve_params, say
+from .parser import (
+    OBJECTIVE_NAMES,
+    ear_distance_from_dataset,
+    ear_distance_note,
+    extra_recordings,
+    load_dataset_arg,
+    number_list,
+    resolve_params,
+    say,
+)
 
 NAME = "compare"
 HELP = "frame selectors side by side, leave-one-recording-out"
@@ -234,7 +243,7 @@ def _weightings(args, ds, base) -> int:
         print(f"wrote {plot_mae_differences(series, args.mae_baseline, args.plot)}", file=sys.stderr)
     if args.write_config:
         _write_config(args, recs, base.replace(timing=names[0], frame_s=frames[0]), rows[0],
-                      space, track_extra)
+                      space, track_extra, ear_distance_from_dataset(args, ds))
     return 0
 
 
@@ -276,7 +285,7 @@ def _option_flags(p) -> str:
     return "".join(out)
 
 
-def _write_config(args, recs, p, row, space=None, track_extra=()) -> None:
+def _write_config(args, recs, p, row, space=None, track_extra=(), dataset_ear_distance=False) -> None:
     import math
 
     from ...core.tracking import weighted_track_metrics
@@ -339,5 +348,6 @@ def _write_config(args, recs, p, row, space=None, track_extra=()) -> None:
         + " below are fitted on all of them by the same rule"
         + (" (the timing's own model file)." if trained else "."),
         *searched,
-    ]))
+        *([ear_distance_note(p.ear_distance_m)] if dataset_ear_distance else []),
+    ]), omit=("ear_distance_m",) if dataset_ear_distance else ())
     print(f"wrote {args.write_config}", file=sys.stderr)

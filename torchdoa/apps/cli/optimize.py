@@ -10,7 +10,14 @@ from ...io.reports import jsonable
 from ...selectors import get_selector
 from ...tuning.validation import ROBUST_MIN_RECALL, ROBUST_RANK, ROBUST_SMOOTH_PAIRS
 from ...weightings import get_weighting
-from .parser import OBJECTIVE_NAMES, extra_recordings, load_dataset_arg, resolve_params
+from .parser import (
+    OBJECTIVE_NAMES,
+    ear_distance_from_dataset,
+    ear_distance_note,
+    extra_recordings,
+    load_dataset_arg,
+    resolve_params,
+)
 
 NAME = "optimize"
 HELP = "grid or TPE search over Table 2, or gradient tuning"
@@ -620,9 +627,14 @@ def _track(args, recs, base, ds) -> int:
             "chosen": {recs[r].id: params_record(res.candidates[c]) | track_record(res.candidates[c])
                        for r, c in res.chosen.items()}}
     if args.write_config:
-        save_params(best, args.write_config, f"torchdoa optimize --method track: the best of "
-                                             f"{len(res.candidates)} candidates on all "
-                                             f"{len(recs)} recordings (in-sample)")
+        # the ear distance is not searched: the written file keeps the base's, or none
+        from_dataset = ear_distance_from_dataset(args, ds)
+        lines = [f"torchdoa optimize --method track: the best of {len(res.candidates)} candidates "
+                 f"on all {len(recs)} recordings (in-sample)"
+                 + (f", its other options those of {args.config}" if args.config else "") + "."]
+        save_params(best, args.write_config, "\n".join(lines + ([ear_distance_note(best.ear_distance_m)]
+                                                               if from_dataset else [])),
+                    omit=("ear_distance_m",) if from_dataset else ())
         print(f"wrote {args.write_config}", file=sys.stderr)
     if args.plots:
         from ...io.plots import plot_track_candidates

@@ -190,6 +190,21 @@ def resolve_params(args, dataset: Optional[Dataset] = None) -> Params:
     return Params.from_dict(data)
 
 
+def ear_distance_from_dataset(args, dataset: Optional[Dataset]) -> bool:
+    """Whether :func:`resolve_params` took the ear distance from ``dataset`` (neither the
+    ``--config`` file nor ``--ear-distance`` gives one): a config written from such a run
+    leaves it out, so that it stays the head's wherever the file is used."""
+    if getattr(args, "ear_distance_m", None) is not None or dataset is None or not dataset.ear_distance_m:
+        return False
+    return args.config is None or "ear_distance_m" not in params_table(args.config)
+
+
+def ear_distance_note(ear_distance_m: float) -> str:
+    """The written config's line for an ear distance left out (:func:`ear_distance_from_dataset`)."""
+    return (f"The ear distance is left out: it is the head's (this run used the dataset's, "
+            f"{ear_distance_m:g} m; --ear-distance, `torchdoa calibrate --write-config`).")
+
+
 def load_dataset_arg(args) -> Dataset:
     """The dataset a command names (``dataset``, ``--resample``), or the example."""
     path = args.dataset
