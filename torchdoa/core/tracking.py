@@ -347,7 +347,9 @@ def save_tracker_program(params: Params, path):
     (``torch.export.load(path).module()``) with ``torchdoa.json``: the inputs, the state's
     names, shapes and initial values' rule, and the track columns. It follows the pt2
     stream of ``torchdoa export --format pt2``: feed it each valid row's time, azimuth,
-    ``1 - 1 / confidence`` and good flag."""
+    ``1 - 1 / confidence`` and good flag. The pt2 stream has no speech detector (silero-vad
+    is TorchScript-only), so the program takes no speech say: with ``track_support_s``
+    every rejected frame the track expects may hold it."""
     import json
     from pathlib import Path
 
