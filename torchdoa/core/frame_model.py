@@ -313,6 +313,7 @@ class FrameModel(nn.Module):
         """In a stream, the first selector's :meth:`~torchdoa.selectors.base.Selector.speech`
         of the frames starting at ``starts`` ``(frames,)``: ``(frames,)`` bool, all true
         without a detector."""
+        # TorchScript calls a ModuleList's modules' methods only inside a loop over it
         for i, s in enumerate(self.selectors):
             if i == 0:
                 return s.speech(starts)

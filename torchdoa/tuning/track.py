@@ -299,9 +299,10 @@ def candidates_on_frames(candidates: Sequence[Params], recs, times: Sequence[tor
     """The track metrics of every candidate's tracker options on frames already
     estimated and selected (per recording ``(frames,)`` times, azimuths in rad, peak
     confidences and good flags; e.g. a fold's network and thresholds), ``[candidate]
-    [recording]`` as :func:`evaluate_candidates`; the candidates' framings and
-    thresholds are not read; the speech detector's say on the frames is their
-    selector's (:func:`~torchdoa.core.tracking.detected_speech`)."""
+    [recording]`` as :func:`evaluate_candidates`; the candidates' thresholds are not
+    read, and their framing and selector only for the speech detector's say on the
+    frames (:func:`~torchdoa.core.tracking.detected_speech` of the first candidate's,
+    which must be the frames' own)."""
     from ..core.tracking import detected_speech, score_recording_track, track_reference
 
     ratio = [torch.where(g.bool(), 1.0, math.nan).double() for g in good]
