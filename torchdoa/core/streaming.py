@@ -185,18 +185,21 @@ class StreamingDOA(nn.Module):
                             confidence], -1)
         return rows, self.model.frame_state(scores, [carried]).to(tau.dtype)
 
-    def _finish_pending(self) -> Tensor:
+    def _finish_pending(self) -> Tuple[Tensor, Tensor]:
         """The selection of the frames whose timing an earlier chunk computed
-        (``stream_stages >= 2``): their ``(k, 6)`` rows, ``(0, 6)`` when none wait."""
+        (``stream_stages >= 2``): their ``(k, 6)`` rows, ``(0, 6)`` when none wait, and
+        the selector's speech detector's say on them ``(k,)``, read as their selection
+        reads the stream."""
         k = self.p_starts.size(0)
         if k == 0:
-            return torch.zeros(0, self.n_columns)
+            return torch.zeros(0, self.n_columns), torch.zeros(0, dtype=torch.bool)
+        speech = self.model.speech(self.p_starts)
         rows, scores = self._selection(self.p_frames, self.p_history, self.p_starts, self.previous,
                                        self.p_has_previous, self.p_spectra, self.p_tau,
                                        self.p_confidence, self.p_carried)
         self.previous.copy_(scores[k - 1])
         self._clear_pending()
-        return rows
+        return rows, speech
 
     def _clear_pending(self) -> None:
         self.p_frames = torch.zeros(0, 2, self.frame_length)
@@ -211,8 +214,9 @@ class StreamingDOA(nn.Module):
     def flush(self) -> Tensor:
         """The rows of the frames still waiting for their selection (``stream_stages >=
         2``: those the last chunk completed), ``(k, 6)``; call it at the end of a stream."""
-        self.row_speech = self.model.speech(self.p_starts)
-        return self._finish_pending()
+        rows, speech = self._finish_pending()
+        self.row_speech = speech
+        return rows
 
     def _check(self, chunk: Tensor) -> None:
         if chunk.dim() != 2 or chunk.size(0) != 2 or chunk.size(1) < 1:
@@ -227,8 +231,8 @@ class StreamingDOA(nn.Module):
         self._check(chunk)
         # Before this chunk reaches the selectors' stream state: the waiting frames read
         # what the chunk that completed them left there, as they would have then.
-        speech = [self.model.speech(self.p_starts)]
-        waiting = self._finish_pending()
+        waiting, waiting_speech = self._finish_pending()
+        speech = [waiting_speech]
         if self.stream_level:
             for s in self.model.selectors:
                 s.observe(chunk)

@@ -165,6 +165,14 @@ def _agree(head: Tensor, yaw: Tensor, times: Tensor, now_s: Tensor, window_s: Te
     return (close & recent).all(-1)
 
 
+def _hold(last_s: Tensor, born_s: Tensor, confirm_s: Tensor, hold_s: Tensor, young_hold_s: Tensor,
+          dtype: torch.dtype) -> Tensor:
+    """How long a track is held after its last measurement: ``hold_s`` once it is
+    confirmed (followed for ``confirm_s``), ``min(young_hold_s, hold_s)`` before."""
+    return torch.where((last_s - born_s) >= confirm_s, hold_s.to(dtype),
+                       torch.minimum(young_hold_s, hold_s).to(dtype))
+
+
 #: The tracker's searched options, in the order :func:`track_step` takes them after
 #: ``grid``, with their :class:`~torchdoa.io.config.Params` fields (``track_`` + name).
 TRACK_OPTIONS = ["walk_deg_s", "meas_std_deg", "gate", "birth_window_s", "birth_gate_deg",
@@ -314,8 +322,7 @@ def track_step(state: List[Tensor], time_s: Tensor, head_az: Tensor, weight: Ten
     accept = valid & (active | revive) & (expected >= gate)
     # a rejected frame the live track expects holds it (support_s); the hold it must still
     # be within is the one before this frame, the track's age as it was
-    young_hold = torch.minimum(young_hold_s, hold_s).to(dtype)
-    held = torch.where((last_s - born_s) >= confirm_s, hold_s.to(dtype), young_hold)
+    held = _hold(last_s, born_s, confirm_s, hold_s, young_hold_s, dtype)
     seen = torch.maximum(last_s, heard_s)
     support = ((support_s > 0) & ~valid & active & (expected >= gate) & (w >= min_weight)
                & ((t - last_s) <= support_s) & ((t - seen) <= held))
@@ -364,9 +371,8 @@ def track_step(state: List[Tensor], time_s: Tensor, head_az: Tensor, weight: Ten
     last_s = torch.where(born, t, last_s)
     cand_s = torch.where(born.unsqueeze(-1), torch.full_like(cand_s, -1e9), cand_s)
     born_s = torch.where(born, t, born_s)
-    confirmed = (last_s - born_s) >= confirm_s
-    hold = torch.where(confirmed, hold_s.to(dtype), young_hold)
-    heard_s = torch.where(born, t, heard_s)
+    hold = _hold(last_s, born_s, confirm_s, hold_s, young_hold_s, dtype)
+    # a new track's last_s is now, past any heard_s before it, so the max needs no reset
     active = (active | born | accept) & ((t - torch.maximum(last_s, heard_s)) <= hold)
     az, std, p_front = track_summary(belief.sum(-2), grid, y)
     nan = torch.full_like(az, math.nan)

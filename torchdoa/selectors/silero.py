@@ -212,9 +212,8 @@ class SileroSelector(Selector):
                                      self.frame_length, starts)
 
     def speech(self, starts: Tensor) -> Tensor:
-        # silero's own decision, as the ratio's p > 0.5
-        return speech_probability_at(self.probs, self.first_chunk, self.chunk,
-                                     self.frame_length, starts) > 0.5
+        # silero's own decision, as the ratio's p > 0.5 (the ratio reads the stream alone)
+        return self.ratio(torch.zeros(0), torch.zeros(0), torch.zeros((), dtype=torch.bool), starts) > 0.5
 
     def offline_speech(self, audio: Tensor, hop: int, frames: int) -> Tensor:
-        return silero_ratio(audio, self.sample_rate, self.frame_length, hop)[:frames] > 0.5
+        return self.offline_ratio(audio, hop, torch.zeros(0))[:frames] > 0.5
