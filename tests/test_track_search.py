@@ -35,17 +35,19 @@ def test_batched_options_equal_one_run_per_parameter_set():
                  speed_tc_s=0.5, pause_birth_s=0.15, keep_side=0.5),
             dict(walk_deg_s=12.0, min_weight=0.9, birth_window_s=0.5, birth_gate_deg=5.0,
                  max_speed_deg_s=20.0, confirm_s=2.0, young_hold_s=0.3, coast_s=0.4, young_yield=1.0,
-                 revive_s=1.0, still_walk_deg_s=3.0)]
+                 revive_s=1.0, still_walk_deg_s=3.0, axis_reflect=1.0)]
     keys = sorted({k for s in sets for k in s})
     from torchdoa.functional.tracking import DEFAULT_OPTIONS
 
     batched = {k: torch.tensor([s.get(k, DEFAULT_OPTIONS[k]) for s in sets]).unsqueeze(-1) for k in keys}
+    # the second stream's head turns, so the reflection at the axis has a side to keep
+    yaws = torch.stack([yaw, torch.linspace(0.0, 0.8, t.numel(), dtype=torch.float64)])
     out = run_tracker(t.expand(2, -1), az.expand(2, -1), w.expand(2, -1), ok.expand(2, -1),
-                      yaw.expand(2, -1), speeds=9, **batched)
+                      yaws, speeds=9, **batched)
     assert out.shape == (3, 2, t.numel(), 6)
     for i, s in enumerate(sets):
-        alone = run_tracker(t, az, w, ok, yaw, speeds=9, **s)
         for r in range(2):
+            alone = run_tracker(t, az, w, ok, yaws[r], speeds=9, **s)
             assert torch.allclose(out[i, r], alone, equal_nan=True)
     # the sets differ, so the test compares something
     assert not torch.allclose(out[0, 0], out[1, 0], equal_nan=True)

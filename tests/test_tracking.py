@@ -485,7 +485,8 @@ def test_three_stages_give_the_same_rows_and_track_two_chunks_later():
 
 def test_pt2_tracker_step_loads_without_torchdoa_and_gives_the_offline_track(tmp_path):
     """``torchdoa export --track --format pt2`` (the constant-velocity model on, births
-    after a pause, the side kept, young tracks, revival and support): the per-frame
+    after a pause, the side kept, young tracks, revival, support and the reflection at
+    the axis, which changes nothing at yaw 0 but which the program always runs): the per-frame
     program, with its state built from ``torchdoa.json`` alone in a process that never
     imports torchdoa, reproduces the offline tracker over a recording."""
     from dataclasses import replace
@@ -499,14 +500,15 @@ def test_pt2_tracker_step_loads_without_torchdoa_and_gives_the_offline_track(tmp
     plain = replace(Params(), track_max_speed_deg_s=30.0, track_walk_deg_s=6.0)
     params = replace(plain, track_pause_birth_s=1.0, track_keep_side=0.5, track_confirm_s=2.0,
                      track_young_hold_s=0.5, track_coast_s=0.5, track_young_yield=1.0,
-                     track_revive_s=1.0, track_still_walk_deg_s=2.0, track_support_s=1.5)
+                     track_revive_s=1.0, track_still_walk_deg_s=2.0, track_support_s=1.5,
+                     track_axis_reflect=1.0)
     path = tmp_path / "track.pt2"
     done = subprocess.run([sys.executable, "-m", "torchdoa", "export", "--track", "--format", "pt2",
                            "--track-max-speed", "30", "--track-walk", "6", "--track-pause-birth", "1",
                            "--track-keep-side", "0.5", "--track-confirm", "2",
                            "--track-young-hold", "0.5", "--track-coast", "0.5", "--track-young-yield", "1",
                            "--track-revive", "1", "--track-still-walk", "2", "--track-support", "1.5",
-                           "-o", str(path)],
+                           "--track-axis-reflect", "1", "-o", str(path)],
                           capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
     track = Pipeline(params).estimate(rec.audio)
@@ -863,6 +865,111 @@ def test_a_still_mode_keeps_the_side_a_head_turn_told():
                 track_still_walk_deg_s=3.0)
     assert belief_speeds(p) == 2 and belief_speeds(replace(p, track_still_walk_deg_s=0.0)) == 1
     scripted_rows_and_bound(p, (t, meas, w, valid, yaw), on, "track_still_walk_deg_s")
+
+
+def test_mirror_bins_against_the_mirrored_density():
+    """``mirror_bins`` reads a smooth belief at ``2 yaw + pi - theta``: the density
+    written down there, within linear interpolation's error between bins, and exactly a
+    permutation of the bins at yaw 0 (bin ``k`` from bin ``179 - k`` of 360)."""
+    from torchdoa.functional.tracking import bin_centres, mirror_bins
+
+    grid = bin_centres(360)
+
+    def density(theta):
+        return torch.exp(5.0 * torch.cos(theta - 0.7)) + 0.5 * torch.exp(3.0 * torch.cos(theta + 2.0))
+
+    belief = torch.stack([density(grid), density(grid + 1.0)])  # two rows
+    for yaw in (0.3, -1.234, 2.9):
+        got = mirror_bins(belief, torch.tensor(yaw, dtype=torch.float64))
+        want = torch.stack([density(2 * yaw + math.pi - grid), density(2 * yaw + math.pi - grid + 1.0)])
+        assert (got - want).abs().max() < 1e-3 * want.max()
+    at_zero = mirror_bins(belief, torch.zeros((), dtype=torch.float64))
+    assert torch.equal(at_zero, belief[:, 179 - torch.arange(360)])
+    # batched yaws, one per stream
+    yaws = torch.tensor([0.0, 0.3], dtype=torch.float64)
+    both = mirror_bins(belief.expand(2, 2, 360), yaws)
+    assert torch.equal(both[0], at_zero)
+    assert torch.allclose(both[1], mirror_bins(belief, yaws[1]))
+
+
+def test_axis_reflect_keeps_the_side_a_head_turn_told():
+    """A talker behind the head at -149 deg (world); the head turns to -42 deg (3.0-3.6
+    s, frames throughout), after which the talker sits at -107 deg relative to the
+    head, 17 deg behind the axis, read at -73, one frame in 0.8 s for 19 s. With the
+    random walk alone, and with speeds, the belief the turn put behind the head leaks
+    across the axis between the sparse frames and ``p_front`` climbs back towards 0.5
+    (above 0.3 by the end); with ``axis_reflect`` 1 it stays behind the head (below
+    0.02) and on the talker. With the head still it changes nothing: a walker at 20
+    deg/s who crosses the axis gives the same rows either way. Scripted too."""
+    n = 230
+    t = torch.arange(n, dtype=torch.float64) * DT
+    yaw_deg = torch.where(t < 3.0, torch.zeros_like(t),
+                          torch.where(t < 3.6, -70.0 * (t - 3.0), torch.full_like(t, -42.0)))
+    g = torch.Generator().manual_seed(4)
+    meas = frontal(-149.0 - yaw_deg + 2.0 * torch.randn(n, generator=g, dtype=torch.float64))
+    valid = (t < 4.0) | (torch.arange(n) % 8 == 0)
+    w = torch.full((n,), 0.8, dtype=torch.float64)
+    yaw = torch.deg2rad(yaw_deg)
+    after = t >= 4.0
+    for opts in (dict(speeds=1), dict(speeds=9, max_speed_deg_s=30.0)):
+        off = run_tracker(t, meas, w, valid, yaw, hold_s=5.0, **opts)
+        on = run_tracker(t, meas, w, valid, yaw, hold_s=5.0, axis_reflect=1.0, **opts)
+        assert off[-1, 3] > 0.3
+        assert on[:, 2].max() == 1 and on[after, 3].max() < 0.02
+        assert err_deg(on[after, 0], -107.0).abs().max() < 8.0
+    # the head still: a walker from -60 deg at 20 deg/s, across the axis at 7.5 s
+    truth = -60.0 + 20.0 * t.clamp(max=10.0)
+    walk = frontal(truth + 2.0 * torch.randn(n, generator=g, dtype=torch.float64))
+    still = torch.zeros(n, dtype=torch.float64)
+    everywhere = torch.ones(n, dtype=torch.bool)
+    opts = dict(speeds=9, max_speed_deg_s=30.0)
+    plain = run_tracker(t, walk, w, everywhere, still, **opts)
+    kept = run_tracker(t, walk, w, everywhere, still, axis_reflect=1.0, **opts)
+    assert torch.allclose(kept, plain, atol=1e-9, equal_nan=True)
+    from dataclasses import replace
+
+    from torchdoa.io.config import Params
+
+    p = replace(Params(), track_birth_count=3, track_hold_s=5.0, track_min_weight=0.3,
+                track_axis_reflect=1.0)
+    scripted_rows_and_bound(p, (t, meas, w, valid, yaw),
+                            run_tracker(t, meas, w, valid, yaw, hold_s=5.0, axis_reflect=1.0),
+                            "track_axis_reflect")
+    with pytest.raises(ValueError, match="track_axis_reflect"):
+        replace(Params(), track_axis_reflect=1.5)
+
+
+def test_the_pt2_tracker_reflects_at_the_axis_as_offline_while_the_head_turns(tmp_path):
+    """The ``torch.export`` tracker program (which always takes the reflecting
+    prediction, as it cannot branch on data) equals the offline tracker with speeds and
+    ``axis_reflect`` over the head-turn stream of the test above, yaw input and all."""
+    from dataclasses import replace
+
+    from torchdoa.core.tracking import save_tracker_program
+    from torchdoa.io.config import Params
+
+    n = 80
+    t = torch.arange(n, dtype=torch.float64) * DT
+    yaw_deg = torch.where(t < 3.0, torch.zeros_like(t),
+                          torch.where(t < 3.6, -70.0 * (t - 3.0), torch.full_like(t, -42.0)))
+    g = torch.Generator().manual_seed(4)
+    meas = frontal(-149.0 - yaw_deg + 2.0 * torch.randn(n, generator=g, dtype=torch.float64))
+    valid = (t < 4.0) | (torch.arange(n) % 8 == 0)
+    w = torch.full((n,), 0.8, dtype=torch.float64)
+    yaw = torch.deg2rad(yaw_deg)
+    p = replace(Params(), track_birth_count=3, track_hold_s=5.0, track_min_weight=0.3,
+                track_max_speed_deg_s=30.0, track_axis_reflect=0.7)
+    path = save_tracker_program(p, tmp_path / "track.pt2")
+    m = torch.export.load(str(path)).module()
+    from torchdoa.core.tracking import TalkerTracker
+
+    state = TalkerTracker(p).initial_state()
+    rows = []
+    for i in range(n):
+        out, *state = m(t[i], meas[i], w[i], valid[i], yaw[i], *state)
+        rows.append(out)
+    want = run_tracker(t, meas, w, valid, yaw, hold_s=5.0, speeds=9, max_speed_deg_s=30.0, axis_reflect=0.7)
+    assert torch.allclose(torch.stack(rows), want, equal_nan=True)
 
 
 def test_track_figure_draws_p_front_beside_the_labels_side_and_the_yaw(tmp_path):

@@ -77,17 +77,63 @@ def both_hypotheses(grid: Tensor, head_az: Tensor, yaw: Tensor, kappa: Tensor) -
                   + von_mises(grid, wrap_angle(mirror_azimuth(head_az) + yaw), kappa))
 
 
-def predict(belief: Tensor, sigma: Tensor, shift: Tensor) -> Tensor:
+def spread(belief: Tensor, sigma: Tensor, shift: Tensor) -> Tensor:
     """Circular convolution of ``belief (..., speeds, bins)`` with a wrapped Gaussian of
     standard deviation ``sigma (..., speeds)`` rad (each row's random walk over ``dt``) centred at
     ``shift (..., speeds)`` rad (each speed's motion over ``dt``), by FFT: the shift is a
-    phase ramp, so it is exact for any fraction of a bin."""
+    phase ramp, so it is exact for any fraction of a bin. Linear, not clamped or
+    normalised: ``(..., speeds, bins)``."""
     bins = belief.shape[-1]
     k = torch.fft.rfftfreq(bins, 1.0 / bins, dtype=belief.dtype)
     # characteristic function of the wrapped normal at integer frequencies
     gain = torch.exp(-0.5 * (k * sigma.unsqueeze(-1)) ** 2)
     phase = torch.polar(gain, -k * shift.unsqueeze(-1))
-    out = torch.fft.irfft(torch.fft.rfft(belief, dim=-1) * phase, bins, dim=-1)
+    return torch.fft.irfft(torch.fft.rfft(belief, dim=-1) * phase, bins, dim=-1)
+
+
+def predict(belief: Tensor, sigma: Tensor, shift: Tensor) -> Tensor:
+    """:func:`spread`, clamped at 0 and normalised to sum 1 over ``(speeds, bins)``:
+    the belief one interval on, ``(..., speeds, bins)``."""
+    out = spread(belief, sigma, shift).clamp(min=0.0)
+    return out / out.sum((-2, -1), keepdim=True).clamp(min=1e-300)
+
+
+def mirror_bins(belief: Tensor, yaw: Tensor) -> Tensor:
+    """The belief ``(..., rows, bins)`` over world azimuth mirrored about the interaural
+    axis of a head at yaw ``yaw (...)`` rad (broadcast against the belief's ``(...)``):
+    world azimuth ``theta`` goes to ``2 yaw + pi - theta``, the direction with the same
+    ITD (:func:`~torchdoa.functional.metrics.mirror_azimuth` in the head frame). On the
+    grid of :func:`bin_centres` bin ``k`` takes bin ``s - k``, ``s = 2 yaw / step + bins /
+    2 - 1``, read by linear interpolation where ``s`` falls between bins (exact at yaw
+    0): ``(..., rows, bins)``."""
+    bins = belief.shape[-1]
+    s = 2.0 * yaw.to(belief.dtype) * (bins / (2 * math.pi)) + 0.5 * bins - 1.0
+    base = torch.floor(s)
+    frac = (s - base).unsqueeze(-1).unsqueeze(-1)
+    lo = torch.remainder(base.to(torch.long).unsqueeze(-1) - torch.arange(bins), bins)
+    lo = lo.unsqueeze(-2).expand(belief.shape)
+    hi = torch.remainder(lo + 1, bins)
+    return (1.0 - frac) * belief.gather(-1, lo) + frac * belief.gather(-1, hi)
+
+
+def predict_within_sides(belief: Tensor, sigma: Tensor, shift: Tensor, yaw: Tensor, grid: Tensor,
+                         reflect: Tensor, flip_rows: Tensor) -> Tensor:
+    """:func:`predict` with the share ``reflect (...)`` of the belief that would cross the
+    interaural axis of the head at yaw ``yaw (...)`` rad kept on its side instead: what
+    each side's part of ``belief (..., speeds, bins)`` spreads across the axis is
+    mirrored back (:func:`mirror_bins`), its speed reversed (the rows reversed, where
+    ``flip_rows (...)``: the speeds of :func:`speed_grid` are symmetric), so a belief
+    that is the same on both sides, as it is while the head never turns, moves exactly
+    as :func:`predict` moves it, and one a head turn made lopsided stays so:
+    ``(..., speeds, bins)``."""
+    in_front = front_bins(grid, yaw).to(belief.dtype).unsqueeze(-2)
+    out = spread(belief, sigma, shift)
+    from_front = spread(belief * in_front, sigma, shift)
+    from_back = out - from_front
+    crossed = from_front * (1.0 - in_front) + from_back * in_front
+    mirrored = mirror_bins(crossed, yaw)
+    mirrored = torch.where(flip_rows.unsqueeze(-1).unsqueeze(-1), mirrored.flip(-2), mirrored)
+    out = out + reflect.unsqueeze(-1).unsqueeze(-1) * (mirrored - crossed)
     out = out.clamp(min=0.0)
     return out / out.sum((-2, -1), keepdim=True).clamp(min=1e-300)
 
@@ -178,7 +224,7 @@ def _hold(last_s: Tensor, born_s: Tensor, confirm_s: Tensor, hold_s: Tensor, you
 TRACK_OPTIONS = ["walk_deg_s", "meas_std_deg", "gate", "birth_window_s", "birth_gate_deg",
                  "min_weight", "hold_s", "max_speed_deg_s", "speed_tc_s", "ego_tc_s", "ego_suppress",
                  "memory", "weight_power", "pause_birth_s", "keep_side", "confirm_s", "young_hold_s",
-                 "coast_s", "young_yield", "revive_s", "still_walk_deg_s", "support_s"]
+                 "coast_s", "young_yield", "revive_s", "still_walk_deg_s", "support_s", "axis_reflect"]
 
 
 def track_step(state: List[Tensor], time_s: Tensor, head_az: Tensor, weight: Tensor, valid: Tensor,
@@ -187,7 +233,8 @@ def track_step(state: List[Tensor], time_s: Tensor, head_az: Tensor, weight: Ten
                max_speed_deg_s: Tensor, speed_tc_s: Tensor, ego_tc_s: Tensor, ego_suppress: Tensor,
                memory: Tensor, weight_power: Tensor, pause_birth_s: Tensor, keep_side: Tensor,
                confirm_s: Tensor, young_hold_s: Tensor, coast_s: Tensor, young_yield: Tensor,
-               revive_s: Tensor, still_walk_deg_s: Tensor, support_s: Tensor, floor: float = 0.02,
+               revive_s: Tensor, still_walk_deg_s: Tensor, support_s: Tensor, axis_reflect: Tensor,
+               floor: float = 0.02,
                ambiguous: float = 0.2, turn_deg: float = 20.0,
                speech: Optional[Tensor] = None) -> Tuple[List[Tensor], Tensor]:
     """One frame of the tracker.
@@ -269,6 +316,16 @@ def track_step(state: List[Tensor], time_s: Tensor, head_az: Tensor, weight: Ten
             heard between them, where a foley burst that passed is not heard again. The
             bound keeps a noise fixed at the track's ITD (a fan behind a talker in front)
             from holding it for ever. 0 (the default): off.
+            ``axis_reflect``: in ``[0, 1]``, the share of the belief that the motion model
+            would carry across the interaural axis (the head's +-90 degrees at this frame's
+            yaw) which it keeps on its own side instead, mirrored back with its speed
+            reversed (:func:`predict_within_sides`). With the head still, a path that
+            crosses the axis and its mirror that turns back there give the same ITD at
+            every frame, so no frame tells them apart; 0 lets the random walk and the
+            speeds decide, which carries the front-back odds a head turn told across the
+            axis within seconds where a talker stands near it; 1 keeps them until another
+            turn tells them again. A belief the same on both sides (a head that never
+            turned) moves the same either way. 0 (the default): off.
         speech: where given, ``(...)`` bool, the selector's speech detector's say on the
             frame (e.g. silero-vad's, kept or not): only a rejected frame it calls speech
             holds the track (``support_s``), so a non-speech sound that keeps pointing
@@ -301,7 +358,14 @@ def track_step(state: List[Tensor], time_s: Tensor, head_az: Tensor, weight: Ten
     still_row = (torch.arange(speeds) == speeds // 2) & (still_walk_deg_s > 0).unsqueeze(-1)
     walk = torch.where(still_row, (torch.deg2rad(still_walk_deg_s.to(dtype)) * root).unsqueeze(-1),
                        (torch.deg2rad(walk_deg_s.to(dtype)) * root).unsqueeze(-1))
-    belief = predict(belief, walk, velocity * moving.unsqueeze(-1))
+    shift = velocity * moving.unsqueeze(-1)
+    reflect = axis_reflect.to(dtype).clamp(0.0, 1.0)
+    # the second and third spread only where some parameter set reflects (under
+    # torch.export, which cannot branch on data, always: the same result)
+    if torch.compiler.is_compiling() or bool((reflect > 0).any()):
+        belief = predict_within_sides(belief, walk, shift, y, grid, reflect, max_speed_deg_s > 0)
+    else:
+        belief = predict(belief, walk, shift)
     if speeds > 1:
         keep = torch.exp(-dt / speed_tc_s).unsqueeze(-1).unsqueeze(-1)
         belief = keep * belief + (1.0 - keep) * belief.mean(-2, keepdim=True)
@@ -393,7 +457,8 @@ DEFAULT_OPTIONS = {"walk_deg_s": 12.0, "meas_std_deg": 8.0, "gate": 3.0, "birth_
                    "max_speed_deg_s": 0.0, "speed_tc_s": 2.0, "ego_tc_s": 30.0, "ego_suppress": 0.0,
                    "memory": 0.0, "weight_power": 1.0, "pause_birth_s": 0.0,
                    "keep_side": 0.0, "confirm_s": 0.0, "young_hold_s": 1.0, "coast_s": 0.0,
-                   "young_yield": 0.0, "revive_s": 0.0, "still_walk_deg_s": 0.0, "support_s": 0.0}
+                   "young_yield": 0.0, "revive_s": 0.0, "still_walk_deg_s": 0.0, "support_s": 0.0,
+                   "axis_reflect": 0.0}
 
 
 def run_tracker(times: Tensor, head_az: Tensor, weight: Tensor, valid: Tensor, yaw: Tensor,

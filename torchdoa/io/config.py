@@ -130,6 +130,10 @@ class Params:
     # measurement would, its belief unmoved) up to this many seconds after its last
     # accepted measurement (0: off).
     track_support_s: float = 0.0
+    # In [0, 1]: the share of the belief the motion model would carry across the
+    # interaural axis that it keeps on its side instead, so the front-back odds a head
+    # turn told last until the next turn (0: off).
+    track_axis_reflect: float = 0.0
     # The streaming module's chunks a frame's work is spread over (core/streaming.py): 1
     # all in the chunk that completes the frame; 2 its timing there and its selection in
     # the next chunk; 3 the tracker in the chunk after that. Each stage delays the rows
@@ -175,6 +179,8 @@ class Params:
             raise ValueError(f"stream_stages must be 1, 2 or 3, got {self.stream_stages!r}")
         if not 0.0 <= self.track_keep_side < 1.0:
             raise ValueError(f"track_keep_side must be in [0, 1), got {self.track_keep_side!r}")
+        if not 0.0 <= self.track_axis_reflect <= 1.0:
+            raise ValueError(f"track_axis_reflect must be in [0, 1], got {self.track_axis_reflect!r}")
         if not 0.0 <= self.track_memory < 1.0:
             raise ValueError(f"track_memory must be in [0, 1), got {self.track_memory!r}")
         if not 0.0 <= self.track_ego_suppress <= 1.0:

@@ -130,6 +130,10 @@ PARAM_FLAGS = {
                         "rejected that the track expects holds it, its belief unmoved, up to this "
                         "many seconds after its last measurement (a talker whose frames pass "
                         "sparsely, as under motor noise; default 0: off)"),
+    "--track-axis-reflect": ("track_axis_reflect", float, "--track: in [0, 1], the share of the "
+                             "belief the motion model would carry across the interaural axis that "
+                             "it keeps on its side (the front/back odds a head turn told last until "
+                             "the next turn; default 0: off)"),
     "--track-keep-side": ("track_keep_side", float, "--track: in [0, 1), the share of a new "
                           "track's prior that keeps the old track's front/back odds (a talker "
                           "who moves between turns keeps the side a head turn told apart)"),
