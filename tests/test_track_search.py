@@ -138,6 +138,20 @@ def test_the_search_draws_the_selector_and_scores_each_with_its_own_frames():
                 assert (math.isnan(v) and math.isnan(m[k])) or m[k] == pytest.approx(v, abs=1e-9)
 
 
+def test_one_candidate_is_the_base_alone():
+    """``--candidates 1`` scores the config's own tracker: the base and nothing drawn
+    (torch's Sobol engine refuses a draw of 0, which this used to ask for); 0 is refused."""
+    from torchdoa.io.config import Params
+    from torchdoa.tuning.track import DEFAULT_SPACE, sample_candidates
+
+    base = Params(ear_distance_m=0.18, track_walk_deg_s=7.0)
+    assert sample_candidates(DEFAULT_SPACE, 1, base) == [base]
+    two = sample_candidates(DEFAULT_SPACE, 2, base)
+    assert two[0] == base and two[1] != base
+    with pytest.raises(ValueError, match="at least one candidate"):
+        sample_candidates(DEFAULT_SPACE, 0, base)
+
+
 @pytest.mark.parametrize("false_weight,front_back_weight,extra",
                          [(1.0, 0.0, False), (4.0, 0.0, False), (1.0, 3.0, True)])
 def test_each_fold_takes_the_candidate_best_on_its_training_recordings(false_weight, front_back_weight,

@@ -155,7 +155,8 @@ def sample_candidates(space: TrackSpace, n: int, base: Params, seed: int = 0) ->
                              f"{v} decides p > 0.5: leave them out")
     names = sorted(space.ranges)
     engine = torch.quasirandom.SobolEngine(len(names) + 5 + bool(space.voice), scramble=True, seed=seed)
-    u = engine.draw(max(n - 1, 0), dtype=torch.float64).tolist()
+    # SobolEngine.draw(0) raises (torch 2.14), so one candidate, the base alone, draws none
+    u = engine.draw(n - 1, dtype=torch.float64).tolist() if n > 1 else []
     out = [base]
     for row in u:
         values = {"track_" + name: _draw(space.ranges[name], row[j]) for j, name in enumerate(names)}
