@@ -238,6 +238,37 @@ def test_optimize_track_writes_a_config_that_evaluate_scores_the_same(tmp_path):
         assert ev["track"][key] == pytest.approx(value, abs=1e-9), key
 
 
+def test_optimize_track_with_train_extra_reports_the_cost_it_minimises(tmp_path):
+    """With --train-extra the choice is made on the dataset's recordings and the extra
+    ones together: the report's ``track_cost_with_extra`` is that weighted cost,
+    recomputed here from the per-recording metrics it reports (the dataset's and the
+    extra's, each with its weight), and the choice's is at most the --config's (its
+    first candidate)."""
+    from torchdoa.io.dataset import example_path, load_dataset
+    from torchdoa.tuning.track import track_cost
+
+    run = [sys.executable, "-m", "torchdoa", "optimize", "--method", "track", "--candidates", "4",
+           "--validate", "none", "--front-back-weight", "1", "--train-extra", str(example_path()),
+           "--no-progress", "--json"]
+    done = subprocess.run(run, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr
+    report = json.loads(done.stdout)
+    recs = load_dataset(example_path()).recordings
+    weights = {r.id: r.weight for r in recs}
+    def numbers(m):  # the JSON writes NaN as "nan"
+        return {k: float(v) for k, v in m.items()}
+
+    rows = [(weights[i], numbers(m)) for part in ("in_sample", "train_extra")
+            for i, m in report[part]["recordings"].items()]
+    want = sum(w * track_cost(m, 1.0, 1.0) for w, m in rows) / sum(w for w, _ in rows)
+    assert report["best"]["track_cost_with_extra"] == pytest.approx(want, abs=1e-12)
+    assert report["best"]["track_cost_with_extra"] <= report["base"]["track_cost_with_extra"] + 1e-12
+    # the dataset's own cost, beside it, counts its recordings alone
+    own = [(weights[i], numbers(m)) for i, m in report["in_sample"]["recordings"].items()]
+    assert report["best"]["track_cost"] == pytest.approx(
+        sum(w * track_cost(m, 1.0, 1.0) for w, m in own) / sum(w for w, _ in own), abs=1e-12)
+
+
 def test_the_functional_defaults_are_the_params_defaults():
     # functional/ cannot import io/, so run_tracker keeps its own copy of the defaults
     from torchdoa.functional.tracking import DEFAULT_OPTIONS, TRACK_OPTIONS

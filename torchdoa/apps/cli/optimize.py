@@ -618,6 +618,12 @@ def _track(args, recs, base, ds) -> int:
         ex = res.in_sample()[n:]
         report["train_extra"] = {"track": weighted_track_metrics(ex, [r.weight for r in extra]),
                                  "recordings": {r.id: m for r, m in zip(extra, ex, strict=True)}}
+        # the cost the choice minimises counts the extra recordings too; the track_cost
+        # beside it counts the dataset's alone, so the base can read lower there
+        w_all = weights + [r.weight for r in extra]
+        every = range(len(w_all))
+        report["best"]["track_cost_with_extra"] = weighted_cost(res.in_sample(), w_all, every, fw, bw)
+        report["base"]["track_cost_with_extra"] = weighted_cost(res.metrics[0], w_all, every, fw, bw)
     if folds:
         report["validation"] = {
             "scheme": args.validate or "auto", "folds": [[recs[i].id for i in f] for f in folds],
@@ -670,6 +676,10 @@ def _track(args, recs, base, ds) -> int:
     base_cost = report["base"]["track_cost"]
     print(f"track_cost: --config's {base_cost:.3f}, chosen in-sample {report['best']['track_cost']:.3f}"
           + (f", held out {report['validation']['held_out']['track_cost']:.3f}" if folds else ""))
+    if extra:
+        print(f"track_cost with the --train-extra recordings (what the choice minimises): --config's "
+              f"{report['base']['track_cost_with_extra']:.3f}, chosen "
+              f"{report['best']['track_cost_with_extra']:.3f}")
     return 0
 
 
