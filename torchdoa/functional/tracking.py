@@ -360,8 +360,8 @@ def track_step(state: List[Tensor], time_s: Tensor, head_az: Tensor, weight: Ten
                        (torch.deg2rad(walk_deg_s.to(dtype)) * root).unsqueeze(-1))
     shift = velocity * moving.unsqueeze(-1)
     reflect = axis_reflect.to(dtype).clamp(0.0, 1.0)
-    # the second and third spread only where some parameter set reflects (under
-    # torch.export, which cannot branch on data, always: the same result)
+    # the second spread only where some parameter set reflects (under torch.export,
+    # which cannot branch on data, always: R = 0 gives the same result)
     if torch.compiler.is_compiling() or bool((reflect > 0).any()):
         belief = predict_within_sides(belief, walk, shift, y, grid, reflect, max_speed_deg_s > 0)
     else:
