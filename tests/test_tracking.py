@@ -820,6 +820,19 @@ def test_a_dropped_young_track_revives_on_a_frame_it_expects():
     scripted_rows_and_bound(p, (t, meas, w, valid, yaw), on, "track_revive_s")
 
 
+def turn_away_from_a_talker_behind(n):
+    """``n`` frames every ``DT`` of a talker standing at -149 deg (world) while the head
+    turns from 0 to -42 deg at 3.0-3.6 s: the times, the yaw (deg), the frontal readings
+    with 2 deg of noise, and the generator that drew them (seed 4), for a test's further
+    draws."""
+    t = torch.arange(n, dtype=torch.float64) * DT
+    yaw_deg = torch.where(t < 3.0, torch.zeros_like(t),
+                          torch.where(t < 3.6, -70.0 * (t - 3.0), torch.full_like(t, -42.0)))
+    g = torch.Generator().manual_seed(4)
+    meas = frontal(-149.0 - yaw_deg + 2.0 * torch.randn(n, generator=g, dtype=torch.float64))
+    return t, yaw_deg, meas, g
+
+
 def test_a_still_mode_keeps_the_side_a_head_turn_told():
     """A talker standing behind the head at -149 deg (world); the head turns to -42 deg
     (3.0-3.6 s, no frames during it), after which the talker sits at -107 deg, 17 deg
@@ -831,11 +844,7 @@ def test_a_still_mode_keeps_the_side_a_head_turn_told():
     stays there for the 8 s of identical frames. A walker at 20 deg/s with the head still
     is followed within 6 deg either way (the moving row follows). Scripted too."""
     n = 120
-    t = torch.arange(n, dtype=torch.float64) * DT
-    yaw_deg = torch.where(t < 3.0, torch.zeros_like(t),
-                          torch.where(t < 3.6, -70.0 * (t - 3.0), torch.full_like(t, -42.0)))
-    g = torch.Generator().manual_seed(4)
-    meas = frontal(-149.0 - yaw_deg + 2.0 * torch.randn(n, generator=g, dtype=torch.float64))
+    t, yaw_deg, meas, g = turn_away_from_a_talker_behind(n)
     valid = (t < 3.0) | (t >= 3.8)
     w = torch.full((n,), 0.8, dtype=torch.float64)
     yaw = torch.deg2rad(yaw_deg)
@@ -902,11 +911,7 @@ def test_axis_reflect_keeps_the_side_a_head_turn_told():
     0.02) and on the talker. With the head still it changes nothing: a walker at 20
     deg/s who crosses the axis gives the same rows either way. Scripted too."""
     n = 230
-    t = torch.arange(n, dtype=torch.float64) * DT
-    yaw_deg = torch.where(t < 3.0, torch.zeros_like(t),
-                          torch.where(t < 3.6, -70.0 * (t - 3.0), torch.full_like(t, -42.0)))
-    g = torch.Generator().manual_seed(4)
-    meas = frontal(-149.0 - yaw_deg + 2.0 * torch.randn(n, generator=g, dtype=torch.float64))
+    t, yaw_deg, meas, g = turn_away_from_a_talker_behind(n)
     valid = (t < 4.0) | (torch.arange(n) % 8 == 0)
     w = torch.full((n,), 0.8, dtype=torch.float64)
     yaw = torch.deg2rad(yaw_deg)
@@ -949,11 +954,7 @@ def test_the_pt2_tracker_reflects_at_the_axis_as_offline_while_the_head_turns(tm
     from torchdoa.io.config import Params
 
     n = 80
-    t = torch.arange(n, dtype=torch.float64) * DT
-    yaw_deg = torch.where(t < 3.0, torch.zeros_like(t),
-                          torch.where(t < 3.6, -70.0 * (t - 3.0), torch.full_like(t, -42.0)))
-    g = torch.Generator().manual_seed(4)
-    meas = frontal(-149.0 - yaw_deg + 2.0 * torch.randn(n, generator=g, dtype=torch.float64))
+    t, yaw_deg, meas, g = turn_away_from_a_talker_behind(n)
     valid = (t < 4.0) | (torch.arange(n) % 8 == 0)
     w = torch.full((n,), 0.8, dtype=torch.float64)
     yaw = torch.deg2rad(yaw_deg)
