@@ -901,6 +901,41 @@ def test_mirror_bins_against_the_mirrored_density():
     assert torch.allclose(both[1], mirror_bins(belief, yaws[1]))
 
 
+def test_the_reflection_keeps_each_sides_mass_at_any_yaw():
+    """The exact reflection at the axis moves no belief from one side to the other: with
+    ``reflect`` 1 each side's mass after the prediction is the mass before it, with 0 it
+    is :func:`predict`'s, and with 0.5 halfway, at yaws on the half-bin lattice (where
+    the mirror is a permutation of bins) and off it (34.4 deg puts the axis inside a bin,
+    where the interpolated mirror alone leaked 1.4 % of the belief per step). A belief
+    the same on both sides at yaw 0 moves as :func:`predict` moves it."""
+    from torchdoa.functional.tracking import bin_centres, front_bins, predict, predict_within_sides, von_mises
+
+    grid = bin_centres(360)
+    sigma = torch.full((9,), 0.13, dtype=torch.float64)
+    shift = torch.linspace(-0.1, 0.1, 9, dtype=torch.float64)
+    kappa = torch.tensor(1.0 / math.radians(8.0) ** 2, dtype=torch.float64)
+    for yaw_deg in (0.0, 35.0, 34.4, -12.3, 171.7):
+        yaw = torch.tensor(math.radians(yaw_deg), dtype=torch.float64)
+        front = front_bins(grid, yaw).to(torch.float64)
+        for off_axis in (-10.0, 0.0, 4.0):
+            centre = torch.tensor(math.radians(yaw_deg + 90.0 + off_axis), dtype=torch.float64)
+            rows = torch.rand(9, 1, generator=torch.Generator().manual_seed(3), dtype=torch.float64)
+            belief = rows * von_mises(grid, centre, kappa)
+            belief = belief / belief.sum()
+            before = float((belief * front).sum())
+            plain = float((predict(belief, sigma, shift) * front).sum())
+            for reflect in (0.0, 0.5, 1.0):
+                out = predict_within_sides(belief, sigma, shift, yaw, grid,
+                                           torch.tensor(reflect, dtype=torch.float64), torch.tensor(True))
+                assert abs(float(out.sum()) - 1.0) < 1e-12
+                assert abs(float((out * front).sum()) - (reflect * before + (1 - reflect) * plain)) < 1e-12
+    symmetric = von_mises(grid, torch.tensor(math.pi / 2), kappa).expand(9, 360) / 9.0
+    kept = predict_within_sides(symmetric, sigma, torch.zeros(9, dtype=torch.float64),
+                                torch.zeros((), dtype=torch.float64), grid,
+                                torch.tensor(1.0, dtype=torch.float64), torch.tensor(True))
+    assert torch.allclose(kept, predict(symmetric, sigma, torch.zeros(9, dtype=torch.float64)), atol=1e-15)
+
+
 def test_axis_reflect_keeps_the_side_a_head_turn_told():
     """A talker behind the head at -149 deg (world); the head turns to -42 deg (3.0-3.6
     s, frames throughout), after which the talker sits at -107 deg relative to the

@@ -133,8 +133,20 @@ def predict_within_sides(belief: Tensor, sigma: Tensor, shift: Tensor, yaw: Tens
     crossed = from_front * (1.0 - in_front) + from_back * in_front
     mirrored = mirror_bins(crossed, yaw)
     mirrored = torch.where(flip_rows.unsqueeze(-1).unsqueeze(-1), mirrored.flip(-2), mirrored)
-    out = out + reflect.unsqueeze(-1).unsqueeze(-1) * (mirrored - crossed)
-    out = out.clamp(min=0.0)
+    r = reflect.unsqueeze(-1).unsqueeze(-1)
+    kept_front = ((1.0 - r) * (out * in_front).sum((-2, -1), keepdim=True)
+                  + r * (belief * in_front).sum((-2, -1), keepdim=True))
+    out = (out + r * (mirrored - crossed)).clamp(min=0.0)
+    # Where the axis falls inside a bin (a yaw that is not a whole number of half bins)
+    # the interpolated mirror puts part of the bin next to the axis on the wrong side, a
+    # leak of about a percent of the belief per step from one side to the other: each
+    # side is scaled to the mass the exact reflection keeps there.
+    total = out.sum((-2, -1), keepdim=True).clamp(min=1e-300)
+    front = (out * in_front).sum((-2, -1), keepdim=True)
+    want_front = kept_front * total / belief.sum((-2, -1), keepdim=True).clamp(min=1e-300)
+    scale = torch.where(in_front > 0, want_front / front.clamp(min=1e-300),
+                        (total - want_front) / (total - front).clamp(min=1e-300))
+    out = out * scale
     return out / out.sum((-2, -1), keepdim=True).clamp(min=1e-300)
 
 
