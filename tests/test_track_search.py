@@ -243,17 +243,20 @@ def test_optimize_track_with_train_extra_reports_the_cost_it_minimises(tmp_path)
     ones together: the report's ``track_cost_with_extra`` is that weighted cost,
     recomputed here from the per-recording metrics it reports (the dataset's and the
     extra's, each with its weight), and the choice's is at most the --config's (its
-    first candidate)."""
+    first candidate). The written config's header names both."""
     from torchdoa.io.dataset import example_path, load_dataset
     from torchdoa.tuning.track import track_cost
 
     run = [sys.executable, "-m", "torchdoa", "optimize", "--method", "track", "--candidates", "4",
            "--validate", "none", "--front-back-weight", "1", "--train-extra", str(example_path()),
-           "--no-progress", "--json"]
+           "--no-progress", "--json", "--write-config", str(tmp_path / "t.toml")]
     done = subprocess.run(run, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr
     report = json.loads(done.stdout)
     recs = load_dataset(example_path()).recordings
+    # the written file says what the choice was made on
+    assert f"on all {len(recs)} recordings and the {len(recs)} of --train-extra (in-sample)" in \
+        (tmp_path / "t.toml").read_text()
     weights = {r.id: r.weight for r in recs}
     def numbers(m):  # the JSON writes NaN as "nan"
         return {k: float(v) for k, v in m.items()}

@@ -636,7 +636,8 @@ def _track(args, recs, base, ds) -> int:
         # the ear distance is not searched: the written file keeps the base's, or none
         from_dataset = ear_distance_from_dataset(args, ds)
         lines = [f"torchdoa optimize --method track: the best of {len(res.candidates)} candidates "
-                 f"on all {len(recs)} recordings (in-sample)"
+                 f"on all {len(recs)} recordings"
+                 + (f" and the {len(extra)} of --train-extra" if extra else "") + " (in-sample)"
                  + (f", its other options those of {args.config}" if args.config else "") + "."]
         save_params(best, args.write_config, "\n".join(lines + ([ear_distance_note(best.ear_distance_m)]
                                                                if from_dataset else [])),
