@@ -3,6 +3,7 @@ constant-velocity model, and ``optimize --method track``: each fold's choice aga
 brute-force recount through the single-stream module."""
 import json
 import math
+import shutil
 import subprocess
 import sys
 from dataclasses import replace
@@ -243,25 +244,32 @@ def test_optimize_track_with_train_extra_reports_the_cost_it_minimises(tmp_path)
     ones together: the report's ``track_cost_with_extra`` is that weighted cost,
     recomputed here from the per-recording metrics it reports (the dataset's and the
     extra's, each with its weight), and the choice's is at most the --config's (its
-    first candidate). The written config's header names both."""
+    first candidate). The written config's header names both, and extra sets that share
+    their ids (as simulated scene sets do) report every recording, keyed by its set."""
     from torchdoa.io.dataset import example_path, load_dataset
     from torchdoa.tuning.track import track_cost
 
+    # two extra sets with the same ids, as simulated scene sets have
+    copy = tmp_path / "copy"
+    shutil.copytree(example_path(), copy)
     run = [sys.executable, "-m", "torchdoa", "optimize", "--method", "track", "--candidates", "4",
            "--validate", "none", "--front-back-weight", "1", "--train-extra", str(example_path()),
-           "--no-progress", "--json", "--write-config", str(tmp_path / "t.toml")]
+           "--train-extra", str(copy), "--no-progress", "--json", "--write-config", str(tmp_path / "t.toml")]
     done = subprocess.run(run, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr
     report = json.loads(done.stdout)
     recs = load_dataset(example_path()).recordings
     # the written file says what the choice was made on
-    assert f"on all {len(recs)} recordings and the {len(recs)} of --train-extra (in-sample)" in \
+    assert f"on all {len(recs)} recordings and the {2 * len(recs)} of --train-extra (in-sample)" in \
         (tmp_path / "t.toml").read_text()
+    # each extra recording reported once, under its set's path
+    assert sorted(report["train_extra"]["recordings"]) == sorted(
+        f"{d}/{r.id}" for d in (example_path(), copy) for r in recs)
     weights = {r.id: r.weight for r in recs}
     def numbers(m):  # the JSON writes NaN as "nan"
         return {k: float(v) for k, v in m.items()}
 
-    rows = [(weights[i], numbers(m)) for part in ("in_sample", "train_extra")
+    rows = [(weights[i.rsplit("/", 1)[-1]], numbers(m)) for part in ("in_sample", "train_extra")
             for i, m in report[part]["recordings"].items()]
     want = sum(w * track_cost(m, 1.0, 1.0) for w, m in rows) / sum(w for w, _ in rows)
     assert report["best"]["track_cost_with_extra"] == pytest.approx(want, abs=1e-12)

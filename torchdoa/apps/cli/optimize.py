@@ -589,7 +589,8 @@ def _track(args, recs, base, ds) -> int:
                         ("--front-back-weight", args.front_back_weight)):
         if not value >= 0:
             raise ValueError(f"{flag} must be >= 0, got {value}")
-    extra = extra_recordings(args.train_extra, ds, "--train-extra")
+    extra_keys: list = []
+    extra = extra_recordings(args.train_extra, ds, "--train-extra", sources=extra_keys)
     fw, bw = args.false_weight, args.front_back_weight
     res = track_search(recs, base, space, args.candidates, folds, args.seed,
                        progress=not args.no_progress, false_weight=fw, front_back_weight=bw, extra=extra)
@@ -617,7 +618,7 @@ def _track(args, recs, base, ds) -> int:
         # training only: what the choice on all does on them is in-sample too
         ex = res.in_sample()[n:]
         report["train_extra"] = {"track": weighted_track_metrics(ex, [r.weight for r in extra]),
-                                 "recordings": {r.id: m for r, m in zip(extra, ex, strict=True)}}
+                                 "recordings": dict(zip(extra_keys, ex, strict=True))}
         # the cost the choice minimises counts the extra recordings too; the track_cost
         # beside it counts the dataset's alone, so the base can read lower there
         w_all = weights + [r.weight for r in extra]

@@ -218,13 +218,16 @@ def load_dataset_arg(args) -> Dataset:
     return load_dataset(path, resample_to=args.resample)
 
 
-def extra_recordings(paths, ds: Dataset, flag: str) -> list:
+def extra_recordings(paths, ds: Dataset, flag: str, sources: Optional[list] = None) -> list:
     """Every recording of the datasets ``paths`` names (``flag``'s values, e.g. scenes of
-    ``torchdoa simulate``), at ``ds``'s sample rate."""
+    ``torchdoa simulate``), at ``ds``'s sample rate. Where ``sources`` is a list, each
+    recording's ``path/id`` is appended to it: simulated sets share their ids."""
     recs = []
     for path in paths or []:
         extra = load_dataset(path, resample_to=ds.sample_rate)
         recs.extend(extra.recordings)
+        if sources is not None:
+            sources.extend(f"{path}/{r.id}" for r in extra.recordings)
     if recs and not any(len(r.labels) for r in recs):
         raise ValueError(f"{flag}: the datasets have no labelled speech")
     return recs
