@@ -280,6 +280,58 @@ def test_optimize_track_with_train_extra_reports_the_cost_it_minimises(tmp_path)
         sum(w * track_cost(m, 1.0, 1.0) for w, m in own) / sum(w for w, _ in own), abs=1e-12)
 
 
+def subset_copy(src, dst, ids):
+    """The dataset ``src`` with only the recordings ``ids``, written to ``dst``: another
+    set, whose choice on its own differs from the whole's."""
+    shutil.copytree(src, dst)
+    meta = json.loads((Path(dst) / "dataset.json").read_text())
+    meta["recordings"] = [r for r in meta["recordings"] if r["id"] in ids]
+    (Path(dst) / "dataset.json").write_text(json.dumps(meta))
+
+
+def test_optimize_track_validate_sets_holds_out_each_set(tmp_path):
+    """``--validate sets``: each set (the dataset, each --train-extra) is scored under the
+    choice made on the others. Two one-recording sets of the example (r01, r03; what is
+    chosen on r03 costs r01 0.61 where the choice on both costs it 0.10), recomputed by
+    hand for the dataset's fold: the search on the other set alone (the same candidates:
+    the same base and seed) writes its choice, and that config scored on the dataset
+    (``--candidates 1``) gives the fold's held-out cost. Sets that are not different are
+    refused."""
+    from torchdoa.io.dataset import example_path
+
+    home, other = tmp_path / "r01", tmp_path / "r03"
+    subset_copy(example_path(), home, {"r01"})
+    subset_copy(example_path(), other, {"r03"})
+    common = [sys.executable, "-m", "torchdoa", "optimize", "--method", "track", "--front-back-weight", "1",
+              "--no-progress", "--json", "--candidates"]
+
+    def run(*args):
+        done = subprocess.run(common + list(args), capture_output=True, text=True, timeout=600)
+        assert done.returncode == 0, done.stderr
+        return json.loads(done.stdout)
+
+    report = run("6", str(home), "--train-extra", str(other), "--validate", "sets")
+    v = report["validation"]
+    assert v["scheme"] == "sets" and v["folds"] == [str(home), str(other)]
+    assert [s["recordings"] for s in v["sets"]] == [1, 1]
+    assert sorted(v["held_out"]["recordings"]) == sorted(["r01", f"{other}/r03"])
+    chosen = str(tmp_path / "c.toml")
+    on_other = run("6", str(other), "--validate", "none", "--write-config", chosen)
+    scored = run("1", str(home), "--config", chosen, "--validate", "none")
+    fold = v["sets"][0]
+    assert fold["held_out_cost"] == pytest.approx(scored["base"]["track_cost"], abs=1e-9)
+    assert fold["chosen"]["track_walk_deg_s"] == pytest.approx(on_other["best"]["params"]["track_walk_deg_s"])
+    assert fold["base_cost"] == pytest.approx(report["base"]["track_cost"], abs=1e-12)
+    # the fold's choice is not the choice on all, so the check above can tell them apart
+    assert abs(fold["held_out_cost"] - fold["in_sample_cost"]) > 0.1
+    # over both recordings under their folds' choices: r01 weighs 1, r03 2
+    assert v["held_out"]["track_cost"] == pytest.approx(
+        (v["sets"][0]["held_out_cost"] + 2 * v["sets"][1]["held_out_cost"]) / 3, abs=1e-12)
+    refused = subprocess.run(common + ["2", str(home), "--train-extra", str(home), "--validate", "sets"],
+                             capture_output=True, text=True, timeout=600)
+    assert refused.returncode != 0 and "different sets" in refused.stderr
+
+
 def test_the_functional_defaults_are_the_params_defaults():
     # functional/ cannot import io/, so run_tracker keeps its own copy of the defaults
     from torchdoa.functional.tracking import DEFAULT_OPTIONS, TRACK_OPTIONS

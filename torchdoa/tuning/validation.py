@@ -64,7 +64,8 @@ def parse_validate(text: str, n_recordings: int, splits: Optional[Sequence[str]]
             raise ValueError("--validate split needs recordings in both splits train and "
                              "test: run with --split all")
     else:
-        raise ValueError(f"--validate must be loo, kfold:K, split, auto or none, got {text!r}")
+        raise ValueError(f"--validate must be loo, kfold:K, split, auto or none, got {text!r}"
+                         + (" (sets is for --method track with --train-extra)" if text == "sets" else ""))
     if n_recordings < 2:
         raise ValueError("cross-validation needs at least 2 recordings")
     return folds

@@ -96,7 +96,8 @@ def add_arguments(p) -> None:
                         "descent per fold on its training recordings, early stopping on every "
                         "third of them, each held-out recording scored with its fold's result; "
                         "track: each fold's choice of the tracker on its training recordings: "
-                        "loo, kfold:K, "
+                        "loo, kfold:K, sets (track with --train-extra: each fold holds out the "
+                        "dataset or one --train-extra set and chooses on the others), "
                         "split (train on split train, score split test; with --split all), "
                         "auto (loo up to 20 recordings, else kfold:5; the grid's default) or "
                         "none (the paper's in-sample protocol; the default of tpe and "
@@ -577,10 +578,12 @@ def _track(args, recs, base, ds) -> int:
     from dataclasses import replace
 
     from ...core.tracking import weighted_track_metrics
+    from ...io.dataset import example_path
     from ...tuning.track import DEFAULT_SPACE, TRACK_KEYS, load_track_space, track_search, weighted_cost
     from ...tuning.validation import parse_validate
 
-    folds = parse_validate(args.validate or "auto", len(recs), [r.split for r in recs])
+    by_set = args.validate == "sets"
+    folds = [] if by_set else parse_validate(args.validate or "auto", len(recs), [r.split for r in recs])
     space = load_track_space(args.space) if args.space else DEFAULT_SPACE
     if not args.space and get_selector(base.voice).probability:
         space = replace(space, low=None, width=None)  # p > 0.5 is a definition, not a threshold
@@ -591,6 +594,18 @@ def _track(args, recs, base, ds) -> int:
             raise ValueError(f"{flag} must be >= 0, got {value}")
     extra_keys: list = []
     extra = extra_recordings(args.train_extra, ds, "--train-extra", sources=extra_keys)
+    set_names: list = []
+    if by_set:
+        # one fold per set: the dataset's recordings, then each --train-extra set's
+        if not extra:
+            raise ValueError("--validate sets needs --train-extra: the dataset and each extra set "
+                             "are the folds")
+        home = str(args.dataset) if args.dataset is not None else str(example_path())
+        set_names = [home] + list(dict.fromkeys(k.rsplit("/", 1)[0] for k in extra_keys))
+        if len(set(set_names)) < len(set_names) or len(args.train_extra) != len(set_names) - 1:
+            raise ValueError("--validate sets: the dataset and each --train-extra must be different sets")
+        owner = [0] * len(recs) + [set_names.index(k.rsplit("/", 1)[0]) for k in extra_keys]
+        folds = [[i for i, s in enumerate(owner) if s == j] for j in range(len(set_names))]
     fw, bw = args.false_weight, args.front_back_weight
     res = track_search(recs, base, space, args.candidates, folds, args.seed,
                        progress=not args.no_progress, false_weight=fw, front_back_weight=bw, extra=extra)
@@ -625,7 +640,28 @@ def _track(args, recs, base, ds) -> int:
         every = range(len(w_all))
         report["best"]["track_cost_with_extra"] = weighted_cost(res.in_sample(), w_all, every, fw, bw)
         report["base"]["track_cost_with_extra"] = weighted_cost(res.metrics[0], w_all, every, fw, bw)
-    if folds:
+    if by_set:
+        # every recording is held out once, in its set's fold: the costs over all of them
+        w_all = weights + [r.weight for r in extra]
+        names = [r.id for r in recs] + extra_keys
+        per_set = []
+        for name, fold in zip(set_names, folds, strict=True):
+            pick = res.chosen[fold[0]]
+            chosen = res.candidates[pick]
+            per_set.append({"set": name, "recordings": len(fold),
+                            "base_cost": weighted_cost(res.metrics[0], w_all, fold, fw, bw),
+                            "held_out_cost": weighted_cost(res.metrics[pick], w_all, fold, fw, bw),
+                            "in_sample_cost": weighted_cost(res.in_sample(), w_all, fold, fw, bw),
+                            "chosen": params_record(chosen) | track_record(chosen)})
+        every = range(len(w_all))
+        report["validation"] = {
+            "scheme": "sets", "folds": set_names,
+            "held_out": {"track": weighted_track_metrics(held, w_all),
+                         "track_cost": weighted_cost(held, w_all, every, fw, bw),
+                         "recordings": dict(zip(names, held, strict=True))},
+            "base_cost": weighted_cost(res.metrics[0], w_all, every, fw, bw),
+            "sets": per_set}
+    elif folds:
         report["validation"] = {
             "scheme": args.validate or "auto", "folds": [[recs[i].id for i in f] for f in folds],
             "held_out": {"track": weighted_track_metrics(held, weights),
@@ -682,6 +718,16 @@ def _track(args, recs, base, ds) -> int:
         print(f"track_cost with the --train-extra recordings (what the choice minimises): --config's "
               f"{report['base']['track_cost_with_extra']:.3f}, chosen "
               f"{report['best']['track_cost_with_extra']:.3f}")
+    if by_set:
+        v = report["validation"]
+        print("\nleave one set out: each set scored under the choice made on the others\n"
+              "| set | recordings | --config's | held out | chosen on all (in-sample) |\n"
+              "|---|---|---|---|---|")
+        for s in v["sets"]:
+            print(f"| {s['set']} | {s['recordings']} | {s['base_cost']:.3f} | {s['held_out_cost']:.3f} | "
+                  f"{s['in_sample_cost']:.3f} |")
+        print(f"| all | {len(held)} | {v['base_cost']:.3f} | {v['held_out']['track_cost']:.3f} | "
+              f"{report['best']['track_cost_with_extra']:.3f} |")
     return 0
 
 
