@@ -713,7 +713,8 @@ def _track(args, recs, base, ds) -> int:
           + ", ".join(f"{k} {v:.3g}" for k, v in c.items() if k.startswith("track_")))
     base_cost = report["base"]["track_cost"]
     print(f"track_cost: --config's {base_cost:.3f}, chosen in-sample {report['best']['track_cost']:.3f}"
-          + (f", held out {report['validation']['held_out']['track_cost']:.3f}" if folds else ""))
+          + (f", held out {report['validation']['held_out']['track_cost']:.3f}" if folds and not by_set
+             else ""))
     if extra:
         print(f"track_cost with the --train-extra recordings (what the choice minimises): --config's "
               f"{report['base']['track_cost_with_extra']:.3f}, chosen "
