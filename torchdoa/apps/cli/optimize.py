@@ -684,7 +684,9 @@ def _track(args, recs, base, ds) -> int:
         from ...io.plots import plot_track_candidates
 
         points = [weighted_track_metrics(m[:n], weights) for m in res.metrics]
-        held_w = report["validation"]["held_out"]["track"] if folds else None
+        # the candidates' points count the dataset's recordings; so does a held-out point,
+        # which --validate sets (held out over every set) does not give
+        held_w = report["validation"]["held_out"]["track"] if folds and not by_set else None
         path = plot_track_candidates(points, res.best, held_w, Path(args.plots) / "track_candidates.png")
         print(f"wrote {path}", file=sys.stderr)
     if args.json:
