@@ -601,9 +601,10 @@ def _track(args, recs, base, ds) -> int:
             raise ValueError("--validate sets needs --train-extra: the dataset and each extra set "
                              "are the folds")
         home = str(args.dataset) if args.dataset is not None else str(example_path())
-        set_names = [home] + list(dict.fromkeys(k.rsplit("/", 1)[0] for k in extra_keys))
-        if len(set(set_names)) < len(set_names) or len(args.train_extra) != len(set_names) - 1:
+        set_names = [home] + [str(p) for p in args.train_extra]
+        if len(set(set_names)) < len(set_names):
             raise ValueError("--validate sets: the dataset and each --train-extra must be different sets")
+        # extra_keys are "path/id", the path as --train-extra gave it
         owner = [0] * len(recs) + [set_names.index(k.rsplit("/", 1)[0]) for k in extra_keys]
         folds = [[i for i, s in enumerate(owner) if s == j] for j in range(len(set_names))]
     fw, bw = args.false_weight, args.front_back_weight
@@ -614,6 +615,9 @@ def _track(args, recs, base, ds) -> int:
     n = len(recs)
     weights = [r.weight for r in recs]
     everyone = range(n)
+    # the dataset's recordings and the --train-extra ones after them, as res.metrics has them
+    w_all = weights + [r.weight for r in extra]
+    every = range(len(w_all))
     ins = res.in_sample()[:n]
     held = res.held_out()
     base_m = res.metrics[0][:n]
@@ -636,13 +640,10 @@ def _track(args, recs, base, ds) -> int:
                                  "recordings": dict(zip(extra_keys, ex, strict=True))}
         # the cost the choice minimises counts the extra recordings too; the track_cost
         # beside it counts the dataset's alone, so the base can read lower there
-        w_all = weights + [r.weight for r in extra]
-        every = range(len(w_all))
         report["best"]["track_cost_with_extra"] = weighted_cost(res.in_sample(), w_all, every, fw, bw)
         report["base"]["track_cost_with_extra"] = weighted_cost(res.metrics[0], w_all, every, fw, bw)
     if by_set:
         # every recording is held out once, in its set's fold: the costs over all of them
-        w_all = weights + [r.weight for r in extra]
         names = [r.id for r in recs] + extra_keys
         per_set = []
         for name, fold in zip(set_names, folds, strict=True):
@@ -653,7 +654,6 @@ def _track(args, recs, base, ds) -> int:
                             "held_out_cost": weighted_cost(res.metrics[pick], w_all, fold, fw, bw),
                             "in_sample_cost": weighted_cost(res.in_sample(), w_all, fold, fw, bw),
                             "chosen": params_record(chosen) | track_record(chosen)})
-        every = range(len(w_all))
         report["validation"] = {
             "scheme": "sets", "folds": set_names,
             "held_out": {"track": weighted_track_metrics(held, w_all),
