@@ -8,7 +8,7 @@ from conftest import CONFIGS
 
 from torchdoa.config import Params
 from torchdoa.dataset import Labels, Recording, read_labels
-from torchdoa.functional.metrics import paired_turn_bootstrap, speech_turns
+from torchdoa.functional.metrics import paired_turn_bootstrap, recording_bootstrap, speech_turns
 from torchdoa.metrics import frame_counts, label_frames, scores, weighted_objectives
 from torchdoa.pipeline import Pipeline, objectives_of, score_track
 
@@ -220,3 +220,45 @@ def test_paired_turn_bootstrap_shift_and_edges():
         paired_turn_bootstrap(err, turn - 1, err, turn)
     with pytest.raises(ValueError, match="level"):
         paired_turn_bootstrap(err, turn, err, turn, level=1.0)
+
+
+def test_recording_bootstrap_against_a_numpy_loop():
+    """The weighted mean over the recordings where the figure is finite, as
+    ``weighted_track_metrics`` takes it, and its percentile interval against the same
+    resampling written out in numpy with its own generator (within 15 % of the width);
+    paired with a baseline, a figure 0.5 above it everywhere gives exactly 0.5 at zero
+    width, and the pairing makes a shared per-recording part cancel."""
+    from torchdoa.core.tracking import weighted_track_metrics
+
+    rng = np.random.default_rng(5)
+    n = 40
+    # a few recordings carry most of it, as the head-turn scenes' front-back does
+    v = np.where(rng.random(n) < 0.15, rng.uniform(0.2, 0.9, n), rng.uniform(0.0, 0.02, n))
+    v[[3, 17]] = np.nan
+    w = rng.choice([1.0, 2.0, 3.0], n)
+    est, low, high = recording_bootstrap(torch.from_numpy(v), torch.from_numpy(w), draws=4000, seed=2)
+    want = weighted_track_metrics([{"x": float(x)} for x in v], list(w))["x"]
+    assert est == pytest.approx(want, rel=1e-12)
+    ref = []
+    for _ in range(4000):
+        pick = rng.integers(0, n, n)
+        x, ww = v[pick], w[pick]
+        ok = np.isfinite(x)
+        ref.append((x[ok] * ww[ok]).sum() / ww[ok].sum())
+    ref_low, ref_high = np.quantile(ref, [0.025, 0.975])
+    width = ref_high - ref_low
+    assert low < est < high
+    assert abs(low - ref_low) < 0.15 * width and abs(high - ref_high) < 0.15 * width
+    shared = rng.uniform(0.0, 1.0, n)
+    a, b = torch.from_numpy(shared + 0.5), torch.from_numpy(shared)
+    diff, dlow, dhigh = recording_bootstrap(a, torch.from_numpy(w), baseline=b)
+    assert diff == pytest.approx(0.5, abs=1e-12)
+    assert dlow == pytest.approx(0.5, abs=1e-12) and dhigh == pytest.approx(0.5, abs=1e-12)
+    _, olow, ohigh = recording_bootstrap(a, torch.from_numpy(w))
+    assert ohigh - olow > 0.1
+    nan = torch.full((4,), float("nan"), dtype=torch.float64)
+    assert all(math.isnan(x) for x in recording_bootstrap(nan, torch.ones(4)))
+    with pytest.raises(ValueError, match="weights"):
+        recording_bootstrap(torch.ones(3), -torch.ones(3))
+    with pytest.raises(ValueError, match="one figure"):
+        recording_bootstrap(torch.ones(3), torch.ones(4))

@@ -322,6 +322,62 @@ def paired_turn_bootstrap(abs_error_a: Tensor, turn_a: Tensor, abs_error_b: Tens
     return diff, low, high
 
 
+def recording_bootstrap(values: Tensor, weights: Tensor, baseline: Optional[Tensor] = None,
+                        draws: int = 2000, level: float = 0.95,
+                        seed: int = 0) -> Tuple[float, float, float]:
+    """A weighted mean of per-recording figures, with a percentile bootstrap interval
+    that resamples the recordings: how far a figure such as the sigma-weighted
+    front-back share of a set of scenes rests on which scenes were drawn, where a few
+    scenes carry most of it.
+
+    Each draw takes the recordings with replacement and each figure's weighted mean over
+    the drawn recordings where it is finite (NaN is left out, as in the figures' own
+    weighted means). With ``baseline``, the same per-recording figure of another method on
+    the same recordings, the estimate and each draw are the difference of the two means,
+    the same recordings drawn for both (paired). A draw with no finite figure is left out.
+
+    Args:
+        values: ``(recordings,)`` the figure per recording.
+        weights: ``(recordings,)`` their weights (sigma), ``>= 0``.
+        baseline: ``(recordings,)`` the other method's figure, or None.
+        draws, level, seed: bootstrap draws, the interval's coverage, the generator's seed.
+
+    Returns:
+        ``(estimate, low, high)``; NaNs where no recording has a finite figure.
+    """
+    if not 0.0 < level < 1.0:
+        raise ValueError(f"level must be in (0, 1), got {level}")
+    v = values.to(torch.float64)
+    w = weights.to(torch.float64)
+    if v.shape != w.shape or v.dim() != 1 or (baseline is not None and baseline.shape != v.shape):
+        raise ValueError("recording_bootstrap takes one figure and one weight per recording, "
+                         "(recordings,) each")
+    if bool((w < 0).any()):
+        raise ValueError("recording_bootstrap: weights must be >= 0")
+
+    def weighted(x: Tensor, counts: Tensor) -> Tensor:
+        ok = torch.isfinite(x)
+        wx = torch.where(ok, w, torch.zeros_like(w))
+        return (counts @ (wx * torch.where(ok, x, torch.zeros_like(x)))) / (counts @ wx)
+
+    one = torch.ones(1, v.numel(), dtype=torch.float64)
+    g = torch.Generator().manual_seed(seed)
+    n = v.numel()
+    picks = torch.randint(n, (draws, n), generator=g) if n else torch.zeros(draws, 0, dtype=torch.long)
+    counts = torch.zeros(draws, n, dtype=torch.float64).scatter_add_(
+        1, picks, torch.ones(draws, n, dtype=torch.float64))
+    estimate, drawn = weighted(v, one), weighted(v, counts)
+    if baseline is not None:
+        b = baseline.to(torch.float64)
+        estimate, drawn = estimate - weighted(b, one), drawn - weighted(b, counts)
+    drawn = drawn[torch.isfinite(drawn)]
+    if drawn.numel() == 0 or not bool(torch.isfinite(estimate).all()):
+        return float(estimate), math.nan, math.nan
+    tail = (1.0 - level) / 2.0
+    low, high = torch.quantile(drawn, torch.tensor([tail, 1.0 - tail], dtype=torch.float64)).tolist()
+    return float(estimate), low, high
+
+
 def first_turn_end_s(knot_t: Tensor, knot_deg: Tensor, min_deg: float = 30.0) -> float:
     """When the head's first turn of at least ``min_deg`` ends: the time of the first
     yaw knot that ends a run of knots whose yaw moved by ``min_deg`` or more since the

@@ -1,0 +1,110 @@
+"""Track figures over many simulated sets, with intervals that resample the scenes.
+
+The head-turn figures of issue 17 (front-back after the turn, coverage, false share)
+are sigma-weighted means over a few dozen scenes, and a handful of scenes carry most of
+the front-back share. This prints, for each run, the weighted mean over every scene of
+the sets pooled with a 95 % percentile bootstrap interval over the scenes
+(``torchdoa.functional.metrics.recording_bootstrap``), the mean of the sets' own
+figures as the tables of ``benchmarks/README.md`` give them, and the scenes above a
+threshold; with ``--baseline RUN``, each other run's difference to it, paired by scene.
+
+The runs are ``torchdoa evaluate SET --config CONFIG --track --json`` outputs, one per
+set; the scenes' weights come from each set's ``dataset.json``.
+
+    for s in FB300 ... FB309; do torchdoa evaluate $s --config configs/robot_noise.toml \\
+        --track --json > rn_$s.json; done
+    python benchmarks/track_intervals.py FB300 ... FB309 --run robot_noise 'rn_{set}.json' \\
+        [--run snr 'snr_{set}.json' --baseline robot_noise]
+"""
+import argparse
+import json
+import math
+from pathlib import Path
+
+import torch
+
+from torchdoa.functional.metrics import recording_bootstrap
+
+METRICS = ("front_back_resolved", "coverage", "false_track_frac")
+
+
+def scene_figures(sets, pattern: str, metric: str):
+    """``(values, weights, names)`` of ``metric`` over every scene of ``sets`` (directories),
+    read from ``pattern`` with ``{set}`` the directory's name."""
+    values, weights, names = [], [], []
+    for d in sets:
+        meta = json.loads((d / "dataset.json").read_text())
+        weight = {r["id"]: float(r.get("weight", 1.0)) for r in meta["recordings"]}
+        run = json.loads(Path(pattern.format(set=d.name)).read_text())
+        for rec in run["recordings"]:
+            v = rec["track"][metric]
+            values.append(float(v) if not isinstance(v, str) else math.nan)
+            weights.append(weight[rec["id"]])
+            names.append(f"{d.name}/{rec['id']}")
+    return torch.tensor(values, dtype=torch.float64), torch.tensor(weights, dtype=torch.float64), names
+
+
+def set_mean(sets, pattern: str, metric: str) -> float:
+    """The mean over the sets of each set's own sigma-weighted figure (its JSON's ``track``)."""
+    out = []
+    for d in sets:
+        v = json.loads(Path(pattern.format(set=d.name)).read_text())["track"][metric]
+        if not isinstance(v, str) and math.isfinite(v):
+            out.append(v)
+    return sum(out) / len(out) if out else math.nan
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("sets", nargs="+", type=Path, help="the simulated sets (dataset directories)")
+    ap.add_argument("--run", nargs=2, action="append", metavar=("NAME", "PATTERN"), required=True,
+                    help="a run's name and its evaluate JSONs, {set} for the set's directory name")
+    ap.add_argument("--baseline", help="a --run NAME: the others' differences to it, paired by scene")
+    ap.add_argument("--metric", action="append", choices=METRICS, help=f"default: all of {METRICS}")
+    ap.add_argument("--above", type=float, default=0.02,
+                    help="list the scenes whose front-back share is above this")
+    ap.add_argument("--draws", type=int, default=4000)
+    args = ap.parse_args()
+    for d in args.sets:
+        if not (d / "dataset.json").is_file():
+            ap.error(f"{d}: not a dataset directory (no dataset.json)")
+    runs = dict(args.run)
+    if len(runs) != len(args.run):
+        ap.error("--run: each NAME once")
+    if args.baseline is not None and args.baseline not in runs:
+        ap.error(f"--baseline {args.baseline}: not a --run NAME ({', '.join(runs)})")
+    missing = [pattern.format(set=d.name) for pattern in runs.values() for d in args.sets
+               if not Path(pattern.format(set=d.name)).is_file()]
+    if missing:
+        ap.error(f"no evaluate JSON at {', '.join(missing)}")
+    metrics = args.metric or list(METRICS)
+    print(f"{len(args.sets)} sets; 95 % intervals over the scenes ({args.draws} draws)")
+    print("| run | figure | pooled mean [95 %] | mean of sets | scenes counted |"
+          + (f" minus {args.baseline} [95 %] |" if args.baseline else ""))
+    print("|---|---|---|---|---|" + ("---|" if args.baseline else ""))
+    for name, pattern in runs.items():
+        for metric in metrics:
+            v, w, names = scene_figures(args.sets, pattern, metric)
+            est, low, high = recording_bootstrap(v, w, draws=args.draws)
+            row = (f"| {name} | {metric} | {est:.3f} [{low:.3f}, {high:.3f}] | "
+                   f"{set_mean(args.sets, pattern, metric):.3f} | {int(torch.isfinite(v).sum())} |")
+            if args.baseline:
+                if name == args.baseline:
+                    row += " |"
+                else:
+                    b, _, bnames = scene_figures(args.sets, runs[args.baseline], metric)
+                    if bnames != names:
+                        raise SystemExit(f"{name} and {args.baseline} hold different scenes")
+                    d, dlow, dhigh = recording_bootstrap(v, w, baseline=b, draws=args.draws)
+                    row += f" {d:+.3f} [{dlow:+.3f}, {dhigh:+.3f}] |"
+            print(row)
+    print()
+    for name, pattern in runs.items():
+        v, _, names = scene_figures(args.sets, pattern, "front_back_resolved")
+        bad = [f"{n} {float(x):.2f}" for n, x in zip(names, v, strict=True) if float(x) > args.above]
+        print(f"{name}: {len(bad)} of {int(torch.isfinite(v).sum())} scenes above {args.above} "
+              f"front-back: {', '.join(bad)}")
+
+
+if __name__ == "__main__":
+    main()
