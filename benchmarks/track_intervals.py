@@ -37,6 +37,9 @@ def scene_figures(sets, pattern: str, metric: str):
         weight = {r["id"]: float(r.get("weight", 1.0)) for r in meta["recordings"]}
         run = json.loads(Path(pattern.format(set=d.name)).read_text())
         for rec in run["recordings"]:
+            if "track" not in rec:
+                raise SystemExit(f"{pattern.format(set=d.name)}: no track figures "
+                                 "(evaluate ... --track --json)")
             v = rec["track"][metric]
             values.append(float(v) if not isinstance(v, str) else math.nan)
             weights.append(weight[rec["id"]])
