@@ -26,6 +26,11 @@ def test_evaluate_json_on_example():
             "n_confused"}
     assert all(set(r) == keys for r in data["recordings"])
     assert len(data["recordings"]) == 3
+    # a bar over the recordings on standard error, none with --no-progress, the same JSON
+    assert "evaluate" in out.stderr and "3/3" in out.stderr
+    quiet = run_cli("evaluate", "--json", "--no-progress", "--config", CONFIGS / "paper_best.toml")
+    assert quiet.returncode == 0 and "3/3" not in quiet.stderr and "recording/s" not in quiet.stderr
+    assert json.loads(quiet.stdout) == data
 
 
 def test_evaluate_failed_trial_is_inf_string():

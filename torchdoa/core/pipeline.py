@@ -152,12 +152,16 @@ class Pipeline:
         return Track(times, tau, az, ratio, good, confidences[0],
                      speech=self.model.offline_speech(audio.to(self.dtype)))
 
-    def evaluate(self, recordings: Sequence[Recording], lam: float = 0.5) -> Evaluation:
-        """Metrics of METHOD.md per recording and the four weighted objectives."""
+    def evaluate(self, recordings: Sequence[Recording], lam: float = 0.5,
+                 progress: bool = False) -> Evaluation:
+        """Metrics of METHOD.md per recording and the four weighted objectives; with
+        ``progress``, a bar over the recordings on standard error."""
+        from tqdm.auto import tqdm
+
         if not recordings:
             raise ValueError("no recordings to evaluate (is the split empty?)")
         results, tracks = [], []
-        for rec in recordings:
+        for rec in tqdm(recordings, desc="evaluate", unit="recording", disable=not progress):
             if rec.sample_rate != self.sample_rate:
                 raise ValueError(f"{rec.id}: sample rate {rec.sample_rate} Hz, pipeline "
                                  f"expects {self.sample_rate} Hz")

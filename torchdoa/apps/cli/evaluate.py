@@ -8,7 +8,7 @@ from .parser import load_dataset_arg, resolve_params
 NAME = "evaluate"
 HELP = "metrics and objectives of a dataset"
 EXAMPLE = "torchdoa evaluate ../shared/data/kemar-dev --config configs/paper_best.toml --json"
-PARENTS = ("params", "dataset", "json")
+PARENTS = ("params", "dataset", "json", "progress")
 
 
 def add_arguments(p) -> None:
@@ -41,13 +41,18 @@ def run(args) -> int:
     recs = ds.split(args.split)
     # the baseline's file is read before any work, so a bad one fails at once
     base = None if args.baseline is None else baseline_params(args.baseline, params)
-    ev = Pipeline(params, ds.sample_rate).evaluate(recs, args.lam)
-    baseline = None if base is None else _baseline(args.baseline, base, recs, ds, args.lam, ev)
+    progress = not args.no_progress
+    ev = Pipeline(params, ds.sample_rate).evaluate(recs, args.lam, progress=progress)
+    baseline = None if base is None else _baseline(args.baseline, base, recs, ds, args.lam, ev, progress)
     tracked = None
     if args.track or params.track:
+        from tqdm.auto import tqdm
+
         from ...core.tracking import recording_track, score_recording_track, weighted_track_metrics
 
-        columns = [recording_track(tr, rec, params) for rec, tr in zip(recs, ev.tracks, strict=True)]
+        columns = [recording_track(tr, rec, params)
+                   for rec, tr in tqdm(list(zip(recs, ev.tracks, strict=True)), desc="track",
+                                       unit="recording", disable=not progress)]
         per = [score_recording_track(c, tr.times, rec, good=tr.good, azimuth=tr.azimuth)
                for c, tr, rec in zip(columns, ev.tracks, recs, strict=True)]
         tracked = (columns, per, weighted_track_metrics(per, [r.weight for r in recs]))
@@ -101,13 +106,13 @@ def baseline_params(path, params):
     return params_from_table(table, path)
 
 
-def _baseline(path, base, recs, ds, lam, ev) -> dict:
+def _baseline(path, base, recs, ds, lam, ev, progress: bool = False) -> dict:
     """The baseline configuration's evaluation and each recording's MAE difference,
     ``[ours - baseline, low, high]`` (deg, a paired turn bootstrap)."""
     from ...core.pipeline import Pipeline, recording_turn_errors
     from ...functional.metrics import paired_turn_bootstrap
 
-    bev = Pipeline(base, ds.sample_rate).evaluate(recs, lam)
+    bev = Pipeline(base, ds.sample_rate).evaluate(recs, lam, progress=progress)
     diff = {rec.id: list(paired_turn_bootstrap(*recording_turn_errors(ours, rec),
                                                *recording_turn_errors(theirs, rec)))
             for rec, ours, theirs in zip(recs, ev.tracks, bev.tracks, strict=True)}
