@@ -445,7 +445,7 @@ def test_three_stages_give_the_same_rows_and_track_two_chunks_later():
     consecutive chunks) with the head turning every chunk: the rows and the track rows
     are the one-stage module's to the bit, each two calls later, and the tracker reads the
     yaw of the chunk that completed the frame; scripted too. Two stages give them one
-    call later."""
+    call later. The side filter is on, so its state too is carried between the chunks."""
     from torchdoa.core.streaming import script
     from torchdoa.core.tracking import TrackingDOA
     from torchdoa.io.config import Params
@@ -453,7 +453,7 @@ def test_three_stages_give_the_same_rows_and_track_two_chunks_later():
 
     rec = load_dataset(example_path()).recordings[1]
     audio = rec.audio.float()
-    params = Params(ear_distance_m=0.18)
+    params = Params(ear_distance_m=0.18, track_side_walk_deg_s=3.0)
 
     def run(module):
         rows, tracks, calls = [], [], []
@@ -473,6 +473,18 @@ def test_three_stages_give_the_same_rows_and_track_two_chunks_later():
     still_tracks = torch.cat([still(audio[:, i:i + 160].contiguous(), torch.zeros((), dtype=torch.float64))[1]
                               for i in range(0, audio.size(1), 160)])
     assert not torch.allclose(still_tracks.nan_to_num(), tracks.nan_to_num())
+    # the state, the side filter's with it, is carried between the calls: the track rows
+    # are the offline tracker's over the stream's own rows, each at its chunk's yaw
+    from torchdoa.core.tracking import track_columns
+
+    m = TrackingDOA(params, rec.sample_rate)
+    # the rows flush gives are tracked at the last call's yaw
+    final = (audio.size(1) - 1) // 160
+    done = torch.tensor([c if c >= 0 else final for c in calls], dtype=torch.float64)
+    yaw_deg = torch.rad2deg(0.4 * torch.sin(done / 40.0))
+    offline = track_columns(rows[:, m.i_time].double(), rows[:, m.i_azimuth].double(), rows[:, m.i_good] > 0,
+                            rows[:, m.i_confidence].double(), params, yaw_deg)
+    assert torch.allclose(offline, tracks, equal_nan=True)
     last = (audio.size(1) - 1) // 160
     for stages, module in ((2, TrackingDOA(params.replace(stream_stages=2), rec.sample_rate)),
                            (3, TrackingDOA(params.replace(stream_stages=3), rec.sample_rate)),
@@ -501,14 +513,14 @@ def test_pt2_tracker_step_loads_without_torchdoa_and_gives_the_offline_track(tmp
     params = replace(plain, track_pause_birth_s=1.0, track_keep_side=0.5, track_confirm_s=2.0,
                      track_young_hold_s=0.5, track_coast_s=0.5, track_young_yield=1.0,
                      track_revive_s=1.0, track_still_walk_deg_s=2.0, track_support_s=1.5,
-                     track_axis_reflect=1.0)
+                     track_axis_reflect=1.0, track_side_walk_deg_s=3.0)
     path = tmp_path / "track.pt2"
     done = subprocess.run([sys.executable, "-m", "torchdoa", "export", "--track", "--format", "pt2",
                            "--track-max-speed", "30", "--track-walk", "6", "--track-pause-birth", "1",
                            "--track-keep-side", "0.5", "--track-confirm", "2",
                            "--track-young-hold", "0.5", "--track-coast", "0.5", "--track-young-yield", "1",
                            "--track-revive", "1", "--track-still-walk", "2", "--track-support", "1.5",
-                           "--track-axis-reflect", "1", "-o", str(path)],
+                           "--track-axis-reflect", "1", "--track-side-walk", "3", "-o", str(path)],
                           capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
     track = Pipeline(params).estimate(rec.audio)
@@ -994,7 +1006,7 @@ def test_the_pt2_tracker_reflects_at_the_axis_as_offline_while_the_head_turns(tm
     w = torch.full((n,), 0.8, dtype=torch.float64)
     yaw = torch.deg2rad(yaw_deg)
     p = replace(Params(), track_birth_count=3, track_hold_s=5.0, track_min_weight=0.3,
-                track_max_speed_deg_s=30.0, track_axis_reflect=0.7)
+                track_max_speed_deg_s=30.0, track_axis_reflect=0.7, track_side_walk_deg_s=3.0)
     path = save_tracker_program(p, tmp_path / "track.pt2")
     m = torch.export.load(str(path)).module()
     from torchdoa.core.tracking import TalkerTracker
@@ -1004,7 +1016,8 @@ def test_the_pt2_tracker_reflects_at_the_axis_as_offline_while_the_head_turns(tm
     for i in range(n):
         out, *state = m(t[i], meas[i], w[i], valid[i], yaw[i], *state)
         rows.append(out)
-    want = run_tracker(t, meas, w, valid, yaw, hold_s=5.0, speeds=9, max_speed_deg_s=30.0, axis_reflect=0.7)
+    want = run_tracker(t, meas, w, valid, yaw, hold_s=5.0, speeds=9, max_speed_deg_s=30.0, axis_reflect=0.7,
+                       side_walk_deg_s=3.0)
     assert torch.allclose(torch.stack(rows), want, equal_nan=True)
 
 
@@ -1165,3 +1178,63 @@ def test_only_rejected_frames_the_speech_detector_calls_speech_hold_the_track():
         o, state = m(t[i], meas[i], w[i], valid[i], yaw[i], state, speech[i])
         rows.append(o)
     assert torch.allclose(torch.stack(rows), gated, equal_nan=True)
+
+
+
+def fan_in_the_head_and_a_turn():
+    """A talker standing at -33 deg (world) speaks 0-6 s with the head still; a fan in the
+    head reads 0 in every other frame between (rejected, weight 0.5) and passes the
+    selection at 7.0-7.3 s; the head turns from 0 to -36 deg at 45 deg/s from 9.0 s, the
+    talker speaks one frame mid-turn (9.3 s) and again from 12 s, straight ahead of the
+    head now (reads 3). Frames every ``DT``, weight 0.8, 2 deg of noise (1 for the fan):
+    times, readings, weights, valid flags and the yaw (rad)."""
+    n = int(round(16.0 / DT))
+    t = torch.arange(n, dtype=torch.float64) * DT
+    yaw_deg = torch.clamp(-45.0 * (t - 9.0), -36.0, 0.0)
+    g = torch.Generator().manual_seed(7)
+    talker = frontal(-33.0 - yaw_deg + 2.0 * torch.randn(n, generator=g, dtype=torch.float64))
+    fan = torch.deg2rad(torch.randn(n, generator=g, dtype=torch.float64))
+    talks = (t < 6.0) | ((t - 9.3).abs() < DT / 2) | (t >= 12.0)
+    valid = talks | ((t >= 7.0) & (t < 7.35))
+    rejected_fan = ~valid & (torch.arange(n) % 2 == 0)
+    w = torch.where(rejected_fan, torch.full((n,), 0.5, dtype=torch.float64),
+                    torch.full((n,), 0.8, dtype=torch.float64))
+    return t, torch.where(talks, talker, fan), w, valid, torch.deg2rad(yaw_deg)
+
+
+def test_the_side_filter_keeps_the_talkers_side_past_a_fan_in_the_head():
+    """The scene above, traced from a training head-turn scene: a new track's prior
+    carried from the fan's track puts the talker's track born mid-turn behind the head,
+    and every track after it stays there (``side_walk_deg_s`` 0). The side filter (3
+    deg/sqrt(s)) keeps one talker belief through all of it, beside a belief of sources
+    fixed to the head that the fan's rejected frames teach: the mid-turn frame's front
+    hypothesis is where the talker was and its back one is not, so the track is put in
+    front from that frame on (``p_front`` above 0.8, then 0.95) and on the talker. While
+    the head stands still the two give the same rows, and a head that never turns gives
+    the same rows throughout. Scripted too."""
+    from dataclasses import replace
+
+    from torchdoa.io.config import Params
+
+    t, meas, w, valid, yaw = fan_in_the_head_and_a_turn()
+    opts = dict(hold_s=1.0, pause_birth_s=1.0, confirm_s=1.5, young_hold_s=0.5, memory=0.75,
+                keep_side=0.9, axis_reflect=1.0)
+    chained = run_tracker(t, meas, w, valid, yaw, **opts)
+    sided = run_tracker(t, meas, w, valid, yaw, side_walk_deg_s=3.0, **opts)
+    still = t < 9.0
+    assert torch.equal(chained[still].nan_to_num(-99.0), sided[still].nan_to_num(-99.0))
+    mid, later = int(round(9.3 / DT)), t >= 12.0
+    assert float(chained[mid, 0]) < -90.0 and float(chained[mid, 3]) < 0.5
+    assert (chained[later, 0].abs() > 90.0).all()
+    assert abs(float(sided[mid, 0]) - (-33.0 + 36.0 * 0.3 / 0.8)) < 12.0 and float(sided[mid, 3]) > 0.8
+    assert err_deg(sided[later, 0], 3.0).abs().max() < 8.0 and sided[later, 3].min() > 0.95
+    head_still = torch.zeros_like(yaw)
+    plain = run_tracker(t, meas, w, valid, head_still, **opts)
+    filtered = run_tracker(t, meas, w, valid, head_still, side_walk_deg_s=3.0, **opts)
+    assert torch.equal(plain.nan_to_num(-99.0), filtered.nan_to_num(-99.0))
+    p = replace(Params(), track_birth_count=3, track_hold_s=1.0, track_min_weight=0.3,
+                track_pause_birth_s=1.0, track_confirm_s=1.5, track_young_hold_s=0.5,
+                track_memory=0.75, track_keep_side=0.9, track_axis_reflect=1.0, track_side_walk_deg_s=3.0)
+    scripted_rows_and_bound(p, (t, meas, w, valid, yaw),
+                            run_tracker(t, meas, w, valid, yaw, side_walk_deg_s=3.0, min_weight=0.3, **opts),
+                            "track_side_walk_deg_s")

@@ -50,7 +50,7 @@ class TalkerTracker(nn.Module):
         state, out = track_step(state, time_s, head_az, weight, valid, yaw, self.grid,
                                 o[0], o[1], o[2], o[3], o[4], o[5], o[6], o[7], o[8], o[9], o[10], o[11],
                                 o[12], o[13], o[14], o[15], o[16], o[17], o[18], o[19], o[20], o[21], o[22],
-                                speech=speech)
+                                o[23], speech=speech)
         return out, state
 
 
@@ -226,6 +226,8 @@ class TrackingDOA(nn.Module):
         self.register_buffer("t_ego", state[8])
         self.register_buffer("t_born", state[9])
         self.register_buffer("t_heard", state[10])
+        self.register_buffer("t_side_talker", state[11])
+        self.register_buffer("t_side_heads", state[12])
         # stream_stages 3: the stream's rows of the last call, tracked in the next, and the
         # yaw of the chunk that completed them; the yaw of the last call.
         self.register_buffer("p_rows", torch.zeros(0, self.stream.n_columns), persistent=False)
@@ -235,7 +237,8 @@ class TrackingDOA(nn.Module):
 
     def _state(self) -> List[Tensor]:
         return [self.t_belief, self.t_active, self.t_id, self.t_last, self.t_now, self.t_head,
-                self.t_yaw, self.t_cand, self.t_ego, self.t_born, self.t_heard]
+                self.t_yaw, self.t_cand, self.t_ego, self.t_born, self.t_heard, self.t_side_talker,
+                self.t_side_heads]
 
     def _keep(self, state: List[Tensor]) -> None:
         bufs = self._state()
@@ -320,7 +323,7 @@ def save_tracking_stream(params: Params, path, sample_rate: int = 16000):
 
 #: The tracker's state, in the order of :func:`~torchdoa.functional.tracking.initial_state`.
 STATE_NAMES = ["belief", "active", "track_id", "last_s", "now_s", "cand_head", "cand_yaw", "cand_s", "ego",
-               "born_s", "heard_s"]
+               "born_s", "heard_s", "side_talker", "side_heads"]
 
 
 class ExportedTrackStep(nn.Module):
@@ -335,10 +338,11 @@ class ExportedTrackStep(nn.Module):
     def forward(self, time_s: Tensor, head_az: Tensor, weight: Tensor, valid: Tensor, yaw: Tensor,
                 belief: Tensor, active: Tensor, track_id: Tensor, last_s: Tensor, now_s: Tensor,
                 cand_head: Tensor, cand_yaw: Tensor, cand_s: Tensor, ego: Tensor,
-                born_s: Tensor, heard_s: Tensor) -> Tuple[Tensor, ...]:
+                born_s: Tensor, heard_s: Tensor, side_talker: Tensor,
+                side_heads: Tensor) -> Tuple[Tensor, ...]:
         out, state = self.tracker(time_s, head_az, weight, valid, yaw,
                                   [belief, active, track_id, last_s, now_s, cand_head, cand_yaw, cand_s, ego,
-                                   born_s, heard_s])
+                                   born_s, heard_s, side_talker, side_heads])
         return (out,) + tuple(state)
 
 

@@ -189,13 +189,71 @@ def track_summary(belief: Tensor, grid: Tensor, yaw: Tensor,
     return wrap_angle(mean - yaw), std, p_front
 
 
+def side_step(talker: Tensor, heads: Tensor, meas: Tensor, head_meas: Tensor, weight: Tensor, valid: Tensor,
+              yaw: Tensor, grid: Tensor, walk: Tensor, still_walk: Tensor, dt: Tensor, speed_tc_s: Tensor,
+              floor: float = 0.02) -> Tuple[Tensor, Tensor]:
+    """One frame of the side filter: ``talker (..., 2, bins)``, a belief over world azimuth
+    in a walking row and a still one, kept on its side of the interaural axis as it moves
+    (:func:`predict_within_sides`), and ``heads (..., bins)``, a belief over head-frame
+    azimuth of sources fixed to the head (the robot's fan, its servos). Each moves over
+    ``dt``: random walks of ``walk`` and ``still_walk`` rad (``(...)``) for the talker's
+    rows, the rows mixing with time constant ``speed_tc_s``, and ``still_walk`` for the
+    heads. A selected frame (``valid``) of weight ``weight (...)``, with both hypotheses
+    ``meas (..., bins)`` in the world and ``head_meas`` in the head frame, each summing to
+    1, goes to each belief by the share ``r`` of what each expects (``r = E_t / (E_t +
+    E_h)``, equal priors): the talker is multiplied by ``floor + w (1 - r) + w r bins
+    meas``, the heads by ``floor + w r + w (1 - r) bins head_meas``. A rejected frame
+    teaches the heads alone (the selection rejects the robot's own noise more often than
+    speech). Before the head turns the two explain a frame alike and share it; while it
+    turns a talker's frames go to the talker and a fan's to the heads. All zeros (a pt2
+    stream's first state) reads as uniform. Returns both, normalised."""
+    bins = talker.shape[-1]
+    talker = torch.where(talker.sum((-2, -1), keepdim=True) > 0, talker, torch.full_like(talker, 0.5 / bins))
+    heads = torch.where(heads.sum(-1, keepdim=True) > 0, heads, torch.full_like(heads, 1.0 / bins))
+    rows = torch.stack([walk.expand(dt.shape), still_walk.expand(dt.shape)], -1)
+    talker = predict_within_sides(talker, rows, torch.zeros_like(rows), yaw, grid,
+                                  torch.ones_like(dt), torch.zeros_like(valid))
+    keep = torch.exp(-dt / speed_tc_s).unsqueeze(-1).unsqueeze(-1)
+    talker = keep * talker + (1.0 - keep) * talker.mean(-2, keepdim=True)
+    heads = predict(heads.unsqueeze(-2), still_walk.expand(dt.shape).unsqueeze(-1),
+                    torch.zeros_like(dt).unsqueeze(-1)).squeeze(-2)
+    w = weight.to(talker.dtype).unsqueeze(-1)
+    lw, lh = meas * bins, head_meas * bins
+    e_t = (talker.sum(-2) * lw).sum(-1)
+    e_h = (heads * lh).sum(-1)
+    r = (e_t / (e_t + e_h).clamp(min=1e-300)).unsqueeze(-1)
+    on = valid.unsqueeze(-1)
+    t_new = talker * (floor + w * (1.0 - r) + w * r * lw).unsqueeze(-2)
+    t_new = t_new / t_new.sum((-2, -1), keepdim=True).clamp(min=1e-300)
+    talker = torch.where(on.unsqueeze(-1), t_new, talker)
+    h_new = torch.where(on, heads * (floor + w * r + w * (1.0 - r) * lh), heads * (floor + w * lh))
+    heads = h_new / h_new.sum(-1, keepdim=True).clamp(min=1e-300)
+    return talker, heads
+
+
+def side_odds(talker: Tensor, head_az: Tensor, yaw: Tensor, grid: Tensor, kappa: Tensor) -> Tensor:
+    """The side filter's front probability for a track at ``head_az (...)`` rad (either
+    side) at yaw ``yaw``: the talker belief's mass ``(..., 2, bins)`` near the direction's
+    frontal image in the world against its mass near the mirror (von Mises windows of
+    concentration ``kappa``): ``(...)``."""
+    frontal = torch.where(head_az.abs() < math.pi / 2, head_az, wrap_angle(mirror_azimuth(head_az)))
+    # NaN where no track is active: any value will do there, the output is masked
+    frontal = torch.nan_to_num(frontal)
+    b = talker.sum(-2)
+    vf = (b * von_mises(grid, wrap_angle(frontal + yaw), kappa)).sum(-1)
+    vb = (b * von_mises(grid, wrap_angle(mirror_azimuth(frontal) + yaw), kappa)).sum(-1)
+    return vf / (vf + vb).clamp(min=1e-300)
+
+
 def initial_state(batch: List[int], bins: int = 360, birth_count: int = 3, speeds: int = 1,
                   dtype: torch.dtype = torch.float64) -> List[Tensor]:
     """A stream with no track yet: ``[belief (..., speeds, bins), active, track_id,
-    last_s, now_s, cand_head, cand_yaw, cand_s, ego (..., bins), born_s, heard_s]``;
-    ``ego`` is the map of the robot's own noise over head-frame azimuth, empty at the
-    start; ``born_s`` the time the track was born; ``heard_s`` the time of the last
-    rejected frame that held it (``support_s``)."""
+    last_s, now_s, cand_head, cand_yaw, cand_s, ego (..., bins), born_s, heard_s,
+    side_talker (..., 2, bins), side_heads (..., bins)]``; ``ego`` is the map of the
+    robot's own noise over head-frame azimuth, empty at the start; ``born_s`` the time the
+    track was born; ``heard_s`` the time of the last rejected frame that held it
+    (``support_s``); ``side_talker`` and ``side_heads`` the side filter's beliefs
+    (:func:`side_step`), uniform at the start (all zeros reads as uniform too)."""
     shape = list(batch)
     return [torch.full(shape + [speeds, bins], 1.0 / (bins * speeds), dtype=dtype),
             torch.zeros(shape, dtype=torch.bool),
@@ -207,7 +265,9 @@ def initial_state(batch: List[int], bins: int = 360, birth_count: int = 3, speed
             torch.full(shape + [birth_count], -1e9, dtype=dtype),
             torch.zeros(shape + [bins], dtype=dtype),
             torch.zeros(shape, dtype=dtype),
-            torch.full(shape, -1e9, dtype=dtype)]
+            torch.full(shape, -1e9, dtype=dtype),
+            torch.full(shape + [2, bins], 0.5 / bins, dtype=dtype),
+            torch.full(shape + [bins], 1.0 / bins, dtype=dtype)]
 
 
 def _agree(head: Tensor, yaw: Tensor, times: Tensor, now_s: Tensor, window_s: Tensor,
@@ -236,7 +296,8 @@ def _hold(last_s: Tensor, born_s: Tensor, confirm_s: Tensor, hold_s: Tensor, you
 TRACK_OPTIONS = ["walk_deg_s", "meas_std_deg", "gate", "birth_window_s", "birth_gate_deg",
                  "min_weight", "hold_s", "max_speed_deg_s", "speed_tc_s", "ego_tc_s", "ego_suppress",
                  "memory", "weight_power", "pause_birth_s", "keep_side", "confirm_s", "young_hold_s",
-                 "coast_s", "young_yield", "revive_s", "still_walk_deg_s", "support_s", "axis_reflect"]
+                 "coast_s", "young_yield", "revive_s", "still_walk_deg_s", "support_s", "axis_reflect",
+                 "side_walk_deg_s"]
 
 
 def track_step(state: List[Tensor], time_s: Tensor, head_az: Tensor, weight: Tensor, valid: Tensor,
@@ -246,7 +307,7 @@ def track_step(state: List[Tensor], time_s: Tensor, head_az: Tensor, weight: Ten
                memory: Tensor, weight_power: Tensor, pause_birth_s: Tensor, keep_side: Tensor,
                confirm_s: Tensor, young_hold_s: Tensor, coast_s: Tensor, young_yield: Tensor,
                revive_s: Tensor, still_walk_deg_s: Tensor, support_s: Tensor, axis_reflect: Tensor,
-               floor: float = 0.02,
+               side_walk_deg_s: Tensor, floor: float = 0.02,
                ambiguous: float = 0.2, turn_deg: float = 20.0,
                speech: Optional[Tensor] = None) -> Tuple[List[Tensor], Tensor]:
     """One frame of the tracker.
@@ -338,6 +399,17 @@ def track_step(state: List[Tensor], time_s: Tensor, head_az: Tensor, weight: Ten
             axis within seconds where a talker stands near it; 1 keeps them until another
             turn tells them again. A belief the same on both sides (a head that never
             turned) moves the same either way. 0 (the default): off.
+            ``side_walk_deg_s``: where > 0, the side filter (:func:`side_step`) chooses the
+            track's side: a talker belief over world azimuth that is never reset between
+            tracks (a row walking by ``walk_deg_s`` and a still one walking by this),
+            beside a belief of sources fixed to the head (walking by this too) that the
+            rejected frames teach as well, each selected frame shared between them by
+            what each expects. While the head turns, a talker's reading moves by the turn
+            and a fan's or a servo's in the head stays put, so the talker belief keeps the
+            talker's side however the tracks came and went. The track's azimuth is put on
+            the side the talker belief favours at its two hypotheses, and ``p_front`` is
+            that belief's odds there, where they are better than 55:45 either way; else
+            (a head that never turned) the track is as without it. 0 (the default): off.
         speech: where given, ``(...)`` bool, the selector's speech detector's say on the
             frame (e.g. silero-vad's, kept or not): only a rejected frame it calls speech
             holds the track (``support_s``), so a non-speech sound that keeps pointing
@@ -351,7 +423,8 @@ def track_step(state: List[Tensor], time_s: Tensor, head_az: Tensor, weight: Ten
         to turn the head to tell them apart: ``turn_deg`` (Two!Ears turns about 20)
         toward the talker's side, positive to the left, else 0.
     """
-    belief, active, track_id, last_s, now_s, cand_head, cand_yaw, cand_s, ego, born_s, heard_s = state
+    belief, active, track_id, last_s, now_s, cand_head, cand_yaw, cand_s, ego, born_s, heard_s = state[:11]
+    side_talker, side_heads = state[11], state[12]
     dtype = belief.dtype
     # young before this frame's measurement can confirm it
     yields = (young_yield > 0) & active & ((last_s - born_s) < confirm_s)
@@ -394,6 +467,12 @@ def track_step(state: List[Tensor], time_s: Tensor, head_az: Tensor, weight: Ten
     forget = torch.exp(-dt / ego_tc_s).unsqueeze(-1)
     rejected = (~valid).to(dtype) * w_frame
     ego = forget * ego + (1.0 - forget) * rejected.unsqueeze(-1) * head_meas * bins
+    side_walk = side_walk_deg_s.to(dtype)
+    sided = torch.compiler.is_compiling() or bool((side_walk > 0).any())
+    if sided:
+        side_talker, side_heads = side_step(side_talker, side_heads, meas, head_meas, w_frame, valid, y, grid,
+                                            torch.deg2rad(walk_deg_s.to(dtype)) * root,
+                                            torch.deg2rad(side_walk) * root, dt, speed_tc_s, floor)
     revive = (revive_s > 0) & ~active & (track_id > 0) & ((t - last_s) <= revive_s)
     accept = valid & (active | revive) & (expected >= gate)
     # a rejected frame the live track expects holds it (support_s); the hold it must still
@@ -451,6 +530,16 @@ def track_step(state: List[Tensor], time_s: Tensor, head_az: Tensor, weight: Ten
     # a new track's last_s is now, past any heard_s before it, so the max needs no reset
     active = (active | born | accept) & ((t - torch.maximum(last_s, heard_s)) <= hold)
     az, std, p_front = track_summary(belief.sum(-2), grid, y)
+    if sided:
+        p_side = side_odds(side_talker, az, y, grid, kappa)
+        # the filter overrides the track's side only where it holds one at better than
+        # 55:45: with the head still its two sides stay equal but for rounding, which
+        # grows to 1e-8 over a minute where the belief sits at the axis
+        told = (side_walk > 0) & ((p_side - 0.5).abs() > 0.05)
+        front = az.abs() < math.pi / 2
+        flip = told & ((p_side > 0.5) != front)
+        az = torch.where(flip, wrap_angle(mirror_azimuth(az)), az)
+        p_front = torch.where(told, p_side, p_front)
     nan = torch.full_like(az, math.nan)
     unsure = active & (p_front > ambiguous) & (p_front < 1.0 - ambiguous)
     side = torch.where(az >= 0, torch.ones_like(az), -torch.ones_like(az))
@@ -460,7 +549,9 @@ def track_step(state: List[Tensor], time_s: Tensor, head_az: Tensor, weight: Ten
                        torch.where(active, p_front, torch.full_like(p_front, 0.5)),
                        active.to(dtype),
                        torch.where(unsure, turn_deg * side, torch.zeros_like(az))], -1)
-    return [belief, active, track_id, last_s, t, cand_head, cand_yaw, cand_s, ego, born_s, heard_s], out
+    state = [belief, active, track_id, last_s, t, cand_head, cand_yaw, cand_s, ego, born_s, heard_s,
+             side_talker, side_heads]
+    return state, out
 
 
 #: The options' values when none is given (the :class:`~torchdoa.io.config.Params` defaults).
@@ -470,7 +561,7 @@ DEFAULT_OPTIONS = {"walk_deg_s": 12.0, "meas_std_deg": 8.0, "gate": 3.0, "birth_
                    "memory": 0.0, "weight_power": 1.0, "pause_birth_s": 0.0,
                    "keep_side": 0.0, "confirm_s": 0.0, "young_hold_s": 1.0, "coast_s": 0.0,
                    "young_yield": 0.0, "revive_s": 0.0, "still_walk_deg_s": 0.0, "support_s": 0.0,
-                   "axis_reflect": 0.0}
+                   "axis_reflect": 0.0, "side_walk_deg_s": 0.0}
 
 
 def run_tracker(times: Tensor, head_az: Tensor, weight: Tensor, valid: Tensor, yaw: Tensor,

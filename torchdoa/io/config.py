@@ -134,6 +134,10 @@ class Params:
     # interaural axis that it keeps on its side instead, so the front-back odds a head
     # turn told last until the next turn (0: off).
     track_axis_reflect: float = 0.0
+    # deg/sqrt(s): where > 0, the side filter chooses the track's side: a talker belief
+    # never reset between tracks beside a belief of sources fixed to the head, with this
+    # random walk for the talker's still row and for those sources (0: off).
+    track_side_walk_deg_s: float = 0.0
     # The streaming module's chunks a frame's work is spread over (core/streaming.py): 1
     # all in the chunk that completes the frame; 2 its timing there and its selection in
     # the next chunk; 3 the tracker in the chunk after that. Each stage delays the rows
@@ -171,7 +175,7 @@ class Params:
         if not (math.isfinite(self.track_pause_birth_s) and self.track_pause_birth_s >= 0.0):
             raise ValueError(f"track_pause_birth_s must be >= 0 (0: off), got {self.track_pause_birth_s!r}")
         for name in ("track_confirm_s", "track_young_hold_s", "track_coast_s", "track_young_yield",
-                     "track_revive_s", "track_still_walk_deg_s", "track_support_s"):
+                     "track_revive_s", "track_still_walk_deg_s", "track_support_s", "track_side_walk_deg_s"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0.0):
                 raise ValueError(f"{name} must be a number >= 0, got {v!r}")

@@ -134,6 +134,10 @@ PARAM_FLAGS = {
                              "belief the motion model would carry across the interaural axis that "
                              "it keeps on its side (the front/back odds a head turn told last until "
                              "the next turn; default 0: off)"),
+    "--track-side-walk": ("track_side_walk_deg_s", float, "--track: deg/sqrt(s); where > 0, a side "
+                          "filter chooses the track's side: a talker belief never reset between "
+                          "tracks beside one of sources fixed to the head, this their random walk "
+                          "(default 0: off)"),
     "--track-keep-side": ("track_keep_side", float, "--track: in [0, 1), the share of a new "
                           "track's prior that keeps the old track's front/back odds (a talker "
                           "who moves between turns keeps the side a head turn told apart)"),
