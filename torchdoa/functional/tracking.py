@@ -19,6 +19,10 @@ confidence). A measurement that the track's belief does not expect (its predicte
 likelihood below ``gate`` times the uniform's) is a candidate for a new talker
 instead, when its weight is at least ``min_weight``.
 
+With ``side_walk_deg_s`` a side filter (:func:`side_step`) runs beside it: a talker belief
+that is never reset between tracks and a belief of sources fixed to the head, which share
+each frame by what each expects; the track is put on the side the talker belief favours.
+
 Track management, per stream: a track is born when ``birth_count`` candidates within
 ``birth_window_s`` agree within ``birth_gate_deg`` (either hypothesis), and takes a new
 id; it is held through pauses (no accepted measurement) up to ``hold_s`` seconds and dies
