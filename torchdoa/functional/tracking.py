@@ -52,7 +52,7 @@ from typing import List, Optional, Tuple
 import torch
 from torch import Tensor
 
-from .metrics import mirror_azimuth, wrap_angle
+from .metrics import frontal_azimuth, mirror_azimuth, wrap_angle
 
 #: Names of the per-frame outputs, in the order :func:`track_step` returns them.
 TRACK_COLUMNS = ["track_azimuth_deg", "track_std_deg", "track_id", "p_front", "active",
@@ -154,6 +154,14 @@ def predict_within_sides(belief: Tensor, sigma: Tensor, shift: Tensor, yaw: Tens
     return out / out.sum((-2, -1), keepdim=True).clamp(min=1e-300)
 
 
+def mix_rows(belief: Tensor, dt: Tensor, speed_tc_s: Tensor) -> Tensor:
+    """The rows of ``belief (..., rows, bins)`` (its speeds, or still and moving) mixed
+    towards their mean over ``dt (...)`` s with time constant ``speed_tc_s``: a talker
+    keeps its motion for about that long. ``(..., rows, bins)``."""
+    keep = torch.exp(-dt / speed_tc_s).unsqueeze(-1).unsqueeze(-1)
+    return keep * belief + (1.0 - keep) * belief.mean(-2, keepdim=True)
+
+
 def speed_grid(speeds: int, max_speed_deg_s: Tensor) -> Tensor:
     """The talker's angular speeds the filter keeps, rad/s, evenly from ``-max`` to
     ``+max`` (``max_speed_deg_s (...)``): ``(..., speeds)``; one speed is 0 (a random
@@ -217,8 +225,7 @@ def side_step(talker: Tensor, heads: Tensor, meas: Tensor, head_meas: Tensor, we
     rows = torch.stack([walk.expand(dt.shape), still_walk.expand(dt.shape)], -1)
     talker = predict_within_sides(talker, rows, torch.zeros_like(rows), yaw, grid,
                                   torch.ones_like(dt), torch.zeros_like(valid))
-    keep = torch.exp(-dt / speed_tc_s).unsqueeze(-1).unsqueeze(-1)
-    talker = keep * talker + (1.0 - keep) * talker.mean(-2, keepdim=True)
+    talker = mix_rows(talker, dt, speed_tc_s)
     heads = predict(heads.unsqueeze(-2), still_walk.expand(dt.shape).unsqueeze(-1),
                     torch.zeros_like(dt).unsqueeze(-1)).squeeze(-2)
     w = weight.to(talker.dtype).unsqueeze(-1)
@@ -240,9 +247,8 @@ def side_odds(talker: Tensor, head_az: Tensor, yaw: Tensor, grid: Tensor, kappa:
     side) at yaw ``yaw``: the talker belief's mass ``(..., 2, bins)`` near the direction's
     frontal image in the world against its mass near the mirror (von Mises windows of
     concentration ``kappa``): ``(...)``."""
-    frontal = torch.where(head_az.abs() < math.pi / 2, head_az, wrap_angle(mirror_azimuth(head_az)))
     # NaN where no track is active: any value will do there, the output is masked
-    frontal = torch.nan_to_num(frontal)
+    frontal = torch.nan_to_num(frontal_azimuth(head_az))
     b = talker.sum(-2)
     vf = (b * von_mises(grid, wrap_angle(frontal + yaw), kappa)).sum(-1)
     vb = (b * von_mises(grid, wrap_angle(mirror_azimuth(frontal) + yaw), kappa)).sum(-1)
@@ -456,8 +462,7 @@ def track_step(state: List[Tensor], time_s: Tensor, head_az: Tensor, weight: Ten
     else:
         belief = predict(belief, walk, shift)
     if speeds > 1:
-        keep = torch.exp(-dt / speed_tc_s).unsqueeze(-1).unsqueeze(-1)
-        belief = keep * belief + (1.0 - keep) * belief.mean(-2, keepdim=True)
+        belief = mix_rows(belief, dt, speed_tc_s)
     kappa = 1.0 / torch.deg2rad(meas_std_deg.to(dtype)) ** 2
     meas = both_hypotheses(grid, a, y, kappa)
     # predicted likelihood over the uniform's
