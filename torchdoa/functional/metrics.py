@@ -269,6 +269,24 @@ def kept_turn_errors(error: Tensor, kept: Tensor, times: Tensor, start_s: Tensor
     return torch.rad2deg(error[kept].abs()), turns[kept]
 
 
+def resample_counts(k: int, draws: int, seed: int) -> Tensor:
+    """How many times each of ``k`` units (talker turns, recordings) is drawn, with
+    replacement, in each of ``draws`` bootstrap draws of ``k`` from a generator seeded
+    ``seed``: ``(draws, k)`` float64, each row summing to ``k``."""
+    g = torch.Generator().manual_seed(seed)
+    picks = torch.randint(k, (draws, k), generator=g) if k else torch.zeros(draws, 0, dtype=torch.long)
+    return torch.zeros(draws, k, dtype=torch.float64).scatter_add_(
+        1, picks, torch.ones(draws, k, dtype=torch.float64))
+
+
+def percentile_interval(drawn: Tensor, level: float) -> Tuple[float, float]:
+    """The central ``level`` interval of the bootstrap draws ``drawn (draws,)``: their
+    ``(1 - level) / 2`` and ``(1 + level) / 2`` quantiles."""
+    tail = (1.0 - level) / 2.0
+    low, high = torch.quantile(drawn, torch.tensor([tail, 1.0 - tail], dtype=torch.float64)).tolist()
+    return low, high
+
+
 def paired_turn_bootstrap(abs_error_a: Tensor, turn_a: Tensor, abs_error_b: Tensor, turn_b: Tensor,
                           draws: int = 2000, level: float = 0.95,
                           seed: int = 0) -> Tuple[float, float, float]:
@@ -307,19 +325,13 @@ def paired_turn_bootstrap(abs_error_a: Tensor, turn_a: Tensor, abs_error_b: Tens
     # only turns where either method kept a frame can change a draw's means
     used = (n_a > 0) | (n_b > 0)
     sum_a, sum_b, n_a, n_b = sum_a[used], sum_b[used], n_a[used], n_b[used]
-    k = int(used.sum())
-    g = torch.Generator().manual_seed(seed)
-    picks = torch.randint(k, (draws, k), generator=g)
-    times_drawn = torch.zeros(draws, k, dtype=torch.float64).scatter_add_(
-        1, picks, torch.ones(draws, k, dtype=torch.float64))
+    times_drawn = resample_counts(int(used.sum()), draws, seed)
     kept_a, kept_b = times_drawn @ n_a, times_drawn @ n_b
     ok = (kept_a > 0) & (kept_b > 0)
     d = (times_drawn @ sum_a)[ok] / kept_a[ok] - (times_drawn @ sum_b)[ok] / kept_b[ok]
     if d.numel() == 0:
         return diff, math.nan, math.nan
-    tail = (1.0 - level) / 2.0
-    low, high = torch.quantile(d, torch.tensor([tail, 1.0 - tail], dtype=torch.float64)).tolist()
-    return diff, low, high
+    return (diff,) + percentile_interval(d, level)
 
 
 def recording_bootstrap(values: Tensor, weights: Tensor, baseline: Optional[Tensor] = None,
@@ -361,11 +373,7 @@ def recording_bootstrap(values: Tensor, weights: Tensor, baseline: Optional[Tens
         return (counts @ (wx * torch.where(ok, x, torch.zeros_like(x)))) / (counts @ wx)
 
     one = torch.ones(1, v.numel(), dtype=torch.float64)
-    g = torch.Generator().manual_seed(seed)
-    n = v.numel()
-    picks = torch.randint(n, (draws, n), generator=g) if n else torch.zeros(draws, 0, dtype=torch.long)
-    counts = torch.zeros(draws, n, dtype=torch.float64).scatter_add_(
-        1, picks, torch.ones(draws, n, dtype=torch.float64))
+    counts = resample_counts(v.numel(), draws, seed)
     estimate, drawn = weighted(v, one), weighted(v, counts)
     if baseline is not None:
         b = baseline.to(torch.float64)
@@ -373,9 +381,7 @@ def recording_bootstrap(values: Tensor, weights: Tensor, baseline: Optional[Tens
     drawn = drawn[torch.isfinite(drawn)]
     if drawn.numel() == 0 or not bool(torch.isfinite(estimate).all()):
         return float(estimate), math.nan, math.nan
-    tail = (1.0 - level) / 2.0
-    low, high = torch.quantile(drawn, torch.tensor([tail, 1.0 - tail], dtype=torch.float64)).tolist()
-    return float(estimate), low, high
+    return (float(estimate),) + percentile_interval(drawn, level)
 
 
 def first_turn_end_s(knot_t: Tensor, knot_deg: Tensor, min_deg: float = 30.0) -> float:
