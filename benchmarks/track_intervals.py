@@ -17,6 +17,7 @@ set; the scenes' weights come from each set's ``dataset.json``.
         [--run snr 'snr_{set}.json' --baseline robot_noise]
 """
 import argparse
+import functools
 import json
 import math
 from pathlib import Path
@@ -28,14 +29,20 @@ from torchdoa.functional.metrics import recording_bootstrap
 METRICS = ("front_back_resolved", "coverage", "false_track_frac")
 
 
+@functools.cache
+def read_json(path: str) -> dict:
+    """A JSON file's contents, read once however many runs and figures ask for it."""
+    return json.loads(Path(path).read_text())
+
+
 def scene_figures(sets, pattern: str, metric: str):
     """``(values, weights, names)`` of ``metric`` over every scene of ``sets`` (directories),
     read from ``pattern`` with ``{set}`` the directory's name."""
     values, weights, names = [], [], []
     for d in sets:
-        meta = json.loads((d / "dataset.json").read_text())
+        meta = read_json(str(d / "dataset.json"))
         weight = {r["id"]: float(r.get("weight", 1.0)) for r in meta["recordings"]}
-        run = json.loads(Path(pattern.format(set=d.name)).read_text())
+        run = read_json(pattern.format(set=d.name))
         for rec in run["recordings"]:
             if "track" not in rec:
                 raise SystemExit(f"{pattern.format(set=d.name)}: no track figures "
@@ -51,7 +58,7 @@ def set_mean(sets, pattern: str, metric: str) -> float:
     """The mean over the sets of each set's own sigma-weighted figure (its JSON's ``track``)."""
     out = []
     for d in sets:
-        v = json.loads(Path(pattern.format(set=d.name)).read_text())["track"][metric]
+        v = read_json(pattern.format(set=d.name))["track"][metric]
         if not isinstance(v, str) and math.isfinite(v):
             out.append(v)
     return sum(out) / len(out) if out else math.nan
