@@ -6,7 +6,10 @@ the front-back share. This prints, for each run, the weighted mean over every sc
 the sets pooled with a 95 % percentile bootstrap interval over the scenes
 (``torchdoa.functional.metrics.recording_bootstrap``), the mean of the sets' own
 figures as the tables of ``benchmarks/README.md`` give them, and the scenes above a
-threshold; with ``--baseline RUN``, each other run's difference to it, paired by scene.
+threshold; with ``--baseline RUN``, each other run's difference to it, paired by scene;
+with ``--separation DEG``, the front-back figures again for the scenes whose first turn
+put the talker's reading and its mirror's less than DEG apart and for the others
+(``turn_separation_deg``), which says how much of the share is the turns' own limit.
 
 The runs are ``torchdoa evaluate SET --config CONFIG --track --json`` outputs, one per
 set; the scenes' weights come from each set's ``dataset.json``.
@@ -14,7 +17,7 @@ set; the scenes' weights come from each set's ``dataset.json``.
     for s in FB300 ... FB309; do torchdoa evaluate $s --config configs/robot_noise.toml \\
         --track --json > rn_$s.json; done
     python benchmarks/track_intervals.py FB300 ... FB309 --run robot_noise 'rn_{set}.json' \\
-        [--run snr 'snr_{set}.json' --baseline robot_noise]
+        [--run snr 'snr_{set}.json' --baseline robot_noise] [--separation 20]
 """
 import argparse
 import functools
@@ -26,7 +29,8 @@ import torch
 
 from torchdoa.functional.metrics import recording_bootstrap
 
-METRICS = ("front_back_resolved", "coverage", "false_track_frac")
+METRICS = ("front_back_resolved", "coverage", "false_track_frac", "front_back_unasked")
+FRONT_BACK = ("front_back_resolved", "front_back_unasked")
 
 
 @functools.cache
@@ -47,6 +51,8 @@ def scene_figures(sets, pattern: str, metric: str):
             if "track" not in rec:
                 raise SystemExit(f"{pattern.format(set=d.name)}: no track figures "
                                  "(evaluate ... --track --json)")
+            if metric not in rec["track"]:
+                raise SystemExit(f"{pattern.format(set=d.name)}: no {metric} (an older evaluate's JSON)")
             v = rec["track"][metric]
             values.append(float(v) if not isinstance(v, str) else math.nan)
             weights.append(weight[rec["id"]])
@@ -73,6 +79,9 @@ def main():
     ap.add_argument("--metric", action="append", choices=METRICS, help=f"default: all of {METRICS}")
     ap.add_argument("--above", type=float, default=0.02,
                     help="list the scenes whose front-back share is above this")
+    ap.add_argument("--separation", type=float, metavar="DEG",
+                    help="the front-back figures again for the scenes whose first turn separated "
+                         "the talker's reading from its mirror's by less than DEG, and for the rest")
     ap.add_argument("--draws", type=int, default=4000)
     args = ap.parse_args()
     for d in args.sets:
@@ -88,6 +97,8 @@ def main():
     if missing:
         ap.error(f"no evaluate JSON at {', '.join(missing)}")
     metrics = args.metric or list(METRICS)
+    if args.separation is not None and not args.separation > 0:
+        ap.error(f"--separation {args.separation}: give a positive number of degrees")
     print(f"{len(args.sets)} sets; 95 % intervals over the scenes ({args.draws} draws)")
     print("| run | figure | pooled mean [95 %] | mean of sets | scenes counted |"
           + (f" minus {args.baseline} [95 %] |" if args.baseline else ""))
@@ -108,6 +119,24 @@ def main():
                     d, dlow, dhigh = recording_bootstrap(v, w, baseline=b, draws=args.draws)
                     row += f" {d:+.3f} [{dlow:+.3f}, {dhigh:+.3f}] |"
             print(row)
+    if args.separation is not None:
+        print()
+        print(f"| run | figure | turn separation < {args.separation:g} deg: mean [95 %] (scenes) | "
+              f">= {args.separation:g} deg: mean [95 %] (scenes) |")
+        print("|---|---|---|---|")
+        for name, pattern in runs.items():
+            sep, _, _ = scene_figures(args.sets, pattern, "turn_separation_deg")
+            for metric in FRONT_BACK:
+                v, w, _ = scene_figures(args.sets, pattern, metric)
+                cells = []
+                for part in (sep < args.separation, sep >= args.separation):
+                    n = int((part & torch.isfinite(v)).sum())
+                    if n == 0:
+                        cells.append("none")
+                        continue
+                    est, low, high = recording_bootstrap(v[part], w[part], draws=args.draws)
+                    cells.append(f"{est:.3f} [{low:.3f}, {high:.3f}] ({n})")
+                print(f"| {name} | {metric} | {cells[0]} | {cells[1]} |")
     print()
     for name, pattern in runs.items():
         v, _, names = scene_figures(args.sets, pattern, "front_back_resolved")

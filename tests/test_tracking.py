@@ -225,6 +225,89 @@ def test_first_turn_end_and_the_talkers_place_since_by_hand():
     assert not same_place_since(frames, start, ws, we, math.nan).any()
 
 
+def test_first_turn_start_and_the_turns_separation_against_a_world_model():
+    """:func:`first_turn_s` gives the knot where the head last stood still and the turn's
+    end; :func:`turn_separation_deg` equals the readings of a talker fixed in the world and
+    of the other world direction with the same reading before the turn, each read after
+    it by the frontal-only model ``asin(sin(relative azimuth))`` (numpy, by search)."""
+    import numpy as np
+
+    from torchdoa.functional.metrics import first_turn_s, turn_separation_deg
+
+    t = torch.tensor([0.0, 5.0, 5.5, 6.0, 9.0, 9.4])
+    assert first_turn_s(t, torch.tensor([0.0, 0.0, 15.0, 35.0, 35.0, 20.0])) == (5.0, 6.0)
+    assert all(math.isnan(x) for x in first_turn_s(t, torch.tensor([0.0, 0.0, 20.0, 20.0, 20.0, 35.0])))
+
+    def reading(rel_deg):
+        return np.degrees(np.arcsin(np.sin(np.radians(rel_deg))))
+
+    grid = np.arange(-180.0, 180.0, 0.01)
+    rng = np.random.default_rng(3)
+    checked = 0
+    for _ in range(40):
+        world, y0 = rng.uniform(-180, 180), rng.uniform(-60, 60)
+        turn = rng.choice([-1, 1]) * rng.uniform(20, 50)
+        before = reading(world - y0)
+        # the other world direction whose reading before the turn is the same
+        same = grid[np.abs(reading(grid - y0) - before) < 0.01]
+        other = same[np.abs(((same - world + 180) % 360) - 180) > 1.0]
+        if other.size == 0:  # the talker on the axis: its mirror is itself
+            continue
+        checked += 1
+        mirror = other[np.argmin(np.abs(reading(other - y0) - before))]
+        after = world - (y0 + turn)
+        want = abs(reading(after) - reading(mirror - (y0 + turn)))
+        got = float(turn_separation_deg(torch.tensor(((after + 180) % 360) - 180), torch.tensor(turn)))
+        assert got == pytest.approx(want, abs=0.05)
+    assert checked >= 35
+    # a talker the turn faces: twice the turn; one it leaves near the axis: next to nothing
+    assert float(turn_separation_deg(torch.tensor(0.0), torch.tensor(30.0))) == pytest.approx(60.0)
+    assert float(turn_separation_deg(torch.tensor(-50.0), torch.tensor(-37.6))) < 6.0
+
+
+def test_the_talkers_place_at_a_time_from_hand_made_rows():
+    """:func:`talker_azimuth_at`: inside a row its interpolated azimuth; between rows where
+    the last one ended, a place in the world seen from the head's yaw now; before the first
+    row where it starts."""
+    from torchdoa.functional.metrics import talker_azimuth_at
+
+    rows = torch.tensor([[2.0, 4.0, 10.0, 30.0], [6.0, 8.0, 170.0, -170.0]], dtype=torch.float64)
+    yaw_start, yaw_end = torch.tensor([0.0, 20.0]), torch.tensor([0.0, 20.0])
+
+    def at(t, yaw):
+        return talker_azimuth_at(t, rows[:, 0], rows[:, 1], rows[:, 2], rows[:, 3], yaw_start, yaw_end, yaw)
+
+    assert at(3.0, 0.0) == pytest.approx(20.0)
+    # after the first row (world 30) the head has turned 20 left: 10 relative to it
+    assert at(5.0, 20.0) == pytest.approx(10.0)
+    # before any row: the first row's start, 10 in the world, seen from yaw -5
+    assert at(1.0, -5.0) == pytest.approx(15.0)
+    # after the last: its end (-170 at yaw 20, world -150), from yaw 40: -190, i.e. 170
+    assert at(9.0, 40.0) == pytest.approx(170.0)
+    assert math.isnan(talker_azimuth_at(1.0, *(torch.zeros(0),) * 6, 0.0))
+
+
+def test_front_back_unasked_counts_the_confusions_without_a_turn_request():
+    """``front_back_unasked``: of the resolved speech frames, the confused ones whose
+    track asked for no head turn, by hand."""
+    times = torch.arange(8, dtype=torch.float64)
+    speech = torch.ones(8, dtype=torch.bool)
+    truth = torch.deg2rad(torch.full((8,), 150.0, dtype=torch.float64))
+    row = torch.zeros(8, dtype=torch.long)
+    # confused (at the mirror, 30) in frames 1, 2, 3, 6; turns asked in 2 and 5
+    track = torch.tensor([150, 30, 30, 30, 150, 150, 30, 150], dtype=torch.float64)
+    active = torch.ones(8, dtype=torch.bool)
+    asked = torch.tensor([0, 0, 1, 0, 0, 1, 0, 0], dtype=torch.bool)
+    args = (times, track, active, speech, truth, row, torch.tensor([0.0]),
+            torch.deg2rad(torch.tensor([150.0])))
+    resolved = times >= 1
+    m = track_metrics(*args, after_turn=resolved, resolved=resolved, asked=asked)
+    assert m["front_back_resolved"] == pytest.approx(4 / 7)
+    assert m["front_back_unasked"] == pytest.approx(3 / 7)
+    assert math.isnan(track_metrics(*args, after_turn=resolved, resolved=resolved)["front_back_unasked"])
+    assert math.isnan(track_metrics(*args, asked=asked)["front_back_unasked"])
+
+
 def test_front_back_after_the_turn_against_hand_counts():
     times = torch.arange(10, dtype=torch.float64)
     speech = torch.tensor([1, 1, 1, 1, 0, 1, 1, 1, 1, 1], dtype=torch.bool)
@@ -331,8 +414,19 @@ def test_evaluate_track_reports_front_back_after_the_turn(tmp_path):
                                     yaw.at(lab.start_s), yaw.at(lab.end_s),
                                     first_turn_end_s(yaw.time_s, yaw.yaw_deg))
     assert torch.equal(ref["resolved"], ref["after_turn"] & (tr.times.double() < crossed))
+    # the turn's separation: the talker where the labels put them at the turn's end (10.8 s)
+    from torchdoa.functional.metrics import talker_azimuth_at, turn_separation_deg
+
+    talker = talker_azimuth_at(10.8, lab.start_s, lab.end_s, lab.azimuth_start_deg, lab.azimuth_end_deg,
+                               yaw.at(lab.start_s), yaw.at(lab.end_s), -40.0)
+    sep = report["recordings"][0]["track"]["turn_separation_deg"]
+    assert sep == pytest.approx(float(turn_separation_deg(torch.tensor(talker), torch.tensor(-40.0))))
+    assert report["recordings"][1]["track"]["turn_separation_deg"] == "nan"
+    unasked = report["recordings"][0]["track"]["front_back_unasked"]
+    assert unasked == pytest.approx(want["front_back_unasked"], abs=1e-9)
+    assert unasked <= resolved + 1e-12
     text = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
-    assert text.returncode == 0 and "after_turn" in text.stdout
+    assert text.returncode == 0 and "after_turn" in text.stdout and "turn_sep" in text.stdout
 
 
 def test_scripted_tracker_streams_the_offline_columns_and_loads_without_torchdoa(tmp_path):

@@ -1,12 +1,20 @@
 """The talker tracker on top of the frame estimates: offline over a whole track, and as a
 stateful module for the stream (TorchScript). Both run
 :func:`torchdoa.functional.tracking.track_step` frame by frame, so they agree exactly."""
+import math
 from typing import Dict, List, Optional, Tuple
 
 import torch
 from torch import Tensor, nn
 
-from ..functional.metrics import first_turn_end_s, frame_rows, same_place_since, still_axis_crossing_s
+from ..functional.metrics import (
+    first_turn_s,
+    frame_rows,
+    same_place_since,
+    still_axis_crossing_s,
+    talker_azimuth_at,
+    turn_separation_deg,
+)
 from ..functional.tracking import TRACK_COLUMNS, TRACK_OPTIONS, bin_centres, initial_state, track_step
 from ..io.columns import AZIMUTH, CONFIDENCE, GOOD, TIME
 from ..io.config import Params
@@ -141,24 +149,35 @@ def track_reference(times: Tensor, rec) -> dict:
     ``row``, ``row_start_s``, ``row_end_az`` and, where the head turns, ``yaw`` and
     ``row_end_yaw``, ``after_turn``, the frames a head turn of 30 degrees has told front
     from back, and ``resolved``, those of them before the talker crosses the interaural
-    axis with the head still): the same for every tracker run over those frames."""
+    axis with the head still), and ``turn_separation_deg``, how far apart that turn put
+    the readings of the talker and of its mirror hypothesis
+    (:func:`~torchdoa.functional.metrics.turn_separation_deg`, the talker where the
+    labels put them at the turn's end; NaN without such a turn): the same for every
+    tracker run over those frames."""
     lab = rec.labels
     speech, truth = lab.frames(times)
     ref = {"speech": speech, "truth": truth,
            "row": frame_rows(times, lab.start_s),
            "row_start_s": lab.start_s, "row_end_az": torch.deg2rad(lab.azimuth_end_deg),
-           "yaw": None, "row_end_yaw": None, "after_turn": None, "resolved": None}
+           "yaw": None, "row_end_yaw": None, "after_turn": None, "resolved": None,
+           "turn_separation_deg": math.nan}
     if getattr(rec, "yaw", None) is not None:
         ref["yaw"] = torch.deg2rad(rec.yaw.at(times.double()).double())
         start_yaw = rec.yaw.at(lab.start_s).double()
         end_yaw = rec.yaw.at(lab.end_s).double()
         ref["row_end_yaw"] = torch.deg2rad(end_yaw)
-        turned = first_turn_end_s(rec.yaw.time_s, rec.yaw.yaw_deg)
+        began, turned = first_turn_s(rec.yaw.time_s, rec.yaw.yaw_deg)
         ref["after_turn"] = same_place_since(times, lab.start_s, lab.azimuth_start_deg + start_yaw,
                                              lab.azimuth_end_deg + end_yaw, turned)
         crossed = still_axis_crossing_s(lab.start_s, lab.end_s, lab.azimuth_start_deg,
                                         lab.azimuth_end_deg, start_yaw, end_yaw, turned)
         ref["resolved"] = ref["after_turn"] & (times.double() < crossed)
+        if math.isfinite(turned):
+            yaw_end, yaw_begin = rec.yaw.at(torch.tensor([turned, began], dtype=torch.float64)).tolist()
+            talker = talker_azimuth_at(turned, lab.start_s, lab.end_s, lab.azimuth_start_deg,
+                                       lab.azimuth_end_deg, start_yaw, end_yaw, yaw_end)
+            ref["turn_separation_deg"] = float(turn_separation_deg(torch.tensor(talker),
+                                                                   torch.tensor(yaw_end - yaw_begin)))
     return ref
 
 
@@ -172,10 +191,12 @@ def score_recording_track(columns: Tensor, times: Tensor, rec, reference: Option
     from ..functional.metrics import track_metrics
 
     r = track_reference(times, rec) if reference is None else reference
-    return track_metrics(times, columns[:, 0], columns[:, 4] > 0, r["speech"], r["truth"], r["row"],
-                         r["row_start_s"], r["row_end_az"], yaw=r["yaw"], row_end_yaw=r["row_end_yaw"],
-                         after_turn=r["after_turn"], measured=good, measured_azimuth=azimuth,
-                         resolved=r.get("resolved"))
+    m = track_metrics(times, columns[:, 0], columns[:, 4] > 0, r["speech"], r["truth"], r["row"],
+                      r["row_start_s"], r["row_end_az"], yaw=r["yaw"], row_end_yaw=r["row_end_yaw"],
+                      after_turn=r["after_turn"], measured=good, measured_azimuth=azimuth,
+                      resolved=r.get("resolved"), asked=columns[:, 5] != 0)
+    m["turn_separation_deg"] = r.get("turn_separation_deg", math.nan)
+    return m
 
 
 def weighted_track_metrics(per_recording: List[dict], weights: List[float]) -> dict:

@@ -225,7 +225,7 @@ def objectives_from_counts(n_good: Tensor, n_speech: Tensor, tp: Tensor, sse: Te
 TRACK_METRICS = ("rmse_deg", "coverage", "false_track_frac", "onset_to_track_s", "front_back_confusion",
                  "front_back_after_turn", "front_back_resolved", "uncovered_onset", "uncovered_inactive",
                  "uncovered_off_target",
-                 "uncovered_before_measurement", "false_measured_frac")
+                 "uncovered_before_measurement", "false_measured_frac", "front_back_unasked")
 
 
 def speech_turns(times: Tensor, start_s: Tensor, end_s: Tensor, joined_s: float = 1e-3) -> Tensor:
@@ -384,19 +384,62 @@ def recording_bootstrap(values: Tensor, weights: Tensor, baseline: Optional[Tens
     return (float(estimate),) + percentile_interval(drawn, level)
 
 
-def first_turn_end_s(knot_t: Tensor, knot_deg: Tensor, min_deg: float = 30.0) -> float:
-    """When the head's first turn of at least ``min_deg`` ends: the time of the first
-    yaw knot that ends a run of knots whose yaw moved by ``min_deg`` or more since the
-    head last stood still (knots ``(knots,)``, s and deg, linear between them); NaN when
-    the head never turns that far."""
+def first_turn_s(knot_t: Tensor, knot_deg: Tensor, min_deg: float = 30.0) -> Tuple[float, float]:
+    """When the head's first turn of at least ``min_deg`` starts and ends: the time of the
+    yaw knot where the head last stood still, and of the first knot after it by which the
+    yaw has moved ``min_deg`` or more (knots ``(knots,)``, s and deg, linear between
+    them); NaN, NaN when the head never turns that far."""
     t, y = knot_t.double(), knot_deg.double()
     start = 0
     for k in range(1, t.numel()):
         if float(y[k]) == float(y[k - 1]):
             start = k
         elif abs(float(y[k] - y[start])) >= min_deg - 1e-9:
-            return float(t[k])
-    return math.nan
+            return float(t[start]), float(t[k])
+    return math.nan, math.nan
+
+
+def first_turn_end_s(knot_t: Tensor, knot_deg: Tensor, min_deg: float = 30.0) -> float:
+    """When the head's first turn of at least ``min_deg`` ends (:func:`first_turn_s`);
+    NaN when the head never turns that far."""
+    return first_turn_s(knot_t, knot_deg, min_deg)[1]
+
+
+def turn_separation_deg(azimuth_deg: Tensor, turn_deg: Tensor) -> Tensor:
+    """How far apart a head turn of ``turn_deg (...)`` (deg, + = to the left) puts the
+    frontal readings of a talker at relative azimuth ``azimuth_deg (...)`` after it and of
+    the talker's mirror hypothesis, the path that gave the same readings before the turn
+    (the world mirror about the head's axis then): ``(...)`` deg. The mirror sits at
+    ``180 - azimuth - 2 turn`` relative to the turned head, so the separation is
+    ``|asin(sin(azimuth)) - asin(sin(azimuth + 2 turn))|``: about twice the turn for a
+    talker the turn faces, and near 0 for one who ends it near the interaural axis, whose
+    two hypotheses the turn hardly tells apart."""
+    a = torch.deg2rad(azimuth_deg.double())
+    m = a + 2.0 * torch.deg2rad(torch.as_tensor(turn_deg, dtype=torch.float64))
+    return torch.rad2deg((torch.asin(torch.sin(a)) - torch.asin(torch.sin(m))).abs())
+
+
+def talker_azimuth_at(t: float, start_s: Tensor, end_s: Tensor, azimuth_start_deg: Tensor,
+                      azimuth_end_deg: Tensor, yaw_start_deg: Tensor, yaw_end_deg: Tensor,
+                      yaw_deg: float) -> float:
+    """The talker's azimuth relative to the head (deg) at time ``t`` s, from the label rows
+    ``(rows,)`` (sorted by start) and the head's yaw (deg) at each row's start and end and
+    at ``t``: inside a row, the row's azimuth there (:func:`label_frames`); between rows,
+    where the talker last was (the last row's end, a place in the world); before the
+    first row, where it starts. NaN without rows."""
+    if start_s.numel() == 0:
+        return math.nan
+    speech, truth = label_frames(torch.tensor([t], dtype=torch.float64), start_s, end_s,
+                                 azimuth_start_deg, azimuth_end_deg)
+    if bool(speech[0]):
+        return math.remainder(math.degrees(float(truth[0])), 360.0)
+    ended = torch.nonzero(end_s.double() <= t)
+    if ended.numel() > 0:
+        k = int(ended[-1])
+        world = float(azimuth_end_deg[k] + yaw_end_deg[k])
+    else:
+        world = float(azimuth_start_deg[0] + yaw_start_deg[0])
+    return math.remainder(world - yaw_deg, 360.0)
 
 
 def same_place_since(times: Tensor, start_s: Tensor, world_start_deg: Tensor, world_end_deg: Tensor,
@@ -477,7 +520,7 @@ def track_metrics(times: Tensor, track_azimuth_deg: Tensor, active: Tensor, spee
                   row_end_yaw: Optional[Tensor] = None,
                   after_turn: Optional[Tensor] = None, measured: Optional[Tensor] = None,
                   measured_azimuth: Optional[Tensor] = None,
-                  resolved: Optional[Tensor] = None) -> Dict[str, float]:
+                  resolved: Optional[Tensor] = None, asked: Optional[Tensor] = None) -> Dict[str, float]:
     """Metrics of a track against full-circle labels, over frame times ``(frames,)``.
 
     ``track_azimuth_deg`` and ``active``: the tracker's output; ``speech`` and ``truth``
@@ -508,6 +551,11 @@ def track_metrics(times: Tensor, track_azimuth_deg: Tensor, active: Tensor, spee
       (frames,)`` bool: ``after_turn`` until the talker also crosses the interaural axis
       while the head stands still (:func:`still_axis_crossing_s`), after which the
       measurements cannot tell the talker's path from its mirror; NaN as above;
+    - ``front_back_unasked``: the share of those counted frames (``resolved``) confused
+      while the tracker asked for no turn (``asked (frames,)`` bool false, its
+      ``turn_request_deg`` 0): the confusions it was sure of, which its turn request
+      would not have mended; NaN where ``asked`` or ``resolved`` is not given, or as
+      above;
     - where the speech time not covered goes, as shares of the speech frames that add up
       to ``1 - coverage``: ``uncovered_onset``, a row's frames before its first frame
       with a track within ``hit_deg`` (the whole row where none is); after that,
@@ -569,6 +617,9 @@ def track_metrics(times: Tensor, track_azimuth_deg: Tensor, active: Tensor, spee
         return float((confused & among).sum()) / int((outside & among).sum())
 
     fb_turn, fb_resolved = confused_share(after_turn), confused_share(resolved)
+    unasked = math.nan
+    if asked is not None and not math.isnan(fb_resolved):
+        unasked = float((confused & resolved & ~asked.bool()).sum()) / int((outside & resolved).sum())
     return {"rmse_deg": rmse, "coverage": coverage, "false_track_frac": false_frac,
             "onset_to_track_s": onset, "front_back_confusion": fb, "front_back_after_turn": fb_turn,
             "front_back_resolved": fb_resolved,
@@ -576,4 +627,4 @@ def track_metrics(times: Tensor, track_azimuth_deg: Tensor, active: Tensor, spee
             "uncovered_inactive": float((missed & ~on).sum()) / n_sp,
             "uncovered_off_target": float((missed & on).sum()) / n_sp,
             "uncovered_before_measurement": before_measurement,
-            "false_measured_frac": false_measured}
+            "false_measured_frac": false_measured, "front_back_unasked": unasked}

@@ -139,12 +139,14 @@ def baseline_table(recs, ev, baseline) -> str:
 def track_table(recs, per, weighted) -> str:
     """The track metrics per recording and their sigma-weighted means, as text."""
     head = (f"{'id':8} {'weight':>6} {'rmse_deg':>9} {'coverage':>9} {'false':>7} {'onset_s':>8} "
-            f"{'front_back':>10} {'after_turn':>10} {'resolved':>9} {'lost_onset':>10} {'lost_meas':>9} "
-            f"{'false_meas':>10}")
+            f"{'front_back':>10} {'after_turn':>10} {'resolved':>9} {'unasked':>8} {'turn_sep':>8} "
+            f"{'lost_onset':>10} {'lost_meas':>9} {'false_meas':>10}")
     lines = ["", "talker track (after_turn: front-back after the first 30 deg head turn, "
              "while the talker stays put, nan without one; resolved: the same until the talker "
              "crosses the interaural axis with the head still, after which no measurement tells "
-             "the path from its mirror; lost_onset: speech time before each "
+             "the path from its mirror; unasked: the resolved share confused while the tracker asked "
+             "for no head turn; turn_sep: deg between the readings of the talker and its mirror "
+             "hypothesis after the first turn; lost_onset: speech time before each "
              "turn's first track on target; lost_meas: before its first selected frame on target, "
              "which a tracker covers only by holding the place of an earlier turn; false_meas: "
              "non-speech time with a selected frame away from where the talker last was, the "
@@ -154,6 +156,7 @@ def track_table(recs, per, weighted) -> str:
         return (f"{name:8} {w:>6} {m['rmse_deg']:9.2f} {m['coverage']:9.3f} {m['false_track_frac']:7.3f} "
                 f"{m['onset_to_track_s']:8.2f} {m['front_back_confusion']:10.3f} "
                 f"{m['front_back_after_turn']:10.3f} {m['front_back_resolved']:9.3f} "
+                f"{m['front_back_unasked']:8.3f} {m['turn_separation_deg']:8.1f} "
                 f"{m['uncovered_onset']:10.3f} "
                 f"{m['uncovered_before_measurement']:9.3f} {m['false_measured_frac']:10.3f}")
 
