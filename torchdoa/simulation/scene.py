@@ -202,6 +202,12 @@ class Simulated:
     motion_mask: np.ndarray
     talker: Geometry
     turns: list
+    #: ``(speech power, gain)``: the talker's power over its speech, which every noise's
+    #: level is set against, and the gain that puts the mix's peak at 0.5; a re-render
+    #: with other yaw knots (:func:`simulate_recording`'s ``levels``) keeps them
+    levels: Tuple[float, float] = (1.0, 1.0)
+    #: the head's yaw knots ``(knots, 2)`` (s, deg) the scene was rendered with
+    yaw_knots: Optional[np.ndarray] = None
 
 
 def _u(rng, lo_hi) -> float:
@@ -397,8 +403,15 @@ def _scale_to(x: np.ndarray, ref_power: float, snr_db: float, mask=None) -> np.n
 
 
 def simulate_recording(cfg: SceneConfig, material: Material, index: int, seed: int,
-                       rec_id: Optional[str] = None) -> Simulated:
-    """Draw and render scene ``index`` of the dataset for ``seed``."""
+                       rec_id: Optional[str] = None, yaw_knots: Optional[np.ndarray] = None,
+                       levels: Optional[Tuple[float, float]] = None) -> Simulated:
+    """Draw and render scene ``index`` of the dataset for ``seed``.
+
+    ``yaw_knots`` ``(knots, 2)`` (s, deg): the head's yaw instead of the drawn one, every
+    other draw the same (the yaw is still drawn, so the draws after it do not move), and
+    ``levels``: a :attr:`Simulated.levels` to keep instead of measuring them on this
+    render, so that a head turn added late changes nothing before it but the audio the
+    turn itself changes (:mod:`torchdoa.simulation.closed_loop`)."""
     rng = np.random.default_rng([seed, index])
     torch.manual_seed(int(rng.integers(2 ** 31)))
     cond = cfg["conditions"][index % len(cfg["conditions"])]
@@ -413,7 +426,8 @@ def simulate_recording(cfg: SceneConfig, material: Material, index: int, seed: i
     def talker_az(t):
         return np.interp(t, tk[:, 0], tk[:, 1])
 
-    yaw_knots = draw_yaw(cfg, cond, duration, talker_az, rng)
+    drawn = draw_yaw(cfg, cond, duration, talker_az, rng)
+    yaw_knots = drawn if yaw_knots is None else np.asarray(yaw_knots, dtype=np.float64).reshape(-1, 2)
 
     def yaw(t):
         return np.interp(t, yaw_knots[:, 0], yaw_knots[:, 1])
@@ -434,7 +448,7 @@ def simulate_recording(cfg: SceneConfig, material: Material, index: int, seed: i
     speech = np.zeros(n, dtype=bool)
     for s, e, *_ in rows:
         speech[int(s * fs): int(e * fs)] = True
-    p_speech = power(comps["talker"], speech)
+    p_speech = power(comps["talker"], speech) if levels is None else float(levels[0])
     nc = cfg["noise"]
     notes_noise = []
     # diffuse room noise
@@ -509,7 +523,7 @@ def simulate_recording(cfg: SceneConfig, material: Material, index: int, seed: i
     noise = mix - comps["talker"]
     overall = 10 * math.log10(p_speech / max(power(noise, speech), 1e-30))
     peak = float(np.abs(mix).max())
-    gain = 0.5 / peak if peak > 0 else 1.0
+    gain = (0.5 / peak if peak > 0 else 1.0) if levels is None else float(levels[1])
     comps = {k: v * gain for k, v in comps.items()}
     mix = mix * gain
     rel = labels.azimuth_start_deg.numpy()
@@ -532,17 +546,28 @@ def simulate_recording(cfg: SceneConfig, material: Material, index: int, seed: i
         motion_track = MotionTrack(torch.tensor(kt), torch.tensor(kv))
     rec = Recording(rec_id or f"s{index + 1:03d}", torch.from_numpy(mix.astype(np.float32)), fs, labels,
                     cond["split"], float(cond["weight"]), notes, yaw_track, motion_track)
-    return Simulated(rec, motion, comps, speech, moving, talker_geometry, turns)
+    return Simulated(rec, motion, comps, speech, moving, talker_geometry, turns, (p_speech, gain), yaw_knots)
 
 
 def simulate_dataset(cfg: SceneConfig, material: Material, scenes: int, seed: int,
-                     out: Union[str, Path], progress: bool = True) -> Dataset:
+                     out: Union[str, Path], progress: bool = True, follow=None,
+                     reaction_s: float = 0.5, max_turns: int = 3) -> Dataset:
     """Render ``scenes`` recordings and write them to ``out`` as a dataset (with
-    ``REC.yaw.csv`` where the head turns and ``REC.motion.csv`` where the robot moves)."""
+    ``REC.yaw.csv`` where the head turns and ``REC.motion.csv`` where the robot moves).
+    ``follow``: a :class:`~torchdoa.io.config.Params` whose tracker the head obeys after
+    its first scripted turn (:func:`~torchdoa.simulation.closed_loop.follow_turn_requests`,
+    with ``reaction_s`` and ``max_turns``); the same scenes otherwise."""
     from tqdm.auto import tqdm
 
-    recs = [simulate_recording(cfg, material, i, seed).recording
-            for i in tqdm(range(scenes), desc="simulate", unit="scene", disable=not progress)]
+    def render(i: int) -> Recording:
+        if follow is None:
+            return simulate_recording(cfg, material, i, seed).recording
+        from .closed_loop import follow_turn_requests
+
+        return follow_turn_requests(cfg, material, i, seed, follow, reaction_s=reaction_s,
+                                    max_turns=max_turns)[0].recording
+
+    recs = [render(i) for i in tqdm(range(scenes), desc="simulate", unit="scene", disable=not progress)]
     ds = Dataset(cfg["dataset"]["name"], int(cfg["dataset"]["sample_rate"]), recs,
                  material.hrirs.ear_distance_m)
     write_dataset(ds, out)

@@ -31,6 +31,14 @@ def add_arguments(p) -> None:
                    help="Hz (default 16000); the noises are drawn sample by sample, so another "
                         "rate with the same seed draws other scenes, not the same ones resampled "
                         "(for those: evaluate --resample)")
+    p.add_argument("--follow-turns", type=Path, metavar="CONFIG",
+                   help="close the loop: after each scene's first scripted head turn, the head "
+                        "makes the turns this config's tracker asks for (turn_request_deg), each "
+                        "rendered from then on (the ear distance the head's unless CONFIG sets one)")
+    p.add_argument("--reaction", type=float, default=0.5, metavar="S",
+                   help="--follow-turns: seconds from the frame that asks to the turn's start (default 0.5)")
+    p.add_argument("--max-turns", type=int, default=3,
+                   help="--follow-turns: turns asked for that the head makes, at most, per scene (default 3)")
 
 
 def run(args) -> int:
@@ -52,10 +60,21 @@ def run(args) -> int:
     if args.output.exists() and any(args.output.iterdir()):
         raise ValueError(f"{args.output} exists and is not empty")
     cfg.sections["dataset"]["sample_rate"] = args.sample_rate
+    if args.reaction < 0 or args.max_turns < 0:
+        raise ValueError(f"--reaction and --max-turns must be >= 0, got {args.reaction}, {args.max_turns}")
+    follow = None
+    if args.follow_turns is not None:
+        from ...io.config import params_from_table, params_table
+
+        table = params_table(args.follow_turns)
+        follow = params_from_table(table, args.follow_turns)
     material = load_material(args.hrir, args.speech, args.noise, args.sample_rate)
+    if follow is not None and "ear_distance_m" not in table:
+        follow = follow.replace(ear_distance_m=material.hrirs.ear_distance_m)
     start = time.perf_counter()
     ds = simulate_dataset(cfg, material, scenes, args.seed, args.output,
-                          progress=not args.no_progress)
+                          progress=not args.no_progress, follow=follow, reaction_s=args.reaction,
+                          max_turns=args.max_turns)
     wall = time.perf_counter() - start
     audio_s = sum(r.duration_s for r in ds.recordings)
     print(f"wrote {len(ds.recordings)} recordings ({audio_s:.0f} s of audio, {audio_s / wall:.1f} s "
