@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from torchdoa.simulation.closed_loop import head_still, insert_turn, next_request
+from torchdoa.experiments.closed_loop import head_still, insert_turn, next_request
 
 CONFIG = Path(__file__).parents[1] / "configs" / "robot_track.toml"
 KNOTS = np.array([[0.0, 0.0], [5.0, 0.0], [6.0, 30.0], [20.0, 30.0], [21.0, 0.0]])
@@ -46,8 +46,8 @@ def test_the_first_request_a_still_head_can_act_on():
 
 @pytest.fixture(scope="module")
 def example_loop():
+    from torchdoa.experiments.closed_loop import follow_turn_requests
     from torchdoa.io.config import load_params
-    from torchdoa.simulation.closed_loop import follow_turn_requests
     from torchdoa.simulation.scene import EXAMPLE, SceneConfig, load_material, simulate_recording
 
     cfg = SceneConfig.from_dict(EXAMPLE, "example")

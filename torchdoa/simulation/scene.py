@@ -18,7 +18,7 @@ import copy
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Dict, List, Optional, Tuple, Union
+from typing import Callable, Dict, List, Optional, Tuple, Union
 
 import numpy as np
 import torch
@@ -411,7 +411,7 @@ def simulate_recording(cfg: SceneConfig, material: Material, index: int, seed: i
     other draw the same (the yaw is still drawn, so the draws after it do not move), and
     ``levels``: a :attr:`Simulated.levels` to keep instead of measuring them on this
     render, so that a head turn added late changes nothing before it but the audio the
-    turn itself changes (:mod:`torchdoa.simulation.closed_loop`)."""
+    turn itself changes (:mod:`torchdoa.experiments.closed_loop`)."""
     rng = np.random.default_rng([seed, index])
     torch.manual_seed(int(rng.integers(2 ** 31)))
     cond = cfg["conditions"][index % len(cfg["conditions"])]
@@ -550,24 +550,20 @@ def simulate_recording(cfg: SceneConfig, material: Material, index: int, seed: i
 
 
 def simulate_dataset(cfg: SceneConfig, material: Material, scenes: int, seed: int,
-                     out: Union[str, Path], progress: bool = True, follow=None,
-                     reaction_s: float = 0.5, max_turns: int = 3) -> Dataset:
+                     out: Union[str, Path], progress: bool = True,
+                     scene: Optional[Callable[[SceneConfig, Material, int, int], Simulated]] = None
+                     ) -> Dataset:
     """Render ``scenes`` recordings and write them to ``out`` as a dataset (with
     ``REC.yaw.csv`` where the head turns and ``REC.motion.csv`` where the robot moves).
-    ``follow``: a :class:`~torchdoa.io.config.Params` whose tracker the head obeys after
-    its first scripted turn (:func:`~torchdoa.simulation.closed_loop.follow_turn_requests`,
-    with ``reaction_s`` and ``max_turns``); the same scenes otherwise."""
+    ``scene``: what renders scene ``index`` of ``seed``, ``scene(cfg, material, index,
+    seed)``, instead of :func:`simulate_recording`; e.g. a closed loop in which the head
+    makes the turns a tracker asks for
+    (:func:`torchdoa.experiments.closed_loop.follow_turn_requests`)."""
     from tqdm.auto import tqdm
 
-    def render(i: int) -> Recording:
-        if follow is None:
-            return simulate_recording(cfg, material, i, seed).recording
-        from .closed_loop import follow_turn_requests
-
-        return follow_turn_requests(cfg, material, i, seed, follow, reaction_s=reaction_s,
-                                    max_turns=max_turns)[0].recording
-
-    recs = [render(i) for i in tqdm(range(scenes), desc="simulate", unit="scene", disable=not progress)]
+    render = simulate_recording if scene is None else scene
+    recs = [render(cfg, material, i, seed).recording
+            for i in tqdm(range(scenes), desc="simulate", unit="scene", disable=not progress)]
     ds = Dataset(cfg["dataset"]["name"], int(cfg["dataset"]["sample_rate"]), recs,
                  material.hrirs.ear_distance_m)
     write_dataset(ds, out)

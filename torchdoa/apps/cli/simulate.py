@@ -72,9 +72,15 @@ def run(args) -> int:
     if follow is not None and "ear_distance_m" not in table:
         follow = follow.replace(ear_distance_m=material.hrirs.ear_distance_m)
     start = time.perf_counter()
+    scene = None
+    if follow is not None:
+        from ...experiments.closed_loop import follow_turn_requests
+
+        def scene(cfg, material, index, seed):
+            return follow_turn_requests(cfg, material, index, seed, follow, reaction_s=args.reaction,
+                                        max_turns=args.max_turns)[0]
     ds = simulate_dataset(cfg, material, scenes, args.seed, args.output,
-                          progress=not args.no_progress, follow=follow, reaction_s=args.reaction,
-                          max_turns=args.max_turns)
+                          progress=not args.no_progress, scene=scene)
     wall = time.perf_counter() - start
     audio_s = sum(r.duration_s for r in ds.recordings)
     print(f"wrote {len(ds.recordings)} recordings ({audio_s:.0f} s of audio, {audio_s / wall:.1f} s "

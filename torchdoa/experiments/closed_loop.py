@@ -19,8 +19,10 @@ from typing import List, Optional, Tuple
 import numpy as np
 import torch
 
+from ..core.pipeline import Pipeline
+from ..core.tracking import recording_track
 from ..functional.metrics import first_turn_s
-from .scene import Material, SceneConfig, Simulated, simulate_recording
+from ..simulation.scene import Material, SceneConfig, Simulated, simulate_recording
 
 
 @dataclass
@@ -100,9 +102,6 @@ def follow_turn_requests(cfg: SceneConfig, material: Material, index: int, seed:
     ``refractory_s`` after the last ended (the tracker needs frames at the new yaw). The
     scene as rendered last, and the turns made. A scene without a first turn is the
     scripted one."""
-    from ..core.pipeline import Pipeline
-    from ..core.tracking import recording_track
-
     if reaction_s < 0 or refractory_s < 0 or max_turns < 0:
         raise ValueError("follow_turn_requests: reaction_s, refractory_s and max_turns must be >= 0")
     sim = simulate_recording(cfg, material, index, seed, rec_id)
