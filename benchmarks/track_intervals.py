@@ -17,12 +17,14 @@ set; the scenes' weights come from each set's ``dataset.json``.
     for s in FB300 ... FB309; do torchdoa evaluate $s --config configs/robot_noise.toml \\
         --track --json > rn_$s.json; done
     python benchmarks/track_intervals.py FB300 ... FB309 --run robot_noise 'rn_{set}.json' \\
-        [--run snr 'snr_{set}.json' --baseline robot_noise] [--separation 20]
+        [--run snr 'snr_{set}.json' --baseline robot_noise] [--separation 20] \\
+        [--run closed_loop 'rn_FBC{number}.json']   # the same scenes, another set's name
 """
 import argparse
 import functools
 import json
 import math
+import re
 from pathlib import Path
 
 import torch
@@ -33,6 +35,13 @@ METRICS = ("front_back_resolved", "coverage", "false_track_frac", "front_back_un
 FRONT_BACK = ("front_back_resolved", "front_back_unasked")
 
 
+def run_file(pattern: str, d: Path) -> str:
+    """``pattern`` for the set directory ``d``: ``{set}`` its name, ``{number}`` the digits
+    its name ends in (``FB300`` -> ``300``), so that a run over other sets of the same
+    scenes (``FBC300``, rendered with ``simulate --follow-turns``) pairs with ``FB300``'s."""
+    return pattern.format(set=d.name, number=re.search(r"\d*$", d.name).group())
+
+
 @functools.cache
 def read_json(path: str) -> dict:
     """A JSON file's contents, read once however many runs and figures ask for it."""
@@ -41,18 +50,18 @@ def read_json(path: str) -> dict:
 
 def scene_figures(sets, pattern: str, metric: str):
     """``(values, weights, names)`` of ``metric`` over every scene of ``sets`` (directories),
-    read from ``pattern`` with ``{set}`` the directory's name."""
+    read from ``pattern`` (:func:`run_file`)."""
     values, weights, names = [], [], []
     for d in sets:
         meta = read_json(str(d / "dataset.json"))
         weight = {r["id"]: float(r.get("weight", 1.0)) for r in meta["recordings"]}
-        run = read_json(pattern.format(set=d.name))
+        run = read_json(run_file(pattern, d))
         for rec in run["recordings"]:
             if "track" not in rec:
-                raise SystemExit(f"{pattern.format(set=d.name)}: no track figures "
+                raise SystemExit(f"{run_file(pattern, d)}: no track figures "
                                  "(evaluate ... --track --json)")
             if metric not in rec["track"]:
-                raise SystemExit(f"{pattern.format(set=d.name)}: no {metric} (an older evaluate's JSON)")
+                raise SystemExit(f"{run_file(pattern, d)}: no {metric} (an older evaluate's JSON)")
             v = rec["track"][metric]
             values.append(float(v) if not isinstance(v, str) else math.nan)
             weights.append(weight[rec["id"]])
@@ -64,7 +73,7 @@ def set_mean(sets, pattern: str, metric: str) -> float:
     """The mean over the sets of each set's own sigma-weighted figure (its JSON's ``track``)."""
     out = []
     for d in sets:
-        v = read_json(pattern.format(set=d.name))["track"][metric]
+        v = read_json(run_file(pattern, d))["track"][metric]
         if not isinstance(v, str) and math.isfinite(v):
             out.append(v)
     return sum(out) / len(out) if out else math.nan
@@ -74,7 +83,8 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("sets", nargs="+", type=Path, help="the simulated sets (dataset directories)")
     ap.add_argument("--run", nargs=2, action="append", metavar=("NAME", "PATTERN"), required=True,
-                    help="a run's name and its evaluate JSONs, {set} for the set's directory name")
+                    help="a run's name and its evaluate JSONs, {set} for the set's directory name and "
+                         "{number} for the digits it ends in")
     ap.add_argument("--baseline", help="a --run NAME: the others' differences to it, paired by scene")
     ap.add_argument("--metric", action="append", choices=METRICS, help=f"default: all of {METRICS}")
     ap.add_argument("--above", type=float, default=0.02,
@@ -92,8 +102,8 @@ def main():
         ap.error("--run: each NAME once")
     if args.baseline is not None and args.baseline not in runs:
         ap.error(f"--baseline {args.baseline}: not a --run NAME ({', '.join(runs)})")
-    missing = [pattern.format(set=d.name) for pattern in runs.values() for d in args.sets
-               if not Path(pattern.format(set=d.name)).is_file()]
+    missing = [run_file(pattern, d) for pattern in runs.values() for d in args.sets
+               if not Path(run_file(pattern, d)).is_file()]
     if missing:
         ap.error(f"no evaluate JSON at {', '.join(missing)}")
     metrics = args.metric or list(METRICS)
