@@ -144,7 +144,8 @@ def test_evaluate_against_a_baseline_gives_each_recordings_mae_difference(capsys
 def test_a_config_leaves_out_the_ear_distance_only_where_it_came_from_the_dataset(tmp_path):
     """``ear_distance_from_dataset``: true only when neither the config file nor
     ``--ear-distance`` gives one and the dataset has one; ``save_params(omit=...)``
-    leaves the field out and ``load_params`` reads the default back."""
+    leaves the field out and ``load_params`` reads the default back, or the distance
+    it is given for a file without one."""
     import argparse
 
     from torchdoa.apps.cli.parser import ear_distance_from_dataset
@@ -158,6 +159,9 @@ def test_a_config_leaves_out_the_ear_distance_only_where_it_came_from_the_datase
     save_params(Params(ear_distance_m=0.2), without_d, omit=("ear_distance_m",))
     assert "ear_distance_m" in with_d.read_text() and "ear_distance_m" not in without_d.read_text()
     assert load_params(without_d).ear_distance_m == Params().ear_distance_m
+    # the fallback fills only the distance a file leaves out
+    assert load_params(without_d, 0.17).ear_distance_m == 0.17
+    assert load_params(with_d, 0.17).ear_distance_m == 0.2
 
     def args(config=None, d=None):
         return argparse.Namespace(config=config, ear_distance_m=d)

@@ -2,7 +2,7 @@
 import math
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
-from typing import Dict, List, Sequence, Union
+from typing import Dict, List, Optional, Sequence, Union
 
 import tomli_w
 import tomllib
@@ -268,9 +268,15 @@ def params_from_table(table: Dict, path: Union[str, Path]) -> Params:
         raise ValueError(f"{path}: {exc}") from exc
 
 
-def load_params(path: Union[str, Path]) -> Params:
-    """Read a parameter TOML (the keys of :class:`Params`, optionally under ``[params]``)."""
-    return params_from_table(params_table(path), path)
+def load_params(path: Union[str, Path], ear_distance_m: Optional[float] = None) -> Params:
+    """Read a parameter TOML (the keys of :class:`Params`, optionally under ``[params]``);
+    ``ear_distance_m``: the ear distance (m) where the file sets none, e.g. the head's or
+    the dataset's, as a config written without one means."""
+    table = params_table(path)
+    params = params_from_table(table, path)
+    if ear_distance_m is not None and "ear_distance_m" not in table:
+        params = params.replace(ear_distance_m=ear_distance_m)
+    return params
 
 
 def save_params(params: Params, path: Union[str, Path], comment: str = "",

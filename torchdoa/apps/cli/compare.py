@@ -3,7 +3,7 @@ import json
 import sys
 from pathlib import Path
 
-from ...io.config import params_from_table, params_table
+from ...io.config import load_params
 from .parser import (
     OBJECTIVE_NAMES,
     ear_distance_from_dataset,
@@ -128,10 +128,7 @@ def run(args) -> int:
         raise ValueError("--track scores the tracker of --weightings rows: give --weightings")
     reference = None
     if args.reference:
-        table = params_table(args.reference)
-        reference = params_from_table(table, args.reference)
-        if "ear_distance_m" not in table:
-            reference = reference.replace(ear_distance_m=base.ear_distance_m)
+        reference = load_params(args.reference, base.ear_distance_m)
     rows = compare_selectors(ds.split(args.split), base,
                              [s.strip() for s in args.selectors.split(",")],
                              number_list(args.frames, "--frames"), args.objective, args.lam,
