@@ -10,13 +10,10 @@ asks for the same turn.
     python benchmarks/closed_loop_check.py loop300/ loop301/ --config configs/robot_noise.toml
 """
 import argparse
-import re
 import sys
 from pathlib import Path
 
 import torch
-
-TURN = re.compile(r"([+-]\d+) deg at ([\d.]+) s")
 
 
 def main():
@@ -28,7 +25,8 @@ def main():
     args = ap.parse_args()
     from torchdoa.core.pipeline import Pipeline
     from torchdoa.core.tracking import recording_track
-    from torchdoa.io.config import load_params, params_table
+    from torchdoa.experiments.closed_loop import turns_in_notes
+    from torchdoa.io.config import load_params
     from torchdoa.io.dataset import load_dataset
 
     torch.set_num_threads(1)
@@ -37,16 +35,13 @@ def main():
     totals = [0, 0, 0, 0]
     for path in args.sets:
         ds = load_dataset(path)
-        params = load_params(args.config)
-        if "ear_distance_m" not in params_table(args.config):
-            params = params.replace(ear_distance_m=ds.ear_distance_m)
+        params = load_params(args.config, ds.ear_distance_m)
         pipe = Pipeline(params, ds.sample_rate)
         with_turns = made = asked = 0
         for rec in ds.recordings:
-            note = rec.notes.split("head turns the tracker asked for:")
-            if len(note) < 2:
+            turns = turns_in_notes(rec.notes)
+            if not turns:
                 continue
-            turns = [(float(a), float(t)) for a, t in TURN.findall(note[1])]
             with_turns += 1
             made += len(turns)
             track = pipe.estimate(rec.audio)

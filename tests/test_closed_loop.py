@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from torchdoa.experiments.closed_loop import head_still, insert_turn, next_request
+from torchdoa.experiments.closed_loop import head_still, insert_turn, next_request, turns_in_notes
 
 CONFIG = Path(__file__).parents[1] / "configs" / "robot_track.toml"
 KNOTS = np.array([[0.0, 0.0], [5.0, 0.0], [6.0, 30.0], [20.0, 30.0], [21.0, 0.0]])
@@ -99,6 +99,8 @@ def test_the_loop_turns_the_head_where_the_tracker_asked_and_changes_nothing_bef
     assert float(track.times[i]) == pytest.approx(first.request_s, abs=1e-6)
     assert float(cols[i, 5]) == first.angle_deg
     assert "head turns the tracker asked for" in looped.recording.notes
+    assert turns_in_notes(looped.recording.notes) == [(first.angle_deg, round(first.start_s, 1))]
+    assert turns_in_notes(scripted.recording.notes) == []
 
 
 def test_simulate_follow_turns_writes_the_looped_yaw(tmp_path, example_loop):

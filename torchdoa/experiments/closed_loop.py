@@ -13,6 +13,7 @@ the audio from the turn on.
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import dataclass
 from typing import List, Optional, Tuple
 
@@ -23,6 +24,9 @@ from ..core.pipeline import Pipeline
 from ..core.tracking import recording_track
 from ..functional.metrics import first_turn_s
 from ..simulation.scene import Material, SceneConfig, Simulated, simulate_recording
+
+#: what precedes the list of the turns made in a recording's notes
+ASKED_NOTE = "head turns the tracker asked for:"
 
 
 @dataclass
@@ -80,14 +84,23 @@ def next_request(times: np.ndarray, request_deg: np.ndarray, knots: np.ndarray, 
     return None
 
 
-def first_turn_speed(knots: np.ndarray, min_deg: float = 30.0) -> float:
-    """The mean speed (deg/s) of the first scripted turn of ``min_deg`` or more; NaN
-    without one."""
+def first_turn(knots: np.ndarray, min_deg: float = 30.0) -> Tuple[float, float]:
+    """When the first scripted turn of ``min_deg`` or more ends (s), and its mean speed
+    (deg/s), from the yaw knots ``(knots, 2)``; NaN, NaN without one."""
     start, end = first_turn_s(torch.from_numpy(knots[:, 0]), torch.from_numpy(knots[:, 1]), min_deg)
     if not math.isfinite(end):
-        return math.nan
+        return math.nan, math.nan
     y = np.interp([start, end], knots[:, 0], knots[:, 1])
-    return float(abs(y[1] - y[0]) / (end - start))
+    return end, float(abs(y[1] - y[0]) / (end - start))
+
+
+def turns_in_notes(notes: str) -> List[Tuple[float, float]]:
+    """The ``(angle deg, start s)`` of the turns :func:`follow_turn_requests` made, read
+    back from a recording's notes, where it lists them; [] where it made none."""
+    listed = notes.split(ASKED_NOTE)
+    if len(listed) < 2:
+        return []
+    return [(float(a), float(t)) for a, t in re.findall(r"([+-]\d+) deg at ([\d.]+) s", listed[1])]
 
 
 def follow_turn_requests(cfg: SceneConfig, material: Material, index: int, seed: int, params,
@@ -106,11 +119,10 @@ def follow_turn_requests(cfg: SceneConfig, material: Material, index: int, seed:
         raise ValueError("follow_turn_requests: reaction_s, refractory_s and max_turns must be >= 0")
     sim = simulate_recording(cfg, material, index, seed, rec_id)
     knots = sim.yaw_knots
-    speed = first_turn_speed(knots, min_deg)
+    since, speed = first_turn(knots, min_deg)
     if not math.isfinite(speed):
         return sim, []
-    since = first_turn_s(torch.from_numpy(knots[:, 0]), torch.from_numpy(knots[:, 1]), min_deg)[1]
-    duration = sim.recording.audio.shape[-1] / sim.recording.sample_rate
+    duration = sim.recording.duration_s
     pipe = Pipeline(params, sim.recording.sample_rate)
     honoured: List[HonouredTurn] = []
     while len(honoured) < max_turns:
@@ -126,5 +138,5 @@ def follow_turn_requests(cfg: SceneConfig, material: Material, index: int, seed:
         since = turn.end_s + refractory_s
     if honoured:
         asked = ", ".join(f"{h.angle_deg:+.0f} deg at {h.start_s:.1f} s" for h in honoured)
-        sim.recording.notes += f"; head turns the tracker asked for: {asked}"
+        sim.recording.notes += f"; {ASKED_NOTE} {asked}"
     return sim, honoured

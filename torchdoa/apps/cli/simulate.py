@@ -62,23 +62,18 @@ def run(args) -> int:
     cfg.sections["dataset"]["sample_rate"] = args.sample_rate
     if args.reaction < 0 or args.max_turns < 0:
         raise ValueError(f"--reaction and --max-turns must be >= 0, got {args.reaction}, {args.max_turns}")
-    follow = None
-    if args.follow_turns is not None:
-        from ...io.config import params_from_table, params_table
-
-        table = params_table(args.follow_turns)
-        follow = params_from_table(table, args.follow_turns)
     material = load_material(args.hrir, args.speech, args.noise, args.sample_rate)
-    if follow is not None and "ear_distance_m" not in table:
-        follow = follow.replace(ear_distance_m=material.hrirs.ear_distance_m)
-    start = time.perf_counter()
     scene = None
-    if follow is not None:
+    if args.follow_turns is not None:
         from ...experiments.closed_loop import follow_turn_requests
+        from ...io.config import load_params
+
+        follow = load_params(args.follow_turns, material.hrirs.ear_distance_m)
 
         def scene(cfg, material, index, seed):
             return follow_turn_requests(cfg, material, index, seed, follow, reaction_s=args.reaction,
                                         max_turns=args.max_turns)[0]
+    start = time.perf_counter()
     ds = simulate_dataset(cfg, material, scenes, args.seed, args.output,
                           progress=not args.no_progress, scene=scene)
     wall = time.perf_counter() - start
