@@ -202,14 +202,14 @@ def test_track_metrics_against_hand_counts():
 
 
 def test_first_turn_end_and_the_talkers_place_since_by_hand():
-    from torchdoa.functional.metrics import first_turn_end_s, same_place_since
+    from torchdoa.functional.metrics import first_turn_s, same_place_since
 
     t = torch.tensor([0.0, 5.0, 5.5, 6.0, 9.0, 9.4])
     # a 15 deg step, then on to 35 without standing still: the turn of 30 ends at 6 s
-    assert first_turn_end_s(t, torch.tensor([0.0, 0.0, 15.0, 35.0, 35.0, 20.0])) == 6.0
+    assert first_turn_s(t, torch.tensor([0.0, 0.0, 15.0, 35.0, 35.0, 20.0]))[1] == 6.0
     # a 20 deg turn that stops, then another of 15: neither reaches 30
-    assert math.isnan(first_turn_end_s(t, torch.tensor([0.0, 0.0, 20.0, 20.0, 20.0, 35.0])))
-    assert first_turn_end_s(t, torch.tensor([0.0, 0.0, 20.0, 20.0, 20.0, 35.0]), min_deg=15.0) == 5.5
+    assert math.isnan(first_turn_s(t, torch.tensor([0.0, 0.0, 20.0, 20.0, 20.0, 35.0]))[1])
+    assert first_turn_s(t, torch.tensor([0.0, 0.0, 20.0, 20.0, 20.0, 35.0]), min_deg=15.0)[1] == 5.5
     # rows in the world: 100 (through the turn), 100 again, walking 100 -> 130, on from
     # 125 (within 20 deg), then a new place at -40
     start = torch.tensor([1.0, 7.0, 10.0, 14.0, 18.0])
@@ -406,13 +406,13 @@ def test_evaluate_track_reports_front_back_after_the_turn(tmp_path):
     assert resolved == pytest.approx(want["front_back_resolved"], abs=1e-9)
     # the reference's resolved frames: those after the turn before any still crossing
     from torchdoa.core.tracking import track_reference
-    from torchdoa.functional.metrics import first_turn_end_s, still_axis_crossing_s
+    from torchdoa.functional.metrics import first_turn_s, still_axis_crossing_s
 
     ref = track_reference(tr.times, back[0])
     lab, yaw = back[0].labels, back[0].yaw
     crossed = still_axis_crossing_s(lab.start_s, lab.end_s, lab.azimuth_start_deg, lab.azimuth_end_deg,
                                     yaw.at(lab.start_s), yaw.at(lab.end_s),
-                                    first_turn_end_s(yaw.time_s, yaw.yaw_deg))
+                                    first_turn_s(yaw.time_s, yaw.yaw_deg)[1])
     assert torch.equal(ref["resolved"], ref["after_turn"] & (tr.times.double() < crossed))
     # the turn's separation: the talker where the labels put them at the turn's end (10.8 s)
     from torchdoa.functional.metrics import talker_azimuth_at, turn_separation_deg

@@ -399,12 +399,6 @@ def first_turn_s(knot_t: Tensor, knot_deg: Tensor, min_deg: float = 30.0) -> Tup
     return math.nan, math.nan
 
 
-def first_turn_end_s(knot_t: Tensor, knot_deg: Tensor, min_deg: float = 30.0) -> float:
-    """When the head's first turn of at least ``min_deg`` ends (:func:`first_turn_s`);
-    NaN when the head never turns that far."""
-    return first_turn_s(knot_t, knot_deg, min_deg)[1]
-
-
 def turn_separation_deg(azimuth_deg: Tensor, turn_deg: Tensor) -> Tensor:
     """How far apart a head turn of ``turn_deg (...)`` (deg, + = to the left) puts the
     frontal readings of a talker at relative azimuth ``azimuth_deg (...)`` after it and of
@@ -545,7 +539,7 @@ def track_metrics(times: Tensor, track_azimuth_deg: Tensor, active: Tensor, spee
     - ``front_back_after_turn``: the same share among the speech frames of
       ``after_turn (frames,)`` bool (those a head turn has told front from back: after
       the first turn, while the talker stays where the turn saw them,
-      :func:`first_turn_end_s` and :func:`same_place_since`); NaN when not given or
+      :func:`first_turn_s` and :func:`same_place_since`); NaN when not given or
       when it holds no counted frame;
     - ``front_back_resolved``: the same share among the speech frames of ``resolved
       (frames,)`` bool: ``after_turn`` until the talker also crosses the interaural axis
