@@ -36,7 +36,7 @@ def test_batched_options_equal_one_run_per_parameter_set():
                  speed_tc_s=0.5, pause_birth_s=0.15, keep_side=0.5),
             dict(walk_deg_s=12.0, min_weight=0.9, birth_window_s=0.5, birth_gate_deg=5.0,
                  max_speed_deg_s=20.0, confirm_s=2.0, young_hold_s=0.3, coast_s=0.4, young_yield=1.0,
-                 revive_s=1.0, still_walk_deg_s=3.0, axis_reflect=1.0, side_walk_deg_s=3.0)]
+                 revive_s=1.0, still_walk_deg_s=3.0, axis_reflect=1.0, side_walk_deg_s=3.0, side_own=1.0)]
     keys = sorted({k for s in sets for k in s})
     from torchdoa.functional.tracking import DEFAULT_OPTIONS
 

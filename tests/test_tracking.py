@@ -1100,7 +1100,8 @@ def test_the_pt2_tracker_reflects_at_the_axis_as_offline_while_the_head_turns(tm
     w = torch.full((n,), 0.8, dtype=torch.float64)
     yaw = torch.deg2rad(yaw_deg)
     p = replace(Params(), track_birth_count=3, track_hold_s=5.0, track_min_weight=0.3,
-                track_max_speed_deg_s=30.0, track_axis_reflect=0.7, track_side_walk_deg_s=3.0)
+                track_max_speed_deg_s=30.0, track_axis_reflect=0.7, track_side_walk_deg_s=3.0,
+                track_side_own=1.0)
     path = save_tracker_program(p, tmp_path / "track.pt2")
     m = torch.export.load(str(path)).module()
     from torchdoa.core.tracking import TalkerTracker
@@ -1111,7 +1112,7 @@ def test_the_pt2_tracker_reflects_at_the_axis_as_offline_while_the_head_turns(tm
         out, *state = m(t[i], meas[i], w[i], valid[i], yaw[i], *state)
         rows.append(out)
     want = run_tracker(t, meas, w, valid, yaw, hold_s=5.0, speeds=9, max_speed_deg_s=30.0, axis_reflect=0.7,
-                       side_walk_deg_s=3.0)
+                       side_walk_deg_s=3.0, side_own=1.0)
     assert torch.allclose(torch.stack(rows), want, equal_nan=True)
 
 
@@ -1332,3 +1333,62 @@ def test_the_side_filter_keeps_the_talkers_side_past_a_fan_in_the_head():
     scripted_rows_and_bound(p, (t, meas, w, valid, yaw),
                             run_tracker(t, meas, w, valid, yaw, side_walk_deg_s=3.0, min_weight=0.3, **opts),
                             "track_side_walk_deg_s")
+
+
+def walker_through_two_turns():
+    """Traced from a closed-loop head-turn scene: a talker walking at -25 deg/s in the
+    world from 60 deg (5-14.6 s, a frame every 0.306 s, weight 0.6, 2 deg of noise;
+    frames beyond 78 deg rejected, as the lag range pins them), the head turning -36.7
+    deg at 9.43-9.9 s and -20 deg at 11.69-11.95 s. Times, measurements, weights, valid
+    flags, yaw (rad), and the talker's azimuth relative to the head (deg)."""
+    t = torch.arange(0.0, 16.0, 0.306, dtype=torch.float64)
+    knots_t = torch.tensor([0.0, 9.43, 9.9, 11.69, 11.95, 16.0], dtype=torch.float64)
+    knots_y = torch.tensor([0.0, 0.0, -36.7, -36.7, -56.7, -56.7], dtype=torch.float64)
+    yaw_deg = torch.from_numpy(np.interp(t.numpy(), knots_t.numpy(), knots_y.numpy()))
+    rel = err_deg(60.0 - 25.0 * (t - 5.0) - yaw_deg, 0.0)
+    g = torch.Generator().manual_seed(0)
+    meas = frontal(rel + 2.0 * torch.randn(t.shape, generator=g, dtype=torch.float64))
+    valid = (t > 5.0) & (t < 14.6) & (torch.rad2deg(meas).abs() < 78.0)
+    return t, meas, torch.full_like(t, 0.6), valid, torch.deg2rad(yaw_deg), rel
+
+
+def test_side_own_keeps_a_walkers_side_the_track_is_sure_of():
+    """The side filter's talker belief walks without speeds, so it loses a walker that
+    the tracker's constant-velocity rows follow: after the second turn its odds alone
+    (``side_own`` 0) put a track that is sure it is in front (and on the talker) behind
+    the head, on the talker's mirror, where the two filters' odds multiplied (``side_own``
+    1) keep it in front and on the talker.
+    The joint odds are the product of each filter's, computed here from each run's own
+    ``p_front`` (the tracker's alone, without the filter) and the filter's alone. A head
+    that never turns gives the same rows whatever ``side_own``. Scripted too."""
+    from dataclasses import replace
+
+    from torchdoa.io.config import Params
+
+    t, meas, w, valid, yaw, rel = walker_through_two_turns()
+    opts = dict(walk_deg_s=9.0, still_walk_deg_s=1.0, max_speed_deg_s=40.0, speed_tc_s=3.2, coast_s=0.55,
+                axis_reflect=1.0, memory=0.75, keep_side=0.9, hold_s=5.0, side_walk_deg_s=3.0)
+    own = run_tracker(t, meas, w, valid, yaw, speeds=9, **{**opts, "side_walk_deg_s": 0.0})
+    alone = run_tracker(t, meas, w, valid, yaw, speeds=9, **opts)
+    joint = run_tracker(t, meas, w, valid, yaw, speeds=9, side_own=1.0, **opts)
+    # after the second turn, before the talker reaches the interaural axis (rel -90 at 13.2 s)
+    after = (t > 12.0) & (t < 12.9)
+    assert (rel[after].abs() < 90.0).all() and own[after, 3].min() > 0.99
+    assert err_deg(own[after, 0], rel[after]).abs().max() < 8.0
+    # the side filter alone puts the track behind the head, on the talker's mirror
+    assert alone[after, 3].min() < 0.5 and (alone[after, 0].abs() > 90.0).any()
+    assert joint[after, 3].min() > 0.95 and err_deg(joint[after, 0], rel[after]).abs().max() < 8.0
+    told = (alone[:, 4] > 0) & ((alone[:, 3] - 0.5).abs() > 0.05) & (own[:, 3] != alone[:, 3])
+    po, ps = own[told, 3], alone[told, 3]
+    assert told.sum() > 10
+    assert torch.allclose(joint[told, 3], ps * po / (ps * po + (1 - ps) * (1 - po)), atol=1e-9)
+    still = torch.zeros_like(yaw)
+    plain = run_tracker(t, meas, w, valid, still, speeds=9, **opts)
+    multiplied = run_tracker(t, meas, w, valid, still, speeds=9, side_own=1.0, **opts)
+    assert torch.equal(plain.nan_to_num(-99.0), multiplied.nan_to_num(-99.0))
+    p = replace(Params(), track_walk_deg_s=9.0, track_still_walk_deg_s=1.0, track_max_speed_deg_s=40.0,
+                track_speed_tc_s=3.2, track_coast_s=0.55, track_axis_reflect=1.0, track_memory=0.75,
+                track_keep_side=0.9, track_hold_s=5.0, track_side_walk_deg_s=3.0, track_side_own=1.0,
+                track_min_weight=0.3)
+    want = run_tracker(t, meas, w, valid, yaw, speeds=9, min_weight=0.3, side_own=1.0, **opts)
+    scripted_rows_and_bound(p, (t, meas, w, valid, yaw), want, "track_side_own")

@@ -58,7 +58,7 @@ class TalkerTracker(nn.Module):
         state, out = track_step(state, time_s, head_az, weight, valid, yaw, self.grid,
                                 o[0], o[1], o[2], o[3], o[4], o[5], o[6], o[7], o[8], o[9], o[10], o[11],
                                 o[12], o[13], o[14], o[15], o[16], o[17], o[18], o[19], o[20], o[21], o[22],
-                                o[23], speech=speech)
+                                o[23], o[24], speech=speech)
         return out, state
 
 

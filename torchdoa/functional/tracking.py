@@ -307,7 +307,7 @@ TRACK_OPTIONS = ["walk_deg_s", "meas_std_deg", "gate", "birth_window_s", "birth_
                  "min_weight", "hold_s", "max_speed_deg_s", "speed_tc_s", "ego_tc_s", "ego_suppress",
                  "memory", "weight_power", "pause_birth_s", "keep_side", "confirm_s", "young_hold_s",
                  "coast_s", "young_yield", "revive_s", "still_walk_deg_s", "support_s", "axis_reflect",
-                 "side_walk_deg_s"]
+                 "side_walk_deg_s", "side_own"]
 
 
 def track_step(state: List[Tensor], time_s: Tensor, head_az: Tensor, weight: Tensor, valid: Tensor,
@@ -317,7 +317,7 @@ def track_step(state: List[Tensor], time_s: Tensor, head_az: Tensor, weight: Ten
                memory: Tensor, weight_power: Tensor, pause_birth_s: Tensor, keep_side: Tensor,
                confirm_s: Tensor, young_hold_s: Tensor, coast_s: Tensor, young_yield: Tensor,
                revive_s: Tensor, still_walk_deg_s: Tensor, support_s: Tensor, axis_reflect: Tensor,
-               side_walk_deg_s: Tensor, floor: float = 0.02,
+               side_walk_deg_s: Tensor, side_own: Tensor, floor: float = 0.02,
                ambiguous: float = 0.2, turn_deg: float = 20.0,
                speech: Optional[Tensor] = None) -> Tuple[List[Tensor], Tensor]:
     """One frame of the tracker.
@@ -420,6 +420,13 @@ def track_step(state: List[Tensor], time_s: Tensor, head_az: Tensor, weight: Ten
             the side the talker belief favours at its two hypotheses, and ``p_front`` is
             that belief's odds there, where they are better than 55:45 either way; else
             (a head that never turned) the track is as without it. 0 (the default): off.
+            ``side_own``: in ``[0, 1]``, how much of the track's own front/back odds the
+            side filter's are multiplied by where it tells the side: ``p_side p_own^k /
+            (p_side p_own^k + (1 - p_side) (1 - p_own)^k)``. 0 (the default): the side
+            filter's odds alone, which override a track that is sure of its side; 1: both
+            filters' odds as evidence, so a walker's track, whose speeds follow the
+            talker where the side filter's talker belief (a random walk and a still row,
+            no speeds) loses them, keeps the side it is sure of.
         speech: where given, ``(...)`` bool, the selector's speech detector's say on the
             frame (e.g. silero-vad's, kept or not): only a rejected frame it calls speech
             holds the track (``support_s``), so a non-speech sound that keeps pointing
@@ -545,6 +552,11 @@ def track_step(state: List[Tensor], time_s: Tensor, head_az: Tensor, weight: Ten
         # 55:45: with the head still its two sides stay equal but for rounding, which
         # grows to 1e-8 over a minute where the belief sits at the axis
         told = (side_walk > 0) & ((p_side - 0.5).abs() > 0.05)
+        k = side_own.to(dtype)
+        joint = p_side * p_front ** k
+        joint = joint / (joint + (1.0 - p_side) * (1.0 - p_front) ** k).clamp(min=1e-300)
+        # k = 0 exactly as the side filter alone, not through the rounding of the formula
+        p_side = torch.where(k > 0, joint, p_side)
         front = az.abs() < math.pi / 2
         flip = told & ((p_side > 0.5) != front)
         az = torch.where(flip, wrap_angle(mirror_azimuth(az)), az)
@@ -570,7 +582,7 @@ DEFAULT_OPTIONS = {"walk_deg_s": 12.0, "meas_std_deg": 8.0, "gate": 3.0, "birth_
                    "memory": 0.0, "weight_power": 1.0, "pause_birth_s": 0.0,
                    "keep_side": 0.0, "confirm_s": 0.0, "young_hold_s": 1.0, "coast_s": 0.0,
                    "young_yield": 0.0, "revive_s": 0.0, "still_walk_deg_s": 0.0, "support_s": 0.0,
-                   "axis_reflect": 0.0, "side_walk_deg_s": 0.0}
+                   "axis_reflect": 0.0, "side_walk_deg_s": 0.0, "side_own": 0.0}
 
 
 def run_tracker(times: Tensor, head_az: Tensor, weight: Tensor, valid: Tensor, yaw: Tensor,

@@ -138,6 +138,10 @@ class Params:
     # never reset between tracks beside a belief of sources fixed to the head, with this
     # random walk for the talker's still row and for those sources (0: off).
     track_side_walk_deg_s: float = 0.0
+    # In [0, 1]: how much of the track's own front/back odds the side filter's are
+    # multiplied by where it tells the side (0: the side filter's alone; 1: both as
+    # evidence, so a walker's track that is sure of its side keeps it).
+    track_side_own: float = 0.0
     # The streaming module's chunks a frame's work is spread over (core/streaming.py): 1
     # all in the chunk that completes the frame; 2 its timing there and its selection in
     # the next chunk; 3 the tracker in the chunk after that. Each stage delays the rows
@@ -185,6 +189,8 @@ class Params:
             raise ValueError(f"track_keep_side must be in [0, 1), got {self.track_keep_side!r}")
         if not 0.0 <= self.track_axis_reflect <= 1.0:
             raise ValueError(f"track_axis_reflect must be in [0, 1], got {self.track_axis_reflect!r}")
+        if not 0.0 <= self.track_side_own <= 1.0:
+            raise ValueError(f"track_side_own must be in [0, 1], got {self.track_side_own!r}")
         if not 0.0 <= self.track_memory < 1.0:
             raise ValueError(f"track_memory must be in [0, 1), got {self.track_memory!r}")
         if not 0.0 <= self.track_ego_suppress <= 1.0:

@@ -138,6 +138,9 @@ PARAM_FLAGS = {
                           "filter chooses the track's side: a talker belief never reset between "
                           "tracks beside one of sources fixed to the head, this their random walk "
                           "(default 0: off)"),
+    "--track-side-own": ("track_side_own", float, "--track: in [0, 1], how much of the track's own "
+                         "front/back odds the side filter's are multiplied by (0, the default: the "
+                         "side filter's alone; 1: both as evidence)"),
     "--track-keep-side": ("track_keep_side", float, "--track: in [0, 1), the share of a new "
                           "track's prior that keeps the old track's front/back odds (a talker "
                           "who moves between turns keeps the side a head turn told apart)"),
