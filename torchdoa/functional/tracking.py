@@ -556,11 +556,11 @@ def track_step(state: List[Tensor], time_s: Tensor, head_az: Tensor, weight: Ten
         joint = p_side * p_front ** k
         joint = joint / (joint + (1.0 - p_side) * (1.0 - p_front) ** k).clamp(min=1e-300)
         # k = 0 exactly as the side filter alone, not through the rounding of the formula
-        p_side = torch.where(k > 0, joint, p_side)
+        p_told = torch.where(k > 0, joint, p_side)
         front = az.abs() < math.pi / 2
-        flip = told & ((p_side > 0.5) != front)
+        flip = told & ((p_told > 0.5) != front)
         az = torch.where(flip, wrap_angle(mirror_azimuth(az)), az)
-        p_front = torch.where(told, p_side, p_front)
+        p_front = torch.where(told, p_told, p_front)
     nan = torch.full_like(az, math.nan)
     unsure = active & (p_front > ambiguous) & (p_front < 1.0 - ambiguous)
     side = torch.where(az >= 0, torch.ones_like(az), -torch.ones_like(az))
